@@ -1,0 +1,3 @@
+from nncert_cli.cli.main import main
+
+main()

@@ -1,0 +1,139 @@
+"""Bounds of a ReLU MLP over input boxes: IBP, CROWN and interval Jacobians, in float64.
+
+All functions are vectorised over a leading batch of boxes: `center` and `radius` have shape
+(B, p) and every result has the batch axis first. CROWN follows Zhang et al. 2018 (backward
+linear relaxation with the adaptive lower slope); the intermediate pre-activation bounds are
+themselves CROWN bounds, so every layer is as tight as the method allows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nncert_cli.policy import Layer, Policy
+
+
+@dataclass(frozen=True)
+class LinearBounds:
+    """K_L y + b_L <= f(y) <= K_U y + b_U for every y in the box; shapes (B, m, p) and (B, m).
+
+    lower / upper (B, m) are the bounds concretised over the box.
+    """
+
+    K_L: np.ndarray
+    b_L: np.ndarray
+    K_U: np.ndarray
+    b_U: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+
+def ibp(layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Interval bound propagation: (lower, upper) of the network output, each (B, m)."""
+    c, r = np.atleast_2d(center), np.atleast_2d(radius)
+    for k, (W, b) in enumerate(layers):
+        c, r = c @ W.T + b, r @ np.abs(W).T
+        if k < len(layers) - 1:
+            lo, hi = np.maximum(c - r, 0.0), np.maximum(c + r, 0.0)
+            c, r = (lo + hi) / 2.0, (hi - lo) / 2.0
+    return c - r, c + r
+
+
+def preactivation_bounds(
+    layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """CROWN bounds (l, u) on the pre-activation of every hidden layer, each (B, n_k)."""
+    c, r = np.atleast_2d(center), np.atleast_2d(radius)
+    W1, b1 = layers[0]
+    z, rad = c @ W1.T + b1, r @ np.abs(W1).T
+    bounds = [(z - rad, z + rad)]
+    for k in range(1, len(layers) - 1):
+        lb = _backward(layers[: k + 1], bounds, c, r)
+        bounds.append((lb.lower, lb.upper))
+    return bounds
+
+
+def crown(policy_or_layers: Policy | tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> LinearBounds:
+    """CROWN linear bounds of the network output over the boxes |y - center| <= radius.
+
+    Given a Policy, the bounds are those of pi itself: its continuous part (saturation included)
+    widened by the quantisation error, since q(v) - v lies in a known interval.
+    """
+    policy = policy_or_layers if isinstance(policy_or_layers, Policy) else None
+    layers = policy.relaxable_layers if policy is not None else policy_or_layers
+    c, r = np.atleast_2d(center), np.atleast_2d(radius)
+    bounds = preactivation_bounds(layers, c, r)
+    lb = _backward(layers, bounds, c, r)
+    if policy is None or policy.quantiser is None:
+        return lb
+    err_lo, err_hi = policy.quantiser.error_range
+    lower, upper = lb.lower + err_lo, lb.upper + err_hi
+    # Exact level bounds: q is monotone, so q(lower) <= q(v) <= q(upper) for the extreme values.
+    off = 0.0 if policy.offset is None else policy.offset
+    lower = np.maximum(lower, policy.quantiser.apply(lb.lower - off) + off)
+    upper = np.minimum(upper, policy.quantiser.apply(lb.upper - off) + off)
+    return LinearBounds(lb.K_L, lb.b_L + err_lo, lb.K_U, lb.b_U + err_hi, lower, upper)
+
+
+def _backward(layers, bounds, c, r) -> LinearBounds:
+    """Back-substitute the last layer of `layers` through the ReLU relaxations to the input."""
+    W_last, b_last = layers[-1]
+    batch = c.shape[0]
+    lam_U = np.broadcast_to(W_last, (batch, *W_last.shape)).copy()
+    lam_L = lam_U.copy()
+    const_U = np.broadcast_to(b_last, (batch, b_last.shape[0])).copy()
+    const_L = const_U.copy()
+    for k in range(len(layers) - 2, -1, -1):
+        l, u = bounds[k]
+        slope_up, icpt_up, slope_lo = _relu_relaxation(l, u)
+        # Upper bound: positive coefficients take the upper relaxation, negative the lower one.
+        pos, neg = np.maximum(lam_U, 0.0), np.minimum(lam_U, 0.0)
+        const_U = const_U + np.einsum("bij,bj->bi", pos, icpt_up)
+        lam_U = pos * slope_up[:, None, :] + neg * slope_lo[:, None, :]
+        pos, neg = np.maximum(lam_L, 0.0), np.minimum(lam_L, 0.0)
+        const_L = const_L + np.einsum("bij,bj->bi", neg, icpt_up)
+        lam_L = neg * slope_up[:, None, :] + pos * slope_lo[:, None, :]
+        W, b = layers[k]
+        const_U = const_U + lam_U @ b
+        const_L = const_L + lam_L @ b
+        lam_U = lam_U @ W
+        lam_L = lam_L @ W
+    upper = np.einsum("bij,bj->bi", lam_U, c) + np.einsum("bij,bj->bi", np.abs(lam_U), r) + const_U
+    lower = np.einsum("bij,bj->bi", lam_L, c) - np.einsum("bij,bj->bi", np.abs(lam_L), r) + const_L
+    return LinearBounds(K_L=lam_L, b_L=const_L, K_U=lam_U, b_U=const_U, lower=lower, upper=upper)
+
+
+def _relu_relaxation(l: np.ndarray, u: np.ndarray):
+    """(upper slope, upper intercept, lower slope) of relu over [l, u], elementwise."""
+    active = l >= 0.0
+    unstable = (l < 0.0) & (u > 0.0)
+    width = np.where(unstable, u - l, 1.0)
+    slope_up = np.where(active, 1.0, np.where(unstable, u / width, 0.0))
+    icpt_up = np.where(unstable, -l * u / width, 0.0)
+    # Adaptive lower slope (CROWN-Ada): 1 when the neuron is more on than off.
+    slope_lo = np.where(active, 1.0, np.where(unstable & (u >= -l), 1.0, 0.0))
+    return slope_up, icpt_up, slope_lo
+
+
+def jacobian_bounds(layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Elementwise interval [J_lo, J_hi] (each (B, m, p)) containing every (Clarke) Jacobian of
+    the network over the boxes, from interval products with each ReLU's derivative in {0, [0,1], 1}.
+    """
+    c, r = np.atleast_2d(center), np.atleast_2d(radius)
+    bounds = preactivation_bounds(layers, c, r)
+    W1 = layers[0][0]
+    mid = np.broadcast_to(W1, (c.shape[0], *W1.shape)).copy()
+    rad = np.zeros_like(mid)
+    for k in range(1, len(layers)):
+        l, u = bounds[k - 1]
+        d_lo = (l > 0.0).astype(np.float64)[:, :, None]
+        d_hi = (u > 0.0).astype(np.float64)[:, :, None]
+        lo_a, hi_a = mid - rad, mid + rad
+        cands = np.stack([d_lo * lo_a, d_lo * hi_a, d_hi * lo_a, d_hi * hi_a])
+        lo, hi = cands.min(axis=0), cands.max(axis=0)
+        mid, rad = (lo + hi) / 2.0, (hi - lo) / 2.0
+        W = layers[k][0]
+        mid, rad = W @ mid, np.abs(W) @ rad
+    return mid - rad, mid + rad

@@ -1,0 +1,133 @@
+"""Algorithm 1 (Section 4.1): a positively invariant box for the closed loop, by fixed-point
+iteration between the network certificate (CROWN) and the closed-loop transfer matrices.
+
+Everything runs in deviation coordinates around the nominal equilibrium x* (METHOD.md); the
+reported bounds are absolute: |x| <= |x*| + xi_bar. Only a passed invariance check, with all
+bounds finite and rounded outward, ever gives status 'certified'.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nncert_cli.bounds import crown
+from nncert_cli.equilibrium import Equilibrium, find_equilibrium
+from nncert_cli.policy import Policy
+from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
+from nncert_cli.transfer import LoopResponse, TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
+from nncert_cli.types import Matrix, Vector
+
+
+@dataclass(frozen=True)
+class Setup:
+    """What every method needs before iterating: the equilibrium, the shifted policy pi~ and K_d."""
+
+    equilibrium: Equilibrium
+    pi_tilde: Policy
+    K_d: Matrix
+    rho_d: float
+
+
+def prepare(problem: Problem) -> Setup:
+    eq = find_equilibrium(problem.plant, problem.policy, problem.equilibrium)
+    K_d = problem.K_d if problem.K_d is not None else problem.policy.jacobian(eq.y_star)
+    return Setup(eq, problem.policy.shifted(eq.y_star), K_d, spectral_radius(closed_loop_matrix(problem.plant, K_d)))
+
+
+@dataclass(frozen=True)
+class NetworkCertificate:
+    """NN-CERTIFICATION of Algorithm 1 over |e| <= e_ref (deviation coordinates)."""
+
+    K: Matrix
+    u0_bar: Vector  # bounds |pi~(e) - K e|
+    u_lower: Vector  # bounds on the absolute control u = u* + pi~(e)
+    u_upper: Vector
+
+
+def certify_network(problem: Problem, setup: Setup, e_ref: Vector, K: Matrix | None = None) -> NetworkCertificate | None:
+    """CROWN over the box; K = (K_L + K_U)/2 when it stabilises the loop, else K_d (METHOD.md).
+
+    A fixed K may be given (K search). None when no stabilising K is available.
+    """
+    lb = crown(setup.pi_tilde, np.zeros((1, e_ref.size)), e_ref[None])
+    K_L, b_L, K_U, b_U = lb.K_L[0], lb.b_L[0], lb.K_U[0], lb.b_U[0]
+    if K is None:
+        K = (K_L + K_U) / 2.0
+        if not spectral_radius(closed_loop_matrix(problem.plant, K)) < 1.0:
+            if not setup.rho_d < 1.0:
+                return None
+            K = setup.K_d
+    u0_bar = outward(np.maximum(np.abs(K_U - K) @ e_ref + b_U, np.abs(K_L - K) @ e_ref - b_L))
+    u_star = setup.equilibrium.u_star
+    return NetworkCertificate(K=K, u0_bar=u0_bar, u_lower=u_star + lb.lower[0], u_upper=u_star + lb.upper[0])
+
+
+class ResponseCache:
+    """Transfer matrices per K: K changes between iterations, but often repeats."""
+
+    def __init__(self, problem: Problem):
+        self.plant = problem.plant
+        self._cache: dict[bytes, LoopResponse] = {}
+
+    def __call__(self, K: Matrix) -> LoopResponse:
+        key = K.tobytes()
+        if key not in self._cache:
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = loop_response(self.plant, K)
+        return self._cache[key]
+
+
+def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None = None) -> Certificate:
+    """Algorithm 1 with the sound tail bound and outward rounding. K fixes the linear part."""
+    plant = problem.plant
+    setup = setup or prepare(problem)
+    eq = setup.equilibrium
+    w_bar = np.full(plant.q, problem.w_inf)
+    r_abs = np.abs(eq.residual)
+    e_ref = np.zeros(plant.p)
+    a_ref = np.zeros(plant.na)
+    responses = ResponseCache(problem)
+    last = None
+
+    def result(status: str, reason: str, k: int, **kw) -> Certificate:
+        return Certificate(method="alg1", status=status, reason=reason, w_inf=problem.w_inf, iterations=k,
+                           equilibrium=eq, **kw)
+
+    for k in range(1, problem.max_iter + 1):
+        net = certify_network(problem, setup, e_ref, K)
+        if net is None:
+            return result(INCONCLUSIVE, "no stabilising K", k, x_bar=_nan(plant.n), y_bar=_nan(plant.p),
+                          u_bar=_nan(plant.m), K=setup.K_d, rho=setup.rho_d)
+        try:
+            resp = responses(net.K)
+        except TailBoundError as exc:
+            return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", k, x_bar=_nan(plant.n),
+                          y_bar=_nan(plant.p), u_bar=_nan(plant.m), K=net.K, rho=spectral_radius(closed_loop_matrix(plant, net.K)))
+        d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
+        xi_bar, e_bar, a_bar = (
+            outward(resp.block(o, "w") @ w_bar + resp.block(o, "u0") @ net.u0_bar + resp.block(o, "d") @ d_bar
+                    + resp.block(o, "r") @ r_abs)
+            for o in ("x", "y", "a")
+        )
+        x_bar = outward(np.abs(eq.x_star) + xi_bar)
+        y_bar = outward(np.abs(eq.y_star) + e_bar)
+        u_bar = outward(np.maximum(np.abs(net.u_lower), np.abs(net.u_upper)))
+        last = dict(x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, K=net.K, rho=spectral_radius(resp.A_cl),
+                    u0_bar=net.u0_bar, e_bar=e_ref.copy(), a_bar=a_ref.copy(), horizon=resp.T)
+        if not all(np.all(np.isfinite(v)) for v in (xi_bar, e_bar, a_bar, net.u0_bar, u_bar)):
+            return result(INCONCLUSIVE, "bound not finite", k, **last)
+        violation = first_violation(problem.limits, x_bar, y_bar, u_bar)
+        if violation is not None:
+            return result(NOT_CERTIFIED, violation, k, **last)
+        if np.all(e_bar <= e_ref) and np.all(a_bar <= a_ref):
+            return result(CERTIFIED, "invariant box found", k, **last)
+        e_ref = (1.0 + problem.eps) * e_bar
+        a_ref = (1.0 + problem.eps) * a_bar
+    return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)
+
+
+def _nan(n: int) -> Vector:
+    return np.full(n, np.nan)

@@ -1,0 +1,45 @@
+"""Rich tables for people (always on stderr; stdout is kept for results)."""
+
+from __future__ import annotations
+
+import numpy as np
+from rich.table import Table
+
+from nncert_cli.spec import Spec
+
+STATUS_STYLE = {"certified": "bold green", "not_certified": "bold red", "inconclusive": "bold yellow"}
+
+
+def fmt(value) -> str:
+    if value is None:
+        return "-"
+    v = float(value)
+    if not np.isfinite(v):
+        return "-"
+    return f"{v:.4g}"
+
+
+def certificate_table(doc: dict, spec: Spec) -> Table:
+    """The certify table: status, each bound against its limit, K, iterations, equilibrium."""
+    status = doc["status"]
+    title = f"nncert certify [{doc['method']}] {spec.name}: w_inf = {fmt(doc['w_inf'])} ({spec.unit})"
+    table = Table(title=title, title_justify="left")
+    table.add_column("signal")
+    table.add_column("bound", justify="right")
+    table.add_column("limit", justify="right")
+    table.add_column("equilibrium", justify="right")
+    eq_x = doc["equilibrium"]["x"]
+    for signal in ("x", "y", "u"):
+        for i, (b, lim) in enumerate(zip(doc["bounds"][signal], doc["limits"][signal])):
+            name = spec.state_names[i] if signal == "x" else f"{signal}[{i}]"
+            star = fmt(eq_x[i]) if signal == "x" else (fmt(doc["equilibrium"]["u"][i]) if signal == "u" else "")
+            over = lim is not None and b is not None and np.isfinite(lim) and b > lim
+            style = "red" if over else ("green" if lim is not None and np.isfinite(lim) else "")
+            table.add_row(name, f"[{style}]{fmt(b)}[/]" if style else fmt(b), fmt(lim), star)
+    table.caption = (
+        f"status [{STATUS_STYLE.get(status, '')}]{status}[/] ({doc['reason']}); iterations {doc['iterations']}; "
+        f"rho(A+BKC) {fmt(doc['rho'])}; K {np.array2string(np.asarray(doc['K'], dtype=float), precision=4) if doc['K'] is not None else '-'}"
+        f"; units: x, y, w in {spec.unit}, u in policy units"
+    )
+    table.caption_justify = "left"
+    return table

@@ -1,0 +1,146 @@
+"""The linear plant of Section 2, with its uncertainty block.
+
+    x[t+1] = A x + B u + B_w w + B_d d
+    y[t]   = C x + D_w w
+    a[t]   = C_a x + D_au u + D_aw w
+    |d[t]| <= Gamma |a[t]|  (elementwise)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nncert_cli.errors import SpecError
+from nncert_cli.types import Matrix
+
+
+@dataclass(frozen=True)
+class Plant:
+    A: Matrix  # n x n
+    B: Matrix  # n x m
+    B_w: Matrix  # n x q
+    B_d: Matrix  # n x nd
+    C: Matrix  # p x n
+    D_w: Matrix  # p x q
+    C_a: Matrix  # na x n
+    D_au: Matrix  # na x m
+    D_aw: Matrix  # na x q
+    Gamma: Matrix  # nd x na, nonnegative
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def p(self) -> int:
+        return self.C.shape[0]
+
+    @property
+    def q(self) -> int:
+        return self.B_w.shape[1]
+
+    @property
+    def nd(self) -> int:
+        return self.B_d.shape[1]
+
+    @property
+    def na(self) -> int:
+        return self.C_a.shape[0]
+
+    @property
+    def has_uncertainty(self) -> bool:
+        return self.nd > 0 and self.na > 0 and bool(np.any(self.Gamma > 0))
+
+
+def make_plant(
+    A,
+    B,
+    *,
+    B_w=None,
+    B_d=None,
+    C=None,
+    D_w=None,
+    C_a=None,
+    D_au=None,
+    D_aw=None,
+    Gamma=None,
+) -> Plant:
+    """Build a checked Plant; omitted blocks are zero, C defaults to the identity.
+
+    Sizes not fixed by A, B, C are taken from the first block that names them
+    (q from B_w or D_w, nd from B_d or Gamma, na from C_a, D_au, D_aw or Gamma).
+    """
+    A = as_matrix("A", A)
+    n = A.shape[0]
+    _expect("A", A, (n, n))
+    B = as_matrix("B", B)
+    _expect("B", B, (n, None))
+    m = B.shape[1]
+    C = np.eye(n) if C is None else as_matrix("C", C)
+    _expect("C", C, (None, n))
+    p = C.shape[0]
+    given = {
+        name: as_matrix(name, value)
+        for name, value in dict(B_w=B_w, B_d=B_d, D_w=D_w, C_a=C_a, D_au=D_au, D_aw=D_aw, Gamma=Gamma).items()
+        if value is not None
+    }
+    q = _size_from(given, ("B_w", 1), ("D_w", 1), ("D_aw", 1))
+    nd = _size_from(given, ("B_d", 1), ("Gamma", 0))
+    na = _size_from(given, ("C_a", 0), ("D_au", 0), ("D_aw", 0), ("Gamma", 1))
+    shapes = {
+        "B_w": (n, q),
+        "B_d": (n, nd),
+        "D_w": (p, q),
+        "C_a": (na, n),
+        "D_au": (na, m),
+        "D_aw": (na, q),
+        "Gamma": (nd, na),
+    }
+    built = {}
+    for name, shape in shapes.items():
+        if name in given:
+            _expect(name, given[name], shape)
+            built[name] = given[name]
+        else:
+            built[name] = np.zeros(shape)
+    if np.any(built["Gamma"] < 0):
+        raise SpecError("Gamma: entries must be nonnegative (|d| <= Gamma |a|)")
+    return Plant(A=A, B=B, C=C, **built)
+
+
+def as_matrix(name: str, value) -> Matrix:
+    """A finite float64 2-D array, or a SpecError naming the field."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SpecError(f"{name}: expected a matrix of numbers (a list of rows)") from None
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        # A flat list is a column: the common case for B, B_w with one input.
+        arr = arr.reshape(-1, 1)
+    if arr.ndim != 2:
+        raise SpecError(f"{name}: expected a matrix (list of rows), got {arr.ndim} dimensions")
+    if not np.all(np.isfinite(arr)):
+        raise SpecError(f"{name}: entries must be finite numbers (found NaN or inf)")
+    return arr
+
+
+def _expect(name: str, arr: Matrix, shape: tuple[int | None, int | None]) -> None:
+    rows, cols = shape
+    if (rows is not None and arr.shape[0] != rows) or (cols is not None and arr.shape[1] != cols):
+        want = f"{'?' if rows is None else rows}x{'?' if cols is None else cols}"
+        raise SpecError(f"{name}: expected {want}, got {arr.shape[0]}x{arr.shape[1]}")
+
+
+def _size_from(given: dict[str, Matrix], *candidates: tuple[str, int]) -> int:
+    for name, axis in candidates:
+        if name in given:
+            return given[name].shape[axis]
+    return 0

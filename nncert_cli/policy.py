@@ -1,0 +1,210 @@
+"""The ReLU policy u = pi(y): an MLP with an optional saturation and quantisation of its output.
+
+    v = W_L relu(... relu(W_1 y + b_1) ...) + b_L      (input map and output scale folded in)
+    u = quantise(clip(v, lo, hi)) + offset
+
+Saturation is written as two more ReLU layers, clip(v) = lo + relu(v - lo) - relu(v - hi), so the
+bound propagation treats it exactly (METHOD.md). Quantisation is not continuous: bounds widen by
+its rounding error, and Lipschitz methods refuse it. `offset` is zero for a loaded policy; the
+equilibrium shift (METHOD.md "Equilibrium") sets it to -pi(y*).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+
+import numpy as np
+
+from nncert_cli.errors import PolicyError
+from nncert_cli.types import Matrix, Vector
+
+Layer = tuple[Matrix, Vector]  # (W, b) of one affine layer; a ReLU follows all but the last
+
+
+@dataclass(frozen=True)
+class Quantiser:
+    """Output quantisation: uniform levels k*step with a rounding rule, or an explicit level list.
+
+    rule: 'nearest' (ties to even), 'floor' or 'ceil' for uniform levels; explicit levels always
+    round to the nearest level (values beyond the list go to its end levels).
+    """
+
+    step: float | None = None
+    levels: tuple[float, ...] | None = None
+    rule: str = "nearest"
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        if self.levels is not None:
+            lv = np.asarray(self.levels)
+            idx = np.abs(v[..., None] - lv).argmin(axis=-1)
+            return lv[idx]
+        s = self.step
+        if self.rule == "floor":
+            return np.floor(v / s) * s
+        if self.rule == "ceil":
+            return np.ceil(v / s) * s
+        return np.round(v / s) * s
+
+    def apply_torch(self, v):
+        import torch
+
+        if self.levels is not None:
+            lv = torch.tensor(self.levels, dtype=v.dtype)
+            return lv[(v[..., None] - lv).abs().argmin(dim=-1)]
+        s = self.step
+        rounder = {"floor": torch.floor, "ceil": torch.ceil}.get(self.rule, torch.round)
+        # Straight-through gradient: the rounding error is treated as a constant, so gradient
+        # attacks still see the network underneath.
+        return v + (rounder(v / s) * s - v).detach()
+
+    @property
+    def error_range(self) -> tuple[float, float]:
+        """(lo, hi) with q(v) - v in [lo, hi] for every v inside the level range."""
+        if self.levels is not None:
+            gap = float(np.max(np.diff(self.levels))) if len(self.levels) > 1 else 0.0
+            return (-gap / 2.0, gap / 2.0)
+        s = float(self.step)
+        return {"floor": (-s, 0.0), "ceil": (0.0, s)}.get(self.rule, (-s / 2.0, s / 2.0))
+
+    @property
+    def level_range(self) -> tuple[float, float] | None:
+        if self.levels is None:
+            return None
+        return (float(min(self.levels)), float(max(self.levels)))
+
+
+@dataclass(frozen=True)
+class Policy:
+    """A ReLU MLP from measurement y (p) to control u (m), all float64."""
+
+    layers: tuple[Layer, ...]
+    clip_lo: Vector | None = None
+    clip_hi: Vector | None = None
+    quantiser: Quantiser | None = None
+    offset: Vector | None = field(default=None)
+
+    @property
+    def n_in(self) -> int:
+        return self.layers[0][0].shape[1]
+
+    @property
+    def n_out(self) -> int:
+        return self.layers[-1][0].shape[0]
+
+    @property
+    def is_lipschitz(self) -> bool:
+        return self.quantiser is None
+
+    @property
+    def clip_range(self) -> tuple[Vector, Vector] | None:
+        """The saturation actually applied, including the hull of an explicit level list."""
+        lo, hi = self.clip_lo, self.clip_hi
+        if self.quantiser is not None and self.quantiser.level_range is not None:
+            qlo, qhi = self.quantiser.level_range
+            lo = np.full(self.n_out, qlo) if lo is None else np.maximum(lo, qlo)
+            hi = np.full(self.n_out, qhi) if hi is None else np.minimum(hi, qhi)
+        if lo is None:
+            return None
+        return lo, hi
+
+    @cached_property
+    def relaxable_layers(self) -> tuple[Layer, ...]:
+        """Affine layers (ReLU between) computing clip(v) + offset: the continuous part of pi."""
+        layers = list(self.layers)
+        rng = self.clip_range
+        if rng is not None:
+            lo, hi = rng
+            W, b = layers[-1]
+            eye = np.eye(self.n_out)
+            layers[-1] = (np.vstack([W, W]), np.concatenate([b - lo, b - hi]))
+            layers.append((np.hstack([eye, -eye]), lo.copy()))
+        if self.offset is not None:
+            W, b = layers[-1]
+            layers[-1] = (W, b + self.offset)
+        return tuple(layers)
+
+    def continuous(self, y: np.ndarray) -> np.ndarray:
+        """clip(v) + offset for y (..., p): pi without its quantisation."""
+        h = np.asarray(y, dtype=np.float64)
+        *hidden, (W, b) = self.relaxable_layers
+        for Wk, bk in hidden:
+            h = np.maximum(h @ Wk.T + bk, 0.0)
+        return h @ W.T + b
+
+    def __call__(self, y: np.ndarray) -> np.ndarray:
+        """u = pi(y) for y (..., p) -> (..., m)."""
+        u = self.continuous(y)
+        if self.quantiser is None:
+            return u
+        off = 0.0 if self.offset is None else self.offset
+        return self.quantiser.apply(u - off) + off
+
+    def jacobian(self, y: Vector) -> Matrix:
+        """d pi_c / dy at one point y (p,) -> (m, p); at a kink the inactive side is taken."""
+        J = np.eye(self.n_in)
+        h = np.asarray(y, dtype=np.float64)
+        *hidden, (W, _) = self.relaxable_layers
+        for Wk, bk in hidden:
+            z = Wk @ h + bk
+            active = (z > 0).astype(np.float64)
+            J = (active[:, None] * Wk) @ J
+            h = np.maximum(z, 0.0)
+        return W @ J
+
+    def shifted(self, y_star: Vector) -> Policy:
+        """pi~(e) = pi(y* + e) - pi(y*): the policy seen by deviations around an equilibrium."""
+        (W1, b1), *rest = self.layers
+        u_star = self(y_star)
+        base = np.zeros(self.n_out) if self.offset is None else self.offset
+        return replace(self, layers=((W1, b1 + W1 @ y_star), *rest), offset=base - u_star)
+
+    @cached_property
+    def _torch_layers(self):
+        import torch
+
+        return [(torch.from_numpy(W), torch.from_numpy(b)) for W, b in self.relaxable_layers]
+
+    def torch_forward(self, y):
+        """pi(y) on a float64 torch tensor (..., p), differentiable through the network."""
+        h = y
+        *hidden, (W, b) = self._torch_layers
+        for Wk, bk in hidden:
+            h = (h @ Wk.T + bk).clamp_min(0.0)
+        u = h @ W.T + b
+        if self.quantiser is None:
+            return u
+        import torch
+
+        off = torch.zeros(self.n_out, dtype=u.dtype) if self.offset is None else torch.from_numpy(self.offset)
+        return self.quantiser.apply_torch(u - off) + off
+
+
+def make_policy(
+    layers: list[Layer],
+    *,
+    input_offset: Vector | None = None,
+    input_scale: Vector | None = None,
+    output_scale: Vector | float | None = None,
+    clip: tuple[Vector, Vector] | None = None,
+    quantiser: Quantiser | None = None,
+) -> Policy:
+    """Fold the input map v_in = (y - input_offset) * input_scale and the output scale into the net."""
+    layers = [(np.array(W, dtype=np.float64), np.array(b, dtype=np.float64)) for W, b in layers]
+    W1, b1 = layers[0]
+    p = W1.shape[1]
+    scale = np.ones(p) if input_scale is None else np.asarray(input_scale, dtype=np.float64)
+    offset = np.zeros(p) if input_offset is None else np.asarray(input_offset, dtype=np.float64)
+    layers[0] = (W1 * scale, b1 - W1 @ (scale * offset))
+    if output_scale is not None:
+        s = np.broadcast_to(np.asarray(output_scale, dtype=np.float64), (layers[-1][0].shape[0],))
+        WL, bL = layers[-1]
+        layers[-1] = (WL * s[:, None], bL * s)
+    lo = hi = None
+    if clip is not None:
+        m = layers[-1][0].shape[0]
+        lo = np.broadcast_to(np.asarray(clip[0], dtype=np.float64), (m,)).copy()
+        hi = np.broadcast_to(np.asarray(clip[1], dtype=np.float64), (m,)).copy()
+        if np.any(lo >= hi) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise PolicyError("policy.output.clip: expected finite [lo, hi] with lo < hi")
+    return Policy(layers=tuple(layers), clip_lo=lo, clip_hi=hi, quantiser=quantiser)

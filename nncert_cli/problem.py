@@ -1,0 +1,85 @@
+"""What is to be certified, and the shape of every answer: the core's inputs and outputs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nncert_cli.equilibrium import Equilibrium
+from nncert_cli.plant import Plant
+from nncert_cli.policy import Policy
+from nncert_cli.types import Matrix, Vector
+
+CERTIFIED = "certified"
+NOT_CERTIFIED = "not_certified"
+INCONCLUSIVE = "inconclusive"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """|x| <= x, |y| <= y, |u| <= u elementwise, in physical units; inf where unconstrained."""
+
+    x: Vector
+    y: Vector
+    u: Vector
+
+    @staticmethod
+    def none(plant: Plant) -> Limits:
+        return Limits(np.full(plant.n, np.inf), np.full(plant.p, np.inf), np.full(plant.m, np.inf))
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A closed loop to certify: plant, policy, limits and the attack level (physical units)."""
+
+    plant: Plant
+    policy: Policy
+    limits: Limits
+    w_inf: float
+    K_d: Matrix | None = None  # default linear part; None: the Jacobian of pi at the equilibrium
+    max_iter: int = 200
+    eps: float = 1e-6
+    equilibrium: str = "auto"  # 'auto' (Newton) or 'zero'
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The answer of one certification method. Bounds are absolute and physical:
+    |x[t]| <= x_bar, |y[t]| <= y_bar, |u[t]| <= u_bar for all t when status is 'certified'.
+
+    The deviation bounds xi_bar (state), e_bar (measurement, the box the network was certified
+    on), a_bar, and u0_bar (residual policy) belong to the last iterate together with K.
+    """
+
+    method: str
+    status: str
+    reason: str
+    w_inf: float
+    iterations: int
+    x_bar: Vector
+    y_bar: Vector
+    u_bar: Vector
+    K: Matrix | None
+    rho: float | None
+    equilibrium: Equilibrium
+    u0_bar: Vector | None = None
+    e_bar: Vector | None = None
+    a_bar: Vector | None = None
+    horizon: int | None = None
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def certified(self) -> bool:
+        return self.status == CERTIFIED
+
+
+def first_violation(limits: Limits, x_bar: Vector, y_bar: Vector, u_bar: Vector) -> str | None:
+    """'x[2] bound exceeds its limit' for the first violated limit, or None (numbers are in the
+    bounds themselves, in whatever units the caller reports them)."""
+    for name, bound, limit in (("x", x_bar, limits.x), ("y", y_bar, limits.y), ("u", u_bar, limits.u)):
+        over = np.nonzero(~(bound <= limit))[0]
+        if over.size:
+            i = int(over[0])
+            return f"{name}[{i}] bound exceeds its limit"
+    return None

@@ -68,7 +68,7 @@ def emit_json(doc: dict) -> None:
 
 def register() -> None:
     """Import the command modules: each adds its command to `main`."""
-    from nncert_cli.cli import certify_cmd  # noqa: F401
+    from nncert_cli.cli import bisect_cmd, certify_cmd  # noqa: F401
 
 
 register()

@@ -1,0 +1,98 @@
+"""The largest certified attack level w* at a limit, by bracketing and bisection (Section 5.1).
+
+"Certified at w" is not monotone in w in general: the fixed-point iteration can jump between
+basins (measured on a PPO policy: the angle bound is 4.9 at w = 0.50 and 19.2 at 0.55). The
+search assumes monotonicity between the bracket's ends: it returns a level that WAS certified
+(its certificate is returned with it), the smallest level found to fail above it, and the
+relative tolerance between them. A level above w_fail might still certify; none below w* was
+tried and found to fail.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from nncert_cli.problem import Certificate
+
+W_MAX = 1e9  # spec units: beyond this the level is reported as unbounded
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """w_star (certified, spec units) with its certificate; w_fail the first failing level above it."""
+
+    w_star: float
+    w_fail: float | None  # None: certified up to W_MAX
+    certificate: Certificate | None  # at w_star (None when even w = 0 fails)
+    evaluations: int
+    rel_tol: float
+
+
+def largest_certified(
+    certify_at: Callable[[float], Certificate],
+    *,
+    w_start: float = 1.0,
+    rel_tol: float = 1e-3,
+) -> SearchResult:
+    """Bracket [certified, failing] by doubling/halving from w_start, then bisect to rel_tol."""
+    evals = 0
+
+    def ok(w: float) -> tuple[bool, Certificate]:
+        nonlocal evals
+        evals += 1
+        cert = certify_at(w)
+        return cert.certified, cert
+
+    passed, cert = ok(w_start)
+    lo, lo_cert, hi = (w_start, cert, None) if passed else (None, None, w_start)
+    while lo is None:  # halve until a level certifies (or give up near 0)
+        w = hi / 2.0
+        if w < w_start * 1e-9:
+            zero_ok, zero_cert = ok(0.0)
+            if zero_ok:
+                lo, lo_cert = 0.0, zero_cert
+                break
+            return SearchResult(0.0, 0.0, None, evals, rel_tol)
+        passed, cert = ok(w)
+        if passed:
+            lo, lo_cert = w, cert
+        else:
+            hi = w
+    while hi is None:  # double until a level fails
+        w = lo * 2.0
+        if w > W_MAX:
+            return SearchResult(lo, None, lo_cert, evals, rel_tol)
+        passed, cert = ok(w)
+        if passed:
+            lo, lo_cert = w, cert
+        else:
+            hi = w
+    while hi - lo > rel_tol * hi:
+        mid = (lo + hi) / 2.0
+        passed, cert = ok(mid)
+        if passed:
+            lo, lo_cert = mid, cert
+        else:
+            hi = mid
+    return SearchResult(lo, hi, lo_cert, evals, rel_tol)
+
+
+def parse_levels(text: str) -> list[float]:
+    """'50', '10,20,50' or '10:100:10' (start:stop:step, stop included) -> list of floats."""
+    text = text.strip()
+    try:
+        if ":" in text:
+            parts = [float(p) for p in text.split(":")]
+            if len(parts) != 3 or parts[2] <= 0 or parts[1] < parts[0]:
+                raise ValueError
+            start, stop, step = parts
+            count = int(round((stop - start) / step)) + 1
+            values = [start + i * step for i in range(count) if start + i * step <= stop + 1e-9 * step]
+        else:
+            values = [float(p) for p in text.split(",") if p.strip()]
+    except ValueError:
+        raise ValueError(f"expected a number, a list '10,20,50' or a range '10:100:10', got {text!r}") from None
+    if not values or any(not (v > 0) or v != v or v == float("inf") for v in values):
+        raise ValueError(f"limits must be positive finite numbers, got {text!r}")
+    return values

@@ -1,0 +1,93 @@
+"""`nncert bisect`: the largest certified attack level per limit, for each method."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+from rich.progress import Progress
+from rich.table import Table
+
+from nncert_cli.bisect import largest_certified, parse_levels
+from nncert_cli.certify import prepare
+from nncert_cli.cli.main import emit_json, main, resolve_spec, spec_argument, stderr
+from nncert_cli.cli.render import fmt
+from nncert_cli.errors import NNCertError
+from nncert_cli.methods import METHODS, parse_methods
+from nncert_cli.report import schema, units
+
+CERTIFY_METHODS = tuple(METHODS)
+
+
+@main.command()
+@spec_argument
+@click.option("--xlim", required=True, help="Limit(s) on the watched component: 50, 10,20,50 or 10:100:10 (spec units).")
+@click.option("--method", "methods", default="alg1,lemma1", show_default=True,
+              help=f"Comma-separated methods: {', '.join(CERTIFY_METHODS)}.")
+@click.option("--tol", type=float, default=1e-3, show_default=True, help="Relative tolerance of the bisection.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Write the figure (PNG/PDF/SVG).")
+def bisect(spec, xlim, methods, tol, as_json, plot):
+    """For each limit, the largest attack level w* each method certifies (Figure 3a)."""
+    spec = resolve_spec(spec)
+    try:
+        limits = parse_levels(xlim)
+        names = parse_methods(methods, CERTIFY_METHODS)
+    except ValueError as exc:
+        raise NNCertError(f"--xlim/--method: {exc}") from None
+    if not (0 < tol < 1):
+        raise NNCertError(f"--tol: expected a number in (0, 1), got {tol:g}")
+    setup = prepare(spec.problem)
+    results, started = [], time.perf_counter()
+    with Progress(console=stderr, transient=True, disable=not stderr.is_terminal) as progress:
+        task = progress.add_task("bisect", total=len(limits) * len(names))
+        for x_lim in limits:
+            limited = spec.with_limit(x_lim)
+            entry = {"x_lim": x_lim, "methods": {}}
+            for name in names:
+                fn = METHODS[name]
+                found = largest_certified(lambda w: fn(limited.with_w(w).problem, setup), rel_tol=tol)
+                entry["methods"][name] = method_entry(found, limited)
+                progress.advance(task)
+            results.append(entry)
+    elapsed = time.perf_counter() - started
+    doc = {"schema": schema("bisect"), "spec": spec.name, "watch": spec.watch_label(), "units": units(spec),
+           "rel_tol": tol, "results": results}
+    if plot is not None:
+        from nncert_cli.plot import level_plot
+
+        curves = {n: (limits, [r["methods"][n]["w_star"] for r in results]) for n in names}
+        level_plot(curves, plot, xlabel=f"limit on {spec.watch_label()} ({spec.unit})",
+                   ylabel=f"attack level w_inf ({spec.unit})", title=f"{spec.name}: certified attack level")
+    if as_json:
+        emit_json(doc)
+    else:
+        stderr.print(bisect_table(doc, names))
+    stderr.print(f"[dim]{len(limits)} limit(s) x {len(names)} method(s) in {elapsed:.2f} s[/]")
+
+
+def method_entry(found, spec) -> dict:
+    entry = {"w_star": found.w_star, "w_fail": found.w_fail, "evaluations": found.evaluations}
+    cert = found.certificate
+    if cert is not None:
+        signal, index = spec.watch
+        entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal)
+        entry["iterations"] = cert.iterations
+        for key in ("gamma_kind", "sound", "gamma_pi"):
+            if key in cert.extras:
+                entry[key] = cert.extras[key]
+    return entry
+
+
+def bisect_table(doc: dict, names: list[str]) -> Table:
+    table = Table(title=f"nncert bisect {doc['spec']}: largest certified w_inf per limit on {doc['watch']}",
+                  title_justify="left")
+    table.add_column("limit", justify="right")
+    for name in names:
+        table.add_column(f"{name} w*", justify="right")
+    for r in doc["results"]:
+        table.add_row(fmt(r["x_lim"]), *(fmt(r["methods"][n]["w_star"]) for n in names))
+    table.caption = f"units: {doc['units']['name']}; relative tolerance {doc['rel_tol']:g}"
+    table.caption_justify = "left"
+    return table

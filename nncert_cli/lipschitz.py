@@ -1,0 +1,110 @@
+"""The Lipschitz baseline (Lemma 1, Section 3.1) in its general form, around K0 = K_d.
+
+The residual policy u0 = pi~(e) - K0 e has an l_inf -> l_inf gain gamma_pi over ||e|| <= y_inf.
+Two ways to get it:
+  'certified': an upper bound from interval bounds on the network's Jacobian over the box;
+  'sampled':   the paper's choice, the largest Jacobian gain at sampled points: a LOWER bound,
+               so the resulting "certificate" is reported with sound = False.
+With the equilibrium shift, the constant residual r and the offset a* of the uncertainty input
+enter as constant inputs, bounded like w (they vanish when pi(0) = 0 and x* = 0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nncert_cli.bounds import jacobian_bounds
+from nncert_cli.certify import Setup, prepare
+from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
+from nncert_cli.transfer import TailBoundError, loop_response, outward
+from nncert_cli.types import Matrix
+
+GAMMA_KINDS = ("certified", "sampled")
+N_SAMPLES = 2000
+
+
+def residual_gain(setup: Setup, K0: Matrix, y_inf: float, kind: str = "certified", seed: int = 0) -> float:
+    """gamma_pi: the l_inf gain of pi~(e) - K0 e over ||e||_inf <= y_inf (see module doc)."""
+    pi = setup.pi_tilde
+    p = pi.n_in
+    if kind == "certified":
+        J_lo, J_hi = jacobian_bounds(pi.relaxable_layers, np.zeros((1, p)), np.full((1, p), y_inf))
+        dev = np.maximum(np.abs(J_lo[0] - K0), np.abs(J_hi[0] - K0))
+        return float(outward(dev.sum(axis=1)).max())
+    rng = np.random.default_rng(seed)
+    points = np.vstack([np.zeros((1, p)), rng.uniform(-y_inf, y_inf, size=(N_SAMPLES, p))])
+    return max(float(np.abs(pi.jacobian(e) - K0).sum(axis=1).max()) for e in points)
+
+
+def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = None, seed: int = 0) -> Certificate:
+    """Lemma 1 with the search over y_inf (a fixed-point iteration like Algorithm 1's)."""
+    if gamma not in GAMMA_KINDS:
+        raise ValueError(f"gamma kind must be one of {GAMMA_KINDS}")
+    plant = problem.plant
+    setup = setup or prepare(problem)
+    eq = setup.equilibrium
+    K0 = setup.K_d
+    extras = {"gamma_kind": gamma, "sound": gamma == "certified"}
+    nan = dict(x_bar=np.full(plant.n, np.nan), y_bar=np.full(plant.p, np.nan), u_bar=np.full(plant.m, np.nan))
+
+    def result(status, reason, k, **kw):
+        fields = {**nan, "K": K0, "rho": setup.rho_d, **kw}
+        return Certificate(method="lemma1", status=status, reason=reason, w_inf=problem.w_inf, iterations=k,
+                           equilibrium=eq, extras={**extras, **fields.pop("extras", {})}, **fields)
+
+    if not problem.policy.is_lipschitz:
+        return result(INCONCLUSIVE, "policy not Lipschitz", 0)
+    if not setup.rho_d < 1.0:
+        return result(INCONCLUSIVE, "no stabilising K", 0)
+    try:
+        resp = loop_response(plant, K0)
+    except TailBoundError as exc:
+        return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
+
+    norm = resp.l1_norm
+    gamma_D = float(plant.Gamma.sum(axis=1).max()) if plant.Gamma.size else 0.0
+    beta1 = gamma_D * norm("a", "d")
+    if not beta1 < 1.0:
+        return result(INCONCLUSIVE, "beta1 >= 1 (uncertainty loop gain)", 0, extras={"beta1": beta1})
+    r_inf = float(np.abs(eq.residual).max())
+    a_star = float(np.abs(eq.a_star).max()) if eq.a_star.size else 0.0
+    through_d = gamma_D / (1.0 - beta1) * norm("y", "d")
+    # Constant part of ||e||: the attack, the residual r and the uncertainty offset gamma_D ||a*||.
+    c = (norm("y", "w") + through_d * norm("a", "w")) * problem.w_inf + (norm("y", "r") + through_d * norm("a", "r")) * r_inf \
+        + (norm("y", "d") + through_d * norm("a", "d")) * gamma_D * a_star
+    c = float(outward(np.array(c)))
+    loop_gain = norm("y", "u0") + through_d * norm("a", "u0")
+
+    y_inf = c
+    for k in range(1, problem.max_iter + 1):
+        g = residual_gain(setup, K0, y_inf, gamma, seed)
+        beta2 = g * loop_gain
+        info = {"gamma_pi": g, "y_inf": y_inf, "beta1": beta1, "beta2": beta2}
+        if not beta2 < 1.0:
+            return result(NOT_CERTIFIED, "beta2 >= 1 (small-gain condition fails)", k, extras=info)
+        needed = float(outward(np.array(c / (1.0 - beta2))))
+        bounds = _bounds(resp, eq, K0, problem.w_inf, g, y_inf, gamma_D, a_star, norm, beta1)
+        info["y_inf"] = y_inf
+        violation = first_violation(problem.limits, *bounds)
+        if violation is not None:
+            return result(NOT_CERTIFIED, violation, k, x_bar=bounds[0], y_bar=bounds[1], u_bar=bounds[2], extras=info)
+        if needed <= y_inf:
+            return result(CERTIFIED, "small-gain conditions hold", k, x_bar=bounds[0], y_bar=bounds[1],
+                          u_bar=bounds[2], horizon=resp.T, extras=info)
+        y_inf = (1.0 + problem.eps) * needed
+    return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter)
+
+
+def _bounds(resp, eq, K0, w_inf, gamma_pi, y_inf, gamma_D, a_star, norm, beta1):
+    """Absolute x, y, u bounds implied by ||e|| <= y_inf, ||u0|| <= gamma_pi y_inf."""
+    u0_inf = gamma_pi * y_inf
+    a_inf = (norm("a", "w") * w_inf + norm("a", "u0") * u0_inf + norm("a", "r") * float(np.abs(eq.residual).max())
+             + norm("a", "d") * gamma_D * a_star) / (1.0 - beta1) if resp.block("a", "d").size else 0.0
+    d_inf = gamma_D * (a_star + a_inf)
+    q, m, nd, n = (resp.block("x", s).shape[1] for s in ("w", "u0", "d", "r"))
+    xi = (resp.block("x", "w") @ np.full(q, w_inf) + resp.block("x", "u0") @ np.full(m, u0_inf)
+          + resp.block("x", "d") @ np.full(nd, d_inf) + resp.block("x", "r") @ np.abs(eq.residual))
+    x_bar = outward(np.abs(eq.x_star) + xi)
+    y_bar = outward(np.abs(eq.y_star) + y_inf)
+    u_bar = outward(np.abs(eq.u_star) + np.abs(K0).sum(axis=1) * y_inf + u0_inf)
+    return x_bar, y_bar, u_bar

@@ -1,0 +1,46 @@
+"""Figures: certified (and broken) attack levels against the limit (Figures 3a, 3b, 5)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from nncert_cli.errors import NNCertError
+
+COLORS = {"alg1": "tab:blue", "support": "tab:cyan", "lemma1": "tab:red", "lemma1-sampled": "tab:orange",
+          "attack": "black", "montecarlo": "tab:brown"}
+
+
+def level_plot(curves: dict[str, tuple[list[float], list[float]]], path: Path, *, xlabel: str, ylabel: str,
+               title: str, unsafe: set[str] = frozenset()) -> None:
+    """One curve per name: (limits, levels). Certified curves shade the safe region under them,
+    curves named in `unsafe` (attacks) shade the known-unsafe region above them."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise NNCertError("--plot needs matplotlib: pip install 'nncert[plot]'") from None
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    top = max((max(v) for _, v in curves.values() if v), default=1.0) * 1.15 or 1.0
+    for name, (xs, ys) in curves.items():
+        color = COLORS.get(name.split(":")[0], None)
+        style = "--" if name in unsafe else "-"
+        line, = ax.plot(xs, ys, style, marker="o", ms=3, label=name, color=color)
+        if name in unsafe:
+            ax.fill_between(xs, ys, top, color=line.get_color(), alpha=0.08)
+        else:
+            ax.fill_between(xs, 0, ys, color=line.get_color(), alpha=0.12)
+    ax.set_ylim(0, top)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    try:
+        fig.savefig(path, dpi=130)
+    except OSError as exc:
+        raise NNCertError(f"--plot: cannot write {path} ({exc.strerror or exc})") from None
+    finally:
+        plt.close(fig)

@@ -66,15 +66,21 @@ def crown(policy_or_layers: Policy | tuple[Layer, ...], center: np.ndarray, radi
     c, r = np.atleast_2d(center), np.atleast_2d(radius)
     bounds = preactivation_bounds(layers, c, r)
     lb = _backward(layers, bounds, c, r)
-    if policy is None or policy.quantiser is None:
+    if policy is None:
         return lb
-    err_lo, err_hi = policy.quantiser.error_range
-    lower, upper = lb.lower + err_lo, lb.upper + err_hi
-    # Exact level bounds: q is monotone, so q(lower) <= q(v) <= q(upper) for the extreme values.
     off = 0.0 if policy.offset is None else policy.offset
-    lower = np.maximum(lower, policy.quantiser.apply(lb.lower - off) + off)
-    upper = np.minimum(upper, policy.quantiser.apply(lb.upper - off) + off)
-    return LinearBounds(lb.K_L, lb.b_L + err_lo, lb.K_U, lb.b_U + err_hi, lower, upper)
+    lower, upper = lb.lower, lb.upper
+    rng = policy.clip_range
+    if rng is not None:  # CROWN is loose on wide saturations; the clip itself is a bound
+        lower = np.maximum(lower, rng[0] + off)
+        upper = np.minimum(upper, rng[1] + off)
+    if policy.quantiser is None:
+        return LinearBounds(lb.K_L, lb.b_L, lb.K_U, lb.b_U, lower, upper)
+    # q is monotone, so q(lower) <= q(v) <= q(upper): exact level bounds for the extremes; the
+    # linear bounds widen by the rounding error q(v) - v in [err_lo, err_hi].
+    err_lo, err_hi = policy.quantiser.error_range
+    q = policy.quantiser.apply
+    return LinearBounds(lb.K_L, lb.b_L + err_lo, lb.K_U, lb.b_U + err_hi, q(lower - off) + off, q(upper - off) + off)
 
 
 def _backward(layers, bounds, c, r) -> LinearBounds:

@@ -59,7 +59,10 @@ def certify_network(problem: Problem, setup: Setup, e_ref: Vector, K: Matrix | N
             if not setup.rho_d < 1.0:
                 return None
             K = setup.K_d
-    u0_bar = outward(np.maximum(np.abs(K_U - K) @ e_ref + b_U, np.abs(K_L - K) @ e_ref - b_L))
+    u0_linear = np.maximum(np.abs(K_U - K) @ e_ref + b_U, np.abs(K_L - K) @ e_ref - b_L)
+    # |pi~(e) - K e| <= |pi~(e)| + |K| e_ref as well: tighter where the output saturates.
+    u0_range = np.maximum(np.abs(lb.lower[0]), np.abs(lb.upper[0])) + np.abs(K) @ e_ref
+    u0_bar = outward(np.minimum(u0_linear, u0_range))
     u_star = setup.equilibrium.u_star
     return NetworkCertificate(K=K, u0_bar=u0_bar, u_lower=u_star + lb.lower[0], u_upper=u_star + lb.upper[0])
 

@@ -1,0 +1,58 @@
+"""The largest certified level: search, level parsing, and Theorem 2 (Lemma 1 never beats Alg. 1)."""
+
+import numpy as np
+import pytest
+
+from nncert_cli.bisect import largest_certified, parse_levels
+from nncert_cli.certify import prepare
+from nncert_cli.methods import METHODS
+from nncert_cli.problem import Certificate, Limits
+from tests.randomcases import random_problem
+
+
+def fake(threshold):
+    def certify_at(w):
+        status = "certified" if w <= threshold else "not_certified"
+        return Certificate("fake", status, "", w, 1, np.zeros(1), np.zeros(1), np.zeros(1), None, None, None)
+    return certify_at
+
+
+@pytest.mark.parametrize("threshold", [0.0123, 0.7, 1.0, 3.3, 1234.5])
+def test_search_brackets_threshold(threshold):
+    found = largest_certified(fake(threshold), rel_tol=1e-4)
+    assert found.w_star <= threshold < found.w_fail
+    assert found.w_fail - found.w_star <= 1e-4 * found.w_fail
+    assert found.certificate.certified
+
+
+def test_search_when_nothing_certifies():
+    found = largest_certified(lambda w: fake(-1.0)(w))
+    assert found.w_star == 0.0 and found.certificate is None
+
+
+def test_parse_levels():
+    assert parse_levels("50") == [50.0]
+    assert parse_levels("10,20,50") == [10.0, 20.0, 50.0]
+    assert parse_levels("10:100:5") == [10.0 + 5 * i for i in range(19)]
+    for bad in ("", "a", "10:5:1", "0", "-3", "1:2", "nan", "inf"):
+        with pytest.raises(ValueError):
+            parse_levels(bad)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_algorithm1_certifies_at_least_lemma1_on_random_cases(seed):
+    # Theorem 2: Lemma 1's conditions imply Theorem 1's.
+    problem = random_problem(seed)
+    limits = Limits(np.full(problem.plant.n, 2.0), np.full(problem.plant.p, np.inf), np.full(1, np.inf))
+    from dataclasses import replace
+
+    problem = replace(problem, limits=limits)
+    setup = prepare(problem)
+    star = {}
+    for name in ("alg1", "lemma1", "lemma1-sampled"):
+        star[name] = largest_certified(lambda w: METHODS[name](replace(problem, w_inf=w), setup), rel_tol=1e-3).w_star
+    assert star["alg1"] >= star["lemma1"] * (1 - 2e-3)
+    # (Not asserted against lemma1-sampled: its gain is a lower bound, so its "certificate" can
+    # claim more than any sound method, Algorithm 1 included.)
+    # The certified gain is an upper bound of the sampled one, so it never certifies more.
+    assert star["lemma1"] <= star["lemma1-sampled"] * (1 + 2e-3)

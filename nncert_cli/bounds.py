@@ -15,6 +15,42 @@ import numpy as np
 from nncert_cli.policy import Layer, Policy
 
 
+class BoxSet:
+    """The boxes |y - center| <= radius, (B, p) each: CROWN's usual input set."""
+
+    def __init__(self, center: np.ndarray, radius: np.ndarray):
+        self.center, self.radius = np.atleast_2d(center), np.atleast_2d(radius)
+
+    @property
+    def batch(self) -> int:
+        return self.center.shape[0]
+
+    def center_term(self, lam: np.ndarray) -> np.ndarray:
+        return np.einsum("bij,bj->bi", lam, self.center)
+
+    def radius_term(self, lam: np.ndarray) -> np.ndarray:
+        return np.einsum("bij,bj->bi", np.abs(lam), self.radius)
+
+
+class SupportSet:
+    """A convex set symmetric about 0 known by its support function h(L) = max_{y in Y} L y.
+
+    `support` maps rows L (k, p) to (k,). CROWN meets its input set only through such maxima
+    (METHOD.md "Beyond boxes"), so any set with a computable support function can replace the box.
+    """
+
+    batch = 1
+
+    def __init__(self, support):
+        self.support = support
+
+    def center_term(self, lam: np.ndarray) -> np.ndarray:
+        return np.zeros(lam.shape[:2])
+
+    def radius_term(self, lam: np.ndarray) -> np.ndarray:
+        return self.support(lam[0])[None]
+
+
 @dataclass(frozen=True)
 class LinearBounds:
     """K_L y + b_L <= f(y) <= K_U y + b_U for every y in the box; shapes (B, m, p) and (B, m).
@@ -41,16 +77,18 @@ def ibp(layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> tu
     return c - r, c + r
 
 
-def preactivation_bounds(
-    layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """CROWN bounds (l, u) on the pre-activation of every hidden layer, each (B, n_k)."""
-    c, r = np.atleast_2d(center), np.atleast_2d(radius)
+def preactivation_bounds(layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """CROWN bounds (l, u) on the pre-activation of every hidden layer over boxes, each (B, n_k)."""
+    return _preactivation_bounds(layers, BoxSet(center, radius))
+
+
+def _preactivation_bounds(layers, inputs) -> list[tuple[np.ndarray, np.ndarray]]:
     W1, b1 = layers[0]
-    z, rad = c @ W1.T + b1, r @ np.abs(W1).T
+    lam = np.broadcast_to(W1, (inputs.batch, *W1.shape))
+    z, rad = inputs.center_term(lam) + b1, inputs.radius_term(lam)
     bounds = [(z - rad, z + rad)]
     for k in range(1, len(layers) - 1):
-        lb = _backward(layers[: k + 1], bounds, c, r)
+        lb = _backward(layers[: k + 1], bounds, inputs)
         bounds.append((lb.lower, lb.upper))
     return bounds
 
@@ -61,11 +99,15 @@ def crown(policy_or_layers: Policy | tuple[Layer, ...], center: np.ndarray, radi
     Given a Policy, the bounds are those of pi itself: its continuous part (saturation included)
     widened by the quantisation error, since q(v) - v lies in a known interval.
     """
+    return crown_over(policy_or_layers, BoxSet(center, radius))
+
+
+def crown_over(policy_or_layers: Policy | tuple[Layer, ...], inputs: BoxSet | SupportSet) -> LinearBounds:
+    """CROWN over any input set with a support function (a batch of boxes, or a SupportSet)."""
     policy = policy_or_layers if isinstance(policy_or_layers, Policy) else None
     layers = policy.relaxable_layers if policy is not None else policy_or_layers
-    c, r = np.atleast_2d(center), np.atleast_2d(radius)
-    bounds = preactivation_bounds(layers, c, r)
-    lb = _backward(layers, bounds, c, r)
+    bounds = _preactivation_bounds(layers, inputs)
+    lb = _backward(layers, bounds, inputs)
     if policy is None:
         return lb
     off = 0.0 if policy.offset is None else policy.offset
@@ -83,10 +125,10 @@ def crown(policy_or_layers: Policy | tuple[Layer, ...], center: np.ndarray, radi
     return LinearBounds(lb.K_L, lb.b_L + err_lo, lb.K_U, lb.b_U + err_hi, q(lower - off) + off, q(upper - off) + off)
 
 
-def _backward(layers, bounds, c, r) -> LinearBounds:
+def _backward(layers, bounds, inputs) -> LinearBounds:
     """Back-substitute the last layer of `layers` through the ReLU relaxations to the input."""
     W_last, b_last = layers[-1]
-    batch = c.shape[0]
+    batch = inputs.batch
     lam_U = np.broadcast_to(W_last, (batch, *W_last.shape)).copy()
     lam_L = lam_U.copy()
     const_U = np.broadcast_to(b_last, (batch, b_last.shape[0])).copy()
@@ -106,8 +148,8 @@ def _backward(layers, bounds, c, r) -> LinearBounds:
         const_L = const_L + lam_L @ b
         lam_U = lam_U @ W
         lam_L = lam_L @ W
-    upper = np.einsum("bij,bj->bi", lam_U, c) + np.einsum("bij,bj->bi", np.abs(lam_U), r) + const_U
-    lower = np.einsum("bij,bj->bi", lam_L, c) - np.einsum("bij,bj->bi", np.abs(lam_L), r) + const_L
+    upper = inputs.center_term(lam_U) + inputs.radius_term(lam_U) + const_U
+    lower = inputs.center_term(lam_L) - inputs.radius_term(lam_L) + const_L
     return LinearBounds(K_L=lam_L, b_L=const_L, K_U=lam_U, b_U=const_U, lower=lower, upper=upper)
 
 

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from nncert_cli.certify import Setup, algorithm1
 from nncert_cli.lipschitz import lemma1
 from nncert_cli.problem import Certificate, Problem
+from nncert_cli.support import support_certificate
 
 CertifyFn = Callable[[Problem, Setup], Certificate]
 
@@ -14,6 +15,7 @@ METHODS: dict[str, CertifyFn] = {
     "alg1": lambda problem, setup: algorithm1(problem, setup=setup),
     "lemma1": lambda problem, setup: lemma1(problem, gamma="certified", setup=setup),
     "lemma1-sampled": lambda problem, setup: lemma1(problem, gamma="sampled", setup=setup),
+    "support": lambda problem, setup: support_certificate(problem, setup=setup),
 }
 
 

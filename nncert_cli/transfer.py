@@ -83,7 +83,7 @@ class LoopResponse:
         """sum_t |L Phi_{out,inp}[t]| for rows L (k, n_out_block) -> (k, n_in_block), with tail."""
         o, i = self.out_slices[out], self.in_slices[inp]
         LC = L @ self.C_all[o]
-        head = np.abs(L @ self.D[o, i]) + np.abs(np.einsum("kj,tjl->tkl", L, self.H[:, o, i])).sum(axis=0)
+        head = np.abs(L @ self.D[o, i]) + np.abs(np.matmul(L, self.H[:, o, i])).sum(axis=0)
         return outward(head + np.abs(LC) @ self.tail_factor[:, i])
 
 

@@ -1,0 +1,87 @@
+"""The support-function certificate (METHOD.md "Beyond boxes"): Algorithm 1 without the box.
+
+With K fixed, every reachable deviation e = y - y* lies in
+    Y = sum_t Phi_ew[t] W + sum_t Phi_eu0[t] U0 + sum_t Phi_ed[t] D + sum_t Phi_er[t] {r},
+W, U0, D the boxes of w, u0, d. Its support function is exact and cheap:
+    h_Y(L) = sum_t |L Phi_e.[t]| [w_bar; u0_bar; d_bar; |r|]    (+ the sound tail bound)
+CROWN meets its input set only through such maxima, so it runs over Y itself. The iteration is
+on u0_bar: if |u0| <= u0_bar in the past keeps e in Y, and CROWN over Y gives |u0| <= u0_new
+<= u0_bar, the assumption holds for ever (induction, as for Algorithm 1's box). Y is contained
+in the box of its coordinate bounds, so this is never looser than the box in any direction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nncert_cli.bounds import SupportSet, crown_over
+from nncert_cli.certify import Setup, prepare
+from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
+from nncert_cli.transfer import LoopResponse, TailBoundError, loop_response, outward, spectral_radius, closed_loop_matrix
+from nncert_cli.types import Matrix, Vector
+
+
+def measurement_support(resp: LoopResponse, bounds: Vector):
+    """h_Y for the set of deviations e driven by inputs bounded by `bounds` ([w; u0; d; r])."""
+    o = resp.out_slices["y"]
+    D, H, C = resp.D[o], resp.H[:, o], resp.C_all[o]
+
+    def h(L: np.ndarray) -> np.ndarray:
+        head = np.abs(L @ D) + np.abs(np.matmul(L, H)).sum(axis=0)
+        return outward((head + np.abs(L @ C) @ resp.tail_factor) @ bounds)
+
+    return h
+
+
+def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Setup | None = None) -> Certificate:
+    plant = problem.plant
+    setup = setup or prepare(problem)
+    eq = setup.equilibrium
+    K = setup.K_d if K is None else K
+    nan = dict(x_bar=np.full(plant.n, np.nan), y_bar=np.full(plant.p, np.nan), u_bar=np.full(plant.m, np.nan))
+
+    def result(status, reason, k, **kw):
+        fields = {**nan, "K": K, "rho": spectral_radius(closed_loop_matrix(plant, K)), **kw}
+        return Certificate(method="support", status=status, reason=reason, w_inf=problem.w_inf, iterations=k,
+                           equilibrium=eq, **fields)
+
+    if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
+        return result(INCONCLUSIVE, "no stabilising K", 0)
+    try:
+        resp = loop_response(plant, K)
+    except TailBoundError as exc:
+        return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
+
+    w_bar = np.full(plant.q, problem.w_inf)
+    r_abs = np.abs(eq.residual)
+    u0_bar = np.zeros(plant.m)
+    a_ref = np.zeros(plant.na)
+    last = {}
+    for k in range(1, problem.max_iter + 1):
+        d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
+        h = measurement_support(resp, np.concatenate([w_bar, u0_bar, d_bar, r_abs]))
+        lb = crown_over(setup.pi_tilde, SupportSet(h))
+        K_L, b_L, K_U, b_U = lb.K_L[0], lb.b_L[0], lb.K_U[0], lb.b_U[0]
+        u0_linear = np.maximum(h(K_U - K) + b_U, h(K_L - K) - b_L)
+        u0_range = np.maximum(np.abs(lb.lower[0]), np.abs(lb.upper[0])) + h(K)
+        u0_new = outward(np.minimum(u0_linear, u0_range))
+        xi_bar, e_bar, a_bar = (
+            outward(resp.block(o, "w") @ w_bar + resp.block(o, "u0") @ u0_bar + resp.block(o, "d") @ d_bar
+                    + resp.block(o, "r") @ r_abs)
+            for o in ("x", "y", "a")
+        )
+        x_bar = outward(np.abs(eq.x_star) + xi_bar)
+        y_bar = outward(np.abs(eq.y_star) + e_bar)
+        u_bar = outward(np.maximum(np.abs(eq.u_star + lb.lower[0]), np.abs(eq.u_star + lb.upper[0])))
+        last = dict(x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, u0_bar=u0_bar.copy(), e_bar=e_bar, a_bar=a_ref.copy(),
+                    horizon=resp.T)
+        if not all(np.all(np.isfinite(v)) for v in (u0_new, xi_bar, e_bar, a_bar, u_bar)):
+            return result(INCONCLUSIVE, "bound not finite", k, **last)
+        violation = first_violation(problem.limits, x_bar, y_bar, u_bar)
+        if violation is not None:
+            return result(NOT_CERTIFIED, violation, k, **last)
+        if np.all(u0_new <= u0_bar) and np.all(a_bar <= a_ref):
+            return result(CERTIFIED, "invariant support set found", k, **last)
+        u0_bar = (1.0 + problem.eps) * u0_new
+        a_ref = (1.0 + problem.eps) * a_bar
+    return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)

@@ -10,12 +10,14 @@ from rich.progress import Progress
 from rich.table import Table
 
 from nncert_cli.bisect import largest_certified, parse_levels
-from nncert_cli.certify import prepare
+from nncert_cli.certify import algorithm1, prepare
 from nncert_cli.cli.main import emit_json, main, resolve_spec, spec_argument, stderr
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.methods import METHODS, parse_methods
+from nncert_cli.ksearch import tune_k
 from nncert_cli.report import schema, units
+from nncert_cli.support import support_certificate
 
 CERTIFY_METHODS = tuple(METHODS)
 
@@ -26,9 +28,10 @@ CERTIFY_METHODS = tuple(METHODS)
 @click.option("--method", "methods", default="alg1,lemma1", show_default=True,
               help=f"Comma-separated methods: {', '.join(CERTIFY_METHODS)}.")
 @click.option("--tol", type=float, default=1e-3, show_default=True, help="Relative tolerance of the bisection.")
+@click.option("--tune-k", is_flag=True, help="Search the linear part K per limit for alg1/support (slow; default: the fast rule).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Write the figure (PNG/PDF/SVG).")
-def bisect(spec, xlim, methods, tol, as_json, plot):
+def bisect(spec, xlim, methods, tol, tune_k, as_json, plot):
     """For each limit, the largest attack level w* each method certifies (Figure 3a)."""
     spec = resolve_spec(spec)
     try:
@@ -46,10 +49,14 @@ def bisect(spec, xlim, methods, tol, as_json, plot):
             limited = spec.with_limit(x_lim)
             entry = {"x_lim": x_lim, "methods": {}}
             for name in names:
-                fn = METHODS[name]
-                found = largest_certified(lambda w: fn(limited.with_w(w).problem, setup), rel_tol=tol)
-                entry["methods"][name] = method_entry(found, limited)
+                if tune_k and name in TUNABLE:
+                    entry["methods"][name] = tuned_entry(name, limited, setup, tol)
+                else:
+                    fn = METHODS[name]
+                    found = largest_certified(lambda w: fn(limited.with_w(w).problem, setup), rel_tol=tol)
+                    entry["methods"][name] = method_entry(found, limited)
                 progress.advance(task)
+            entry.update(gap(entry["methods"]))
             results.append(entry)
     elapsed = time.perf_counter() - started
     doc = {"schema": schema("bisect"), "spec": spec.name, "watch": spec.watch_label(), "units": units(spec),
@@ -65,6 +72,36 @@ def bisect(spec, xlim, methods, tol, as_json, plot):
     else:
         stderr.print(bisect_table(doc, names))
     stderr.print(f"[dim]{len(limits)} limit(s) x {len(names)} method(s) in {elapsed:.2f} s[/]")
+
+
+TUNABLE = {
+    "alg1": lambda problem, setup, K: algorithm1(problem, K=K, setup=setup),
+    "support": lambda problem, setup, K: support_certificate(problem, K=K, setup=setup),
+}
+SOUND_CERTIFIERS = ("alg1", "support", "lemma1")
+
+
+def tuned_entry(name: str, spec, setup, tol: float) -> dict:
+    """w* at the K found by the search, re-bisected to the requested tolerance."""
+    fn = TUNABLE[name]
+    search = tune_k(lambda K, w: fn(spec.with_w(w).problem, setup, K), spec.plant, setup.K_d)
+    found = largest_certified(lambda w: fn(spec.with_w(w).problem, setup, search.K), rel_tol=tol)
+    entry = method_entry(found, spec)
+    entry.update({"K": search.K, "w_star_default_K": search.w_start, "tune_evaluations": search.evaluations,
+                  "tune_seconds": round(search.seconds, 1)})
+    return entry
+
+
+def gap(methods: dict) -> dict:
+    """Best sound certified level, smallest breaking level, and their ratio (1.0: settled)."""
+    certified = [m["w_star"] for n, m in methods.items() if n in SOUND_CERTIFIERS]
+    best = max(certified) if certified else None
+    breaking = methods.get("attack", {}).get("w_break")
+    out = {"best_certified": best}
+    if breaking is not None:
+        out["smallest_breaking"] = breaking
+        out["gap_ratio"] = breaking / best if best else None
+    return out
 
 
 def method_entry(found, spec) -> dict:

@@ -6,9 +6,10 @@ import sys
 
 import click
 
-from nncert_cli.certify import algorithm1
+from nncert_cli.certify import prepare
 from nncert_cli.cli.main import EXIT_FAIL, EXIT_OK, emit_json, main, resolve_spec, spec_argument, stderr
 from nncert_cli.cli.render import certificate_table
+from nncert_cli.methods import METHODS
 from nncert_cli.report import certificate_dict, schema
 
 
@@ -16,8 +17,10 @@ from nncert_cli.report import certificate_dict, schema
 @spec_argument
 @click.option("--w", "w", type=float, default=None, help="Attack level w_inf, in the spec's units (overrides attack.w_inf).")
 @click.option("--xlim", type=float, default=None, help="Limit on the watched component, in the spec's units.")
+@click.option("--method", type=click.Choice(list(METHODS)), default="alg1", show_default=True,
+              help="alg1: Algorithm 1 (box); support: support-function set; lemma1: Lipschitz baseline.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
-def certify(spec, w, xlim, as_json):
+def certify(spec, w, xlim, method, as_json):
     """Certify SPEC (default: the shipped cart-pole) at one attack level.
 
     Exit code 0 when certified, 1 when not certified or inconclusive, 2 on bad input.
@@ -25,10 +28,12 @@ def certify(spec, w, xlim, as_json):
     spec = resolve_spec(spec, w)
     if xlim is not None:
         spec = spec.with_limit(xlim)
-    cert = algorithm1(spec.problem)
+    cert = METHODS[method](spec.problem, prepare(spec.problem))
+    # A Lemma 1 "certificate" from a sampled gain is not a proof: it never exits 0.
+    proved = cert.certified and cert.extras.get("sound", True)
     doc = {"schema": schema("certify"), "spec": spec.name, **certificate_dict(cert, spec)}
     if as_json:
         emit_json(doc)
     else:
         stderr.print(certificate_table(doc, spec))
-    sys.exit(EXIT_OK if cert.certified else EXIT_FAIL)
+    sys.exit(EXIT_OK if proved else EXIT_FAIL)

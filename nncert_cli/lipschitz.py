@@ -33,7 +33,7 @@ def residual_gain(setup: Setup, K0: Matrix, y_inf: float, kind: str = "certified
         return float(outward(dev.sum(axis=1)).max())
     rng = np.random.default_rng(seed)
     points = np.vstack([np.zeros((1, p)), rng.uniform(-y_inf, y_inf, size=(N_SAMPLES, p))])
-    return max(float(np.abs(pi.jacobian(e) - K0).sum(axis=1).max()) for e in points)
+    return float(np.abs(pi.jacobian(points) - K0).sum(axis=2).max())
 
 
 def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = None, seed: int = 0) -> Certificate:

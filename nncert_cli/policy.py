@@ -140,17 +140,22 @@ class Policy:
         off = 0.0 if self.offset is None else self.offset
         return self.quantiser.apply(u - off) + off
 
-    def jacobian(self, y: Vector) -> Matrix:
-        """d pi_c / dy at one point y (p,) -> (m, p); at a kink the inactive side is taken."""
-        J = np.eye(self.n_in)
+    def jacobian(self, y: np.ndarray) -> np.ndarray:
+        """d pi_c / dy at y (p,) -> (m, p), or at a batch (B, p) -> (B, m, p).
+
+        At a kink the inactive side is taken.
+        """
         h = np.asarray(y, dtype=np.float64)
+        batched = h.ndim == 2
+        h = np.atleast_2d(h)
+        J = np.broadcast_to(np.eye(self.n_in), (h.shape[0], self.n_in, self.n_in))
         *hidden, (W, _) = self.relaxable_layers
         for Wk, bk in hidden:
-            z = Wk @ h + bk
-            active = (z > 0).astype(np.float64)
-            J = (active[:, None] * Wk) @ J
+            z = h @ Wk.T + bk
+            J = ((z > 0)[:, :, None] * Wk) @ J
             h = np.maximum(z, 0.0)
-        return W @ J
+        J = W @ J
+        return J if batched else J[0]
 
     def shifted(self, y_star: Vector) -> Policy:
         """pi~(e) = pi(y* + e) - pi(y*): the policy seen by deviations around an equilibrium."""

@@ -83,6 +83,7 @@ class ResponseCache:
         return self._cache[key]
 
 
+@np.errstate(over="ignore", invalid="ignore")  # overflow is caught below as "bound not finite"
 def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None = None) -> Certificate:
     """Algorithm 1 with the sound tail bound and outward rounding. K fixes the linear part."""
     plant = problem.plant
@@ -93,12 +94,12 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
     e_ref = np.zeros(plant.p)
     a_ref = np.zeros(plant.na)
     responses = ResponseCache(problem)
-    last = None
 
     def result(status: str, reason: str, k: int, **kw) -> Certificate:
         return Certificate(method="alg1", status=status, reason=reason, w_inf=problem.w_inf, iterations=k,
                            equilibrium=eq, **kw)
 
+    last = None
     for k in range(1, problem.max_iter + 1):
         net = certify_network(problem, setup, e_ref, K)
         if net is None:

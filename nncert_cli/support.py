@@ -33,6 +33,7 @@ def measurement_support(resp: LoopResponse, bounds: Vector):
     return h
 
 
+@np.errstate(over="ignore", invalid="ignore")  # overflow is caught below as "bound not finite"
 def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Setup | None = None) -> Certificate:
     plant = problem.plant
     setup = setup or prepare(problem)

@@ -45,8 +45,18 @@ def main() -> None:
         ms = median_ms(lambda: METHODS[name](spec.problem, setup), args.repeat)
         print(f"certify {name:15s} {cert.status:14s} iterations {cert.iterations:3d}  median {ms:8.2f} ms")
     if not args.no_cli:
-        cmd = [sys.executable, "-m", "nncert_cli", "bisect", args.spec, "--xlim", "10:100:5", "--method", "alg1,lemma1",
-               "--json"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "nncert_cli",
+            "bisect",
+            args.spec,
+            "--xlim",
+            "10:100:5",
+            "--method",
+            "alg1,lemma1",
+            "--json",
+        ]
         t = time.perf_counter()
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         print(f"nncert bisect --xlim 10:100:5 --method alg1,lemma1 (19 limits, CLI)  {time.perf_counter() - t:6.2f} s")

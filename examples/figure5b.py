@@ -39,14 +39,21 @@ def main() -> None:
     for label, spec in variants.items():
         setup = prepare(spec.problem)
         fn = METHODS[args.method]
-        levels = [largest_certified(lambda w: fn(spec.with_limit(x).with_w(w).problem, setup), rel_tol=1e-3).w_star
-                  for x in limits]
+        levels = [
+            largest_certified(lambda w: fn(spec.with_limit(x).with_w(w).problem, setup), rel_tol=1e-3).w_star
+            for x in limits
+        ]
         curves[f"{args.method}: {label}"] = (limits, levels)
         print(f"{label:>14s} " + " ".join(f"{v:8.3f}" for v in levels))
     lemma = METHODS["lemma1"](quantised(base, 0.1).with_w(0.1).problem, prepare(quantised(base, 0.1).problem))
     print(f"lemma1 on the quantised policy: {lemma.status} ({lemma.reason})")
-    level_plot(curves, args.out, xlabel=f"limit on {base.watch_label()} ({base.unit})",
-               ylabel=f"certified attack level ({base.unit})", title="Certified level, quantised policies")
+    level_plot(
+        curves,
+        args.out,
+        xlabel=f"limit on {base.watch_label()} ({base.unit})",
+        ylabel=f"certified attack level ({base.unit})",
+        title="Certified level, quantised policies",
+    )
     print(f"wrote {args.out}")
 
 

@@ -77,7 +77,9 @@ def ibp(layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> tu
     return c - r, c + r
 
 
-def preactivation_bounds(layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def preactivation_bounds(
+    layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """CROWN bounds (l, u) on the pre-activation of every hidden layer over boxes, each (B, n_k)."""
     return _preactivation_bounds(layers, BoxSet(center, radius))
 

@@ -16,7 +16,14 @@ from nncert_cli.bounds import crown
 from nncert_cli.equilibrium import Equilibrium, find_equilibrium
 from nncert_cli.policy import Policy
 from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
-from nncert_cli.transfer import LoopResponse, TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
+from nncert_cli.transfer import (
+    LoopResponse,
+    TailBoundError,
+    closed_loop_matrix,
+    loop_response,
+    outward,
+    spectral_radius,
+)
 from nncert_cli.types import Matrix, Vector
 
 
@@ -46,7 +53,9 @@ class NetworkCertificate:
     u_upper: Vector
 
 
-def certify_network(problem: Problem, setup: Setup, e_ref: Vector, K: Matrix | None = None) -> NetworkCertificate | None:
+def certify_network(
+    problem: Problem, setup: Setup, e_ref: Vector, K: Matrix | None = None
+) -> NetworkCertificate | None:
     """CROWN over the box; K = (K_L + K_U)/2 when it stabilises the loop, else K_d (METHOD.md).
 
     A fixed K may be given (K search). None when no stabilising K is available.
@@ -96,31 +105,61 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
     responses = ResponseCache(problem)
 
     def result(status: str, reason: str, k: int, **kw) -> Certificate:
-        return Certificate(method="alg1", status=status, reason=reason, w_inf=problem.w_inf, iterations=k,
-                           equilibrium=eq, **kw)
+        return Certificate(
+            method="alg1", status=status, reason=reason, w_inf=problem.w_inf, iterations=k, equilibrium=eq, **kw
+        )
 
     last = None
     for k in range(1, problem.max_iter + 1):
         net = certify_network(problem, setup, e_ref, K)
         if net is None:
-            return result(INCONCLUSIVE, "no stabilising K", k, x_bar=_nan(plant.n), y_bar=_nan(plant.p),
-                          u_bar=_nan(plant.m), K=setup.K_d, rho=setup.rho_d)
+            return result(
+                INCONCLUSIVE,
+                "no stabilising K",
+                k,
+                x_bar=_nan(plant.n),
+                y_bar=_nan(plant.p),
+                u_bar=_nan(plant.m),
+                K=setup.K_d,
+                rho=setup.rho_d,
+            )
         try:
             resp = responses(net.K)
         except TailBoundError as exc:
-            return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", k, x_bar=_nan(plant.n),
-                          y_bar=_nan(plant.p), u_bar=_nan(plant.m), K=net.K, rho=spectral_radius(closed_loop_matrix(plant, net.K)))
+            return result(
+                INCONCLUSIVE,
+                f"tail bound could not be established ({exc})",
+                k,
+                x_bar=_nan(plant.n),
+                y_bar=_nan(plant.p),
+                u_bar=_nan(plant.m),
+                K=net.K,
+                rho=spectral_radius(closed_loop_matrix(plant, net.K)),
+            )
         d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
         xi_bar, e_bar, a_bar = (
-            outward(resp.block(o, "w") @ w_bar + resp.block(o, "u0") @ net.u0_bar + resp.block(o, "d") @ d_bar
-                    + resp.block(o, "r") @ r_abs)
+            outward(
+                resp.block(o, "w") @ w_bar
+                + resp.block(o, "u0") @ net.u0_bar
+                + resp.block(o, "d") @ d_bar
+                + resp.block(o, "r") @ r_abs
+            )
             for o in ("x", "y", "a")
         )
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
         y_bar = outward(np.abs(eq.y_star) + e_bar)
         u_bar = outward(np.maximum(np.abs(net.u_lower), np.abs(net.u_upper)))
-        last = dict(x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, K=net.K, rho=spectral_radius(resp.A_cl),
-                    u0_bar=net.u0_bar, e_bar=e_ref.copy(), a_bar=a_ref.copy(), horizon=resp.T)
+        last = dict(
+            x_bar=x_bar,
+            y_bar=y_bar,
+            u_bar=u_bar,
+            K=net.K,
+            rho=spectral_radius(resp.A_cl),
+            u0_bar=net.u0_bar,
+            e_bar=e_ref.copy(),
+            a_bar=a_ref.copy(),
+            horizon=resp.T,
+        )
         if not all(np.all(np.isfinite(v)) for v in (xi_bar, e_bar, a_bar, net.u0_bar, u_bar)):
             return result(INCONCLUSIVE, "bound not finite", k, **last)
         violation = first_violation(problem.limits, x_bar, y_bar, u_bar)

@@ -56,15 +56,24 @@ def tune_k(
         return K_start + scale * z.reshape(K_start.shape)
 
     w_start = level(K_start)
-    res = minimize(lambda z: -level(to_k(z)), np.zeros(K_start.size), method="Nelder-Mead",
-                   options={"maxfev": budget, "initial_simplex": _simplex(K_start.size, 0.2), "xatol": 1e-3,
-                            "fatol": 1e-4})
+    res = minimize(
+        lambda z: -level(to_k(z)),
+        np.zeros(K_start.size),
+        method="Nelder-Mead",
+        options={"maxfev": budget, "initial_simplex": _simplex(K_start.size, 0.2), "xatol": 1e-3, "fatol": 1e-4},
+    )
     K_best = to_k(res.x)
     w_best = level(K_best)
     if w_best < w_start:
         K_best, w_best = K_start, w_start
-    return KSearchResult(K=K_best, w_star=w_best, K_start=K_start, w_start=w_start, evaluations=len(cache),
-                         seconds=time.perf_counter() - started)
+    return KSearchResult(
+        K=K_best,
+        w_star=w_best,
+        K_start=K_start,
+        w_start=w_start,
+        evaluations=len(cache),
+        seconds=time.perf_counter() - started,
+    )
 
 
 def _simplex(dim: int, step: float) -> np.ndarray:

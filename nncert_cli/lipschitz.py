@@ -49,8 +49,16 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
 
     def result(status, reason, k, **kw):
         fields = {**nan, "K": K0, "rho": setup.rho_d, **kw}
-        return Certificate(method="lemma1", status=status, reason=reason, w_inf=problem.w_inf, iterations=k,
-                           equilibrium=eq, extras={**extras, **fields.pop("extras", {})}, **fields)
+        return Certificate(
+            method="lemma1",
+            status=status,
+            reason=reason,
+            w_inf=problem.w_inf,
+            iterations=k,
+            equilibrium=eq,
+            extras={**extras, **fields.pop("extras", {})},
+            **fields,
+        )
 
     if not problem.policy.is_lipschitz:
         return result(INCONCLUSIVE, "policy not Lipschitz", 0)
@@ -70,8 +78,11 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
     a_star = float(np.abs(eq.a_star).max()) if eq.a_star.size else 0.0
     through_d = gamma_D / (1.0 - beta1) * norm("y", "d")
     # Constant part of ||e||: the attack, the residual r and the uncertainty offset gamma_D ||a*||.
-    c = (norm("y", "w") + through_d * norm("a", "w")) * problem.w_inf + (norm("y", "r") + through_d * norm("a", "r")) * r_inf \
+    c = (
+        (norm("y", "w") + through_d * norm("a", "w")) * problem.w_inf
+        + (norm("y", "r") + through_d * norm("a", "r")) * r_inf
         + (norm("y", "d") + through_d * norm("a", "d")) * gamma_D * a_star
+    )
     c = float(outward(np.array(c)))
     loop_gain = norm("y", "u0") + through_d * norm("a", "u0")
 
@@ -89,8 +100,16 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
         if violation is not None:
             return result(NOT_CERTIFIED, violation, k, x_bar=bounds[0], y_bar=bounds[1], u_bar=bounds[2], extras=info)
         if needed <= y_inf:
-            return result(CERTIFIED, "small-gain conditions hold", k, x_bar=bounds[0], y_bar=bounds[1],
-                          u_bar=bounds[2], horizon=resp.T, extras=info)
+            return result(
+                CERTIFIED,
+                "small-gain conditions hold",
+                k,
+                x_bar=bounds[0],
+                y_bar=bounds[1],
+                u_bar=bounds[2],
+                horizon=resp.T,
+                extras=info,
+            )
         y_inf = (1.0 + problem.eps) * needed
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter)
 
@@ -98,12 +117,25 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
 def _bounds(resp, eq, K0, w_inf, gamma_pi, y_inf, gamma_D, a_star, norm, beta1):
     """Absolute x, y, u bounds implied by ||e|| <= y_inf, ||u0|| <= gamma_pi y_inf."""
     u0_inf = gamma_pi * y_inf
-    a_inf = (norm("a", "w") * w_inf + norm("a", "u0") * u0_inf + norm("a", "r") * float(np.abs(eq.residual).max())
-             + norm("a", "d") * gamma_D * a_star) / (1.0 - beta1) if resp.block("a", "d").size else 0.0
+    a_inf = (
+        (
+            norm("a", "w") * w_inf
+            + norm("a", "u0") * u0_inf
+            + norm("a", "r") * float(np.abs(eq.residual).max())
+            + norm("a", "d") * gamma_D * a_star
+        )
+        / (1.0 - beta1)
+        if resp.block("a", "d").size
+        else 0.0
+    )
     d_inf = gamma_D * (a_star + a_inf)
     q, m, nd, n = (resp.block("x", s).shape[1] for s in ("w", "u0", "d", "r"))
-    xi = (resp.block("x", "w") @ np.full(q, w_inf) + resp.block("x", "u0") @ np.full(m, u0_inf)
-          + resp.block("x", "d") @ np.full(nd, d_inf) + resp.block("x", "r") @ np.abs(eq.residual))
+    xi = (
+        resp.block("x", "w") @ np.full(q, w_inf)
+        + resp.block("x", "u0") @ np.full(m, u0_inf)
+        + resp.block("x", "d") @ np.full(nd, d_inf)
+        + resp.block("x", "r") @ np.abs(eq.residual)
+    )
     x_bar = outward(np.abs(eq.x_star) + xi)
     y_bar = outward(np.abs(eq.y_star) + y_inf)
     u_bar = outward(np.abs(eq.u_star) + np.abs(K0).sum(axis=1) * y_inf + u0_inf)

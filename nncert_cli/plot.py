@@ -6,12 +6,25 @@ from pathlib import Path
 
 from nncert_cli.errors import NNCertError
 
-COLORS = {"alg1": "tab:blue", "support": "tab:cyan", "lemma1": "tab:red", "lemma1-sampled": "tab:orange",
-          "attack": "black", "montecarlo": "tab:brown"}
+COLORS = {
+    "alg1": "tab:blue",
+    "support": "tab:cyan",
+    "lemma1": "tab:red",
+    "lemma1-sampled": "tab:orange",
+    "attack": "black",
+    "montecarlo": "tab:brown",
+}
 
 
-def level_plot(curves: dict[str, tuple[list[float], list[float]]], path: Path, *, xlabel: str, ylabel: str,
-               title: str, unsafe: set[str] = frozenset()) -> None:
+def level_plot(
+    curves: dict[str, tuple[list[float], list[float]]],
+    path: Path,
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str,
+    unsafe: set[str] = frozenset(),
+) -> None:
     """One curve per name: (limits, levels). Certified curves shade the safe region under them,
     curves named in `unsafe` (attacks) shade the known-unsafe region above them."""
     try:
@@ -26,7 +39,7 @@ def level_plot(curves: dict[str, tuple[list[float], list[float]]], path: Path, *
     for name, (xs, ys) in curves.items():
         color = COLORS.get(name.split(":")[0], None)
         style = "--" if name in unsafe else "-"
-        line, = ax.plot(xs, ys, style, marker="o", ms=3, label=name, color=color)
+        (line,) = ax.plot(xs, ys, style, marker="o", ms=3, label=name, color=color)
         if name in unsafe:
             ax.fill_between(xs, ys, top, color=line.get_color(), alpha=0.08)
         else:

@@ -17,7 +17,14 @@ import numpy as np
 from nncert_cli.bounds import SupportSet, crown_over
 from nncert_cli.certify import Setup, prepare
 from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
-from nncert_cli.transfer import LoopResponse, TailBoundError, loop_response, outward, spectral_radius, closed_loop_matrix
+from nncert_cli.transfer import (
+    LoopResponse,
+    TailBoundError,
+    closed_loop_matrix,
+    loop_response,
+    outward,
+    spectral_radius,
+)
 from nncert_cli.types import Matrix, Vector
 
 
@@ -43,8 +50,9 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
 
     def result(status, reason, k, **kw):
         fields = {**nan, "K": K, "rho": spectral_radius(closed_loop_matrix(plant, K)), **kw}
-        return Certificate(method="support", status=status, reason=reason, w_inf=problem.w_inf, iterations=k,
-                           equilibrium=eq, **fields)
+        return Certificate(
+            method="support", status=status, reason=reason, w_inf=problem.w_inf, iterations=k, equilibrium=eq, **fields
+        )
 
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
         return result(INCONCLUSIVE, "no stabilising K", 0)
@@ -67,15 +75,20 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         u0_range = np.maximum(np.abs(lb.lower[0]), np.abs(lb.upper[0])) + h(K)
         u0_new = outward(np.minimum(u0_linear, u0_range))
         xi_bar, e_bar, a_bar = (
-            outward(resp.block(o, "w") @ w_bar + resp.block(o, "u0") @ u0_bar + resp.block(o, "d") @ d_bar
-                    + resp.block(o, "r") @ r_abs)
+            outward(
+                resp.block(o, "w") @ w_bar
+                + resp.block(o, "u0") @ u0_bar
+                + resp.block(o, "d") @ d_bar
+                + resp.block(o, "r") @ r_abs
+            )
             for o in ("x", "y", "a")
         )
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
         y_bar = outward(np.abs(eq.y_star) + e_bar)
         u_bar = outward(np.maximum(np.abs(eq.u_star + lb.lower[0]), np.abs(eq.u_star + lb.upper[0])))
-        last = dict(x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, u0_bar=u0_bar.copy(), e_bar=e_bar, a_bar=a_ref.copy(),
-                    horizon=resp.T)
+        last = dict(
+            x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, u0_bar=u0_bar.copy(), e_bar=e_bar, a_bar=a_ref.copy(), horizon=resp.T
+        )
         if not all(np.all(np.isfinite(v)) for v in (u0_new, xi_bar, e_bar, a_bar, u_bar)):
             return result(INCONCLUSIVE, "bound not finite", k, **last)
         violation = first_violation(problem.limits, x_bar, y_bar, u_bar)

@@ -123,8 +123,15 @@ def loop_response(plant: Plant, K: Matrix) -> LoopResponse:
                     tail = np.abs(C_all) @ tail_factor
                     if tail.sum() <= TAIL_RTOL * max(head.sum(), np.finfo(float).tiny) or 2 * T > T_MAX:
                         return LoopResponse(
-                            K=K, A_cl=A_cl, C_all=C_all, D=D, H=H, tail_factor=tail_factor,
-                            abs_sum=outward(head + tail), out_slices=out_slices, in_slices=in_slices,
+                            K=K,
+                            A_cl=A_cl,
+                            C_all=C_all,
+                            D=D,
+                            H=H,
+                            tail_factor=tail_factor,
+                            abs_sum=outward(head + tail),
+                            out_slices=out_slices,
+                            in_slices=in_slices,
                         )
         if 2 * T > T_MAX:
             raise TailBoundError(f"rho(|A_cl^T|) >= 1 up to T = {T}")

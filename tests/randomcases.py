@@ -12,13 +12,17 @@ from nncert_cli.problem import Limits, Problem
 def random_mlp(rng: np.random.Generator, n_in: int, n_out: int, depth: int, width: int, scale: float = 1.0):
     sizes = [n_in] + [width] * depth + [n_out]
     return [
-        (rng.normal(size=(sizes[i + 1], sizes[i])) * scale / np.sqrt(sizes[i]), rng.normal(size=sizes[i + 1]) * 0.1 * scale)
+        (
+            rng.normal(size=(sizes[i + 1], sizes[i])) * scale / np.sqrt(sizes[i]),
+            rng.normal(size=sizes[i + 1]) * 0.1 * scale,
+        )
         for i in range(len(sizes) - 1)
     ]
 
 
-def random_problem(seed: int, *, n: int = 3, depth: int = 2, width: int = 8, w_inf: float = 0.05,
-                   clip: bool = False) -> Problem:
+def random_problem(
+    seed: int, *, n: int = 3, depth: int = 2, width: int = 8, w_inf: float = 0.05, clip: bool = False
+) -> Problem:
     """A stable plant (rho(A) about 0.6) with a small-gain ReLU policy and attacks on y."""
     rng = np.random.default_rng(seed)
     A = rng.normal(size=(n, n))

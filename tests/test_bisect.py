@@ -14,6 +14,7 @@ def fake(threshold):
     def certify_at(w):
         status = "certified" if w <= threshold else "not_certified"
         return Certificate("fake", status, "", w, 1, np.zeros(1), np.zeros(1), np.zeros(1), None, None, None)
+
     return certify_at
 
 

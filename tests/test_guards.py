@@ -18,7 +18,9 @@ from tests.test_reference import linear_relu_policy
 def scalar_problem(limit: float, w: float = 1.0) -> Problem:
     # x+ = 1.5 x + u, y = x + w, u = -1 * y: x+ = 0.5 x - w, so x_bar = 1 / (1 - 0.5) * w = 2 w exactly.
     plant = make_plant([[1.5]], [[1.0]], D_w=[[1.0]])
-    return Problem(plant, linear_relu_policy(-1.0), Limits(np.array([limit]), np.array([np.inf]), np.array([np.inf])), w)
+    return Problem(
+        plant, linear_relu_policy(-1.0), Limits(np.array([limit]), np.array([np.inf]), np.array([np.inf])), w
+    )
 
 
 @pytest.mark.parametrize("method", [algorithm1, support_certificate])

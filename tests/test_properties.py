@@ -16,12 +16,20 @@ SETTINGS = settings(max_examples=40, deadline=None)
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**31 - 1), depth=st.integers(1, 4), width=st.integers(1, 32),
-       clip=st.booleans(), quant=st.sampled_from([None, 0.05, 0.5]))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    depth=st.integers(1, 4),
+    width=st.integers(1, 32),
+    clip=st.booleans(),
+    quant=st.sampled_from([None, 0.05, 0.5]),
+)
 def test_crown_and_ibp_contain_sampled_outputs(seed, depth, width, clip, quant):
     rng = np.random.default_rng(seed)
-    policy = make_policy(random_mlp(rng, 3, 2, depth, width), clip=([-0.5, -1.0], [0.5, 2.0]) if clip else None,
-                         quantiser=Quantiser(step=quant) if quant else None)
+    policy = make_policy(
+        random_mlp(rng, 3, 2, depth, width),
+        clip=([-0.5, -1.0], [0.5, 2.0]) if clip else None,
+        quantiser=Quantiser(step=quant) if quant else None,
+    )
     center = rng.normal(size=(3, 3))
     radius = np.abs(rng.normal(size=(3, 3)))
     y = center[:, None] + radius[:, None] * rng.uniform(-1, 1, size=(3, 500, 3))
@@ -75,10 +83,14 @@ def simulate_worst(problem, cert, steps, rng, n_random=64):
     worst = np.zeros(plant.n), np.zeros(plant.p), np.zeros(plant.m)
     # Sign-pattern attack of Section 4.2 for each state, built from the certificate's K.
     resp = loop_response(plant, cert.K)
-    phi_xw = np.concatenate([resp.D[None, :plant.n, :plant.q], resp.H[:steps, :plant.n, :plant.q]])
+    phi_xw = np.concatenate([resp.D[None, : plant.n, : plant.q], resp.H[:steps, : plant.n, : plant.q]])
     sign_seq = w * np.sign(phi_xw[::-1, 0, :])  # drives x_0 at time `steps`
     for t in range(steps):
-        ws = rng.choice([-w, w], size=(n_random + 2, plant.q)) if t % 2 else rng.uniform(-w, w, size=(n_random + 2, plant.q))
+        ws = (
+            rng.choice([-w, w], size=(n_random + 2, plant.q))
+            if t % 2
+            else rng.uniform(-w, w, size=(n_random + 2, plant.q))
+        )
         ws[-1] = sign_seq[t] if t < len(sign_seq) else w
         ws[-2] = w * (1 if (t // 7) % 2 else -1)
         y = x @ plant.C.T + ws @ plant.D_w.T

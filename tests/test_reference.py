@@ -47,7 +47,9 @@ def test_scalar_plant_limit_just_below_bound_is_not_certified():
 
 def test_lemma1_on_linear_policy_has_zero_residual_gain():
     plant = make_plant([[1.2]], [[1.0]], D_w=[[1.0]])
-    cert = lemma1(Problem(plant, linear_relu_policy(-0.7), Limits(np.array([10.0]), np.array([np.inf]), np.array([np.inf])), 0.3))
+    cert = lemma1(
+        Problem(plant, linear_relu_policy(-0.7), Limits(np.array([10.0]), np.array([np.inf]), np.array([np.inf])), 0.3)
+    )
     assert cert.status == "certified"
     assert cert.extras["gamma_pi"] == pytest.approx(0.0, abs=1e-9)
     # With gamma_pi = 0, Lemma 1's x bound is the L1 norm of Phi_xw times w: the same closed form.

@@ -18,8 +18,9 @@ from tests.test_properties import simulate_worst
 @pytest.mark.parametrize("seed", range(8))
 def test_support_never_certifies_less_than_the_box_with_the_same_K(seed):
     problem = random_problem(seed, clip=seed % 2 == 1)
-    problem = replace(problem, limits=Limits(np.full(problem.plant.n, 1.5), np.full(problem.plant.p, np.inf),
-                                             np.full(1, np.inf)))
+    problem = replace(
+        problem, limits=Limits(np.full(problem.plant.n, 1.5), np.full(problem.plant.p, np.inf), np.full(1, np.inf))
+    )
     setup = prepare(problem)
     box = largest_certified(lambda w: algorithm1(replace(problem, w_inf=w), K=setup.K_d, setup=setup), rel_tol=1e-3)
     sup = largest_certified(lambda w: support_certificate(replace(problem, w_inf=w), setup=setup), rel_tol=1e-3)

@@ -14,8 +14,8 @@ from nncert_cli.certify import algorithm1, prepare
 from nncert_cli.cli.main import emit_json, main, resolve_spec, spec_argument, stderr
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
-from nncert_cli.methods import METHODS, parse_methods
 from nncert_cli.ksearch import tune_k
+from nncert_cli.methods import METHODS, parse_methods
 from nncert_cli.report import schema, units
 from nncert_cli.support import support_certificate
 
@@ -24,13 +24,24 @@ CERTIFY_METHODS = tuple(METHODS)
 
 @main.command()
 @spec_argument
-@click.option("--xlim", required=True, help="Limit(s) on the watched component: 50, 10,20,50 or 10:100:10 (spec units).")
-@click.option("--method", "methods", default="alg1,lemma1", show_default=True,
-              help=f"Comma-separated methods: {', '.join(CERTIFY_METHODS)}.")
+@click.option(
+    "--xlim", required=True, help="Limit(s) on the watched component: 50, 10,20,50 or 10:100:10 (spec units)."
+)
+@click.option(
+    "--method",
+    "methods",
+    default="alg1,lemma1",
+    show_default=True,
+    help=f"Comma-separated methods: {', '.join(CERTIFY_METHODS)}.",
+)
 @click.option("--tol", type=float, default=1e-3, show_default=True, help="Relative tolerance of the bisection.")
-@click.option("--tune-k", is_flag=True, help="Search the linear part K per limit for alg1/support (slow; default: the fast rule).")
+@click.option(
+    "--tune-k", is_flag=True, help="Search the linear part K per limit for alg1/support (slow; default: the fast rule)."
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
-@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Write the figure (PNG/PDF/SVG).")
+@click.option(
+    "--plot", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Write the figure (PNG/PDF/SVG)."
+)
 def bisect(spec, xlim, methods, tol, tune_k, as_json, plot):
     """For each limit, the largest attack level w* each method certifies (Figure 3a)."""
     spec = resolve_spec(spec)
@@ -59,14 +70,25 @@ def bisect(spec, xlim, methods, tol, tune_k, as_json, plot):
             entry.update(gap(entry["methods"]))
             results.append(entry)
     elapsed = time.perf_counter() - started
-    doc = {"schema": schema("bisect"), "spec": spec.name, "watch": spec.watch_label(), "units": units(spec),
-           "rel_tol": tol, "results": results}
+    doc = {
+        "schema": schema("bisect"),
+        "spec": spec.name,
+        "watch": spec.watch_label(),
+        "units": units(spec),
+        "rel_tol": tol,
+        "results": results,
+    }
     if plot is not None:
         from nncert_cli.plot import level_plot
 
         curves = {n: (limits, [r["methods"][n]["w_star"] for r in results]) for n in names}
-        level_plot(curves, plot, xlabel=f"limit on {spec.watch_label()} ({spec.unit})",
-                   ylabel=f"attack level w_inf ({spec.unit})", title=f"{spec.name}: certified attack level")
+        level_plot(
+            curves,
+            plot,
+            xlabel=f"limit on {spec.watch_label()} ({spec.unit})",
+            ylabel=f"attack level w_inf ({spec.unit})",
+            title=f"{spec.name}: certified attack level",
+        )
     if as_json:
         emit_json(doc)
     else:
@@ -87,8 +109,14 @@ def tuned_entry(name: str, spec, setup, tol: float) -> dict:
     search = tune_k(lambda K, w: fn(spec.with_w(w).problem, setup, K), spec.plant, setup.K_d)
     found = largest_certified(lambda w: fn(spec.with_w(w).problem, setup, search.K), rel_tol=tol)
     entry = method_entry(found, spec)
-    entry.update({"K": search.K, "w_star_default_K": search.w_start, "tune_evaluations": search.evaluations,
-                  "tune_seconds": round(search.seconds, 1)})
+    entry.update(
+        {
+            "K": search.K,
+            "w_star_default_K": search.w_start,
+            "tune_evaluations": search.evaluations,
+            "tune_seconds": round(search.seconds, 1),
+        }
+    )
     return entry
 
 
@@ -118,8 +146,9 @@ def method_entry(found, spec) -> dict:
 
 
 def bisect_table(doc: dict, names: list[str]) -> Table:
-    table = Table(title=f"nncert bisect {doc['spec']}: largest certified w_inf per limit on {doc['watch']}",
-                  title_justify="left")
+    table = Table(
+        title=f"nncert bisect {doc['spec']}: largest certified w_inf per limit on {doc['watch']}", title_justify="left"
+    )
     table.add_column("limit", justify="right")
     for name in names:
         table.add_column(f"{name} w*", justify="right")

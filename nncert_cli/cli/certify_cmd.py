@@ -15,10 +15,17 @@ from nncert_cli.report import certificate_dict, schema
 
 @main.command()
 @spec_argument
-@click.option("--w", "w", type=float, default=None, help="Attack level w_inf, in the spec's units (overrides attack.w_inf).")
+@click.option(
+    "--w", "w", type=float, default=None, help="Attack level w_inf, in the spec's units (overrides attack.w_inf)."
+)
 @click.option("--xlim", type=float, default=None, help="Limit on the watched component, in the spec's units.")
-@click.option("--method", type=click.Choice(list(METHODS)), default="alg1", show_default=True,
-              help="alg1: Algorithm 1 (box); support: support-function set; lemma1: Lipschitz baseline.")
+@click.option(
+    "--method",
+    type=click.Choice(list(METHODS)),
+    default="alg1",
+    show_default=True,
+    help="alg1: Algorithm 1 (box); support: support-function set; lemma1: Lipschitz baseline.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
 def certify(spec, w, xlim, method, as_json):
     """Certify SPEC (default: the shipped cart-pole) at one attack level.

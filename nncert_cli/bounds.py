@@ -136,8 +136,7 @@ def _backward(layers, bounds, inputs) -> LinearBounds:
     const_U = np.broadcast_to(b_last, (batch, b_last.shape[0])).copy()
     const_L = const_U.copy()
     for k in range(len(layers) - 2, -1, -1):
-        l, u = bounds[k]
-        slope_up, icpt_up, slope_lo = _relu_relaxation(l, u)
+        slope_up, icpt_up, slope_lo = _relu_relaxation(*bounds[k])
         # Upper bound: positive coefficients take the upper relaxation, negative the lower one.
         pos, neg = np.maximum(lam_U, 0.0), np.minimum(lam_U, 0.0)
         const_U = const_U + np.einsum("bij,bj->bi", pos, icpt_up)
@@ -155,15 +154,15 @@ def _backward(layers, bounds, inputs) -> LinearBounds:
     return LinearBounds(K_L=lam_L, b_L=const_L, K_U=lam_U, b_U=const_U, lower=lower, upper=upper)
 
 
-def _relu_relaxation(l: np.ndarray, u: np.ndarray):
-    """(upper slope, upper intercept, lower slope) of relu over [l, u], elementwise."""
-    active = l >= 0.0
-    unstable = (l < 0.0) & (u > 0.0)
-    width = np.where(unstable, u - l, 1.0)
-    slope_up = np.where(active, 1.0, np.where(unstable, u / width, 0.0))
-    icpt_up = np.where(unstable, -l * u / width, 0.0)
+def _relu_relaxation(lo: np.ndarray, hi: np.ndarray):
+    """(upper slope, upper intercept, lower slope) of relu over [lo, hi], elementwise."""
+    active = lo >= 0.0
+    unstable = (lo < 0.0) & (hi > 0.0)
+    width = np.where(unstable, hi - lo, 1.0)
+    slope_up = np.where(active, 1.0, np.where(unstable, hi / width, 0.0))
+    icpt_up = np.where(unstable, -lo * hi / width, 0.0)
     # Adaptive lower slope (CROWN-Ada): 1 when the neuron is more on than off.
-    slope_lo = np.where(active, 1.0, np.where(unstable & (u >= -l), 1.0, 0.0))
+    slope_lo = np.where(active, 1.0, np.where(unstable & (hi >= -lo), 1.0, 0.0))
     return slope_up, icpt_up, slope_lo
 
 
@@ -177,9 +176,9 @@ def jacobian_bounds(layers: tuple[Layer, ...], center: np.ndarray, radius: np.nd
     mid = np.broadcast_to(W1, (c.shape[0], *W1.shape)).copy()
     rad = np.zeros_like(mid)
     for k in range(1, len(layers)):
-        l, u = bounds[k - 1]
-        d_lo = (l > 0.0).astype(np.float64)[:, :, None]
-        d_hi = (u > 0.0).astype(np.float64)[:, :, None]
+        z_lo, z_hi = bounds[k - 1]
+        d_lo = (z_lo > 0.0).astype(np.float64)[:, :, None]
+        d_hi = (z_hi > 0.0).astype(np.float64)[:, :, None]
         lo_a, hi_a = mid - rad, mid + rad
         cands = np.stack([d_lo * lo_a, d_lo * hi_a, d_hi * lo_a, d_hi * hi_a])
         lo, hi = cands.min(axis=0), cands.max(axis=0)

@@ -69,6 +69,7 @@ def emit_json(doc: dict) -> None:
 def register() -> None:
     """Import the command modules: each adds its command to `main`."""
     from nncert_cli.cli import bisect_cmd, certify_cmd  # noqa: F401
+    from nncert_cli.cli import learn_cmd  # noqa: F401
 
 
 register()

@@ -1,0 +1,116 @@
+"""`nncert learn`: a spec with model uncertainty, learned from trajectories (Appendix B)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+from click.core import ParameterSource
+from rich.table import Table
+
+from nncert_cli.cli.main import emit_json, main, stderr
+from nncert_cli.cli.render import fmt
+from nncert_cli.errors import NNCertError
+from nncert_cli.learn import (
+    BOOTSTRAP,
+    CONTROL_SCALE,
+    CONTROLS,
+    EPISODES,
+    STEPS,
+    X0_RANGE,
+    cartpole_episodes,
+    learn_model,
+    read_trajectories,
+    write_learned_spec,
+)
+from nncert_cli.report import schema
+
+SIMULATION_OPTIONS = ("episodes", "steps", "control", "control_scale", "x0_range")
+
+
+@main.command()
+@click.option("--episodes", "-N", type=int, default=EPISODES, show_default=True,
+              help="Episodes of the built-in nonlinear cart-pole.")
+@click.option("--steps", "-T", type=int, default=STEPS, show_default=True, help="Steps per episode.")
+@click.option("--control", type=click.Choice(CONTROLS), default="uniform", show_default=True,
+              help="Distribution of the random force.")
+@click.option("--control-scale", type=float, default=CONTROL_SCALE, show_default=True,
+              help="Random force in N: uniform in [-F, F], or the standard deviation (gaussian).")
+@click.option("--x0-range", default=",".join(f"{v:g}" for v in np.broadcast_to(X0_RANGE, 4)), show_default=True,
+              help="Initial states uniform in [-r, r]: one number or one per state (comma-separated).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the simulation and of the bootstrap.")
+@click.option("--bootstrap", "-B", type=int, default=BOOTSTRAP, show_default=True,
+              help="Bootstrap resamples of the episodes for Gamma.")
+@click.option("--data", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Your own trajectories instead of the simulator: .npz (states, inputs) or .csv (docs/spec.md).")
+@click.option("--template", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Spec to take the limits, attack, policy and units from (default: the shipped cart-pole).")
+@click.option("--output", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="The learned spec to write (YAML).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
+@click.pass_context
+def learn(ctx, episodes, steps, control, control_scale, x0_range, seed, bootstrap, data, template, output, as_json):
+    """Learn (A0, B0) and Gamma = [Delta_A Delta_B] from data and write a spec (Figure 5a).
+
+    The spec certifies the policy against x+ = A0 x + B0 u + d, |d| <= Gamma |[x; u]|, with
+    every other command (`nncert bisect OUT.yaml`). Exit code 0, or 2 on bad input.
+    """
+    if data is not None:
+        given = [f"--{name.replace('_', '-')}" for name in SIMULATION_OPTIONS
+                 if ctx.get_parameter_source(name) is not ParameterSource.DEFAULT]
+        if given:
+            raise NNCertError(f"{given[0]} is for the simulator: with --data the file fixes the episodes")
+        traj = read_trajectories(data)
+    else:
+        traj = cartpole_episodes(episodes, steps, control=control, control_scale=control_scale,
+                                 x0_range=_ranges(x0_range), seed=seed)
+    model = learn_model(traj, bootstrap=bootstrap, seed=seed)
+    doc = write_learned_spec(model, output, template)
+    summary = {
+        "schema": schema("learn"),
+        "output": str(output),
+        "spec": doc["name"],
+        "policy_file": doc["policy"]["file"],
+        **doc["data"],
+        "A0": model.A0,
+        "B0": model.B0,
+        "Delta_A": model.Delta_A,
+        "Delta_B": model.Delta_B,
+    }
+    if as_json:
+        emit_json(summary)
+    stderr.print(learn_table(summary))
+
+
+def learn_table(doc: dict) -> Table:
+    table = Table(title=f"nncert learn: {doc['spec']} -> {doc['output']}", title_justify="left")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    rows = [
+        ("data", doc["source"]),
+        ("episodes N x steps T", f"{doc['episodes']} x {doc['steps']} ({doc['transitions']} transitions)"),
+        ("bootstrap resamples (seed)", f"{doc['bootstrap']} ({doc['seed']})"),
+        ("residual rms per state", ", ".join(fmt(v) for v in doc["residual_rms"])),
+        ("residual max", fmt(max(doc["residual_max"]))),
+        ("max Delta_A", fmt(doc["max_Delta_A"])),
+        ("max Delta_B", fmt(doc["max_Delta_B"])),
+        ("rho(A0)", fmt(doc["rho_A0"])),
+    ]
+    if "control" in doc:
+        rows.insert(2, ("random control", f"{doc['control']}, scale {fmt(doc['control_scale'])}"))
+    for name, value in rows:
+        table.add_row(name, value)
+    table.caption = f"policy: {doc['policy_file']}"
+    table.caption_justify = "left"
+    return table
+
+
+def _ranges(text: str) -> list[float] | float:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        values = []
+    if len(values) not in (1, 4) or not all(np.isfinite(v) and v >= 0 for v in values):
+        raise NNCertError(f"--x0-range: expected one nonnegative number or four (one per state), got {text!r}")
+    return values[0] if len(values) == 1 else values

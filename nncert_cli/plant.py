@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,9 +117,13 @@ def make_plant(
 
 def as_matrix(name: str, value) -> Matrix:
     """A finite float64 2-D array, or a SpecError naming the field."""
+    if isinstance(value, list):
+        _check_rows(name, value)
+    elif not isinstance(value, (np.ndarray, tuple)):
+        _check_number(name, value, what="a matrix (a list of rows)")
     try:
         arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise SpecError(f"{name}: expected a matrix of numbers (a list of rows)") from None
     if arr.ndim == 0:
         arr = arr.reshape(1, 1)
@@ -127,9 +132,51 @@ def as_matrix(name: str, value) -> Matrix:
         arr = arr.reshape(-1, 1)
     if arr.ndim != 2:
         raise SpecError(f"{name}: expected a matrix (list of rows), got {arr.ndim} dimensions")
-    if not np.all(np.isfinite(arr)):
-        raise SpecError(f"{name}: entries must be finite numbers (found NaN or inf)")
+    bad = np.argwhere(~np.isfinite(arr))
+    if bad.size:
+        i, j = bad[0]
+        raise SpecError(f"{name}: entries must be finite numbers (found {arr[i, j]} at row {i}, column {j})")
     return arr
+
+
+MAX_ENTRIES = 1_000_000  # per matrix: far beyond any plant nncert can certify
+
+
+def _check_rows(name: str, rows: list) -> None:
+    """Check a list (of rows) from YAML before numpy sees it.
+
+    numpy would turn True into 1.0, '1e-3' into 0.001 and None into NaN, and would try to convert
+    an alias-expanded YAML bomb entry by entry; this looks two levels deep at most.
+    """
+    if any(isinstance(row, np.ndarray) for row in rows):
+        return  # numpy rows from library code: numpy checks them
+    if not rows:
+        raise SpecError(f"{name}: expected a non-empty matrix, got an empty list")
+    if not any(isinstance(row, list) for row in rows):  # a flat list is a column
+        if len(rows) > MAX_ENTRIES:
+            raise SpecError(f"{name}: {len(rows)}x1 is too large (at most {MAX_ENTRIES} entries)")
+        cells = ((f"{name}[{i}]", v) for i, v in enumerate(rows))
+    else:
+        width = len(rows[0]) if isinstance(rows[0], list) else 1
+        for i, row in enumerate(rows):
+            if not isinstance(row, list):
+                raise SpecError(f"{name}: row {i} is {row!r:.40}, expected a list (a matrix is a list of rows)")
+            if len(row) != width:
+                raise SpecError(f"{name}: row {i} has {len(row)} entries, row 0 has {width}")
+        if len(rows) * width > MAX_ENTRIES:
+            raise SpecError(f"{name}: {len(rows)}x{width} is too large (at most {MAX_ENTRIES} entries)")
+        cells = ((f"{name}[{i}][{j}]", v) for i, row in enumerate(rows) for j, v in enumerate(row))
+    for where, v in cells:
+        if isinstance(v, list):
+            raise SpecError(f"{name}: expected a matrix (a list of rows), got more than 2 levels of nesting")
+        _check_number(where, v)
+
+
+def _check_number(where: str, v, what: str = "a number") -> None:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.number)):
+        raise SpecError(f"{where}: expected {what}, got {v!r:.40}")
+    if isinstance(v, int) and abs(v) > sys.float_info.max:
+        raise SpecError(f"{where}: expected a finite number, got an integer too large for a float")
 
 
 def _expect(name: str, arr: Matrix, shape: tuple[int | None, int | None]) -> None:

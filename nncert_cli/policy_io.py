@@ -7,7 +7,9 @@ from __future__ import annotations
 import io
 import json
 import re
+import warnings
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -22,17 +24,27 @@ _SB3_ACTOR = ("mlp_extractor.policy_net.", "action_net.")
 def read_layers(path: Path, *, n_in: int, n_out: int) -> list[Layer]:
     """The affine layers (W, b) of the policy file at `path`, checked against (n_in, n_out)."""
     path = Path(path)
-    if not path.exists():
+    try:
+        exists, is_file = path.exists(), path.is_file()
+    except (OSError, ValueError) as exc:  # e.g. a name too long for the file system
+        raise PolicyError(f"{path}: cannot access the policy file ({getattr(exc, 'strerror', None) or exc})") from None
+    if not exists:
         raise PolicyError(f"policy file not found: {path}")
-    if not path.is_file():
+    if not is_file:
         raise PolicyError(f"policy file is not a regular file: {path}")
     if path.stat().st_size == 0:
         raise PolicyError(f"policy file is empty: {path}")
-    if zipfile.is_zipfile(path):
-        with zipfile.ZipFile(path) as zf:
-            if "policy.pth" in zf.namelist():
-                layers = _sb3_layers(path, zf)
-                return _checked(layers, path, n_in, n_out)
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as zf:
+                names = zf.namelist()
+                if "policy.pth" in names:
+                    layers = _sb3_layers(path, zf)
+                    return _checked(layers, path, n_in, n_out)
+                if "data" in names:  # SB3's other entries; a torch.save file has '<name>/data.pkl'
+                    raise PolicyError(f"{path}: SB3 checkpoint without policy.pth (nothing to certify)")
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError) as exc:
+        raise PolicyError(f"{path}: corrupt zip archive ({exc})") from None
     state = _torch_load(path, path.read_bytes())
     return _checked(_sequential_layers(state, path), path, n_in, n_out)
 
@@ -43,17 +55,33 @@ def _torch_load(path: Path, raw: bytes) -> dict:
     import torch
 
     try:
-        obj = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about pickle protocols on stderr
+            warnings.simplefilter("ignore")
+            obj = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise PolicyError(f"{path}: refused to load (not a plain tensor state dict): {first}") from None
+        # torch's message advises weights_only=False; say instead what the file wanted.
+        text = str(exc)
+        wanted = re.search(r"GLOBAL ([\w.]+)", text)
+        if wanted:
+            raise PolicyError(f"{path}: refused to load: the file asks to import {wanted[1]} "
+                              "(a policy file must hold only tensors, never code)") from None
+        detail = re.search(r"Unsupported operand \d+", text)
+        raise PolicyError(f"{path}: refused to load: not a torch state dict of plain tensors "
+                          f"({detail[0] if detail else 'unsupported pickle content'})") from None
     except Exception as exc:  # torch raises RuntimeError, EOFError, ... on corrupt files
         raise PolicyError(f"{path}: not a readable torch file ({type(exc).__name__})") from None
-    if not isinstance(obj, dict) or not all(isinstance(k, str) for k in obj):
+    if not isinstance(obj, dict):
         raise PolicyError(f"{path}: expected a state dict (a mapping of names to tensors), got {type(obj).__name__}")
     for key, value in obj.items():
+        if not isinstance(key, str):
+            raise PolicyError(f"{path}: expected a state dict, but its keys must be strings (found {key!r:.40})")
         if not isinstance(value, torch.Tensor):
-            raise PolicyError(f"{path}: entry '{key}' is a {type(value).__name__}, not a tensor")
+            raise PolicyError(f"{path}: entry {key!r} is a {type(value).__name__}, not a tensor")
+        if value.layout != torch.strided or value.is_quantized:
+            raise PolicyError(f"{path}: entry {key!r} is a sparse or quantised tensor, expected a plain dense one")
+        if value.is_complex():
+            raise PolicyError(f"{path}: entry {key!r} has dtype {str(value.dtype).removeprefix('torch.')}, "
+                              "expected real numbers")
     return obj
 
 
@@ -66,7 +94,7 @@ def _sequential_layers(state: dict, path: Path) -> list[Layer]:
     for key, tensor in state.items():
         match = _KEY.match(key)
         if match is None:
-            raise PolicyError(f"{path}: unexpected tensor '{key}' (expected '<index>.weight' / '<index>.bias' of Linear layers)")
+            raise PolicyError(f"{path}: unexpected tensor {key!r} (expected '<index>.weight' / '<index>.bias' of Linear layers)")
         prefixes.add(match["prefix"])
         entries.setdefault(int(match["index"]), {})[match["kind"]] = tensor
     if len(prefixes) > 1:

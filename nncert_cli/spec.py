@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
@@ -86,23 +87,41 @@ def default_spec_path() -> Path:
     return Path(str(resources.files("nncert_cli") / "data" / "cartpole.yaml"))
 
 
+class _SpecLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that also reads YAML 1.2 floats such as 1e-3 and 1e400 (YAML 1.1, and so
+    plain safe_load, reads them as strings, and `eps: 1e-6` would be refused as not a number)."""
+
+
+_SpecLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
 def load_spec(path: str | Path) -> Spec:
     path = Path(path)
-    if not path.exists():
+    try:
+        exists, is_file = path.exists(), path.is_file()
+    except (OSError, ValueError) as exc:  # e.g. a name too long for the file system
+        raise SpecError(f"{path}: cannot access the spec ({getattr(exc, 'strerror', None) or exc})") from None
+    if not exists:
         raise SpecError(f"spec file not found: {path}")
-    if not path.is_file():
+    if not is_file:
         raise SpecError(f"spec path is not a regular file: {path}")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SpecError(f"{path}: cannot read the spec ({type(exc).__name__})") from None
     try:
-        raw = yaml.safe_load(text)
+        raw = yaml.load(text, Loader=_SpecLoader)  # a SafeLoader: plain data only, never objects
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or "syntax error"
+        problem = getattr(exc, "problem", None) or getattr(exc, "reason", None) or "syntax error"
         raise SpecError(f"{path}: malformed YAML{where}: {problem}") from None
+    except RecursionError:
+        raise SpecError(f"{path}: malformed YAML: nested too deeply") from None
     if raw is None:
         raise SpecError(f"{path}: the spec is empty")
     return spec_from_dict(raw, base_dir=path.parent, path=path)
@@ -112,7 +131,7 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
     """Build a Spec from parsed YAML; the policy file is resolved against base_dir."""
     _mapping("spec", raw, _TOP, required={"plant", "policy"})
     version = raw.get("nncert", SCHEMA)
-    if version != SCHEMA:
+    if isinstance(version, bool) or version != SCHEMA:
         raise SpecError(f"nncert: unsupported spec format version {version!r} (this nncert reads {SCHEMA})")
     name = str(raw.get("name", path.stem if path else "spec"))
     units = _mapping("units", raw.get("units", {}), {"scale", "name"})
@@ -270,7 +289,7 @@ def _mapping(field: str, value, allowed: set[str], required: set[str] = frozense
         raise SpecError(f"{field}: expected a mapping, got {type(value).__name__}")
     unknown = sorted(str(k) for k in value if k not in allowed)
     if unknown:
-        raise SpecError(f"{field}: unknown key '{unknown[0]}' (allowed: {', '.join(sorted(allowed))})")
+        raise SpecError(f"{field}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})")
     missing = sorted(required - set(value))
     if missing:
         raise SpecError(f"{field}: missing required key '{missing[0]}'")
@@ -279,7 +298,9 @@ def _mapping(field: str, value, allowed: set[str], required: set[str] = frozense
 
 def _number(field: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SpecError(f"{field}: expected a number, got {value!r}")
+        raise SpecError(f"{field}: expected a number, got {value!r:.40}")
+    if isinstance(value, int) and abs(value) > sys.float_info.max:
+        raise SpecError(f"{field}: expected a finite number, got an integer too large for a float")
     value = float(value)
     if not math.isfinite(value):
         raise SpecError(f"{field}: expected a finite number, got {value}")
@@ -303,6 +324,8 @@ def _nonneg(field: str, value) -> float:
 def _string(field: str, value) -> str:
     if not isinstance(value, str) or not value:
         raise SpecError(f"{field}: expected a file path (string)")
+    if not value.isprintable():
+        raise SpecError(f"{field}: expected a file path, got {value!r:.60} (control characters)")
     return value
 
 
@@ -310,5 +333,6 @@ def _vector(field: str, value, size: int) -> np.ndarray:
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         value = [value] * size
     if not isinstance(value, list) or len(value) != size:
-        raise SpecError(f"{field}: expected a number or a list of {size} numbers")
+        found = f"a list of {len(value)}" if isinstance(value, list) else repr(value)
+        raise SpecError(f"{field}: expected a number or a list of {size} numbers, got {found:.40}")
     return np.array([_number(f"{field}[{i}]", v) for i, v in enumerate(value)])

@@ -1,0 +1,2 @@
+# expect: the spec is empty
+# A spec file with nothing but comments.

@@ -1,0 +1,2 @@
+# expect: spec: expected a mapping, got str
+just some words, not a spec

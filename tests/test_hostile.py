@@ -1,0 +1,500 @@
+"""Hostile inputs (issue 7, items 3 and 4): malformed specs and policy files.
+
+Most cases are one mutation of the valid case from conftest.make_case, run through
+`nncert certify` (with and without --json). Each must give exit code 2, a one-line message on
+stderr that names the problem, no traceback, nothing on stdout, and no file written.
+YAML text cases live in tests/hostile/*.yaml, each with an `# expect: <text>` header line; the
+binary and structural cases are generated here.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import pickle
+import random
+import subprocess
+import sys
+import zipfile
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import pytest
+import torch
+from conftest import DELETE, relu_policy, write_case
+
+HOSTILE_DIR = Path(__file__).parent / "hostile"
+RELU = "<class 'torch.nn.modules.activation.ReLU'>"
+TANH = "<class 'torch.nn.modules.activation.Tanh'>"
+
+
+@dataclass(frozen=True)
+class Case:
+    """A hostile input: `build(tmp)` writes its files into tmp and returns the CLI arguments."""
+
+    id: str
+    build: Callable[[Path], list[str]]
+    expect: tuple[str, ...]  # substrings the message must contain
+
+
+CASES: list[Case] = []
+
+
+def case(id: str, *expect: str):
+    def register(build):
+        CASES.append(Case(id, build, expect))
+        return build
+
+    return register
+
+
+# ---------------------------------------------------------------------------------- builders
+def spec_case(id: str, overrides: dict, *expect: str) -> None:
+    """The valid case with `overrides` merged into its spec (conftest.merge)."""
+    CASES.append(Case(id, lambda tmp: [str(write_case(tmp, spec=overrides))], expect))
+
+
+def plant_case(id: str, plant: dict, *expect: str) -> None:
+    spec_case(id, {"plant": plant}, *expect)
+
+
+def policy_case(id: str, write: Callable[[Path], None], *expect: str) -> None:
+    """The valid spec with its policy file replaced by what `write(path)` puts there."""
+
+    def build(tmp: Path) -> list[str]:
+        spec = write_case(tmp)
+        policy = tmp / "case_policy.pt"
+        policy.unlink()
+        write(policy)
+        return [str(spec)]
+
+    CASES.append(Case(id, build, expect))
+
+
+def state_dict_case(id: str, state: object, *expect: str) -> None:
+    """A policy file holding torch.save(state)."""
+    policy_case(id, lambda path: torch.save(state, path), *expect)
+
+
+def text_case(id: str, text: str | bytes, *expect: str) -> None:
+    """A spec file with these exact contents, beside a valid policy.pt."""
+
+    def build(tmp: Path) -> list[str]:
+        torch.save(relu_policy(), tmp / "policy.pt")
+        path = tmp / "spec.yaml"
+        path.write_bytes(text if isinstance(text, bytes) else text.encode("utf-8"))
+        return [str(path)]
+
+    CASES.append(Case(id, build, expect))
+
+
+def edited(changes: dict) -> OrderedDict:
+    """relu_policy() with entries replaced (a tensor) or removed (None)."""
+    state = relu_policy()
+    for key, value in changes.items():
+        if value is None:
+            del state[key]
+        else:
+            state[key] = value
+    return state
+
+
+def sequential(*modules: torch.nn.Module) -> OrderedDict:
+    return torch.nn.Sequential(*modules).state_dict()
+
+
+def sb3_zip(
+    *,
+    activation: str | None = RELU,
+    state: dict | None = None,
+    data: bytes | None = None,
+    with_policy: bool = True,
+) -> Callable[[Path], None]:
+    """Write a stable-baselines3-like checkpoint by hand: a 'data' JSON and a 'policy.pth'."""
+    if state is None:
+        net = relu_policy()
+        state = {
+            "mlp_extractor.policy_net.0.weight": net["0.weight"],
+            "mlp_extractor.policy_net.0.bias": net["0.bias"],
+            "action_net.weight": net["2.weight"],
+            "action_net.bias": net["2.bias"],
+            "value_net.weight": torch.zeros(1, 8),
+            "value_net.bias": torch.zeros(1),
+            "log_std": torch.zeros(1),
+        }
+    if data is None:
+        kwargs = {":type:": "<class 'dict'>", ":serialized:": "gAWVAAAA"}
+        if activation is not None:
+            kwargs["activation_fn"] = activation
+        data = json.dumps({"policy_kwargs": kwargs, "n_envs": 1}).encode()
+
+    def write(path: Path) -> None:
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        with zipfile.ZipFile(path, "w") as zf:
+            zf.writestr("data", data)
+            if with_policy:
+                zf.writestr("policy.pth", buf.getvalue())
+            zf.writestr("pytorch_variables.pth", b"")
+            zf.writestr("_stable_baselines3_version", "2.2.1")
+
+    return write
+
+
+# ------------------------------------------------------------------------------- spec: text
+def _corpus_files() -> list[Path]:
+    return sorted(HOSTILE_DIR.glob("*.yaml"))
+
+
+for _path in _corpus_files():
+    _text = _path.read_text(encoding="utf-8")
+    _expect = [line.split(":", 1)[1].strip() for line in _text.splitlines() if line.startswith("# expect:")]
+    text_case(f"file:{_path.stem}", _text, *_expect)
+
+text_case("empty spec file", "", "the spec is empty")
+text_case("non-UTF-8 bytes", b"nncert: 1\nname: \xff\xfe\xfa caf\xe9\n", "cannot read the spec", "UnicodeDecodeError")
+text_case("NUL bytes", b"nncert: 1\x00\x00\nplant: {}\n", "malformed YAML: special characters are not allowed")
+text_case("deeply nested flow list", "plant: " + "[" * 5000 + "]" * 5000 + "\n", "nested too deeply")
+text_case("spec format version 2", "nncert: 2\nplant: {A: [[0.5]], B: [1]}\npolicy: {file: policy.pt}\n",
+          "nncert: unsupported spec format version 2")
+text_case("spec format version true", "nncert: true\nplant: {A: [[0.5]], B: [1]}\npolicy: {file: policy.pt}\n",
+          "nncert: unsupported spec format version True")
+
+
+@case("spec file missing", "spec file not found", "nosuch.yaml")
+def _(tmp):
+    return [str(tmp / "nosuch.yaml")]
+
+
+@case("spec is a directory", "spec path is not a regular file")
+def _(tmp):
+    (tmp / "specdir").mkdir()
+    return [str(tmp / "specdir")]
+
+
+@case("spec path too long", "cannot access the spec", "File name too long")
+def _(tmp):
+    return [str(tmp / ("s" * 5000 + ".yaml"))]
+
+
+# ------------------------------------------------------------------------- spec: structure
+spec_case("missing plant", {"plant": DELETE}, "spec: missing required key 'plant'")
+spec_case("missing policy", {"policy": DELETE}, "spec: missing required key 'policy'")
+spec_case("missing policy.file", {"policy": {"file": DELETE}}, "policy: missing required key 'file'")
+plant_case("missing plant.A", {"A": DELETE}, "plant: missing required key 'A'")
+plant_case("missing plant.B", {"B": DELETE}, "plant: missing required key 'B'")
+
+spec_case("unknown key: top level", {"colour": "red"}, "spec: unknown key 'colour'")
+spec_case("unknown key: units", {"units": {"colour": 1}}, "units: unknown key 'colour'")
+plant_case("unknown key: plant", {"E": [[1.0]]}, "plant: unknown key 'E'")
+spec_case("unknown key: uncertainty", {"uncertainty": {"Delta": 1}}, "uncertainty: unknown key 'Delta'")
+spec_case("unknown key: limits", {"limits": {"z": {"theta": 1}}}, "limits: unknown key 'z'")
+spec_case("unknown component: limits.x", {"limits": {"x": {"phi": 5}}}, "limits.x: unknown component 'phi'")
+spec_case("unknown key: attack", {"attack": {"w_max": 1}}, "attack: unknown key 'w_max'")
+spec_case("unknown key: certify", {"certify": {"iters": 3}}, "certify: unknown key 'iters'")
+spec_case("unknown key: policy", {"policy": {"path": "p.pt"}}, "policy: unknown key 'path'")
+spec_case("unknown key: policy.input", {"policy": {"input": {"shift": 0}}}, "policy.input: unknown key 'shift'")
+spec_case("unknown key: policy.output", {"policy": {"output": {"gain": 2}}}, "policy.output: unknown key 'gain'")
+spec_case("unknown key: policy.output.quantise", {"policy": {"output": {"quantise": {"step": 0.1, "round": "up"}}}},
+          "policy.output.quantise: unknown key 'round'")
+
+# Wrong types.
+plant_case("string where matrix", {"A": "identity"}, "A: expected a matrix (a list of rows), got 'identity'")
+plant_case("mapping where matrix", {"A": {"row0": [1, 0]}}, "A:", "expected a matrix")
+plant_case("null matrix", {"A": None}, "A: expected a matrix (a list of rows), got None")
+plant_case("empty matrix", {"A": []}, "A: expected a non-empty matrix, got an empty list")
+plant_case("ragged matrix", {"A": [[1, 0, 0, 0], [0, 1]]}, "A: row 1 has 2 entries, row 0 has 4")
+plant_case("rows and numbers mixed", {"A": [[1, 0, 0, 0], 5]}, "A: row 1 is 5, expected a list")
+plant_case("3-D matrix", {"A": [[[1.0]]]}, "A: expected a matrix (a list of rows), got more than 2 levels")
+plant_case("bool where matrix", {"A": True}, "A: expected a matrix (a list of rows), got True")
+plant_case("bool where number in B", {"B": [False, True, False, True]}, "B[0]: expected a number, got False")
+plant_case("quoted number in D_w", {"D_w": ["0", "0", "1", "0"]}, "D_w[0]: expected a number, got '0'")
+spec_case("bool where number: w_inf", {"attack": {"w_inf": True}}, "attack.w_inf: expected a number, got True")
+spec_case("string where number: units.scale", {"units": {"scale": "big"}}, "units.scale: expected a number")
+spec_case("list where mapping: plant", {"plant": [[1.0]]}, "plant: expected a mapping, got list")
+spec_case("list where mapping: limits", {"limits": [50]}, "limits: expected a mapping, got list")
+spec_case("string where mapping: policy", {"policy": "case_policy.pt"}, "policy: expected a mapping, got str")
+spec_case("number where path: policy.file", {"policy": {"file": 3}}, "policy.file: expected a file path")
+spec_case("float max_iter", {"certify": {"max_iter": 1.5}}, "certify.max_iter: expected a positive integer, got 1.5")
+spec_case("bool max_iter", {"certify": {"max_iter": True}}, "certify.max_iter: expected a positive integer, got True")
+spec_case("bad equilibrium mode", {"certify": {"equilibrium": "yes"}}, "certify.equilibrium: expected 'auto' or 'zero'")
+plant_case("state_names too short", {"state_names": ["a", "b"]}, "plant.state_names: expected a list of 4 strings")
+spec_case("unknown watch", {"watch": "phi"}, "watch: expected a state name", "'phi'")
+spec_case("watch out of range", {"watch": "x[7]"}, "watch: x[7] is out of range (x has 4 components)")
+spec_case("unknown simulator", {"simulator": "pendulum"}, "simulator: expected one of cartpole, got 'pendulum'")
+
+# Wrong shapes.
+plant_case("A not square", {"A": [[1.0, 0.0, 0.0]] * 4}, "A: expected 4x4, got 4x3")
+plant_case("B wrong rows", {"B": [0.0, 0.1, 0.0]}, "B: expected 4x?, got 3x1")
+plant_case("B 4x2 for a 1-output policy", {"B": [[0.0, 0.0], [0.02, 0.0], [0.0, 0.0], [-0.03, 0.0]]},
+           "the last layer gives 1 outputs, the spec's control u has 2")
+plant_case("C wrong columns", {"C": [[1.0, 0.0, 0.0]]}, "C: expected ?x4, got 1x3")
+plant_case("D_w wrong rows", {"D_w": [0.0, 0.0, 1.0]}, "D_w: expected 4x1, got 3x1")
+plant_case("B_w wrong rows", {"B_w": [[0.0]] * 5}, "B_w: expected 4x1, got 5x1")
+plant_case("C_a wrong columns", {"C_a": [[1.0, 0.0]]}, "C_a: expected 1x4, got 1x2")
+spec_case("Gamma wrong shape", {"plant": {"B_d": [[1.0]] * 4, "C_a": [[0.0, 0.0, 1.0, 0.0]]},
+                                "uncertainty": {"Gamma": [[0.1, 0.1], [0.1, 0.1]]}},
+          "Gamma: expected 1x1, got 2x2")
+spec_case("negative Gamma", {"plant": {"B_d": [[1.0]] * 4, "C_a": [[0.0, 0.0, 1.0, 0.0]]},
+                             "uncertainty": {"Gamma": [[-0.1]]}},
+          "Gamma: entries must be nonnegative")
+spec_case("K_d wrong shape", {"policy": {"K_d": [[1.0, 2.0]]}}, "policy.K_d: expected 1x4, got 1x2")
+spec_case("K_d as a column", {"policy": {"K_d": [1.0, 2.0, 3.0, 4.0]}}, "policy.K_d: expected 1x4, got 4x1")
+spec_case("limits.x list wrong length", {"limits": {"x": [None, 5]}}, "limits.x: expected 4 entries", "got 2")
+spec_case("input scale wrong length", {"policy": {"input": {"scale": [1.0, 2.0]}}},
+          "policy.input.scale: expected a number or a list of 4 numbers, got a list of 2")
+spec_case("output clip not a pair", {"policy": {"output": {"clip": [1.0]}}}, "policy.output.clip: expected [lo, hi]")
+spec_case("output clip reversed", {"policy": {"output": {"clip": [1.0, -1.0]}}}, "policy.output.clip: expected lo < hi")
+spec_case("measurement dim 2 vs policy input 4", {"plant": {"C": [[1, 0, 0, 0], [0, 0, 1, 0]], "D_w": [0, 1]},
+                                                  "watch": "x[2]"},
+          "the first layer takes 4 inputs, the spec's measurement y has 2")
+
+# Huge, NaN and out-of-range entries.
+text_case("1e400 in A (inf)",
+          "nncert: 1\nplant: {A: [[1e400]], B: [1.0]}\npolicy: {file: policy.pt}\n",
+          "A: entries must be finite numbers (found inf at row 0, column 0)")
+text_case("-1.0e+400 in B (-inf)",
+          "nncert: 1\nplant: {A: [[0.5]], B: [-1.0e+400]}\npolicy: {file: policy.pt}\n",
+          "B: entries must be finite numbers (found -inf at row 0, column 0)")
+plant_case(".nan in A", {"A": [[float("nan")] * 4] * 4},
+           "A: entries must be finite numbers (found nan at row 0, column 0)")
+plant_case("400-digit integer in A", {"A": [[10**400, 0, 0, 0]] * 4}, "A[0][0]: expected a finite number",
+           "too large")
+spec_case("400-digit integer w_inf", {"attack": {"w_inf": 10**400}}, "attack.w_inf: expected a finite number",
+          "too large")
+spec_case("inf w_inf", {"attack": {"w_inf": float("inf")}}, "attack.w_inf: expected a finite number, got inf")
+spec_case("nan w_inf", {"attack": {"w_inf": float("nan")}}, "attack.w_inf: expected a finite number, got nan")
+spec_case("negative w_inf", {"attack": {"w_inf": -1.0}}, "attack.w_inf: expected a nonnegative number, got -1")
+spec_case("zero limit", {"limits": {"x": {"theta": 0}}}, "limits.x[2]: expected a positive number, got 0")
+spec_case("zero units.scale", {"units": {"scale": 0.0}}, "units.scale: expected a positive number, got 0")
+spec_case("nan eps", {"certify": {"eps": float("nan")}}, "certify.eps: expected a finite number, got nan")
+spec_case("2-D matrix bomb", {"plant": {"A": [[0.0] * 2000] * 2000}}, "A: 2000x2000 is too large")
+
+# Control characters in names would split the one-line message.
+spec_case("newline in an unknown key", {"a\nb": 1}, "spec: unknown key 'a\\nb'")
+spec_case("newline in policy.file", {"policy": {"file": "a\nb.pt"}},
+          "policy.file: expected a file path, got 'a\\nb.pt' (control characters)")
+state_dict_case("newline in a tensor name", OrderedDict(relu_policy(), **{"bad\nname": torch.zeros(1)}),
+                "unexpected tensor 'bad\\nname'")
+
+# Policy path problems.
+spec_case("missing policy file", {"policy": {"file": "nosuch.pt"}}, "policy file not found", "nosuch.pt")
+spec_case("policy path too long", {"policy": {"file": "p" * 5000 + ".pt"}}, "cannot access the policy file",
+          "File name too long")
+
+
+@case("policy is a directory", "policy file is not a regular file")
+def _(tmp):
+    (tmp / "policydir").mkdir()
+    return [str(write_case(tmp, spec={"policy": {"file": "policydir"}}))]
+
+
+# ------------------------------------------------------------------------------ policy files
+policy_case("empty policy file", lambda p: p.write_bytes(b""), "policy file is empty")
+policy_case("random bytes", lambda p: p.write_bytes(random.Random(0).randbytes(2048)),
+            "refused to load: not a torch state dict of plain tensors")
+policy_case("text file", lambda p: p.write_text("0.weight: [[1, 2, 3, 4]]\n"),
+            "refused to load: not a torch state dict of plain tensors")
+
+
+def _truncated(path: Path) -> None:
+    buf = io.BytesIO()
+    torch.save(relu_policy(), buf)
+    path.write_bytes(buf.getvalue()[: len(buf.getvalue()) // 2])
+
+
+policy_case("truncated torch file", _truncated, "not a readable torch file")
+state_dict_case("extra tensor", edited({"0.running_mean": torch.zeros(8)}), "unexpected tensor '0.running_mean'")
+state_dict_case("extra named tensor", OrderedDict(relu_policy(), log_std=torch.zeros(1)), "unexpected tensor 'log_std'")
+state_dict_case("missing bias", edited({"2.bias": None}), "layer '2' has no bias tensor")
+state_dict_case("missing weight", edited({"0.weight": None}), "layer '0' has no weight tensor")
+state_dict_case("wrong inner shapes", edited({"2.weight": torch.zeros(1, 5)}),
+                "layer 1 takes 5 inputs but layer 0 gives 8")
+state_dict_case("bias wrong shape", edited({"0.bias": torch.zeros(7)}),
+                "'0.bias' has shape (7,), expected (8,)")
+state_dict_case("1-D weight", edited({"2.weight": torch.zeros(8)}), "'2.weight' has shape (8,), expected a 2-D")
+state_dict_case("NaN weight", edited({"0.weight": torch.full((8, 4), float("nan"))}), "layer '0' has NaN or infinite")
+state_dict_case("BatchNorm layer", sequential(torch.nn.Linear(4, 8), torch.nn.BatchNorm1d(8), torch.nn.ReLU(),
+                                              torch.nn.Linear(8, 1)),
+                "unexpected tensor '1.running_mean'")
+state_dict_case("LayerNorm layer", sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.LayerNorm(8),
+                                              torch.nn.ReLU(), torch.nn.Linear(8, 1)),
+                "'2.weight' has shape (8,), expected a 2-D Linear weight")
+state_dict_case("layers 0 and 1 adjacent", sequential(torch.nn.Linear(4, 8), torch.nn.Linear(8, 1)),
+                "layers 0 and 1 are not separated by exactly one activation")
+state_dict_case("input dim mismatch", sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
+                "the first layer takes 3 inputs, the spec's measurement y has 4")
+state_dict_case("output dim mismatch", sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2)),
+                "the last layer gives 2 outputs, the spec's control u has 1")
+state_dict_case("two module prefixes", OrderedDict([("a.0.weight", torch.zeros(8, 4)), ("a.0.bias", torch.zeros(8)),
+                                                    ("b.2.weight", torch.zeros(1, 8)), ("b.2.bias", torch.zeros(1))]),
+                "tensors come from more than one module")
+state_dict_case("sparse weight", edited({"0.weight": torch.zeros(8, 4).to_sparse()}),
+                "'0.weight' is a sparse or quantised tensor")
+state_dict_case("complex weight", edited({"0.weight": torch.zeros(8, 4, dtype=torch.complex64)}),
+                "'0.weight' has dtype complex64", "expected real numbers")
+state_dict_case("empty state dict", {}, "the state dict is empty")
+state_dict_case("dict of ints", {"0.weight": 1, "0.bias": 2}, "entry '0.weight' is a int, not a tensor")
+state_dict_case("list of tensors", [torch.zeros(8, 4), torch.zeros(8)], "expected a state dict", "got list")
+state_dict_case("a string", "0.weight", "expected a state dict", "got str")
+state_dict_case("integer keys", {0: torch.zeros(8, 4)}, "expected a state dict", "keys must be strings")
+state_dict_case("a whole nn.Module", torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
+                "refused to load: the file asks to import torch.nn.modules.container.Sequential")
+
+# SB3-like checkpoints, built by hand.
+policy_case("SB3 zip without policy.pth", sb3_zip(with_policy=False), "SB3 checkpoint without policy.pth")
+policy_case("SB3 zip with Tanh", sb3_zip(activation=TANH), "uses activation", "Tanh", "nncert certifies ReLU")
+policy_case("SB3 zip with default activation", sb3_zip(activation=None), "the default (Tanh)")
+policy_case("SB3 zip with broken data", sb3_zip(data=b"{not json"), "without a readable 'data' entry")
+policy_case("SB3 zip without action_net", sb3_zip(state={"mlp_extractor.policy_net.0.weight": torch.zeros(8, 4),
+                                                         "mlp_extractor.policy_net.0.bias": torch.zeros(8)}),
+            "no 'action_net' tensors")
+
+
+def _corrupt_member(path: Path) -> None:
+    """A valid SB3 zip whose policy.pth bytes are flipped after writing (CRC mismatch)."""
+    sb3_zip()(path)
+    raw = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("policy.pth")
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    for k in range(start + 100, start + 140):
+        raw[k] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+policy_case("SB3 zip with a corrupt member", _corrupt_member, "corrupt zip archive")
+
+
+# ------------------------------------------------------------------------ code execution (4)
+class _Payload:
+    """Unpickling this object runs `func(*args)`: the classic pickle code-execution payload."""
+
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+def _payloads(marker: Path) -> dict[str, object]:
+    import builtins
+
+    return {
+        "os.system": _Payload(os.system, f"touch {marker}"),
+        "builtins.exec": _Payload(builtins.exec, f"open({str(marker)!r}, 'w').write('pwned')"),
+        "nested in a state dict": OrderedDict(relu_policy(), evil=_Payload(os.system, f"touch {marker}")),
+    }
+
+
+def _write_payload(kind: str, how: str) -> Callable[[Path], list[str]]:
+    def build(tmp: Path) -> list[str]:
+        spec = write_case(tmp)
+        policy = tmp / "case_policy.pt"
+        payload = _payloads(tmp / "MARKER")[kind]
+        if how == "torch.save":
+            torch.save(payload, policy)
+        elif how == "legacy torch.save":
+            torch.save(payload, policy, _use_new_zipfile_serialization=False)
+        elif how == "raw pickle":
+            policy.write_bytes(pickle.dumps(payload))
+        else:  # inside an SB3 zip, as its policy.pth
+            sb3_zip(state=payload)(policy)
+        return [str(spec)]
+
+    return build
+
+
+PAYLOADS = [(kind, how) for kind in ("os.system", "builtins.exec", "nested in a state dict")
+            for how in ("torch.save", "legacy torch.save", "raw pickle", "SB3 policy.pth")]
+
+
+# ------------------------------------------------------------------------------------ checks
+def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")}
+
+
+def _check_refused(cli, tmp_path, monkeypatch, args: list[str], expect, as_json: bool):
+    monkeypatch.chdir(tmp_path)  # anything written to the working directory shows up in the snapshot
+    before = _snapshot(tmp_path)
+    result = cli("certify", *args, *(["--json"] if as_json else []))
+    message = result.stderr.strip()
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
+    assert result.exit_code == 2, (result.exit_code, message)
+    assert result.stdout == ""
+    assert "Traceback" not in result.stderr
+    assert "\n" not in message, message
+    assert message.startswith("Error: "), message
+    assert "internal error" not in message
+    for text in expect:
+        assert text in message, (text, message)
+    assert _snapshot(tmp_path) == before
+    return message
+
+
+def test_corpus_is_large():
+    assert len(CASES) >= 100, len(CASES)
+    assert len({c.id for c in CASES}) == len(CASES), "duplicate case ids"
+
+
+def test_corpus_files_have_expectations():
+    for path in _corpus_files():
+        assert "# expect:" in path.read_text(encoding="utf-8"), path.name
+
+
+@pytest.mark.parametrize("as_json", [False, True], ids=["table", "json"])
+@pytest.mark.parametrize("hostile", CASES, ids=[c.id for c in CASES])
+def test_hostile_input_is_refused(hostile: Case, as_json, cli, tmp_path, monkeypatch):
+    args = hostile.build(tmp_path)
+    _check_refused(cli, tmp_path, monkeypatch, args, hostile.expect, as_json)
+    assert not (tmp_path / "MARKER").exists()
+
+
+def test_base_case_and_sb3_zip_are_valid(cli, tmp_path, make_case):
+    """The positive controls: the unmutated case and a hand-built ReLU SB3 zip both certify."""
+    spec = make_case(tmp_path)
+    assert cli("certify", spec).exit_code == 0
+    sb3_zip()(tmp_path / "case_policy.pt")
+    result = cli("certify", spec, "--json")
+    assert result.exit_code == 0, result.stderr
+    assert json.loads(result.stdout)["status"] == "certified"
+
+
+@pytest.mark.parametrize("kind,how", PAYLOADS, ids=[f"{k} via {h}" for k, h in PAYLOADS])
+def test_pickle_payload_is_refused_without_running(kind, how, cli, tmp_path, monkeypatch):
+    args = _write_payload(kind, how)(tmp_path)
+    message = _check_refused(cli, tmp_path, monkeypatch, args, ("refused to load",), as_json=True)
+    assert not (tmp_path / "MARKER").exists(), "the payload ran"
+    assert "weights_only" not in message  # no advice to disable the safe loader
+
+
+def test_payload_would_run_if_unpickled(tmp_path):
+    """The control: the payload is real (plain pickle runs it), so the refusal above means something."""
+    marker = tmp_path / "MARKER"
+    pickle.loads(pickle.dumps(_payloads(marker)["os.system"]))
+    assert marker.exists()
+
+
+def test_payload_refused_by_the_installed_command(tmp_path):
+    """The same refusal through a real `nncert` process (no click test runner in between)."""
+    spec = write_case(tmp_path)
+    torch.save(_payloads(tmp_path / "MARKER")["os.system"], tmp_path / "case_policy.pt")
+    proc = subprocess.run([sys.executable, "-m", "nncert_cli", "certify", str(spec), "--json"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout == ""
+    assert "refused to load" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "MARKER").exists()
+
+
+def test_yaml_python_tag_does_not_run(cli, tmp_path, monkeypatch):
+    torch.save(relu_policy(), tmp_path / "policy.pt")
+    marker = tmp_path / "MARKER"
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(f'nncert: 1\nplant: !!python/object/apply:os.system ["touch {marker}"]\n'
+                    "policy: {file: policy.pt}\n")
+    _check_refused(cli, tmp_path, monkeypatch, [str(spec)], ("malformed YAML",), as_json=True)
+    assert not marker.exists()

@@ -69,6 +69,8 @@ def emit_json(doc: dict) -> None:
 def register() -> None:
     """Import the command modules: each adds its command to `main`."""
     from nncert_cli.cli import bisect_cmd, certify_cmd  # noqa: F401
+    from nncert_cli.cli import attack_cmd  # noqa: F401
+    from nncert_cli.cli import montecarlo_cmd  # noqa: F401
     from nncert_cli.cli import learn_cmd  # noqa: F401
 
 

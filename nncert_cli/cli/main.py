@@ -31,7 +31,7 @@ class NNCertGroup(click.Group):
         try:
             return super().invoke(ctx)
         except NNCertError as exc:
-            raise InputError(str(exc)) from None
+            raise InputError(" ".join(str(exc).split())) from None  # always one line
         except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort, SystemExit):
             raise
         except Exception as exc:  # a bug of ours: still one line, with a way to see more

@@ -32,6 +32,7 @@ import numpy as np
 
 from nncert_cli.certify import prepare
 from nncert_cli.errors import SpecError
+from nncert_cli.montecarlo import STEPS_DEFAULT, MonteCarloResult, montecarlo
 from nncert_cli.plant import Plant
 from nncert_cli.policy import Policy
 from nncert_cli.problem import Problem
@@ -212,15 +213,15 @@ class BreakingLevel:
     """The smallest attack level (spec units) found to push the target past z_lim.
 
     w_break: the smallest level that broke it (None: none up to w_max); w_hold: the largest level
-    below it that did not; the attack at w_break. Attacks are not monotone in w in general, so
-    this is the edge of the bracket the search followed, to rel_tol.
+    below it that did not; result: the attack (or Monte Carlo run) at w_break. Attacks are not
+    monotone in w in general, so this is the edge of the bracket the search followed, to rel_tol.
     """
 
     x_lim: float
     method: str
     w_break: float | None
     w_hold: float
-    result: AttackResult | None
+    result: AttackResult | MonteCarloResult | None
     evaluations: int
     rel_tol: float
 
@@ -236,12 +237,18 @@ def smallest_breaking_level(
     settings: AttackSettings = AttackSettings(),
     rel_tol: float = 1e-3,
     w_max: float = 1e9,
+    mc_steps: int = STEPS_DEFAULT,
+    mc_dist: str = "uniform",
+    seed: int = 0,
 ) -> BreakingLevel:
-    """Bisect w (spec units) on "the attack's max |z| exceeds x_lim" (Figure 3b's attack curve).
+    """Bisect w (spec units) on "the attack's max |z| exceeds x_lim" (Figure 3b's unsafe curves).
 
-    x_lim in spec units (default: the spec's limit on the target); target default the spec's watch.
-    Only the target's limit counts here, one curve per limit.
+    method: one of METHODS, or 'montecarlo' (i.i.d. attacks, mc_steps steps, mc_dist, seed: the
+    same random pattern scaled at every level). x_lim in spec units (default: the spec's limit
+    on the target); target default the spec's watch. Only the target's limit counts here.
     """
+    if method not in (*METHODS, "montecarlo"):
+        raise SpecError(f"--method: expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
     target = spec.watch if target is None else target
     signal, index = target
     unit = spec.unit_of(signal)
@@ -253,16 +260,21 @@ def smallest_breaking_level(
     loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
     evals = 0
 
-    def broken(w: float) -> tuple[bool, AttackResult]:
+    def broken(w: float) -> tuple[bool, AttackResult | MonteCarloResult]:
         nonlocal evals
         evals += 1
-        res = attack(spec.with_w(w).problem, target, method, T=T, loop=loop, settings=settings)
+        problem = spec.with_w(w).problem
+        if method == "montecarlo":
+            res = montecarlo(problem, target, loop=loop, steps=mc_steps, dist=mc_dist, seed=seed)
+            return not (res.max_abs <= lim * unit), res
+        res = attack(problem, target, method, T=T, loop=loop, settings=settings)
         return not (res.max_deviation <= lim * unit), res
 
     # A first guess from the response at one unit: exact for a linear loop, a good start otherwise.
     _, probe = broken(1.0)
     rest = abs(probe.equilibrium_value) / unit
-    gain = probe.max_from_equilibrium / unit
+    peak = probe.max_abs if isinstance(probe, MonteCarloResult) else probe.max_from_equilibrium
+    gain = (peak if isinstance(probe, AttackResult) else peak - abs(probe.equilibrium_value)) / unit
     w = (lim - rest) / gain if gain > 0 and np.isfinite(gain) and lim > rest else 1.0
     w = float(min(max(w, 1e-9), w_max))
     hold, hi, hi_res = 0.0, None, None

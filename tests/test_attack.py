@@ -318,6 +318,10 @@ def test_smallest_breaking_level_of_a_linear_loop(make_case, tmp_path):
     pgd = smallest_breaking_level(spec, 50.0, method="pgd", T=400, settings=FAST, rel_tol=1e-2)
     sign = smallest_breaking_level(spec, 50.0, method="sign", T=400, rel_tol=1e-2)
     assert pgd.w_break <= sign.w_break * (1 + 1e-2)
+    # Monte Carlo needs a much larger level to break the same limit (Figure 3b's brown curve).
+    mc = smallest_breaking_level(spec, 50.0, method="montecarlo", mc_steps=20_000, rel_tol=1e-2)
+    assert mc.w_break > 2 * sign.w_break
+    assert mc.result.max_abs > 50.0 * spec.scale
 
 
 def test_smallest_breaking_level_errors(make_case, tmp_path):
@@ -326,6 +330,8 @@ def test_smallest_breaking_level_errors(make_case, tmp_path):
         smallest_breaking_level(spec, target=("x", 0))  # no limit on the cart position
     with pytest.raises(SpecError, match="rel_tol"):
         smallest_breaking_level(spec, 50.0, rel_tol=2.0)
+    with pytest.raises(SpecError, match="--method"):
+        smallest_breaking_level(spec, 50.0, method="lemma1")
 
 
 # --- targets and errors ------------------------------------------------------------------------------

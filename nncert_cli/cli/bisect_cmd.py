@@ -9,17 +9,22 @@ import click
 from rich.progress import Progress
 from rich.table import Table
 
-from nncert_cli.bisect import largest_certified, parse_levels
+from nncert_cli.attack import BreakingLevel, smallest_breaking_level
+from nncert_cli.bisect import W_MAX, largest_certified, parse_levels
 from nncert_cli.certify import algorithm1, prepare
 from nncert_cli.cli.main import emit_json, main, resolve_spec, spec_argument, stderr
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.ksearch import tune_k
+from nncert_cli.montecarlo import montecarlo
 from nncert_cli.methods import METHODS, parse_methods
 from nncert_cli.report import schema, units
 from nncert_cli.support import support_certificate
 
 CERTIFY_METHODS = tuple(METHODS)
+# Breaking methods: the smallest level an attack (or random search) finds that breaks the limit.
+BREAKING_METHODS = {"attack": "best", "attack-sign": "sign", "montecarlo": "montecarlo"}
+ALL_METHODS = CERTIFY_METHODS + tuple(BREAKING_METHODS)
 
 
 @main.command()
@@ -32,22 +37,29 @@ CERTIFY_METHODS = tuple(METHODS)
     "methods",
     default="alg1,lemma1",
     show_default=True,
-    help=f"Comma-separated methods: {', '.join(CERTIFY_METHODS)}.",
+    help=f"Comma-separated: certifiers {', '.join(CERTIFY_METHODS)}; breakers {', '.join(BREAKING_METHODS)}.",
 )
 @click.option("--tol", type=float, default=1e-3, show_default=True, help="Relative tolerance of the bisection.")
 @click.option(
     "--tune-k", is_flag=True, help="Search the linear part K per limit for alg1/support (slow; default: the fast rule)."
 )
+@click.option(
+    "--mc-steps",
+    type=int,
+    default=200_000,
+    show_default=True,
+    help="Monte Carlo steps per level tried (method montecarlo).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
 @click.option(
     "--plot", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Write the figure (PNG/PDF/SVG)."
 )
-def bisect(spec, xlim, methods, tol, tune_k, as_json, plot):
+def bisect(spec, xlim, methods, tol, tune_k, mc_steps, as_json, plot):
     """For each limit, the largest attack level w* each method certifies (Figure 3a)."""
     spec = resolve_spec(spec)
     try:
         limits = parse_levels(xlim)
-        names = parse_methods(methods, CERTIFY_METHODS)
+        names = parse_methods(methods, ALL_METHODS)
     except ValueError as exc:
         raise NNCertError(f"--xlim/--method: {exc}") from None
     if not (0 < tol < 1):
@@ -60,7 +72,9 @@ def bisect(spec, xlim, methods, tol, tune_k, as_json, plot):
             limited = spec.with_limit(x_lim)
             entry = {"x_lim": x_lim, "methods": {}}
             for name in names:
-                if tune_k and name in TUNABLE:
+                if name in BREAKING_METHODS:
+                    entry["methods"][name] = breaking_entry(name, limited, x_lim, tol, mc_steps)
+                elif tune_k and name in TUNABLE:
                     entry["methods"][name] = tuned_entry(name, limited, setup, tol)
                 else:
                     fn = METHODS[name]
@@ -81,13 +95,18 @@ def bisect(spec, xlim, methods, tol, tune_k, as_json, plot):
     if plot is not None:
         from nncert_cli.plot import level_plot
 
-        curves = {n: (limits, [r["methods"][n]["w_star"] for r in results]) for n in names}
+        curves = {}
+        for n in names:
+            key = "w_break" if n in BREAKING_METHODS else "w_star"
+            pts = [(r["x_lim"], r["methods"][n][key]) for r in results if r["methods"][n][key] is not None]
+            curves[n] = ([p[0] for p in pts], [p[1] for p in pts])
         level_plot(
             curves,
             plot,
             xlabel=f"limit on {spec.watch_label()} ({spec.unit})",
             ylabel=f"attack level w_inf ({spec.unit})",
-            title=f"{spec.name}: certified attack level",
+            title=f"{spec.name}: certified (solid) and broken (dashed) attack levels",
+            unsafe=set(BREAKING_METHODS),
         )
     if as_json:
         emit_json(doc)
@@ -120,11 +139,54 @@ def tuned_entry(name: str, spec, setup, tol: float) -> dict:
     return entry
 
 
+def breaking_entry(name: str, spec, x_lim: float, tol: float, mc_steps: int) -> dict:
+    """The smallest level found to break the limit on the watched component."""
+    if BREAKING_METHODS[name] == "montecarlo":
+        found = montecarlo_breaking_level(spec, x_lim, rel_tol=max(tol, 1e-2), steps=mc_steps)
+    else:
+        found = smallest_breaking_level(spec, x_lim, method=BREAKING_METHODS[name], rel_tol=tol)
+    return {
+        "w_break": found.w_break,
+        "w_hold": found.w_hold,
+        "evaluations": found.evaluations,
+        "attack": BREAKING_METHODS[name],
+    }
+
+
+def montecarlo_breaking_level(spec, x_lim: float, *, rel_tol: float, steps: int, seed: int = 0):
+    """Bisect w on "i.i.d. uniform attacks over `steps` steps exceed the limit" (Figure 3b)."""
+    signal, index = spec.watch
+    unit = spec.unit_of(signal)
+
+    def broken(w: float) -> bool:
+        res = montecarlo(spec.with_w(w).problem, spec.watch, steps=steps, seed=seed)
+        return not (res.max_abs <= x_lim * unit)
+
+    hold, hi, evals, w = 0.0, None, 0, 1.0
+    while hi is None and w <= W_MAX:
+        evals += 1
+        if broken(w):
+            hi = w
+        else:
+            hold, w = w, w * 2.0
+    while hi is not None and hold == 0.0 and hi > 1e-9:
+        evals += 1
+        if broken(hi / 2.0):
+            hi = hi / 2.0
+        else:
+            hold = hi / 2.0
+    while hi is not None and hi - hold > rel_tol * hi:
+        mid, evals = 0.5 * (hold + hi), evals + 1
+        hold, hi = (hold, mid) if broken(mid) else (mid, hi)
+    return BreakingLevel(x_lim, "montecarlo", hi, hold, None, evals, rel_tol)
+
+
 def gap(methods: dict) -> dict:
     """Best sound certified level, smallest breaking level, and their ratio (1.0: settled)."""
     certified = [m["w_star"] for n, m in methods.items() if n in SOUND_CERTIFIERS]
     best = max(certified) if certified else None
-    breaking = methods.get("attack", {}).get("w_break")
+    breaking_levels = [m["w_break"] for n, m in methods.items() if n in ("attack", "attack-sign") and m["w_break"]]
+    breaking = min(breaking_levels) if breaking_levels else None
     out = {"best_certified": best}
     if breaking is not None:
         out["smallest_breaking"] = breaking
@@ -151,9 +213,14 @@ def bisect_table(doc: dict, names: list[str]) -> Table:
     )
     table.add_column("limit", justify="right")
     for name in names:
-        table.add_column(f"{name} w*", justify="right")
+        table.add_column(f"{name} {'breaks' if name in BREAKING_METHODS else 'w*'}", justify="right")
+    if any("gap_ratio" in r for r in doc["results"]):
+        table.add_column("gap", justify="right")
     for r in doc["results"]:
-        table.add_row(fmt(r["x_lim"]), *(fmt(r["methods"][n]["w_star"]) for n in names))
+        cells = [fmt(r["methods"][n]["w_break" if n in BREAKING_METHODS else "w_star"]) for n in names]
+        if "gap_ratio" in r:
+            cells.append(fmt(r["gap_ratio"]))
+        table.add_row(fmt(r["x_lim"]), *cells)
     table.caption = f"units: {doc['units']['name']}; relative tolerance {doc['rel_tol']:g}"
     table.caption_justify = "left"
     return table

@@ -12,6 +12,7 @@ COLORS = {
     "lemma1": "tab:red",
     "lemma1-sampled": "tab:orange",
     "attack": "black",
+    "attack-sign": "dimgray",
     "montecarlo": "tab:brown",
 }
 

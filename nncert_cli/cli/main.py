@@ -19,7 +19,8 @@ from nncert_cli.spec import Spec, default_spec_path, load_spec
 
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
-stderr = Console(stderr=True)
+# Tables keep their shape in CI logs too (rich would fall back to 80 columns off a terminal).
+stderr = Console(stderr=True, width=None if sys.stderr.isatty() else 110)
 
 
 class InputError(click.ClickException):

@@ -1,0 +1,139 @@
+"""Soundness suite: random closed loops, every certificate checked against attacks.
+
+Random plants (stable ones, and unstable ones stabilised by the network's linear part), random
+ReLU MLPs (depth 1-4, width up to 64, optional saturation) and random attack levels. Whenever a
+method says `certified`, no simulated attack (sign and its negation on every state, pgd, best,
+random i.i.d. and bang-bang) may leave the certified box, and CROWN and IBP contain every
+sampled output. The default run is a quick sample; `pytest -m slow` runs the long version.
+A summary line (instances, certified, attacked, worst attack/bound ratio) is printed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from nncert_cli.attack import AttackSettings, attack
+from nncert_cli.bounds import crown, ibp
+from nncert_cli.certify import algorithm1
+from nncert_cli.montecarlo import montecarlo
+from nncert_cli.plant import make_plant
+from nncert_cli.policy import make_policy
+from nncert_cli.problem import Limits, Problem
+from nncert_cli.support import support_certificate
+
+SETTINGS = AttackSettings(pgd_steps=6, adjoint_steps=3, square_freqs=6, square_phases=2)
+T = 300
+
+
+def random_loop(seed: int) -> Problem:
+    """A random plant and a random ReLU policy u = K y + residual(y) that stabilises it."""
+    rng = np.random.default_rng(seed)
+    n, m = int(rng.integers(1, 5)), int(rng.integers(1, 3))
+    q = int(rng.integers(1, 3))
+    A = rng.normal(size=(n, n))
+    rho_target = rng.uniform(0.3, 1.5)  # about a third of the plants are open-loop unstable
+    A *= rho_target / max(np.abs(np.linalg.eigvals(A)).max(), 1e-9)
+    B = rng.normal(size=(n, m))
+    P = scipy.linalg.solve_discrete_are(A, B, np.eye(n), np.eye(m))
+    K = -np.linalg.solve(np.eye(m) + B.T @ P @ B, B.T @ P @ A)  # LQR: rho(A + B K) < 1
+    depth, width = int(rng.integers(1, 5)), int(rng.integers(2, 65))
+    layers = residual_mlp(rng, K, depth, width, scale=rng.uniform(0.05, 0.5))
+    clip = ([-5.0] * m, [5.0] * m) if rng.random() < 0.3 else None
+    plant = make_plant(A, B, B_w=rng.normal(size=(n, q)) * rng.uniform(0, 1), D_w=rng.normal(size=(n, q)))
+    return Problem(plant, make_policy(layers, clip=clip), Limits.none(plant), float(rng.uniform(0.001, 0.3)))
+
+
+def residual_mlp(rng, K, depth: int, width: int, scale: float, offset: float = 50.0):
+    """K y carried by stably active pass-through neurons, plus a random ReLU residual."""
+    m, p = K.shape
+    layers, prev = [], p
+    for k in range(depth):
+        W = np.zeros((m + width, prev + (m if k else 0)))
+        b = np.concatenate([np.full(m, offset) if k == 0 else np.zeros(m), rng.normal(size=width) * 0.1])
+        if k == 0:
+            W[:m, :p] = K
+            W[m:, :p] = rng.normal(size=(width, p)) / np.sqrt(p)
+        else:
+            W = np.zeros((m + width, m + width))
+            W[:m, :m] = np.eye(m)
+            W[m:, m:] = rng.normal(size=(width, width)) / np.sqrt(width)
+        layers.append((W, b))
+        prev = m + width
+    W_out = np.hstack([np.eye(m), rng.normal(size=(m, width)) * scale / np.sqrt(width)])
+    layers.append((W_out, np.full(m, -offset)))
+    return layers
+
+
+def check_instance(seed: int, stats: dict) -> None:
+    problem = random_loop(seed)
+    rng = np.random.default_rng(seed + 1)
+    # Static bounds contain sampled outputs.
+    p = problem.plant.p
+    center, radius = rng.normal(size=(2, p)), np.abs(rng.normal(size=(2, p)))
+    y = center[:, None] + radius[:, None] * rng.uniform(-1, 1, size=(2, 300, p))
+    u = problem.policy(y)
+    lb = crown(problem.policy, center, radius)
+    lo, hi = ibp(problem.policy.relaxable_layers, center, radius)
+    tol = 1e-9 * (1 + np.abs(u))
+    assert np.all(u <= lb.upper[:, None] + tol) and np.all(u >= lb.lower[:, None] - tol)
+    assert np.all(u <= hi[:, None] + tol) and np.all(u >= lo[:, None] - tol)
+    stats["instances"] += 1
+    for method in (algorithm1, support_certificate):
+        cert = method(problem)
+        if not cert.certified:
+            continue
+        stats["certified"] += 1
+        worst = np.zeros(problem.plant.n)
+        for i in range(problem.plant.n):
+            for name in ("sign", "pgd", "best"):
+                res = attack(problem, ("x", i), name, T=T, settings=SETTINGS)
+                worst = np.maximum(worst, res.peaks["x"])
+                stats["attacks"] += 1
+                assert np.all(res.peaks["x"] <= cert.x_bar), (seed, cert.method, name, i)
+                assert np.all(res.peaks["y"] <= cert.y_bar) and np.all(res.peaks["u"] <= cert.u_bar)
+        for dist in ("uniform", "sign"):
+            mc = montecarlo(problem, ("x", 0), steps=20_000, dist=dist, seed=seed, trajectories=20)
+            stats["attacks"] += 1
+            assert np.all(mc.peaks["x"] <= cert.x_bar) and np.all(mc.peaks["u"] <= cert.u_bar)
+            worst = np.maximum(worst, mc.peaks["x"])
+        ratio = float(np.max(worst / cert.x_bar))
+        assert ratio <= 1.0
+        stats["worst_ratio"] = max(stats["worst_ratio"], ratio)
+
+
+def run_suite(seeds) -> dict:
+    stats = {"instances": 0, "certified": 0, "attacks": 0, "worst_ratio": 0.0}
+    for seed in seeds:
+        check_instance(seed, stats)
+    print(f"\nsoundness: {stats['instances']} instances, {stats['certified']} certificates, "
+          f"{stats['attacks']} attacks, worst attack/bound ratio {stats['worst_ratio']:.4f}")
+    return stats
+
+
+def test_soundness_suite_quick():
+    stats = run_suite(range(24))
+    # The suite must exercise certificates, or it proves nothing.
+    assert stats["certified"] >= 10
+    assert stats["worst_ratio"] > 0.2
+
+
+@pytest.mark.slow
+def test_soundness_suite_long():
+    stats = run_suite(range(1000, 1300))
+    assert stats["certified"] >= 100
+
+
+def test_unstable_plants_are_in_the_sample():
+    unstable = sum(np.abs(np.linalg.eigvals(random_loop(s).plant.A)).max() > 1 for s in range(24))
+    assert unstable >= 4
+
+
+def test_levels_scale_with_seed_not_with_state():
+    # The generator is deterministic: the same seed gives the same loop (so reports are reproducible).
+    a, b = random_loop(5), random_loop(5)
+    assert np.array_equal(a.plant.A, b.plant.A) and a.w_inf == b.w_inf
+    assert replace(a, w_inf=1.0).w_inf == 1.0

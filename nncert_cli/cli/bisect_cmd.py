@@ -105,7 +105,9 @@ def bisect(spec, xlim, methods, tol, tune_k, mc_steps, as_json, plot):
             plot,
             xlabel=f"limit on {spec.watch_label()} ({spec.unit})",
             ylabel=f"attack level w_inf ({spec.unit})",
-            title=f"{spec.name}: certified (solid) and broken (dashed) attack levels",
+            title=f"{spec.name}: certified (solid) and broken (dashed) attack levels"
+            if any(n in BREAKING_METHODS for n in names)
+            else f"{spec.name}: certified attack levels",
             unsafe=set(BREAKING_METHODS),
         )
     if as_json:

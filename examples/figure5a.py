@@ -3,7 +3,7 @@ nonlinear cart-pole (Appendix B: least squares + 100 bootstrap resamples -> Gamm
 true linearised model without uncertainty. The paper's claim: at N = 100 the learned-model
 curve is close to the true-model one.
 
-    python examples/figure5a.py [SPEC] [--episodes 10,30,100,300] [--xlim 10:100:10] [--seeds 1]
+    python examples/figure5a.py [SPEC] [--episodes 10,30,100,300] [--xlim 10:100:10] [--seeds 5]
                                 [--out docs/figures/figure5a.png]
 
 SPEC (default: the shipped cart-pole spec) is the true model and the template of the learned
@@ -45,7 +45,7 @@ def main() -> None:
     parser.add_argument("spec", nargs="?", default=str(default_spec_path()))
     parser.add_argument("--episodes", default="10,30,100,300", help="N of the learned models")
     parser.add_argument("--xlim", default="10:100:10")
-    parser.add_argument("--seeds", type=int, default=1, help="learned models per N (seeds 0..S-1)")
+    parser.add_argument("--seeds", type=int, default=5, help="learned models per N (seeds 0..S-1), averaged")
     parser.add_argument("--tol", type=float, default=1e-3)
     parser.add_argument("--out", default="docs/figures/figure5a.png")
     args = parser.parse_args()
@@ -74,10 +74,11 @@ def main() -> None:
         if args.seeds > 1 and label != "true linearised model":
             print(f"{'min..max':>{width}s} " + " ".join(f"{a:7.2f}" for a in lo))
             print(f"{'':>{width}s} " + " ".join(f"{b:7.2f}" for b in hi))
-    curves = {f"alg1: {label}": (limits, list(mean)) for label, (mean, _, _) in rows.items()}
+    curves = {label: (limits, list(mean)) for label, (mean, _, _) in rows.items()}  # default colour cycle
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     level_plot(curves, Path(args.out), xlabel=f"limit on {true_spec.watch_label()} ({true_spec.unit})",
-               ylabel=f"certified attack level ({true_spec.unit})", title="Certified level, learned models (Fig. 5a)")
+               ylabel=f"certified attack level ({true_spec.unit})",
+               title=f"Algorithm 1 on learned models (Fig. 5a), mean of {args.seeds} seed(s)")
     print(f"wrote {args.out} in {time.perf_counter() - started:.0f} s")
 
 

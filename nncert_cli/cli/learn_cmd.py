@@ -43,7 +43,8 @@ SIMULATION_OPTIONS = ("episodes", "steps", "control", "control_scale", "x0_range
 @click.option("--bootstrap", "-B", type=int, default=BOOTSTRAP, show_default=True,
               help="Bootstrap resamples of the episodes for Gamma.")
 @click.option("--data", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Your own trajectories instead of the simulator: .npz (states, inputs) or .csv (docs/spec.md).")
+              help="Your trajectories instead of the simulator: .npz with states (N, T+1, n) and inputs (N, T, m), "
+                   "or .csv with columns episode,t,x0..x{n-1},u0..u{m-1}.")
 @click.option("--template", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Spec to take the limits, attack, policy and units from (default: the shipped cart-pole).")
 @click.option("--output", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,

@@ -87,6 +87,23 @@ class LoopResponse:
         return outward(head + np.abs(LC) @ self.tail_factor[:, i])
 
 
+def closed_loop_ss(plant: Plant, K: Matrix, dt: float | bool = True):
+    """The closed loop around K as a python-control discrete StateSpace, inputs [w; u0; d; r] and
+    outputs [x; y; a] in the order of this module: for analysis with python-control's tools
+    (poles, frequency response, simulation) beside nncert's certificate."""
+    import control
+
+    resp = loop_response(plant, K)
+    names_in = [f"{name}[{i}]" for name in INPUTS for i in range(_width(resp.in_slices[name]))]
+    names_out = [f"{name}[{i}]" for name in OUTPUTS for i in range(_width(resp.out_slices[name]))]
+    B_all = np.hstack([plant.B @ K @ plant.D_w + plant.B_w, plant.B, plant.B_d, np.eye(plant.n)])
+    return control.ss(resp.A_cl, B_all, resp.C_all, resp.D, dt, inputs=names_in, outputs=names_out)
+
+
+def _width(s: slice) -> int:
+    return s.stop - s.start
+
+
 class TailBoundError(Exception):
     """The tail of the infinite sum could not be bounded (rho(|A^T|) >= 1 up to T_MAX)."""
 

@@ -35,7 +35,7 @@ import yaml
 
 from nncert_cli import cartpole
 from nncert_cli import spec as spec_module
-from nncert_cli.errors import DataError, SpecError
+from nncert_cli.errors import DataError
 from nncert_cli.spec import default_spec_path, load_spec
 from nncert_cli.transfer import spectral_radius
 from nncert_cli.types import Matrix, Vector
@@ -464,14 +464,8 @@ def policy_path_for(policy_file: Path, out_dir: str | Path) -> str:
 
 
 def _template_dict(path: Path) -> dict:
-    # Parse exactly as load_spec does (its loader also reads YAML 1.2 floats such as 1e-6), so the
-    # copied sections keep their types; a SafeLoader either way: plain data, never objects.
-    loader = getattr(spec_module, "_SpecLoader", yaml.SafeLoader)
-    try:
-        raw = yaml.load(path.read_text(encoding="utf-8"), Loader=loader)
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:  # load_spec has already checked it
-        raise SpecError(f"{path}: cannot read the template spec ({type(exc).__name__})") from None
-    return raw
+    # Parsed exactly as load_spec parses it, so the copied sections keep their types.
+    return spec_module.read_spec_yaml(path)
 
 
 def _rows(M: np.ndarray) -> list[list[float]]:

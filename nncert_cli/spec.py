@@ -100,6 +100,13 @@ _SpecLoader.add_implicit_resolver(
 
 
 def load_spec(path: str | Path) -> Spec:
+    """Read and check the spec at `path`; its policy file is resolved against its folder."""
+    path = Path(path)
+    return spec_from_dict(read_spec_yaml(path), base_dir=path.parent, path=path)
+
+
+def read_spec_yaml(path: str | Path):
+    """The parsed YAML of a spec file (plain data, never objects), or a SpecError naming why not."""
     path = Path(path)
     try:
         exists, is_file = path.exists(), path.is_file()
@@ -124,7 +131,7 @@ def load_spec(path: str | Path) -> Spec:
         raise SpecError(f"{path}: malformed YAML: nested too deeply") from None
     if raw is None:
         raise SpecError(f"{path}: the spec is empty")
-    return spec_from_dict(raw, base_dir=path.parent, path=path)
+    return raw
 
 
 def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:

@@ -211,7 +211,7 @@ def method_entry(found, spec) -> dict:
 
 def bisect_table(doc: dict, names: list[str]) -> Table:
     table = Table(
-        title=f"nncert bisect {doc['spec']}: largest certified w_inf per limit on {doc['watch']}", title_justify="left"
+        title=f"{doc['spec']}: w* per limit on {doc['watch']}", title_justify="left"
     )
     table.add_column("limit", justify="right")
     for name in names:

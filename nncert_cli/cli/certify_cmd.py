@@ -8,7 +8,7 @@ import click
 
 from nncert_cli.certify import prepare
 from nncert_cli.cli.main import EXIT_FAIL, EXIT_OK, emit_json, main, resolve_spec, spec_argument, stderr
-from nncert_cli.cli.render import certificate_table
+from nncert_cli.cli.render import certificate_summary, certificate_table
 from nncert_cli.methods import METHODS
 from nncert_cli.report import certificate_dict, schema
 
@@ -43,4 +43,5 @@ def certify(spec, w, xlim, method, as_json):
         emit_json(doc)
     else:
         stderr.print(certificate_table(doc, spec))
+        stderr.print(certificate_summary(doc, spec))
     sys.exit(EXIT_OK if proved else EXIT_FAIL)

@@ -22,8 +22,7 @@ def fmt(value) -> str:
 def certificate_table(doc: dict, spec: Spec) -> Table:
     """The certify table: status, each bound against its limit, K, iterations, equilibrium."""
     status = doc["status"]
-    title = f"nncert certify [{doc['method']}] {spec.name}: w_inf = {fmt(doc['w_inf'])} ({spec.unit})"
-    table = Table(title=title, title_justify="left")
+    table = Table()
     table.add_column("signal")
     table.add_column("bound", justify="right")
     table.add_column("limit", justify="right")
@@ -36,10 +35,16 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
             over = lim is not None and b is not None and np.isfinite(lim) and b > lim
             style = "red" if over else ("green" if lim is not None and np.isfinite(lim) else "")
             table.add_row(name, f"[{style}]{fmt(b)}[/]" if style else fmt(b), fmt(lim), star)
-    table.caption = (
-        f"status [{STATUS_STYLE.get(status, '')}]{status}[/] ({doc['reason']}); iterations {doc['iterations']}; "
-        f"rho(A+BKC) {fmt(doc['rho'])}; K {np.array2string(np.asarray(doc['K'], dtype=float), precision=4) if doc['K'] is not None else '-'}"
-        f"; units: x, y, w in {spec.unit}, u in policy units"
-    )
-    table.caption_justify = "left"
     return table
+
+
+def certificate_summary(doc: dict, spec: Spec) -> str:
+    """The lines printed under the certify table: verdict, iteration, linear part, units."""
+    status = doc["status"]
+    K = np.array2string(np.asarray(doc["K"], dtype=float), precision=4) if doc["K"] is not None else "-"
+    return (
+        f"{spec.name}, method {doc['method']}, w_inf = {fmt(doc['w_inf'])} ({spec.unit})\n"
+        f"status [{STATUS_STYLE.get(status, '')}]{status}[/] ({doc['reason']}), {doc['iterations']} iteration(s)\n"
+        f"K = {K}, rho(A + B K C) = {fmt(doc['rho'])}\n"
+        f"units: x, y, w in {spec.unit}; u in the policy's output units"
+    )

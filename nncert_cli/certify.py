@@ -137,15 +137,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
                 rho=spectral_radius(closed_loop_matrix(plant, net.K)),
             )
         d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
-        xi_bar, e_bar, a_bar = (
-            outward(
-                resp.block(o, "w") @ w_bar
-                + resp.block(o, "u0") @ net.u0_bar
-                + resp.block(o, "d") @ d_bar
-                + resp.block(o, "r") @ r_abs
-            )
-            for o in ("x", "y", "a")
-        )
+        xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, net.u0_bar, d_bar, r_abs)
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
         y_bar = outward(np.abs(eq.y_star) + e_bar)
         u_bar = outward(np.maximum(np.abs(net.u_lower), np.abs(net.u_upper)))
@@ -160,16 +152,45 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
             a_bar=a_ref.copy(),
             horizon=resp.T,
         )
-        if not all(np.all(np.isfinite(v)) for v in (xi_bar, e_bar, a_bar, net.u0_bar, u_bar)):
-            return result(INCONCLUSIVE, "bound not finite", k, **last)
-        violation = first_violation(problem.limits, x_bar, y_bar, u_bar)
-        if violation is not None:
-            return result(NOT_CERTIFIED, violation, k, **last)
-        if np.all(e_bar <= e_ref) and np.all(a_bar <= a_ref):
-            return result(CERTIFIED, "invariant box found", k, **last)
+        done = verdict(
+            problem,
+            last,
+            (xi_bar, e_bar, a_bar, net.u0_bar),
+            np.all(e_bar <= e_ref) and np.all(a_bar <= a_ref),
+            "invariant box found",
+        )
+        if done is not None:
+            return result(*done, k, **last)
         e_ref = (1.0 + problem.eps) * e_bar
         a_ref = (1.0 + problem.eps) * a_bar
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)
+
+
+def deviation_bounds(resp: LoopResponse, w_bar: Vector, u0_bar: Vector, d_bar: Vector, r_abs: Vector):
+    """[xi; e; a]_bar = abs(Phi_.w) w_bar + abs(Phi_.u0) u0_bar + abs(Phi_.d) d_bar + abs(Phi_.r) |r|
+    (Theorem 1's feedback condition, line 7 of Algorithm 1), rounded outward."""
+    return tuple(
+        outward(
+            resp.block(o, "w") @ w_bar
+            + resp.block(o, "u0") @ u0_bar
+            + resp.block(o, "d") @ d_bar
+            + resp.block(o, "r") @ r_abs
+        )
+        for o in ("x", "y", "a")
+    )
+
+
+def verdict(problem: Problem, last: dict, parts: tuple, invariant: bool, success: str) -> tuple[str, str] | None:
+    """(status, reason) once an iterate settles the question, None to iterate on. Certified only
+    when every bound is finite, no limit is violated and the set is invariant."""
+    if not all(np.all(np.isfinite(v)) for v in (*parts, last["x_bar"], last["y_bar"], last["u_bar"])):
+        return INCONCLUSIVE, "bound not finite"
+    violation = first_violation(problem.limits, last["x_bar"], last["y_bar"], last["u_bar"])
+    if violation is not None:
+        return NOT_CERTIFIED, violation
+    if invariant:
+        return CERTIFIED, success
+    return None
 
 
 def _nan(n: int) -> Vector:

@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.bounds import SupportSet, crown_over
-from nncert_cli.certify import Setup, prepare
-from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
+from nncert_cli.certify import Setup, deviation_bounds, prepare, verdict
+from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem
 from nncert_cli.transfer import (
     LoopResponse,
     TailBoundError,
@@ -74,28 +74,22 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         u0_linear = np.maximum(h(K_U - K) + b_U, h(K_L - K) - b_L)
         u0_range = np.maximum(np.abs(lb.lower[0]), np.abs(lb.upper[0])) + h(K)
         u0_new = outward(np.minimum(u0_linear, u0_range))
-        xi_bar, e_bar, a_bar = (
-            outward(
-                resp.block(o, "w") @ w_bar
-                + resp.block(o, "u0") @ u0_bar
-                + resp.block(o, "d") @ d_bar
-                + resp.block(o, "r") @ r_abs
-            )
-            for o in ("x", "y", "a")
-        )
+        xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, u0_bar, d_bar, r_abs)
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
         y_bar = outward(np.abs(eq.y_star) + e_bar)
         u_bar = outward(np.maximum(np.abs(eq.u_star + lb.lower[0]), np.abs(eq.u_star + lb.upper[0])))
         last = dict(
             x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, u0_bar=u0_bar.copy(), e_bar=e_bar, a_bar=a_ref.copy(), horizon=resp.T
         )
-        if not all(np.all(np.isfinite(v)) for v in (u0_new, xi_bar, e_bar, a_bar, u_bar)):
-            return result(INCONCLUSIVE, "bound not finite", k, **last)
-        violation = first_violation(problem.limits, x_bar, y_bar, u_bar)
-        if violation is not None:
-            return result(NOT_CERTIFIED, violation, k, **last)
-        if np.all(u0_new <= u0_bar) and np.all(a_bar <= a_ref):
-            return result(CERTIFIED, "invariant support set found", k, **last)
+        done = verdict(
+            problem,
+            last,
+            (u0_new, xi_bar, e_bar, a_bar),
+            np.all(u0_new <= u0_bar) and np.all(a_bar <= a_ref),
+            "invariant support set found",
+        )
+        if done is not None:
+            return result(*done, k, **last)
         u0_bar = (1.0 + problem.eps) * u0_new
         a_ref = (1.0 + problem.eps) * a_bar
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)

@@ -11,11 +11,21 @@ import numpy as np
 from rich.table import Table
 
 from nncert_cli.attack import METHODS, T_DEFAULT, AttackResult, AttackSettings, attack, resolve_target
-from nncert_cli.cli.main import EXIT_FAIL, EXIT_OK, emit_json, main, resolve_spec, spec_argument, stderr
+from nncert_cli.cli.main import (
+    EXIT_FAIL,
+    EXIT_OK,
+    emit_json,
+    main,
+    plant_option,
+    resolve_spec,
+    spec_argument,
+    stderr,
+    target_option,
+)
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.report import limits_dict, schema, units
-from nncert_cli.simulate import PLANTS, closed_loop
+from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import Spec
 
 
@@ -32,19 +42,8 @@ from nncert_cli.spec import Spec
     show_default=True,
     help="sign: the paper's attack; pgd: gradient ascent from it; best: all of METHOD.md's attacks.",
 )
-@click.option(
-    "--target",
-    default=None,
-    help="Component to push: an index of the watched signal, x[i], y[i], u[i] "
-    "or a state name (default: the spec's watch).",
-)
-@click.option(
-    "--plant",
-    type=click.Choice(PLANTS),
-    default="linear",
-    show_default=True,
-    help="Simulate the spec's linear plant or its nonlinear simulator.",
-)
+@target_option("push")
+@plant_option
 @click.option(
     "--pgd-steps",
     type=int,

@@ -16,8 +16,8 @@ from nncert_cli.cli.main import emit_json, main, resolve_spec, spec_argument, st
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.ksearch import tune_k
-from nncert_cli.montecarlo import montecarlo
 from nncert_cli.methods import METHODS, parse_methods
+from nncert_cli.montecarlo import montecarlo
 from nncert_cli.report import schema, units
 from nncert_cli.support import support_certificate
 

@@ -53,6 +53,27 @@ def spec_argument(f):
     return click.argument("spec", required=False, type=click.Path(dir_okay=True, path_type=Path))(f)
 
 
+def target_option(verb: str):
+    return click.option(
+        "--target",
+        default=None,
+        help=f"Component to {verb}: an index of the watched signal, x[i], y[i], u[i] "
+        "or a state name (default: the spec's watch).",
+    )
+
+
+def plant_option(f):
+    from nncert_cli.simulate import PLANTS
+
+    return click.option(
+        "--plant",
+        type=click.Choice(PLANTS),
+        default="linear",
+        show_default=True,
+        help="Simulate the spec's linear plant or its nonlinear simulator.",
+    )(f)
+
+
 def resolve_spec(spec_path: Path | None, w: float | None = None) -> Spec:
     """Load SPEC (the shipped cart-pole when omitted); CLI options override the YAML."""
     spec = load_spec(spec_path if spec_path is not None else default_spec_path())
@@ -69,10 +90,13 @@ def emit_json(doc: dict) -> None:
 
 def register() -> None:
     """Import the command modules: each adds its command to `main`."""
-    from nncert_cli.cli import bisect_cmd, certify_cmd  # noqa: F401
-    from nncert_cli.cli import attack_cmd  # noqa: F401
-    from nncert_cli.cli import montecarlo_cmd  # noqa: F401
-    from nncert_cli.cli import learn_cmd  # noqa: F401
+    from nncert_cli.cli import (  # noqa: F401
+        attack_cmd,  # noqa: F401
+        bisect_cmd,
+        certify_cmd,
+        learn_cmd,  # noqa: F401
+        montecarlo_cmd,  # noqa: F401
+    )
 
 
 register()

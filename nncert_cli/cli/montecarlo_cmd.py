@@ -12,12 +12,22 @@ from rich.table import Table
 
 from nncert_cli.attack import resolve_target
 from nncert_cli.cli.attack_cmd import target_label
-from nncert_cli.cli.main import EXIT_FAIL, EXIT_OK, emit_json, main, resolve_spec, spec_argument, stderr
+from nncert_cli.cli.main import (
+    EXIT_FAIL,
+    EXIT_OK,
+    emit_json,
+    main,
+    plant_option,
+    resolve_spec,
+    spec_argument,
+    stderr,
+    target_option,
+)
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.montecarlo import DISTS, STEPS_DEFAULT, TRAJECTORIES_DEFAULT, MonteCarloResult, montecarlo
 from nncert_cli.report import limits_dict, schema, units
-from nncert_cli.simulate import PLANTS, closed_loop
+from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import Spec
 
 PROGRESS_MIN_STEPS = 200_000  # below this a run takes a fraction of a second: no bar
@@ -44,19 +54,8 @@ PROGRESS_MIN_STEPS = 200_000  # below this a run takes a fraction of a second: n
     show_default=True,
     help="At most this many trajectories side by side (each runs at least 1000 steps when --steps allows).",
 )
-@click.option(
-    "--target",
-    default=None,
-    help="Component to watch: an index of the watched signal, x[i], y[i], u[i] "
-    "or a state name (default: the spec's watch).",
-)
-@click.option(
-    "--plant",
-    type=click.Choice(PLANTS),
-    default="linear",
-    show_default=True,
-    help="Simulate the spec's linear plant or its nonlinear simulator.",
-)
+@target_option("watch")
+@plant_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
 def montecarlo_cmd(spec, w, steps, dist, seed, trajectories, target, plant, as_json):
     """Random attacks on SPEC (default: the shipped cart-pole): mean, std and max of the target.

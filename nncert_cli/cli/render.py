@@ -20,8 +20,7 @@ def fmt(value) -> str:
 
 
 def certificate_table(doc: dict, spec: Spec) -> Table:
-    """The certify table: status, each bound against its limit, K, iterations, equilibrium."""
-    status = doc["status"]
+    """The certify table: each bound against its limit, and the equilibrium."""
     table = Table()
     table.add_column("signal")
     table.add_column("bound", justify="right")

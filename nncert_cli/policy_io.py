@@ -63,11 +63,15 @@ def _torch_load(path: Path, raw: bytes) -> dict:
         text = str(exc)
         wanted = re.search(r"GLOBAL ([\w.]+)", text)
         if wanted:
-            raise PolicyError(f"{path}: refused to load: the file asks to import {wanted[1]} "
-                              "(a policy file must hold only tensors, never code)") from None
+            raise PolicyError(
+                f"{path}: refused to load: the file asks to import {wanted[1]} "
+                "(a policy file must hold only tensors, never code)"
+            ) from None
         detail = re.search(r"Unsupported operand \d+", text)
-        raise PolicyError(f"{path}: refused to load: not a torch state dict of plain tensors "
-                          f"({detail[0] if detail else 'unsupported pickle content'})") from None
+        raise PolicyError(
+            f"{path}: refused to load: not a torch state dict of plain tensors "
+            f"({detail[0] if detail else 'unsupported pickle content'})"
+        ) from None
     except Exception as exc:  # torch raises RuntimeError, EOFError, ... on corrupt files
         raise PolicyError(f"{path}: not a readable torch file ({type(exc).__name__})") from None
     if not isinstance(obj, dict):
@@ -80,8 +84,9 @@ def _torch_load(path: Path, raw: bytes) -> dict:
         if value.layout != torch.strided or value.is_quantized:
             raise PolicyError(f"{path}: entry {key!r} is a sparse or quantised tensor, expected a plain dense one")
         if value.is_complex():
-            raise PolicyError(f"{path}: entry {key!r} has dtype {str(value.dtype).removeprefix('torch.')}, "
-                              "expected real numbers")
+            raise PolicyError(
+                f"{path}: entry {key!r} has dtype {str(value.dtype).removeprefix('torch.')}, expected real numbers"
+            )
     return obj
 
 
@@ -94,7 +99,9 @@ def _sequential_layers(state: dict, path: Path) -> list[Layer]:
     for key, tensor in state.items():
         match = _KEY.match(key)
         if match is None:
-            raise PolicyError(f"{path}: unexpected tensor {key!r} (expected '<index>.weight' / '<index>.bias' of Linear layers)")
+            raise PolicyError(
+                f"{path}: unexpected tensor {key!r} (expected '<index>.weight' / '<index>.bias' of Linear layers)"
+            )
         prefixes.add(match["prefix"])
         entries.setdefault(int(match["index"]), {})[match["kind"]] = tensor
     if len(prefixes) > 1:
@@ -114,8 +121,8 @@ def _sb3_layers(path: Path, zf: zipfile.ZipFile) -> list[Layer]:
     """The deterministic actor of a stable-baselines3 ActorCriticPolicy: policy_net then action_net."""
     _check_sb3_activation(path, zf)
     state = _torch_load(path, zf.read("policy.pth"))
-    hidden = {k[len(_SB3_ACTOR[0]):]: v for k, v in state.items() if k.startswith(_SB3_ACTOR[0])}
-    head = {k[len(_SB3_ACTOR[1]):]: v for k, v in state.items() if k.startswith(_SB3_ACTOR[1])}
+    hidden = {k[len(_SB3_ACTOR[0]) :]: v for k, v in state.items() if k.startswith(_SB3_ACTOR[0])}
+    head = {k[len(_SB3_ACTOR[1]) :]: v for k, v in state.items() if k.startswith(_SB3_ACTOR[1])}
     if not head:
         raise PolicyError(f"{path}: no 'action_net' tensors in policy.pth (not an SB3 actor-critic checkpoint)")
     layers = _sequential_layers(hidden, path) if hidden else []
@@ -142,9 +149,13 @@ def _layer(entry: dict, name: str, path: Path) -> Layer:
     W = entry["weight"].detach().to("cpu").double().numpy()
     b = entry["bias"].detach().to("cpu").double().numpy()
     if W.ndim != 2:
-        raise PolicyError(f"{path}: '{name}.weight' has shape {tuple(W.shape)}, expected a 2-D Linear weight (not a Linear layer)")
+        raise PolicyError(
+            f"{path}: '{name}.weight' has shape {tuple(W.shape)}, expected a 2-D Linear weight (not a Linear layer)"
+        )
     if b.shape != (W.shape[0],):
-        raise PolicyError(f"{path}: '{name}.bias' has shape {tuple(b.shape)}, expected ({W.shape[0]},) to match '{name}.weight'")
+        raise PolicyError(
+            f"{path}: '{name}.bias' has shape {tuple(b.shape)}, expected ({W.shape[0]},) to match '{name}.weight'"
+        )
     if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
         raise PolicyError(f"{path}: layer '{name}' has NaN or infinite entries")
     return W.copy(), b.copy()
@@ -152,12 +163,16 @@ def _layer(entry: dict, name: str, path: Path) -> Layer:
 
 def _checked(layers: list[Layer], path: Path, n_in: int, n_out: int) -> list[Layer]:
     if layers[0][0].shape[1] != n_in:
-        raise PolicyError(f"{path}: the first layer takes {layers[0][0].shape[1]} inputs, the spec's measurement y has {n_in}")
+        raise PolicyError(
+            f"{path}: the first layer takes {layers[0][0].shape[1]} inputs, the spec's measurement y has {n_in}"
+        )
     for k in range(1, len(layers)):
         if layers[k][0].shape[1] != layers[k - 1][0].shape[0]:
             raise PolicyError(
                 f"{path}: layer {k} takes {layers[k][0].shape[1]} inputs but layer {k - 1} gives {layers[k - 1][0].shape[0]}"
             )
     if layers[-1][0].shape[0] != n_out:
-        raise PolicyError(f"{path}: the last layer gives {layers[-1][0].shape[0]} outputs, the spec's control u has {n_out}")
+        raise PolicyError(
+            f"{path}: the last layer gives {layers[-1][0].shape[0]} outputs, the spec's control u has {n_out}"
+        )
     return layers

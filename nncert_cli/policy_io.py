@@ -167,10 +167,9 @@ def _checked(layers: list[Layer], path: Path, n_in: int, n_out: int) -> list[Lay
             f"{path}: the first layer takes {layers[0][0].shape[1]} inputs, the spec's measurement y has {n_in}"
         )
     for k in range(1, len(layers)):
-        if layers[k][0].shape[1] != layers[k - 1][0].shape[0]:
-            raise PolicyError(
-                f"{path}: layer {k} takes {layers[k][0].shape[1]} inputs but layer {k - 1} gives {layers[k - 1][0].shape[0]}"
-            )
+        takes, gives = layers[k][0].shape[1], layers[k - 1][0].shape[0]
+        if takes != gives:
+            raise PolicyError(f"{path}: layer {k} takes {takes} inputs but layer {k - 1} gives {gives}")
     if layers[-1][0].shape[0] != n_out:
         raise PolicyError(
             f"{path}: the last layer gives {layers[-1][0].shape[0]} outputs, the spec's control u has {n_out}"

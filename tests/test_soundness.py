@@ -110,7 +110,7 @@ def run_suite(seeds) -> dict:
     for seed in seeds:
         check_instance(seed, stats)
     print(f"\nsoundness: {stats['instances']} instances, {stats['certified']} certificates, "
-          f"{stats['attacks']} attacks, worst attack/bound ratio {stats["worst_ratio"]:.7f}")
+          f"{stats['attacks']} attacks, worst attack/bound ratio {stats['worst_ratio']:.7f}")
     return stats
 
 

@@ -109,8 +109,10 @@ def run_suite(seeds) -> dict:
     stats = {"instances": 0, "certified": 0, "attacks": 0, "worst_ratio": 0.0}
     for seed in seeds:
         check_instance(seed, stats)
-    print(f"\nsoundness: {stats['instances']} instances, {stats['certified']} certificates, "
-          f"{stats['attacks']} attacks, worst attack/bound ratio {stats['worst_ratio']:.7f}")
+    print(
+        f"\nsoundness: {stats['instances']} instances, {stats['certified']} certificates, "
+        f"{stats['attacks']} attacks, worst attack/bound ratio {stats['worst_ratio']:.7f} (1 - ratio = {1 - stats['worst_ratio']:.1e})"
+    )
     return stats
 
 

@@ -111,7 +111,8 @@ def run_suite(seeds) -> dict:
         check_instance(seed, stats)
     print(
         f"\nsoundness: {stats['instances']} instances, {stats['certified']} certificates, "
-        f"{stats['attacks']} attacks, worst attack/bound ratio {stats['worst_ratio']:.7f} (1 - ratio = {1 - stats['worst_ratio']:.1e})"
+        f"{stats['attacks']} attacks, worst attack/bound ratio {stats['worst_ratio']:.7f} "
+        f"(1 - ratio = {1 - stats['worst_ratio']:.1e})"
     )
     return stats
 

@@ -17,6 +17,31 @@ COLORS = {
 }
 
 
+def pyplot():
+    """matplotlib.pyplot on the file-only Agg backend, or an error naming the missing extra."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise NNCertError("--plot needs matplotlib: pip install 'nncert[plot]'") from None
+    return plt
+
+
+def save_figure(fig, path: Path) -> None:
+    """Write and close `fig`; an unwritable path is the user's error, not ours."""
+    import matplotlib.pyplot as plt
+
+    try:
+        fig.tight_layout()
+        fig.savefig(path, dpi=130)
+    except (OSError, ValueError) as exc:
+        raise NNCertError(f"--plot: cannot write {path} ({getattr(exc, 'strerror', None) or exc})") from None
+    finally:
+        plt.close(fig)
+
+
 def level_plot(
     curves: dict[str, tuple[list[float], list[float]]],
     path: Path,
@@ -28,13 +53,7 @@ def level_plot(
 ) -> None:
     """One curve per name: (limits, levels). Certified curves shade the safe region under them,
     curves named in `unsafe` (attacks) shade the known-unsafe region above them."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise NNCertError("--plot needs matplotlib: pip install 'nncert[plot]'") from None
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     top = max((max(v) for _, v in curves.values() if v), default=1.0) * 1.15 or 1.0
     for name, (xs, ys) in curves.items():
@@ -51,10 +70,4 @@ def level_plot(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    try:
-        fig.savefig(path, dpi=130)
-    except OSError as exc:
-        raise NNCertError(f"--plot: cannot write {path} ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)

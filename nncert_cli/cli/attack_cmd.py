@@ -24,6 +24,7 @@ from nncert_cli.cli.main import (
 )
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
+from nncert_cli.plot import pyplot, save_figure
 from nncert_cli.report import limits_dict, schema, units
 from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import Spec
@@ -168,13 +169,7 @@ def write_sequence(path: Path, w: np.ndarray) -> None:
 
 def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:
     """Two panels over time: the attack sequence and the target, with its limit."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise NNCertError("--plot needs matplotlib: pip install 'nncert[plot]'") from None
+    plt = pyplot()
     signal, index = result.target
     unit = spec.unit_of(signal)
     z = result.trajectory.signal(signal)[0, :, index] / unit
@@ -191,10 +186,4 @@ def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:
     ax_z.set_xlabel("step t")
     for ax in (ax_w, ax_z):
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    try:
-        fig.savefig(path, dpi=130)
-    except OSError as exc:
-        raise NNCertError(f"--plot: cannot write {path} ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)

@@ -15,3 +15,15 @@ class PolicyError(NNCertError):
 
 class DataError(NNCertError):
     """Trajectory data for `nncert learn` is malformed."""
+
+
+def require_file(path, what: str, error: type[NNCertError]) -> None:
+    """Raise `error` unless `path` names an existing regular file ('what' names it: 'spec file')."""
+    try:
+        exists, is_file = path.exists(), path.is_file()
+    except (OSError, ValueError) as exc:  # e.g. a name too long for the file system
+        raise error(f"{path}: cannot access the {what} ({getattr(exc, 'strerror', None) or exc})") from None
+    if not exists:
+        raise error(f"{what} not found: {path}")
+    if not is_file:
+        raise error(f"{what} is not a regular file: {path}")

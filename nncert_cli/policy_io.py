@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nncert_cli.errors import PolicyError
+from nncert_cli.errors import PolicyError, require_file
 from nncert_cli.policy import Layer
 
 _KEY = re.compile(r"^(?P<prefix>(?:.*\.)?)(?P<index>\d+)\.(?P<kind>weight|bias)$")
@@ -24,14 +24,7 @@ _SB3_ACTOR = ("mlp_extractor.policy_net.", "action_net.")
 def read_layers(path: Path, *, n_in: int, n_out: int) -> list[Layer]:
     """The affine layers (W, b) of the policy file at `path`, checked against (n_in, n_out)."""
     path = Path(path)
-    try:
-        exists, is_file = path.exists(), path.is_file()
-    except (OSError, ValueError) as exc:  # e.g. a name too long for the file system
-        raise PolicyError(f"{path}: cannot access the policy file ({getattr(exc, 'strerror', None) or exc})") from None
-    if not exists:
-        raise PolicyError(f"policy file not found: {path}")
-    if not is_file:
-        raise PolicyError(f"policy file is not a regular file: {path}")
+    require_file(path, "policy file", PolicyError)
     if path.stat().st_size == 0:
         raise PolicyError(f"policy file is empty: {path}")
     try:

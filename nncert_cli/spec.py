@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import SpecError, require_file
 from nncert_cli.plant import Plant, as_matrix, make_plant
 from nncert_cli.policy import Policy, Quantiser, make_policy
 from nncert_cli.policy_io import read_layers
@@ -108,14 +108,7 @@ def load_spec(path: str | Path) -> Spec:
 def read_spec_yaml(path: str | Path):
     """The parsed YAML of a spec file (plain data, never objects), or a SpecError naming why not."""
     path = Path(path)
-    try:
-        exists, is_file = path.exists(), path.is_file()
-    except (OSError, ValueError) as exc:  # e.g. a name too long for the file system
-        raise SpecError(f"{path}: cannot access the spec ({getattr(exc, 'strerror', None) or exc})") from None
-    if not exists:
-        raise SpecError(f"spec file not found: {path}")
-    if not is_file:
-        raise SpecError(f"spec path is not a regular file: {path}")
+    require_file(path, "spec file", SpecError)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:

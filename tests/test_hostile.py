@@ -169,7 +169,7 @@ def _(tmp):
     return [str(tmp / "nosuch.yaml")]
 
 
-@case("spec is a directory", "spec path is not a regular file")
+@case("spec is a directory", "spec file is not a regular file")
 def _(tmp):
     (tmp / "specdir").mkdir()
     return [str(tmp / "specdir")]

@@ -505,20 +505,11 @@ class _Runner:
 
 
 def policy_jacobians(policy: Policy, y: np.ndarray) -> np.ndarray:
-    """d pi_c / d y at every point of y (..., p) -> (..., m, p), as Policy.jacobian (at a kink the
-    inactive side), batched; pi_c is pi without its quantiser (straight-through)."""
-    h = np.asarray(y, dtype=np.float64)
-    *hidden, (W_last, _) = policy.relaxable_layers
-    masks = []
-    for W, b in hidden:
-        z = h @ W.T + b
-        masks.append(z > 0)
-        h = np.maximum(z, 0.0)
-    # Backward through the masks: G = W_L D_k W_k ... D_1 W_1, rows of the output.
-    G = np.broadcast_to(W_last, (*h.shape[:-1], *W_last.shape))
-    for (W, _), mask in zip(reversed(hidden), reversed(masks)):
-        G = (G * mask[..., None, :]) @ W
-    return G
+    """d pi_c / d y at every point of y (..., p) -> (..., m, p): Policy.jacobian, batched over any
+    leading axes; pi_c is pi without its quantiser (straight-through)."""
+    y = np.asarray(y, dtype=np.float64)
+    J = policy.jacobian(y.reshape(-1, y.shape[-1]))
+    return J.reshape(*y.shape[:-1], *J.shape[1:])
 
 
 def plant_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):

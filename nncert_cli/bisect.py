@@ -42,7 +42,8 @@ def largest_certified(
         nonlocal evals
         evals += 1
         cert = certify_at(w)
-        return cert.certified, cert
+        # A method's own claim: a sampled-gain Lemma 1 is bisected too, and labelled unsound.
+        return cert.claims, cert
 
     passed, cert = ok(w_start)
     lo, lo_cert, hi = (w_start, cert, None) if passed else (None, None, w_start)

@@ -31,6 +31,10 @@ class BoxSet:
     def radius_term(self, lam: np.ndarray) -> np.ndarray:
         return np.einsum("bij,bj->bi", np.abs(lam), self.radius)
 
+    def magnitude(self) -> np.ndarray:
+        """max |y_j| over each box, (B, p)."""
+        return np.abs(self.center) + self.radius
+
 
 class SupportSet:
     """A convex set symmetric about 0 known by its support function h(L) = max_{y in Y} L y.
@@ -41,14 +45,18 @@ class SupportSet:
 
     batch = 1
 
-    def __init__(self, support):
-        self.support = support
+    def __init__(self, support, dim: int):
+        self.support, self.dim = support, dim
 
     def center_term(self, lam: np.ndarray) -> np.ndarray:
         return np.zeros(lam.shape[:2])
 
     def radius_term(self, lam: np.ndarray) -> np.ndarray:
         return self.support(lam[0])[None]
+
+    def magnitude(self) -> np.ndarray:
+        """max |y_j| over the set, (1, p): the support in the coordinate directions."""
+        return self.support(np.eye(self.dim))[None]
 
 
 @dataclass(frozen=True)
@@ -113,18 +121,28 @@ def crown_over(policy_or_layers: Policy | tuple[Layer, ...], inputs: BoxSet | Su
     if policy is None:
         return lb
     off = 0.0 if policy.offset is None else policy.offset
-    lower, upper = lb.lower, lb.upper
+    # The bounds are of the network in exact arithmetic; the policy that runs is float64. Widen
+    # by a bound on its rounding error (twice it, for CROWN's own arithmetic as well), before
+    # any quantiser, so that a value on a rounding boundary cannot jump a level unseen.
+    eps = np.finfo(np.float64).eps
+    margin = 2.0 * policy.float_error(inputs.magnitude())
+    margin = margin + 4.0 * eps * (np.maximum(np.abs(lb.lower), np.abs(lb.upper)) + np.abs(off))
+    lower, upper = lb.lower - margin, lb.upper + margin
+    b_L, b_U = lb.b_L - margin, lb.b_U + margin
     rng = policy.clip_range
-    if rng is not None:  # CROWN is loose on wide saturations; the clip itself is a bound
-        lower = np.maximum(lower, rng[0] + off)
-        upper = np.minimum(upper, rng[1] + off)
-    if policy.quantiser is None:
-        return LinearBounds(lb.K_L, lb.b_L, lb.K_U, lb.b_U, lower, upper)
-    # q is monotone, so q(lower) <= q(v) <= q(upper): exact level bounds for the extremes; the
-    # linear bounds widen by the rounding error q(v) - v in [err_lo, err_hi].
-    err_lo, err_hi = policy.quantiser.error_range
-    q = policy.quantiser.apply
-    return LinearBounds(lb.K_L, lb.b_L + err_lo, lb.K_U, lb.b_U + err_hi, q(lower - off) + off, q(upper - off) + off)
+    q = policy.quantiser.apply if policy.quantiser is not None else (lambda v: v)
+    if policy.quantiser is not None:
+        # q is monotone, so q(lower) <= q(v) <= q(upper): exact level bounds for the extremes;
+        # the linear bounds widen by the rounding error q(v) - v in [err_lo, err_hi].
+        err_lo, err_hi = policy.quantiser.error_range
+        b_L, b_U = b_L + err_lo, b_U + err_hi
+        lower, upper = q(lower - off) + off, q(upper - off) + off
+    if rng is not None:
+        # CROWN is loose on wide saturations, and the clip itself is a bound: np.clip is exact
+        # and q and float addition are monotone, so fl(q(clip(v)) + off) lies in these.
+        lower = np.maximum(lower, q(rng[0]) + off)
+        upper = np.minimum(upper, q(rng[1]) + off)
+    return LinearBounds(lb.K_L, b_L, lb.K_U, b_U, lower, upper)
 
 
 def _backward(layers, bounds, inputs) -> LinearBounds:

@@ -93,8 +93,10 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
         info = {"gamma_pi": g, "y_inf": y_inf, "beta1": beta1, "beta2": beta2}
         if not beta2 < 1.0:
             return result(NOT_CERTIFIED, "beta2 >= 1 (small-gain condition fails)", k, extras=info)
-        needed = float(outward(np.array(c / (1.0 - beta2))))
-        bounds = _bounds(resp, eq, K0, problem.w_inf, g, y_inf, gamma_D, a_star, norm, beta1)
+        # ||u0|| <= gamma_pi ||e|| + float_err: the policy that runs is float64 (as in bounds.py).
+        float_err = float(2.0 * setup.pi_tilde.float_error(np.full((1, plant.p), y_inf)).max())
+        needed = float(outward(np.array((c + loop_gain * float_err) / (1.0 - beta2))))
+        bounds = _bounds(resp, eq, K0, problem.w_inf, g * y_inf + float_err, y_inf, gamma_D, a_star, norm, beta1)
         info["y_inf"] = y_inf
         violation = first_violation(problem.limits, *bounds)
         if violation is not None:
@@ -114,9 +116,8 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter)
 
 
-def _bounds(resp, eq, K0, w_inf, gamma_pi, y_inf, gamma_D, a_star, norm, beta1):
-    """Absolute x, y, u bounds implied by ||e|| <= y_inf, ||u0|| <= gamma_pi y_inf."""
-    u0_inf = gamma_pi * y_inf
+def _bounds(resp, eq, K0, w_inf, u0_inf, y_inf, gamma_D, a_star, norm, beta1):
+    """Absolute x, y, u bounds implied by ||e|| <= y_inf, ||u0|| <= u0_inf."""
     a_inf = (
         (
             norm("a", "w") * w_inf

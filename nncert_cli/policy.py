@@ -62,7 +62,7 @@ class Quantiser:
     def error_range(self) -> tuple[float, float]:
         """(lo, hi) with q(v) - v in [lo, hi] for every v inside the level range."""
         if self.levels is not None:
-            gap = float(np.max(np.diff(self.levels))) if len(self.levels) > 1 else 0.0
+            gap = float(np.max(np.diff(np.sort(self.levels)))) if len(self.levels) > 1 else 0.0
             return (-gap / 2.0, gap / 2.0)
         s = float(self.step)
         return {"floor": (-s, 0.0), "ceil": (0.0, s)}.get(self.rule, (-s / 2.0, s / 2.0))
@@ -83,6 +83,9 @@ class Policy:
     clip_hi: Vector | None = None
     quantiser: Quantiser | None = None
     offset: Vector | None = field(default=None)
+
+    def __post_init__(self):
+        self.clip_range  # noqa: B018 -- validates the saturation against the quantiser's levels
 
     @property
     def n_in(self) -> int:
@@ -106,6 +109,8 @@ class Policy:
             hi = np.full(self.n_out, qhi) if hi is None else np.minimum(hi, qhi)
         if lo is None:
             return None
+        if np.any(lo > hi):
+            raise PolicyError("policy.output: the clip range lies outside the quantisation levels")
         return lo, hi
 
     @cached_property
@@ -124,37 +129,52 @@ class Policy:
             layers[-1] = (W, b + self.offset)
         return tuple(layers)
 
-    def continuous(self, y: np.ndarray) -> np.ndarray:
-        """clip(v) + offset for y (..., p): pi without its quantisation."""
+    def _net(self, y: np.ndarray) -> np.ndarray:
         h = np.asarray(y, dtype=np.float64)
-        *hidden, (W, b) = self.relaxable_layers
+        *hidden, (W, b) = self.layers
         for Wk, bk in hidden:
             h = np.maximum(h @ Wk.T + bk, 0.0)
         return h @ W.T + b
 
+    def _clipped(self, y: np.ndarray) -> np.ndarray:
+        # The clip is evaluated exactly (np.clip), not through its ReLU form, whose rounding can
+        # overshoot the range by an ulp of |v| and, under a quantiser, by a whole level.
+        v = self._net(y)
+        rng = self.clip_range
+        return v if rng is None else np.clip(v, rng[0], rng[1])
+
+    def continuous(self, y: np.ndarray) -> np.ndarray:
+        """clip(v) + offset for y (..., p): pi without its quantisation."""
+        v = self._clipped(y)
+        return v if self.offset is None else v + self.offset
+
     def __call__(self, y: np.ndarray) -> np.ndarray:
-        """u = pi(y) for y (..., p) -> (..., m)."""
-        u = self.continuous(y)
+        """u = pi(y) for y (..., p) -> (..., m): quantise(clip(v)) + offset."""
         if self.quantiser is None:
-            return u
-        off = 0.0 if self.offset is None else self.offset
-        return self.quantiser.apply(u - off) + off
+            return self.continuous(y)
+        u = self.quantiser.apply(self._clipped(y))
+        return u if self.offset is None else u + self.offset
 
     def jacobian(self, y: np.ndarray) -> np.ndarray:
         """d pi_c / dy at y (p,) -> (m, p), or at a batch (B, p) -> (B, m, p).
 
-        At a kink the inactive side is taken.
+        At a kink the inactive side is taken (a saturated output has derivative 0 at v = lo, 1 at
+        v = hi, as clip(v) = lo + relu(v - lo) - relu(v - hi) gives with that rule).
         """
         h = np.asarray(y, dtype=np.float64)
         batched = h.ndim == 2
         h = np.atleast_2d(h)
         J = np.broadcast_to(np.eye(self.n_in), (h.shape[0], self.n_in, self.n_in))
-        *hidden, (W, _) = self.relaxable_layers
+        *hidden, (W, b) = self.layers
         for Wk, bk in hidden:
             z = h @ Wk.T + bk
             J = ((z > 0)[:, :, None] * Wk) @ J
             h = np.maximum(z, 0.0)
         J = W @ J
+        rng = self.clip_range
+        if rng is not None:
+            v = h @ W.T + b
+            J = J * ((v > rng[0]) & (v <= rng[1]))[:, :, None]
         return J if batched else J[0]
 
     def shifted(self, y_star: Vector) -> Policy:
@@ -165,24 +185,41 @@ class Policy:
         return replace(self, layers=((W1, b1 + W1 @ y_star), *rest), offset=base - u_star)
 
     @cached_property
-    def _torch_layers(self):
+    def _torch_parts(self):
         import torch
 
-        return [(torch.from_numpy(W), torch.from_numpy(b)) for W, b in self.relaxable_layers]
+        layers = [(torch.from_numpy(W), torch.from_numpy(b)) for W, b in self.layers]
+        rng = self.clip_range
+        clip = None if rng is None else (torch.from_numpy(rng[0]), torch.from_numpy(rng[1]))
+        off = None if self.offset is None else torch.from_numpy(self.offset)
+        return layers, clip, off
 
     def torch_forward(self, y):
         """pi(y) on a float64 torch tensor (..., p), differentiable through the network."""
+        layers, clip, off = self._torch_parts
         h = y
-        *hidden, (W, b) = self._torch_layers
+        *hidden, (W, b) = layers
         for Wk, bk in hidden:
             h = (h @ Wk.T + bk).clamp_min(0.0)
         u = h @ W.T + b
-        if self.quantiser is None:
-            return u
-        import torch
+        if clip is not None:
+            u = u.clamp(clip[0], clip[1])
+        if self.quantiser is not None:
+            u = self.quantiser.apply_torch(u)
+        return u if off is None else u + off
 
-        off = torch.zeros(self.n_out, dtype=u.dtype) if self.offset is None else torch.from_numpy(self.offset)
-        return self.quantiser.apply_torch(u - off) + off
+    def float_error(self, magnitude: np.ndarray) -> np.ndarray:
+        """A bound on the float64 rounding error of evaluating pi's network at inputs with
+        |y| <= magnitude ((B, p) -> (B, m)), from the standard model |fl(a.b) - a.b| <= n eps
+        |a|.|b|, layer by layer (ReLU and clip add no error)."""
+        eps = np.finfo(np.float64).eps
+        mag = np.atleast_2d(np.asarray(magnitude, dtype=np.float64))
+        err = np.zeros_like(mag)
+        for W, b in self.relaxable_layers:
+            exact = mag @ np.abs(W).T + np.abs(b)
+            err = err @ np.abs(W).T + (W.shape[1] + 2) * eps * exact
+            mag = exact + err
+        return err
 
 
 def make_policy(

@@ -70,8 +70,19 @@ class Certificate:
     extras: dict = field(default_factory=dict)
 
     @property
-    def certified(self) -> bool:
+    def sound(self) -> bool:
+        """False for a method whose claim is not a proof (Lemma 1 with a sampled gain)."""
+        return bool(self.extras.get("sound", True))
+
+    @property
+    def claims(self) -> bool:
+        """The method says 'certified' (a proof only when `sound`)."""
         return self.status == CERTIFIED
+
+    @property
+    def certified(self) -> bool:
+        """A proof: the method says 'certified' and is sound."""
+        return self.claims and self.sound
 
 
 def first_violation(limits: Limits, x_bar: Vector, y_bar: Vector, u_bar: Vector) -> str | None:

@@ -244,27 +244,8 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
 
 
 def _policy_forward_torch(policy: Policy) -> Callable:
-    """pi(y) on torch (N, p): Policy.torch_forward's arithmetic with fused addmm (about half the
-    autograd nodes per step); tests check the two agree."""
-    import torch
-
-    layers = [(torch.from_numpy(np.ascontiguousarray(W.T)), torch.from_numpy(b)) for W, b in policy.relaxable_layers]
-    *hidden, (W_last, b_last) = layers
-    quantiser = policy.quantiser
-    off = torch.from_numpy(policy.offset) if policy.offset is not None else None
-
-    def forward(y):
-        h = y
-        for Wt, b in hidden:
-            h = torch.addmm(b, h, Wt).clamp_min(0.0)
-        u = torch.addmm(b_last, h, W_last)
-        if quantiser is None:
-            return u
-        if off is None:
-            return quantiser.apply_torch(u)
-        return quantiser.apply_torch(u - off) + off
-
-    return forward
+    """pi(y) on torch (N, p): Policy.torch_forward, the same arithmetic as the numpy policy."""
+    return policy.torch_forward
 
 
 def broken_limits(limits: Limits, peaks: dict[str, np.ndarray]) -> tuple[str, ...]:

@@ -69,7 +69,7 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
     for k in range(1, problem.max_iter + 1):
         d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
         h = measurement_support(resp, np.concatenate([w_bar, u0_bar, d_bar, r_abs]))
-        lb = crown_over(setup.pi_tilde, SupportSet(h))
+        lb = crown_over(setup.pi_tilde, SupportSet(h, plant.p))
         K_L, b_L, K_U, b_U = lb.K_L[0], lb.b_L[0], lb.K_U[0], lb.b_U[0]
         u0_linear = np.maximum(h(K_U - K) + b_U, h(K_L - K) - b_L)
         u0_range = np.maximum(np.abs(lb.lower[0]), np.abs(lb.upper[0])) + h(K)

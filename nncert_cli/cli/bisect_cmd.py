@@ -114,7 +114,10 @@ def bisect(spec, xlim, methods, tol, tune_k, mc_steps, as_json, plot):
         emit_json(doc)
     else:
         stderr.print(bisect_table(doc, names))
-    stderr.print(f"[dim]{len(limits)} limit(s) x {len(names)} method(s) in {elapsed:.2f} s[/]")
+    stderr.print(
+        f"units: {spec.unit}; relative tolerance {tol:g}\n"
+        f"[dim]{len(limits)} limit(s) x {len(names)} method(s) in {elapsed:.2f} s[/]"
+    )
 
 
 TUNABLE = {
@@ -223,6 +226,4 @@ def bisect_table(doc: dict, names: list[str]) -> Table:
         if "gap_ratio" in r:
             cells.append(fmt(r["gap_ratio"]))
         table.add_row(fmt(r["x_lim"]), *cells)
-    table.caption = f"units: {doc['units']['name']}; relative tolerance {doc['rel_tol']:g}"
-    table.caption_justify = "left"
     return table

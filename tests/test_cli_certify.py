@@ -89,3 +89,15 @@ def test_module_entry_point_runs():
         check=False,
     )
     assert proc.returncode == 0 and json.loads(proc.stdout)["status"] == "certified"
+
+
+def test_shipped_sb3_zip_is_the_same_actor_as_the_state_dict():
+    from nncert_cli.policy_io import read_layers
+
+    data = default_spec_path().parent
+    from_zip = read_layers(data / "cartpole_ppo.zip", n_in=4, n_out=1)
+    from_pt = read_layers(data / "cartpole_policy.pt", n_in=4, n_out=1)
+    assert [W.shape for W, _ in from_zip] == [(16, 4), (16, 16), (1, 16)]
+    for (Wz, bz), (Wp, bp) in zip(from_zip, from_pt):
+        # The exported state dict is the float64 copy of SB3's float32 actor.
+        assert np.allclose(Wz, Wp, rtol=1e-6, atol=1e-7) and np.allclose(bz, bp, rtol=1e-6, atol=1e-7)

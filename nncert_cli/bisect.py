@@ -97,3 +97,21 @@ def parse_levels(text: str) -> list[float]:
     if not values or any(not (v > 0) or v != v or v == float("inf") for v in values):
         raise ValueError(f"limits must be positive finite numbers, got {text!r}")
     return values
+
+
+SOUND_CERTIFIERS = ("alg1", "support", "lemma1")
+ATTACKS = ("attack", "attack-sign")
+
+
+def gap_summary(methods: dict) -> dict:
+    """From one limit's per-method results ({name: {"w_star"| "w_break": ...}}): the best sound
+    certified level, the smallest level a designed attack breaks, and their ratio, gap_ratio
+    (1.0: the question is settled; below 1 would mean an unsound certificate)."""
+    certified = [m["w_star"] for n, m in methods.items() if n in SOUND_CERTIFIERS]
+    best = max(certified) if certified else None
+    breaking = [m["w_break"] for n, m in methods.items() if n in ATTACKS and m.get("w_break")]
+    out = {"best_certified": best}
+    if breaking:
+        out["smallest_breaking"] = min(breaking)
+        out["gap_ratio"] = min(breaking) / best if best else None
+    return out

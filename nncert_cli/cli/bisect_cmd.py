@@ -9,15 +9,14 @@ import click
 from rich.progress import Progress
 from rich.table import Table
 
-from nncert_cli.attack import BreakingLevel, smallest_breaking_level
-from nncert_cli.bisect import W_MAX, largest_certified, parse_levels
+from nncert_cli.attack import smallest_breaking_level
+from nncert_cli.bisect import gap_summary, largest_certified, parse_levels
 from nncert_cli.certify import algorithm1, prepare
 from nncert_cli.cli.main import emit_json, main, resolve_spec, spec_argument, stderr
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.ksearch import tune_k
 from nncert_cli.methods import METHODS, parse_methods
-from nncert_cli.montecarlo import montecarlo
 from nncert_cli.report import schema, units
 from nncert_cli.support import support_certificate
 
@@ -81,7 +80,7 @@ def bisect(spec, xlim, methods, tol, tune_k, mc_steps, as_json, plot):
                     found = largest_certified(lambda w: fn(limited.with_w(w).problem, setup), rel_tol=tol)
                     entry["methods"][name] = method_entry(found, limited)
                 progress.advance(task)
-            entry.update(gap(entry["methods"]))
+            entry.update(gap_summary(entry["methods"]))
             results.append(entry)
     elapsed = time.perf_counter() - started
     doc = {
@@ -124,7 +123,6 @@ TUNABLE = {
     "alg1": lambda problem, setup, K: algorithm1(problem, K=K, setup=setup),
     "support": lambda problem, setup, K: support_certificate(problem, K=K, setup=setup),
 }
-SOUND_CERTIFIERS = ("alg1", "support", "lemma1")
 
 
 def tuned_entry(name: str, spec, setup, tol: float) -> dict:
@@ -146,57 +144,11 @@ def tuned_entry(name: str, spec, setup, tol: float) -> dict:
 
 def breaking_entry(name: str, spec, x_lim: float, tol: float, mc_steps: int) -> dict:
     """The smallest level found to break the limit on the watched component."""
-    if BREAKING_METHODS[name] == "montecarlo":
-        found = montecarlo_breaking_level(spec, x_lim, rel_tol=max(tol, 1e-2), steps=mc_steps)
-    else:
-        found = smallest_breaking_level(spec, x_lim, method=BREAKING_METHODS[name], rel_tol=tol)
-    return {
-        "w_break": found.w_break,
-        "w_hold": found.w_hold,
-        "evaluations": found.evaluations,
-        "attack": BREAKING_METHODS[name],
-    }
-
-
-def montecarlo_breaking_level(spec, x_lim: float, *, rel_tol: float, steps: int, seed: int = 0):
-    """Bisect w on "i.i.d. uniform attacks over `steps` steps exceed the limit" (Figure 3b)."""
-    signal, index = spec.watch
-    unit = spec.unit_of(signal)
-
-    def broken(w: float) -> bool:
-        res = montecarlo(spec.with_w(w).problem, spec.watch, steps=steps, seed=seed)
-        return not (res.max_abs <= x_lim * unit)
-
-    hold, hi, evals, w = 0.0, None, 0, 1.0
-    while hi is None and w <= W_MAX:
-        evals += 1
-        if broken(w):
-            hi = w
-        else:
-            hold, w = w, w * 2.0
-    while hi is not None and hold == 0.0 and hi > 1e-9:
-        evals += 1
-        if broken(hi / 2.0):
-            hi = hi / 2.0
-        else:
-            hold = hi / 2.0
-    while hi is not None and hi - hold > rel_tol * hi:
-        mid, evals = 0.5 * (hold + hi), evals + 1
-        hold, hi = (hold, mid) if broken(mid) else (mid, hi)
-    return BreakingLevel(x_lim, "montecarlo", hi, hold, None, evals, rel_tol)
-
-
-def gap(methods: dict) -> dict:
-    """Best sound certified level, smallest breaking level, and their ratio (1.0: settled)."""
-    certified = [m["w_star"] for n, m in methods.items() if n in SOUND_CERTIFIERS]
-    best = max(certified) if certified else None
-    breaking_levels = [m["w_break"] for n, m in methods.items() if n in ("attack", "attack-sign") and m["w_break"]]
-    breaking = min(breaking_levels) if breaking_levels else None
-    out = {"best_certified": best}
-    if breaking is not None:
-        out["smallest_breaking"] = breaking
-        out["gap_ratio"] = breaking / best if best else None
-    return out
+    method = BREAKING_METHODS[name]
+    # Monte Carlo maxima are noisy in w: a percent is as fine as its bisection can honestly go.
+    rel_tol = max(tol, 1e-2) if method == "montecarlo" else tol
+    found = smallest_breaking_level(spec, x_lim, method=method, rel_tol=rel_tol, mc_steps=mc_steps)
+    return {"w_break": found.w_break, "w_hold": found.w_hold, "evaluations": found.evaluations, "attack": method}
 
 
 def method_entry(found, spec) -> dict:

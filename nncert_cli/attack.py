@@ -1,4 +1,4 @@
-"""Persistent l_inf attacks on the closed loop (Section 4.2 and METHOD.md "Stronger attacks").
+"""Persistent l_inf attacks on the closed loop (Section 4.2 and docs/method.md, "Attacks").
 
 Every attack is a sequence w[0..T] with |w[t]| <= w_inf, run through the TRUE closed loop (the
 real network, `simulate.py`) from the equilibrium x*; its score is the peak of the target,
@@ -9,7 +9,7 @@ max_t |z[t]|, the quantity a limit |z| <= z_lim bounds (absolute, like the certi
           (K = K_d, the network's Jacobian at the equilibrium, unless given).
     pgd   projected (sign-)gradient ascent on the whole sequence, started from the sign attack;
           it keeps the best sequence seen, so it is never weaker than `sign`.
-    best  every attack of METHOD.md "Stronger attacks": both signs, a square wave at the
+    best  every attack of docs/method.md, "Attacks": both signs, a square wave at the
           closed-loop resonance (frequency and phase scanned), the adjoint iteration
           (re-linearise along the current worst trajectory, take the sign of the new impulse
           response, repeat) and pgd from the best of these; the strongest wins.
@@ -367,7 +367,7 @@ class _Runner:
         return traj.signal(signal)[:, :, index]
 
     def strongest(self, pattern: Matrix) -> _Scored:
-        """METHOD.md "Stronger attacks": try them all, keep the best."""
+        """docs/method.md, "Attacks": try them all, keep the best."""
         s = self.settings
         w_inf, T, q = self.w_inf, self.T, self.problem.plant.q
         cands = {"sign": w_inf * pattern, "sign-": -w_inf * pattern}

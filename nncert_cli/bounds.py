@@ -40,7 +40,7 @@ class SupportSet:
     """A convex set symmetric about 0 known by its support function h(L) = max_{y in Y} L y.
 
     `support` maps rows L (k, p) to (k,). CROWN meets its input set only through such maxima
-    (METHOD.md "Beyond boxes"), so any set with a computable support function can replace the box.
+    (docs/method.md, "Methods"), so any set with a computable support function can replace the box.
     """
 
     batch = 1

@@ -1,7 +1,7 @@
 """Algorithm 1 (Section 4.1): a positively invariant box for the closed loop, by fixed-point
 iteration between the network certificate (CROWN) and the closed-loop transfer matrices.
 
-Everything runs in deviation coordinates around the nominal equilibrium x* (METHOD.md); the
+Everything runs in deviation coordinates around the nominal equilibrium x* (docs/method.md); the
 reported bounds are absolute: |x| <= |x*| + xi_bar. Only a passed invariance check, with all
 bounds finite and rounded outward, ever gives status 'certified'.
 """
@@ -56,7 +56,7 @@ class NetworkCertificate:
 def certify_network(
     problem: Problem, setup: Setup, e_ref: Vector, K: Matrix | None = None
 ) -> NetworkCertificate | None:
-    """CROWN over the box; K = (K_L + K_U)/2 when it stabilises the loop, else K_d (METHOD.md).
+    """CROWN over the box; K = (K_L + K_U)/2 when it stabilises the loop, else K_d (docs/method.md).
 
     A fixed K may be given (K search). None when no stabilising K is available.
     """

@@ -1,4 +1,4 @@
-"""The nominal closed-loop equilibrium x* = A x* + B pi(C x*) (METHOD.md "Equilibrium").
+"""The nominal closed-loop equilibrium x* = A x* + B pi(C x*) (docs/method.md, "The loop").
 
 A trained policy rarely has pi(0) = 0, so the loop rests at x* != 0 and nncert certifies the
 deviations xi = x - x*. Soundness does not need x* exact: the residual r = A x* + B pi(C x*) - x*

@@ -1,9 +1,9 @@
 """The linear plant of Section 2, with its uncertainty block.
 
-    x[t+1] = A x + B u + B_w w + B_d d
-    y[t]   = C x + D_w w
-    a[t]   = C_a x + D_au u + D_aw w
-    |d[t]| <= Gamma |a[t]|  (elementwise)
+x[t+1] = A x + B u + B_w w + B_d d
+y[t]   = C x + D_w w
+a[t]   = C_a x + D_au u + D_aw w
+|d[t]| <= Gamma |a[t]|  (elementwise)
 """
 
 from __future__ import annotations
@@ -91,9 +91,20 @@ def make_plant(
         for name, value in dict(B_w=B_w, B_d=B_d, D_w=D_w, C_a=C_a, D_au=D_au, D_aw=D_aw, Gamma=Gamma).items()
         if value is not None
     }
-    q = _size_from(given, ("B_w", 1), ("D_w", 1), ("D_aw", 1))
-    nd = _size_from(given, ("B_d", 1), ("Gamma", 0))
-    na = _size_from(given, ("C_a", 0), ("D_au", 0), ("D_aw", 0), ("Gamma", 1))
+    q, q_from = _size_from(given, ("B_w", 1), ("D_w", 1), ("D_aw", 1))
+    nd, nd_from = _size_from(given, ("B_d", 1), ("Gamma", 0))
+    na, na_from = _size_from(given, ("C_a", 0), ("D_au", 0), ("D_aw", 0), ("Gamma", 1))
+    # Say where an inferred size came from: the block at fault may be the one that set it.
+    origin = {"q": q_from, "nd": nd_from, "na": na_from}
+    uses = {
+        "B_w": ("q",),
+        "B_d": ("nd",),
+        "D_w": ("q",),
+        "C_a": ("na",),
+        "D_au": ("na",),
+        "D_aw": ("na", "q"),
+        "Gamma": ("nd", "na"),
+    }
     shapes = {
         "B_w": (n, q),
         "B_d": (n, nd),
@@ -106,12 +117,18 @@ def make_plant(
     built = {}
     for name, shape in shapes.items():
         if name in given:
-            _expect(name, given[name], shape)
+            sources = [f"{size} from {origin[size]}" for size in uses[name] if origin[size] not in (None, name)]
+            _expect(name, given[name], shape, f" ({', '.join(sources)})" if sources else "")
             built[name] = given[name]
         else:
             built[name] = np.zeros(shape)
     if np.any(built["Gamma"] < 0):
         raise SpecError("Gamma: entries must be nonnegative (|d| <= Gamma |a|)")
+    no_channel = not np.any(built["B_d"]) or not (
+        np.any(built["C_a"]) or np.any(built["D_au"]) or np.any(built["D_aw"])
+    )
+    if np.any(built["Gamma"] > 0) and no_channel:
+        raise SpecError("Gamma: the uncertainty has no channel into the loop (give B_d and one of C_a, D_au, D_aw)")
     return Plant(A=A, B=B, C=C, **built)
 
 
@@ -179,15 +196,15 @@ def _check_number(where: str, v, what: str = "a number") -> None:
         raise SpecError(f"{where}: expected a finite number, got an integer too large for a float")
 
 
-def _expect(name: str, arr: Matrix, shape: tuple[int | None, int | None]) -> None:
+def _expect(name: str, arr: Matrix, shape: tuple[int | None, int | None], why: str = "") -> None:
     rows, cols = shape
     if (rows is not None and arr.shape[0] != rows) or (cols is not None and arr.shape[1] != cols):
         want = f"{'?' if rows is None else rows}x{'?' if cols is None else cols}"
-        raise SpecError(f"{name}: expected {want}, got {arr.shape[0]}x{arr.shape[1]}")
+        raise SpecError(f"{name}: expected {want}, got {arr.shape[0]}x{arr.shape[1]}{why}")
 
 
-def _size_from(given: dict[str, Matrix], *candidates: tuple[str, int]) -> int:
+def _size_from(given: dict[str, Matrix], *candidates: tuple[str, int]) -> tuple[int, str | None]:
     for name, axis in candidates:
         if name in given:
-            return given[name].shape[axis]
-    return 0
+            return given[name].shape[axis], name
+    return 0, None

@@ -4,9 +4,9 @@
     u = quantise(clip(v, lo, hi)) + offset
 
 Saturation is written as two more ReLU layers, clip(v) = lo + relu(v - lo) - relu(v - hi), so the
-bound propagation treats it exactly (METHOD.md). Quantisation is not continuous: bounds widen by
+bound propagation treats it exactly (docs/method.md). Quantisation is not continuous: bounds widen by
 its rounding error, and Lipschitz methods refuse it. `offset` is zero for a loaded policy; the
-equilibrium shift (METHOD.md "Equilibrium") sets it to -pi(y*).
+equilibrium shift (docs/method.md, "The loop") sets it to -pi(y*).
 """
 
 from __future__ import annotations

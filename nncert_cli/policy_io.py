@@ -47,6 +47,8 @@ def _torch_load(path: Path, raw: bytes) -> dict:
 
     import torch
 
+    if not (raw[:2] == b"PK" or raw[:1] == b"\x80"):  # neither torch's zip format nor a pickle
+        raise PolicyError(f"{path}: not a torch file (expected a state dict saved with torch.save)")
     try:
         with warnings.catch_warnings():  # torch warns about pickle protocols on stderr
             warnings.simplefilter("ignore")
@@ -131,7 +133,7 @@ def _check_sb3_activation(path: Path, zf: zipfile.ZipFile) -> None:
     activation = kwargs.get("activation_fn") if isinstance(kwargs, dict) else None
     # SB3's ActorCriticPolicy defaults to Tanh; only an explicit ReLU is certifiable here.
     if not (isinstance(activation, str) and activation.endswith(".ReLU'>")):
-        found = activation if isinstance(activation, str) else "the default (Tanh)"
+        found = activation if isinstance(activation, str) else "Tanh (SB3's default)"
         raise PolicyError(f"{path}: the SB3 policy uses activation {found}; nncert certifies ReLU networks")
 
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 
-from nncert_cli.problem import Certificate
+from nncert_cli.problem import NOT_CERTIFIED, Certificate
 from nncert_cli.spec import Spec
 
 SCHEMA_PREFIX = "nncert"
@@ -49,14 +50,21 @@ def limits_dict(spec: Spec) -> dict:
 
 
 def certificate_dict(cert: Certificate, spec: Spec) -> dict:
-    """One certificate in spec units: bounds are absolute (|x| <= |x*| + xi_bar)."""
+    """One certificate in spec units: bounds are absolute (|x| <= |x*| + xi_bar).
+
+    A claim that is not a proof (Lemma 1 with a sampled gain) is reported as not certified,
+    with the claim beside it, so that status and exit code always agree."""
     bounds = {"x": cert.x_bar / spec.scale, "y": cert.y_bar / spec.scale, "u": cert.u_bar}
+    status, reason = cert.status, _named(cert.reason, spec)
+    if cert.claims and not cert.sound:
+        status, reason = NOT_CERTIFIED, f"{reason}, but with a sampled (lower-bound) gain: not a proof"
     signal, index = spec.watch
     eq = cert.equilibrium
     doc = {
         "method": cert.method,
-        "status": cert.status,
-        "reason": cert.reason,
+        "status": status,
+        "reason": reason,
+        "sound": cert.sound,
         "w_inf": cert.w_inf / spec.scale,
         "iterations": cert.iterations,
         "bounds": bounds,
@@ -79,5 +87,18 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
             "residual": float(np.abs(eq.residual).max()) / spec.scale if eq.residual.size else 0.0,
         },
     }
-    doc.update(cert.extras)
+    extras = dict(cert.extras)
+    if "y_inf" in extras:  # Lemma 1's measurement radius, like every y quantity, in spec units
+        extras["y_inf"] = extras["y_inf"] / spec.scale
+    if cert.claims and not cert.sound:
+        extras["claim"] = cert.status
+    doc.update(extras)
     return doc
+
+
+def _named(reason: str, spec: Spec) -> str:
+    """'x[2] bound exceeds its limit' -> 'x[2] (theta) bound exceeds its limit'."""
+    match = re.match(r"^x\[(\d+)\]", reason)
+    if match and int(match[1]) < len(spec.state_names) and spec.state_names[int(match[1])] != f"x{match[1]}":
+        return f"x[{match[1]}] ({spec.state_names[int(match[1])]}){reason[match.end():]}"
+    return reason

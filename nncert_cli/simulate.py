@@ -5,7 +5,7 @@
     x[t+1] = A x[t] + B u[t] + B_w w[t] (+ B_d d[t])      on the spec's linear plant, or
     x[t+1] = f(x[t], u[t]) + B_w w[t]                       on the true nonlinear plant (cart-pole)
 
-Every trajectory starts at the nominal equilibrium x* (METHOD.md "Equilibrium"), the state the
+Every trajectory starts at the nominal equilibrium x* (docs/method.md, "The loop"), the state the
 certificate's box is centred on. A model-error realisation d = Delta a, a = C_a x + D_au u + D_aw w
 (|Delta| <= Gamma elementwise is what the certificate covers), a sampled true plant (its own
 matrices) or any callable true dynamics can replace the nominal update, so the learned-model

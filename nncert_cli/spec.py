@@ -25,8 +25,20 @@ from nncert_cli.problem import Limits, Problem
 
 SCHEMA = 1
 SIGNALS = ("x", "y", "u")
-_TOP = {"nncert", "name", "units", "plant", "uncertainty", "limits", "attack", "watch", "policy", "certify",
-        "simulator", "data"}
+_TOP = {
+    "nncert",
+    "name",
+    "units",
+    "plant",
+    "uncertainty",
+    "limits",
+    "attack",
+    "watch",
+    "policy",
+    "certify",
+    "simulator",
+    "data",
+}
 _PLANT = {"state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw"}
 _POLICY = {"file", "input", "output", "K_d"}
 _WATCH = re.compile(r"^(?P<signal>[xyu])\[(?P<index>\d+)\]$")
@@ -92,6 +104,21 @@ class _SpecLoader(yaml.SafeLoader):
     plain safe_load, reads them as strings, and `eps: 1e-6` would be refused as not a number)."""
 
 
+def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False):
+    # YAML lets a repeated key silently overwrite the first; in a spec that hides a mistake.
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
+        try:
+            seen.add(key)
+        except TypeError:  # an unhashable key: the base constructor reports it
+            pass
+    return yaml.SafeLoader.construct_mapping(loader, node, deep=deep)
+
+
+_SpecLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
 _SpecLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
@@ -136,7 +163,7 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
     name = str(raw.get("name", path.stem if path else "spec"))
     units = _mapping("units", raw.get("units", {}), {"scale", "name"})
     scale = _positive("units.scale", units.get("scale", 1.0))
-    unit = str(units.get("name", "1" if scale == 1.0 else f"{scale:g}"))
+    unit = str(units.get("name", "physical units" if scale == 1.0 else f"x {scale:g}"))
 
     plant_raw = _mapping("plant", raw["plant"], _PLANT, required={"A", "B"})
     unc = _mapping("uncertainty", raw.get("uncertainty", {}), {"Gamma"})
@@ -158,7 +185,12 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
     if "K_d" in policy_raw:
         K_d = as_matrix("policy.K_d", policy_raw["K_d"])
         if K_d.shape != (plant.m, plant.p):
-            raise SpecError(f"policy.K_d: expected {plant.m}x{plant.p}, got {K_d.shape[0]}x{K_d.shape[1]}")
+            hint = (
+                " (a flat list is a column: write one row per control, [[...]])"
+                if K_d.shape == (plant.p, plant.m)
+                else ""
+            )
+            raise SpecError(f"policy.K_d: expected {plant.m}x{plant.p}, got {K_d.shape[0]}x{K_d.shape[1]}{hint}")
 
     cert = _mapping("certify", raw.get("certify", {}), {"max_iter", "eps", "equilibrium"})
     max_iter = cert.get("max_iter", 200)
@@ -174,10 +206,20 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
     if "data" in raw and not isinstance(raw["data"], dict):
         raise SpecError("data: expected a mapping (a summary of the data a model was learned from)")
 
-    problem = Problem(plant=plant, policy=policy, limits=limits, w_inf=w_inf, K_d=K_d, max_iter=max_iter,
-                      eps=eps, equilibrium=mode)
-    return Spec(name=name, problem=problem, scale=scale, unit=unit, state_names=state_names, watch=watch,
-                policy_file=policy_file, simulator=simulator, path=path)
+    problem = Problem(
+        plant=plant, policy=policy, limits=limits, w_inf=w_inf, K_d=K_d, max_iter=max_iter, eps=eps, equilibrium=mode
+    )
+    return Spec(
+        name=name,
+        problem=problem,
+        scale=scale,
+        unit=unit,
+        state_names=state_names,
+        watch=watch,
+        policy_file=policy_file,
+        simulator=simulator,
+        path=path,
+    )
 
 
 def _policy(raw: dict, policy_file: Path, plant: Plant) -> Policy:
@@ -197,8 +239,9 @@ def _policy(raw: dict, policy_file: Path, plant: Plant) -> Policy:
             raise SpecError("policy.output.clip: expected lo < hi")
         clip = (lo, hi)
     quantiser = _quantiser(out["quantise"]) if "quantise" in out else None
-    return make_policy(layers, input_offset=offset, input_scale=in_scale, output_scale=out_scale, clip=clip,
-                       quantiser=quantiser)
+    return make_policy(
+        layers, input_offset=offset, input_scale=in_scale, output_scale=out_scale, clip=clip, quantiser=quantiser
+    )
 
 
 def _quantiser(raw) -> Quantiser:
@@ -235,11 +278,15 @@ def _limits(raw, plant: Plant, names: tuple[str, ...], scale: float) -> Limits:
                 raise SpecError(f"limits.{signal}: expected {sizes[signal]} entries (null for none), got {len(value)}")
             items = [(i, v) for i, v in enumerate(value) if v is not None]
         elif isinstance(value, dict):
-            items = [(_component(f"limits.{signal}", k, sizes[signal], names if signal == "x" else ()), v)
-                     for k, v in value.items()]
+            items = [
+                (_component(f"limits.{signal}", k, sizes[signal], names if signal == "x" else ()), v)
+                for k, v in value.items()
+            ]
         else:
             raise SpecError(f"limits.{signal}: expected a mapping like {{theta: 50}} or a list with null entries")
         for i, v in items:
+            if np.isfinite(arr[i]):
+                raise SpecError(f"limits.{signal}: component {i} is given twice")
             arr[i] = _positive(f"limits.{signal}[{i}]", v) * unit
         out[signal] = arr
     return Limits(**out)
@@ -285,6 +332,8 @@ def _component(field: str, key, size: int, names: tuple[str, ...]) -> int:
 
 
 def _mapping(field: str, value, allowed: set[str], required: set[str] = frozenset()) -> dict:
+    if value is None and not required:  # a section with only commented-out children
+        return {}
     if not isinstance(value, dict):
         raise SpecError(f"{field}: expected a mapping, got {type(value).__name__}")
     unknown = sorted(str(k) for k in value if k not in allowed)

@@ -1,4 +1,4 @@
-"""The support-function certificate (METHOD.md "Beyond boxes"): Algorithm 1 without the box.
+"""The support-function certificate (docs/method.md, "Methods"): Algorithm 1 without the box.
 
 With K fixed, every reachable deviation e = y - y* lies in
     Y = sum_t Phi_ew[t] W + sum_t Phi_eu0[t] U0 + sum_t Phi_ed[t] D + sum_t Phi_er[t] {r},

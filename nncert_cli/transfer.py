@@ -7,7 +7,7 @@ and watched through three outputs, stacked in this order:
 Each Phi_{out,in} has Phi[0] = feedthrough and Phi[t] = C_out A_cl^(t-1) B_in for t >= 1.
 
 abs(Phi) = sum_t |Phi[t]| is an infinite sum. A truncated sum is a LOWER bound, which would make a
-certificate unsound, so we add the elementwise tail bound of METHOD.md: with P = |A_cl^T|,
+certificate unsound, so we add the elementwise tail bound of docs/method.md: with P = |A_cl^T|,
     sum_{s >= T} |C A^s B| <= |C| P (I - P)^-1 sum_{s < T} |A^s B|     when rho(P) < 1,
 doubling T until rho(P) < 1 and the tail is small against the sum.
 """
@@ -25,14 +25,14 @@ INPUTS = ("w", "u0", "d", "r")
 OUTPUTS = ("x", "y", "a")
 TAIL_RTOL = 1e-7  # stop doubling T once the tail is this small against the sum
 T_MIN, T_MAX = 64, 1 << 17
-# Relative (and tiny absolute) outward rounding of every bound nncert reports or compares:
+# Relative outward rounding of every bound nncert reports or compares:
 # float64 error in sums of up to T_MAX terms stays orders of magnitude below it.
-ROUND_REL, ROUND_ABS = 1e-9, 1e-300
+ROUND_REL = 1e-9
 
 
 def outward(v: np.ndarray) -> np.ndarray:
     """Round nonnegative bounds up, so floating-point error cannot pass a violated check."""
-    return v + np.abs(v) * ROUND_REL + ROUND_ABS
+    return v + np.abs(v) * ROUND_REL
 
 
 def spectral_radius(M: Matrix) -> float:

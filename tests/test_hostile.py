@@ -295,8 +295,10 @@ def _(tmp):
 # ------------------------------------------------------------------------------ policy files
 policy_case("empty policy file", lambda p: p.write_bytes(b""), "policy file is empty")
 policy_case("random bytes", lambda p: p.write_bytes(random.Random(0).randbytes(2048)),
-            "refused to load: not a torch state dict of plain tensors")
+            "not a torch file")
 policy_case("text file", lambda p: p.write_text("0.weight: [[1, 2, 3, 4]]\n"),
+            "not a torch file")
+policy_case("pickle of unsupported content", lambda p: p.write_bytes(b"\x80\x02\xff\xff\xff"),
             "refused to load: not a torch state dict of plain tensors")
 
 
@@ -347,7 +349,7 @@ state_dict_case("a whole nn.Module", torch.nn.Sequential(torch.nn.Linear(4, 8), 
 # SB3-like checkpoints, built by hand.
 policy_case("SB3 zip without policy.pth", sb3_zip(with_policy=False), "SB3 checkpoint without policy.pth")
 policy_case("SB3 zip with Tanh", sb3_zip(activation=TANH), "uses activation", "Tanh", "nncert certifies ReLU")
-policy_case("SB3 zip with default activation", sb3_zip(activation=None), "the default (Tanh)")
+policy_case("SB3 zip with default activation", sb3_zip(activation=None), "Tanh (SB3's default)")
 policy_case("SB3 zip with broken data", sb3_zip(data=b"{not json"), "without a readable 'data' entry")
 policy_case("SB3 zip without action_net", sb3_zip(state={"mlp_extractor.policy_net.0.weight": torch.zeros(8, 4),
                                                          "mlp_extractor.policy_net.0.bias": torch.zeros(8)}),

@@ -41,7 +41,8 @@ from nncert_cli.spec import Spec
     type=click.Choice(METHODS),
     default="sign",
     show_default=True,
-    help="sign: the paper's attack; pgd: gradient ascent from it; best: all of METHOD.md's attacks.",
+    help="sign: the paper's attack; pgd: gradient ascent from it; "
+    "best: both signs, square waves at the resonance, the adjoint iteration, then pgd.",
 )
 @target_option("push")
 @plant_option

@@ -26,6 +26,9 @@ from nncert_cli.montecarlo import montecarlo
 from nncert_cli.simulate import closed_loop, simulate
 from nncert_cli.spec import default_spec_path, load_spec
 
+# The figures of docs/, wherever the script is run from.
+FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"
+
 TAU = 0.02  # s, the cart-pole's sampling time (Appendix B)
 BEFORE, AFTER = 100.0, 50.0  # s of random attack before and after the designed one
 
@@ -38,7 +41,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--plant", choices=("linear", "nonlinear"), default="linear")
     parser.add_argument("--mc-steps", type=int, default=1_000_000, help="steps of the Monte Carlo numbers")
-    parser.add_argument("--out", default="docs/figures")
+    parser.add_argument("--out", default=str(FIGURES))
     args = parser.parse_args()
     started = time.perf_counter()
 

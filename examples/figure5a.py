@@ -26,11 +26,18 @@ from nncert_cli.learn import cartpole_episodes, learn_model, learned_spec_dict
 from nncert_cli.plot import level_plot
 from nncert_cli.spec import Spec, default_spec_path, load_spec, spec_from_dict
 
+# The figures of docs/, wherever the script is run from.
+FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"
+
 
 def certified_levels(spec: Spec, limits: list[float], rel_tol: float) -> list[float]:
     setup = prepare(spec.problem)  # the equilibrium and K_d do not depend on the limit or w
-    return [largest_certified(lambda w: algorithm1(spec.with_limit(x).with_w(w).problem, setup=setup),
-                              rel_tol=rel_tol).w_star for x in limits]
+    return [
+        largest_certified(
+            lambda w: algorithm1(spec.with_limit(x).with_w(w).problem, setup=setup), rel_tol=rel_tol
+        ).w_star
+        for x in limits
+    ]
 
 
 def learned_spec(template: Path, episodes: int, seed: int) -> tuple[Spec, float]:
@@ -47,7 +54,7 @@ def main() -> None:
     parser.add_argument("--xlim", default="10:100:10")
     parser.add_argument("--seeds", type=int, default=5, help="learned models per N (seeds 0..S-1), averaged")
     parser.add_argument("--tol", type=float, default=1e-3)
-    parser.add_argument("--out", default="docs/figures/figure5a.png")
+    parser.add_argument("--out", default=str(FIGURES / "figure5a.png"))
     args = parser.parse_args()
     started = time.perf_counter()
     template = Path(args.spec)
@@ -76,9 +83,13 @@ def main() -> None:
             print(f"{'':>{width}s} " + " ".join(f"{b:7.2f}" for b in hi))
     curves = {label: (limits, list(mean)) for label, (mean, _, _) in rows.items()}  # default colour cycle
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    level_plot(curves, Path(args.out), xlabel=f"limit on {true_spec.watch_label()} ({true_spec.unit})",
-               ylabel=f"certified attack level ({true_spec.unit})",
-               title=f"Algorithm 1 on learned models (Fig. 5a), mean of {args.seeds} seed(s)")
+    level_plot(
+        curves,
+        Path(args.out),
+        xlabel=f"limit on {true_spec.watch_label()} ({true_spec.unit})",
+        ylabel=f"certified attack level ({true_spec.unit})",
+        title=f"Algorithm 1 on learned models (Fig. 5a), mean of {args.seeds} seed(s)",
+    )
     print(f"wrote {args.out} in {time.perf_counter() - started:.0f} s")
 
 

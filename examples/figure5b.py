@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+from pathlib import Path
 
 from nncert_cli.bisect import largest_certified, parse_levels
 from nncert_cli.certify import prepare
@@ -16,6 +17,9 @@ from nncert_cli.methods import METHODS
 from nncert_cli.plot import level_plot
 from nncert_cli.policy import Quantiser
 from nncert_cli.spec import default_spec_path, load_spec
+
+# The figures of docs/, wherever the script is run from.
+FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"
 
 
 def quantised(spec, step):
@@ -29,7 +33,7 @@ def main() -> None:
     parser.add_argument("--steps", default="0.05,0.1,0.2", help="quantisation steps, in newtons")
     parser.add_argument("--xlim", default="10:100:10")
     parser.add_argument("--method", default="alg1")
-    parser.add_argument("--out", default="docs/figures/figure5b.png")
+    parser.add_argument("--out", default=str(FIGURES / "figure5b.png"))
     args = parser.parse_args()
     base = load_spec(args.spec)
     limits = parse_levels(args.xlim)

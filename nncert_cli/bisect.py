@@ -27,6 +27,7 @@ class SearchResult:
     certificate: Certificate | None  # at w_star (None when even w = 0 fails)
     evaluations: int
     rel_tol: float
+    failure: Certificate | None = None  # at w_fail: why the level above w* failed
 
 
 def largest_certified(
@@ -47,6 +48,7 @@ def largest_certified(
 
     passed, cert = ok(w_start)
     lo, lo_cert, hi = (w_start, cert, None) if passed else (None, None, w_start)
+    hi_cert = None if passed else cert
     while lo is None:  # halve until a level certifies (or give up near 0)
         w = hi / 2.0
         if w < w_start * 1e-9:
@@ -54,12 +56,12 @@ def largest_certified(
             if zero_ok:
                 lo, lo_cert = 0.0, zero_cert
                 break
-            return SearchResult(0.0, 0.0, None, evals, rel_tol)
+            return SearchResult(0.0, 0.0, None, evals, rel_tol, zero_cert)
         passed, cert = ok(w)
         if passed:
             lo, lo_cert = w, cert
         else:
-            hi = w
+            hi, hi_cert = w, cert
     while hi is None:  # double until a level fails
         w = lo * 2.0
         if w > W_MAX:
@@ -68,15 +70,15 @@ def largest_certified(
         if passed:
             lo, lo_cert = w, cert
         else:
-            hi = w
+            hi, hi_cert = w, cert
     while hi - lo > rel_tol * hi:
         mid = (lo + hi) / 2.0
         passed, cert = ok(mid)
         if passed:
             lo, lo_cert = mid, cert
         else:
-            hi = mid
-    return SearchResult(lo, hi, lo_cert, evals, rel_tol)
+            hi, hi_cert = mid, cert
+    return SearchResult(lo, hi, lo_cert, evals, rel_tol, hi_cert)
 
 
 def parse_levels(text: str) -> list[float]:
@@ -85,14 +87,20 @@ def parse_levels(text: str) -> list[float]:
     try:
         if ":" in text:
             parts = [float(p) for p in text.split(":")]
-            if len(parts) != 3 or parts[2] <= 0 or parts[1] < parts[0]:
+            if len(parts) != 3:
                 raise ValueError
             start, stop, step = parts
+            if not step > 0:
+                raise ValueError(f"the step of the range {text!r} must be positive")
+            if stop < start:
+                raise ValueError(f"the range {text!r} ends before it starts (start:stop:step)")
             count = int(round((stop - start) / step)) + 1
             values = [start + i * step for i in range(count) if start + i * step <= stop + 1e-9 * step]
         else:
             values = [float(p) for p in text.split(",") if p.strip()]
-    except ValueError:
+    except ValueError as exc:
+        if str(exc).startswith("the "):
+            raise
         raise ValueError(f"expected a number, a list '10,20,50' or a range '10:100:10', got {text!r}") from None
     if not values or any(not (v > 0) or v != v or v == float("inf") for v in values):
         raise ValueError(f"limits must be positive finite numbers, got {text!r}")

@@ -55,7 +55,7 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
     A claim that is not a proof (Lemma 1 with a sampled gain) is reported as not certified,
     with the claim beside it, so that status and exit code always agree."""
     bounds = {"x": cert.x_bar / spec.scale, "y": cert.y_bar / spec.scale, "u": cert.u_bar}
-    status, reason = cert.status, _named(cert.reason, spec)
+    status, reason = cert.status, named_reason(cert.reason, spec)
     if cert.claims and not cert.sound:
         status, reason = NOT_CERTIFIED, f"{reason}, but with a sampled (lower-bound) gain: not a proof"
     signal, index = spec.watch
@@ -96,7 +96,7 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
     return doc
 
 
-def _named(reason: str, spec: Spec) -> str:
+def named_reason(reason: str, spec: Spec) -> str:
     """'x[2] bound exceeds its limit' -> 'x[2] (theta) bound exceeds its limit'."""
     match = re.match(r"^x\[(\d+)\]", reason)
     if match and int(match[1]) < len(spec.state_names) and spec.state_names[int(match[1])] != f"x{match[1]}":

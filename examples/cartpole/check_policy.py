@@ -87,10 +87,14 @@ def main(argv=None) -> int:
     n_ok = int(alive.sum())
     print(f"(a) nonlinear closed loop, {args.n_init} initial states in U[-0.05,0.05]^4, {args.steps} steps:")
     print(f"    success {n_ok}/{args.n_init}")
-    print(f"    max |theta| = {np.rad2deg(max_abs[:, 2].max()):.4f} deg,  max |eta| = {max_abs[:, 0].max():.4f} m,"
-          f"  max |u| = {max_abs_u:.4f} N")
-    print(f"    last {tail} steps: max |eta| = {tail_max[alive, 0].max() if n_ok else np.nan:.6f} m,"
-          f"  max |theta| = {np.rad2deg(tail_max[alive, 2].max()) if n_ok else np.nan:.3e} deg")
+    print(
+        f"    max |theta| = {np.rad2deg(max_abs[:, 2].max()):.4f} deg,  max |eta| = {max_abs[:, 0].max():.4f} m,"
+        f"  max |u| = {max_abs_u:.4f} N"
+    )
+    print(
+        f"    last {tail} steps: max |eta| = {tail_max[alive, 0].max() if n_ok else np.nan:.6f} m,"
+        f"  max |theta| = {np.rad2deg(tail_max[alive, 2].max()) if n_ok else np.nan:.3e} deg"
+    )
     ok &= n_ok == args.n_init
 
     # (b) equilibrium of the linearised closed loop: A x* + B pi(x*) = x* with x* = [eta*, 0, 0, 0]
@@ -133,8 +137,10 @@ def main(argv=None) -> int:
     eig = np.linalg.eigvals(Acl)
     rho = float(np.max(np.abs(eig)))
     print(f"(c) K0 = {K0[0]}  (N per unit of [eta, eta_dot, theta, theta_dot])")
-    print(f"    active ReLUs: layer1 {int((z1 > 0).sum())}/16, layer2 {int((z2 > 0).sum())}/16;"
-          f" min |pre-activation| at x* = {margin:.3e}")
+    print(
+        f"    active ReLUs: layer1 {int((z1 > 0).sum())}/16, layer2 {int((z2 > 0).sum())}/16;"
+        f" min |pre-activation| at x* = {margin:.3e}"
+    )
     print(f"    eig(A + B K0) = {eig}")
     print(f"    |eig| = {np.abs(eig)}")
     print(f"    rho(A + B K0) = {rho:.6f}  ->  {'OK' if rho < 1 else 'FAIL'}")

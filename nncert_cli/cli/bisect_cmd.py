@@ -17,7 +17,7 @@ from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.ksearch import tune_k
 from nncert_cli.methods import METHODS, parse_methods
-from nncert_cli.report import schema, units
+from nncert_cli.report import named_reason, schema, units
 from nncert_cli.support import support_certificate
 
 CERTIFY_METHODS = tuple(METHODS)
@@ -44,7 +44,7 @@ ALL_METHODS = CERTIFY_METHODS + tuple(BREAKING_METHODS)
 )
 @click.option(
     "--mc-steps",
-    type=int,
+    type=click.IntRange(min=1),
     default=200_000,
     show_default=True,
     help="Monte Carlo steps per level tried (method montecarlo).",
@@ -58,9 +58,12 @@ def bisect(spec, xlim, methods, tol, tune_k, mc_steps, as_json, plot):
     spec = resolve_spec(spec)
     try:
         limits = parse_levels(xlim)
+    except ValueError as exc:
+        raise NNCertError(f"--xlim: {exc}") from None
+    try:
         names = parse_methods(methods, ALL_METHODS)
     except ValueError as exc:
-        raise NNCertError(f"--xlim/--method: {exc}") from None
+        raise NNCertError(f"--method: {exc}") from None
     if not (0 < tol < 1):
         raise NNCertError(f"--tol: expected a number in (0, 1), got {tol:g}")
     setup = prepare(spec.problem)
@@ -153,6 +156,8 @@ def breaking_entry(name: str, spec, x_lim: float, tol: float, mc_steps: int) -> 
 
 def method_entry(found, spec) -> dict:
     entry = {"w_star": found.w_star, "w_fail": found.w_fail, "evaluations": found.evaluations}
+    if found.failure is not None:
+        entry["reason_at_w_fail"] = named_reason(found.failure.reason, spec)
     cert = found.certificate
     if cert is not None:
         signal, index = spec.watch

@@ -28,6 +28,17 @@ class InputError(click.ClickException):
 
 
 class NNCertGroup(click.Group):
+    def main(self, *args, **kwargs):
+        # click prints usage errors over several lines; nncert promises one.
+        try:
+            return super().main(*args, standalone_mode=False, **kwargs) or 0
+        except click.exceptions.Abort:
+            click.echo("Error: aborted", err=True)
+            sys.exit(EXIT_FAIL)
+        except click.ClickException as exc:
+            click.echo(f"Error: {' '.join(exc.format_message().split())}", err=True)
+            sys.exit(exc.exit_code)
+
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)

@@ -46,4 +46,6 @@ def certificate_summary(doc: dict, spec: Spec) -> str:
         f"status [{STATUS_STYLE.get(status, '')}]{status}[/] ({doc['reason']}), {doc['iterations']} iteration(s)\n"
         f"K = {K}, rho(A + B K C) = {fmt(doc['rho'])}\n"
         f"units: x, y, w in {spec.unit}; u in the policy's output units"
+        + ("" if any(v is not None for s in ("x", "y", "u") for v in doc["limits"][s])
+           else "\nno limits in the spec: this certifies the bounds above, nothing more")
     )

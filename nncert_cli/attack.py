@@ -370,7 +370,11 @@ class _Runner:
         """docs/method.md, "Attacks": try them all, keep the best."""
         s = self.settings
         w_inf, T, q = self.w_inf, self.T, self.problem.plant.q
-        cands = {"sign": w_inf * pattern, "sign-": -w_inf * pattern}
+        # The sign candidate is scored by the very evaluation `method='sign'` makes (a batch of
+        # one): batched matmuls round differently by batch size and CPU kernel, and `best` must
+        # never fall below `sign`, not even by an ulp.
+        sign = self.evaluate({"sign": w_inf * pattern}, log=False)
+        cands = {"sign-": -w_inf * pattern}
         if s.square_freqs > 0 and s.square_phases > 0:
             omega_r = resonance(self.problem.plant, self.K, self.target, T=T)
             omegas = np.clip(omega_r * np.geomspace(0.5, 2.0, s.square_freqs), np.pi / T, np.pi)
@@ -382,8 +386,10 @@ class _Runner:
             self.log.append((f"square(omega={omegas[f]:.4g}, phase={phases[ph]:.3g})", float(square.score[i])))
             cands["square"] = square.w[i]
         scored = self.evaluate(cands, log=False)
+        self.log.append(("sign", float(sign.score[0])))
         self.log.extend((n, float(v)) for n, v in zip(scored.names, scored.score) if n != "square")
-        best = scored.pick(scored.top())
+        i = scored.top()
+        best = scored.pick(i) if scored.score[i] > sign.score[0] else sign
         best = self.adjoint_iteration(best)
         return self.pgd(best)
 

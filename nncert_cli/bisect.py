@@ -107,7 +107,7 @@ def parse_levels(text: str) -> list[float]:
     return values
 
 
-SOUND_CERTIFIERS = ("alg1", "support", "lemma1")
+SOUND_CERTIFIERS = ("alg1", "support", "lemma1", "tight")
 ATTACKS = ("attack", "attack-sign")
 
 

@@ -8,6 +8,7 @@ from nncert_cli.certify import Setup, algorithm1
 from nncert_cli.lipschitz import lemma1
 from nncert_cli.problem import Certificate, Problem
 from nncert_cli.support import support_certificate
+from nncert_cli.tight import tight_certificate
 
 CertifyFn = Callable[[Problem, Setup], Certificate]
 
@@ -16,6 +17,8 @@ METHODS: dict[str, CertifyFn] = {
     "lemma1": lambda problem, setup: lemma1(problem, gamma="certified", setup=setup),
     "lemma1-sampled": lambda problem, setup: lemma1(problem, gamma="sampled", setup=setup),
     "support": lambda problem, setup: support_certificate(problem, setup=setup),
+    # Branch-and-bound residual over the reachable set, K fitted to the network over it.
+    "tight": lambda problem, setup: tight_certificate(problem, setup=setup),
 }
 
 

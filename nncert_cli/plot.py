@@ -9,6 +9,7 @@ from nncert_cli.errors import NNCertError
 COLORS = {
     "alg1": "tab:blue",
     "support": "tab:cyan",
+    "tight": "tab:green",
     "lemma1": "tab:red",
     "lemma1-sampled": "tab:orange",
     "attack": "black",

@@ -19,6 +19,7 @@ from nncert_cli.ksearch import tune_k
 from nncert_cli.methods import METHODS, parse_methods
 from nncert_cli.report import named_reason, schema, units
 from nncert_cli.support import support_certificate
+from nncert_cli.tight import tight_certificate
 
 CERTIFY_METHODS = tuple(METHODS)
 # Breaking methods: the smallest level an attack (or random search) finds that breaks the limit.
@@ -125,6 +126,7 @@ def bisect(spec, xlim, methods, tol, tune_k, mc_steps, as_json, plot):
 TUNABLE = {
     "alg1": lambda problem, setup, K: algorithm1(problem, K=K, setup=setup),
     "support": lambda problem, setup, K: support_certificate(problem, K=K, setup=setup),
+    "tight": lambda problem, setup, K: tight_certificate(problem, K=K, setup=setup),
 }
 
 

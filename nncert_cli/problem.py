@@ -86,11 +86,16 @@ class Certificate:
 
 
 def first_violation(limits: Limits, x_bar: Vector, y_bar: Vector, u_bar: Vector) -> str | None:
-    """'x[2] bound exceeds its limit' for the first violated limit, or None (numbers are in the
-    bounds themselves, in whatever units the caller reports them)."""
+    """'x[2] bound exceeds its limit by 6.5%' for the first violated limit, or None. The excess
+    is relative (bound / limit - 1), so it reads the same in every unit."""
     for name, bound, limit in (("x", x_bar, limits.x), ("y", y_bar, limits.y), ("u", u_bar, limits.u)):
         over = np.nonzero(~(bound <= limit))[0]
         if over.size:
             i = int(over[0])
-            return f"{name}[{i}] bound exceeds its limit"
+            b, lim = float(bound[i]), float(limit[i])
+            if not np.isfinite(b):
+                return f"{name}[{i}] bound exceeds its limit (bound not finite)"
+            if lim > 0:
+                return f"{name}[{i}] bound exceeds its limit by {100.0 * (b / lim - 1.0):.3g}%"
+            return f"{name}[{i}] bound exceeds its limit ({b:.4g} against {lim:g})"
     return None

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.certify import Setup, deviation_bounds, prepare, verdict
-from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem
+from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
@@ -30,6 +30,7 @@ from nncert_cli.types import Matrix, Vector
 SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the estimate; grows when the tile budget runs out
 SLACK_MAX = 0.1
 FIT_ROUNDS = 4
+TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
 
 
 class _Loop:
@@ -54,10 +55,11 @@ class _Loop:
     def bounds(self, u0_bar: Vector, a_ref: Vector):
         return deviation_bounds(self.resp, self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs)
 
-    def estimate(self, iterations: int = 200, rtol: float = 1e-6):
+    def estimate(self, iterations: int = 200, rtol: float = 1e-6) -> tuple[Vector, Vector, bool]:
         """The fixed point of u0_bar -> max |u0| at points of Y(u0_bar) (and a_ref -> a_bar):
-        a LOWER estimate of the certificate's fixed point (points of Y give lower bounds), or
-        None when it does not settle below the limits (then nothing larger can be proved)."""
+        a LOWER estimate of the certificate's fixed point (points of Y give lower bounds).
+        (u0_bar, a_ref, settled): settled is False when it ran far past the limits (then the
+        last iterate before that is returned, still useful to fit K on)."""
         m, na = self.problem.plant.m, self.problem.plant.na
         u, a = np.zeros(m), np.zeros(na)
         for _ in range(iterations):
@@ -65,13 +67,14 @@ class _Loop:
             pts = Y.points
             u_new = np.max(np.abs(self.setup.pi_tilde(pts) - pts @ self.K.T), axis=0)
             xi_bar, _, a_new = self.bounds(u, a)
-            if not (np.all(np.isfinite(u_new)) and np.all(np.isfinite(a_new))) or self.ratio(xi_bar, Y, u) > 1e3:
-                return None
+            finite = np.all(np.isfinite(u_new)) and np.all(np.isfinite(a_new))
+            if not finite or self.ratio(xi_bar, Y, u) > 10.0:
+                return u, a, False
             done = np.all(u_new <= u * (1 + rtol)) and np.all(a_new <= a * (1 + rtol))
             u, a = np.maximum(u, u_new), np.maximum(a, a_new)
             if done:
-                return u, a
-        return u, a
+                return u, a, True
+        return u, a, True
 
     def ratio(self, xi_bar: Vector, Y: ReachableSet, u0_bar: Vector) -> float:
         """How close the bounds come to the limits (max of bound / limit; > 1 is a violation),
@@ -97,13 +100,9 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[d
             loop = _Loop(problem, setup, K)
         except TailBoundError:
             break
-        est = loop.estimate()
-        if est is None:
-            history.append({"K": K, "score": np.inf})
-            break
-        u, a = est
+        u, a, settled = loop.estimate()
         Y = loop.at(u, a)
-        score = loop.ratio(loop.bounds(u, a)[0], Y, u)
+        score = loop.ratio(loop.bounds(u, a)[0], Y, u) if settled else np.inf
         history.append({"K": K, "score": score})
         if score < best_score:
             best, best_score = K, score
@@ -126,6 +125,7 @@ def tight_certificate(
     setup: Setup | None = None,
     fit: bool = True,
     max_tiles: int = MAX_TILES,
+    total_tiles: int = TOTAL_TILES,
 ) -> Certificate:
     """Certify with the branch-and-bound residual bound; K given, or fitted from K_d (fit=True),
     or K_d itself (fit=False)."""
@@ -158,17 +158,36 @@ def tight_certificate(
         loop = _Loop(problem, setup, K)
     except TailBoundError as exc:
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
-    est = loop.estimate()
-    u, a = est if est is not None else (np.zeros(plant.m), np.zeros(plant.na))
-    slack, history, jumps = SLACK, [], True
+    u, a, settled = loop.estimate()
+    if not settled:
+        # The estimate is a lower bound of what the proof needs at every u0_bar, so a proof
+        # below the limits would have stopped it there (up to sampling): report where it went.
+        xi_bar, e_bar, a_bar = loop.bounds(u, a)
+        last = dict(
+            x_bar=outward(np.abs(eq.x_star) + xi_bar),
+            y_bar=outward(np.abs(eq.y_star) + e_bar),
+            u_bar=outward(np.abs(eq.u_star) + loop.at(u, a).row_support + u),
+            u0_bar=u,
+            e_bar=e_bar,
+            a_bar=a,
+            horizon=loop.resp.T,
+        )
+        done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
+        if done is not None:
+            return result(*done, 0, **last)
+        return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
+    slack, history, jumps, jumped = SLACK, [], True, False
     last = {}
     for k in range(1, problem.max_iter + 1):
+        budget = min(max_tiles, total_tiles - tiles)
+        if budget < 1:
+            return result(INCONCLUSIVE, f"tile budget ({total_tiles} tiles in all) ran out", k, **last)
         # The candidate: slightly above the current value, so that a fixed point can be proved.
         u_c = outward((1.0 + slack) * u + 1e-12)
         a_c = (1.0 + slack) * a
         Y = loop.at(u_c, a_c)
         xi_bar, e_bar, a_bar = loop.bounds(u_c, a_c)
-        rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=slack / 4.0, max_tiles=max_tiles)
+        rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=slack / 4.0, max_tiles=budget)
         tiles += rb.tiles
         u_lo, u_hi = _control_range(K, Y, rb)
         last = dict(
@@ -182,6 +201,12 @@ def tight_certificate(
         )
         invariant = rb.proves(u_c) and np.all(a_bar <= a_c)
         done = verdict(problem, last, (rb.upper, xi_bar, e_bar, a_bar), invariant, "invariant support set found")
+        if done is not None and done[0] == NOT_CERTIFIED and jumped:
+            # An extrapolated candidate overshot into a limit: back to the plain iteration.
+            jumps, jumped = False, False
+            z = history[-1]
+            u, a = z[: plant.m], z[plant.m :]
+            continue
         if done is not None:
             return result(*done, k, **last)
         if rb.exhausted and np.all(rb.lower <= u_c) and np.all(a_bar <= a_c):
@@ -190,7 +215,7 @@ def tight_certificate(
             if slack > SLACK_MAX:
                 return result(
                     INCONCLUSIVE,
-                    f"tile budget ({max_tiles} tiles) ran out: the residual bound stayed at "
+                    f"tile budget ({budget} tiles) ran out: the residual bound stayed "
                     f"{_excess(rb.upper, u_c)} above the assumed u0_bar",
                     k,
                     **last,
@@ -198,6 +223,7 @@ def tight_certificate(
             continue
         history.append(np.concatenate([rb.upper, a_bar]))
         z = _extrapolate(history) if jumps else history[-1]
+        jumped = bool(np.any(z > history[-1]))
         u, a = np.maximum(u, z[: plant.m]), np.maximum(a, z[plant.m :])
     return result(
         INCONCLUSIVE,

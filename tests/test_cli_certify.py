@@ -45,7 +45,9 @@ def test_angle_bound_grows_with_the_attack_level():
 def test_not_certified_exits_one_and_names_the_limit():
     code, doc = certify_json("--w", "1000")
     assert code == 1 and doc["status"] == "not_certified"
-    assert doc["reason"] == "x[2] (theta) bound exceeds its limit"
+    assert doc["reason"].startswith("x[2] (theta) bound exceeds its limit by ")
+    bound, limit = doc["watch"]["bound"], doc["watch"]["limit"]
+    assert doc["reason"].endswith(f"by {100 * (bound / limit - 1):.3g}%")
 
 
 def test_table_goes_to_stderr_and_stdout_stays_empty():

@@ -42,7 +42,8 @@ def test_scalar_plant_limit_just_below_bound_is_not_certified():
     limits = Limits(np.array([x_bar * (1 - 1e-6)]), np.array([np.inf]), np.array([np.inf]))
     cert = algorithm1(Problem(plant, linear_relu_policy(-0.7), limits, 0.3))
     assert cert.status == "not_certified"
-    assert cert.reason == "x[0] bound exceeds its limit"
+    # bound / limit = 1 / (1 - 1e-6): the reason says by how much, in percent.
+    assert cert.reason == "x[0] bound exceeds its limit by 0.0001%"
 
 
 def test_lemma1_on_linear_policy_has_zero_residual_gain():

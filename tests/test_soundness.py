@@ -21,9 +21,11 @@ from nncert_cli.bounds import crown, ibp
 from nncert_cli.certify import algorithm1
 from nncert_cli.montecarlo import montecarlo
 from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
+from nncert_cli.policy import Quantiser, make_policy
 from nncert_cli.problem import Limits, Problem
+from nncert_cli.simulate import closed_loop
 from nncert_cli.support import support_certificate
+from nncert_cli.tight import tight_certificate
 
 SETTINGS = AttackSettings(pgd_steps=6, adjoint_steps=3, square_freqs=6, square_phases=2)
 T = 300
@@ -140,3 +142,104 @@ def test_levels_scale_with_seed_not_with_state():
     a, b = random_loop(5), random_loop(5)
     assert np.array_equal(a.plant.A, b.plant.A) and a.w_inf == b.w_inf
     assert replace(a, w_inf=1.0).w_inf == 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# The tight-residual certificate (tight.py) on loops with every feature at once.
+
+
+def random_general_loop(seed: int) -> Problem:
+    """A random loop with C != I, one to three attack channels (on the state and on the
+    measurement), optional model uncertainty (|d| <= Gamma |a|, a = [x; u]), saturation and
+    quantisation, and pi(0) != 0. A is built as M - B K C from a stable M, so the output
+    feedback K (carried by the network) stabilises it whatever C is."""
+    rng = np.random.default_rng(seed)
+    n, m = int(rng.integers(2, 5)), int(rng.integers(1, 3))
+    p = int(rng.integers(max(1, n - 1), n + 2))
+    q = int(rng.integers(1, 4))
+    M = rng.normal(size=(n, n))
+    M *= rng.uniform(0.3, 0.85) / max(np.abs(np.linalg.eigvals(M)).max(), 1e-9)
+    B = rng.normal(size=(n, m))
+    C = rng.normal(size=(p, n))
+    K = rng.normal(size=(m, p)) * 0.5
+    A = M - B @ K @ C
+    blocks = dict(B_w=rng.normal(size=(n, q)) * rng.uniform(0, 1), D_w=rng.normal(size=(p, q)), C=C)
+    if rng.random() < 0.4:
+        blocks.update(
+            B_d=np.eye(n),
+            C_a=np.vstack([np.eye(n), np.zeros((m, n))]),
+            D_au=np.vstack([np.zeros((n, m)), np.eye(m)]),
+            Gamma=rng.uniform(0, 0.02, size=(n, n + m)),
+        )
+    plant = make_plant(A, B, **blocks)
+    depth, width = int(rng.integers(1, 4)), int(rng.integers(4, 33))
+    layers = residual_mlp(rng, K, depth, width, scale=rng.uniform(0.05, 0.5))
+    layers[-1] = (layers[-1][0], layers[-1][1] + rng.normal(size=m) * 0.05)  # pi(0) != 0
+    clip = ([-3.0] * m, [3.0] * m) if rng.random() < 0.3 else None
+    quantiser = Quantiser(step=float(rng.choice([0.002, 0.01]))) if rng.random() < 0.3 else None
+    policy = make_policy(layers, clip=clip, quantiser=quantiser)
+    return Problem(plant, policy, Limits.none(plant), float(rng.uniform(0.001, 0.2)))
+
+
+def check_tight_instance(seed: int, stats: dict, attacks=("sign", "pgd", "best"), all_deltas: bool = True) -> None:
+    problem = random_general_loop(seed)
+    stats["instances"] += 1
+    cert = tight_certificate(problem)
+    if not cert.certified:
+        return
+    assert np.all(np.isfinite(cert.x_bar)) and cert.rho < 1.0
+    stats["certified"] += 1
+    plant = problem.plant
+    # The nominal plant and the extreme model errors d = Delta a, |Delta| <= Gamma.
+    deltas = [None]
+    if plant.has_uncertainty:
+        rng = np.random.default_rng(seed)
+        mixed = plant.Gamma * rng.choice([-1.0, 1.0], size=plant.Gamma.shape)
+        deltas += [mixed, plant.Gamma, -plant.Gamma] if all_deltas else [mixed]
+    worst = np.zeros(plant.n)
+    for Delta in deltas:
+        loop = closed_loop(problem, Delta=Delta)
+        for i in range(plant.n):
+            for name in attacks:
+                res = attack(problem, ("x", i), name, T=T, settings=SETTINGS, loop=loop)
+                stats["attacks"] += 1
+                assert np.all(res.peaks["x"] <= cert.x_bar), (seed, name, i)
+                assert np.all(res.peaks["y"] <= cert.y_bar) and np.all(res.peaks["u"] <= cert.u_bar), (seed, name)
+                worst = np.maximum(worst, res.peaks["x"])
+        mc = montecarlo(problem, ("x", 0), loop=loop, steps=10_000, dist="sign", seed=seed, trajectories=10)
+        stats["attacks"] += 1
+        assert np.all(mc.peaks["x"] <= cert.x_bar) and np.all(mc.peaks["u"] <= cert.u_bar)
+    stats["worst_ratio"] = max(stats["worst_ratio"], float(np.max(worst / cert.x_bar)))
+
+
+def run_tight_suite(seeds, **kw) -> dict:
+    stats = {"instances": 0, "certified": 0, "attacks": 0, "worst_ratio": 0.0}
+    for seed in seeds:
+        check_tight_instance(seed, stats, **kw)
+    print(
+        f"\ntight soundness: {stats['instances']} instances, {stats['certified']} certificates, "
+        f"{stats['attacks']} attacks, worst attack/bound ratio {stats['worst_ratio']:.7f}"
+    )
+    return stats
+
+
+def test_general_loops_have_every_feature():
+    loops = [random_general_loop(s) for s in range(12)]
+    assert any(lp.plant.has_uncertainty for lp in loops)
+    assert any(lp.policy.quantiser is not None for lp in loops)
+    assert any(lp.policy.clip_range is not None for lp in loops)
+    assert any(lp.plant.q > 1 for lp in loops) and any(lp.plant.p != lp.plant.n for lp in loops)
+    assert all(np.any(lp.policy(np.zeros(lp.plant.p)) != 0) for lp in loops)
+
+
+def test_tight_soundness_quick():
+    # The quick run: sign attacks on the nominal plant and one mixed-sign model error.
+    stats = run_tight_suite(range(12), attacks=("sign", "pgd"), all_deltas=False)
+    assert stats["certified"] >= 6
+    assert stats["worst_ratio"] > 0.2
+
+
+@pytest.mark.slow
+def test_tight_soundness_long():
+    stats = run_tight_suite(range(2000, 2150))
+    assert stats["certified"] >= 60

@@ -24,8 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nncert_cli.bounds import crown
+from nncert_cli.bounds import SupportSet, crown, crown_over
 from nncert_cli.policy import Policy
+from nncert_cli.support import measurement_support
 from nncert_cli.transfer import LoopResponse, outward
 from nncert_cli.types import Matrix, Vector
 
@@ -60,6 +61,7 @@ class ReachableSet:
         """rows: further directions (e.g. the rows of K) whose support is wanted as `row_support`."""
         o = resp.out_slices["y"]
         D, H, C = resp.D[o], resp.H[:, o], resp.C_all[o]
+        self._resp = resp
         self.p = directions.shape[1]
         self._rows = 0 if rows is None else rows.shape[0]
         if rows is not None:
@@ -79,6 +81,7 @@ class ReachableSet:
         self.set_bounds(np.zeros(H.shape[2]))
 
     def set_bounds(self, bounds: Vector) -> ReachableSet:
+        self.bounds = bounds
         h = outward(self._G @ bounds)
         self.box, self.offsets = h[: self.p], h[self.p :]  # |e_j| <= box_j, L_k e <= offsets_k
         k = self.offsets.size - 2 * self._rows
@@ -94,6 +97,10 @@ class ReachableSet:
         mixed = t * pts[self._pairs[:, 0]] + (1 - t) * pts[self._pairs[:, 1]]
         shrunk = (pts[None] * np.array([0.25, 0.5, 0.75])[:, None, None]).reshape(-1, self.p)
         return np.vstack([pts, mixed, shrunk, np.zeros((1, self.p))])
+
+    def support(self, L: np.ndarray) -> np.ndarray:
+        """h_Y(L) for rows L (k, p): exact, with the tail bound (support.measurement_support)."""
+        return measurement_support(self._resp, self.bounds)(L)
 
     def outside(self, center: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """Tiles (B, p) that a support halfspace separates from Y: min_tile L e > h_Y(L)."""
@@ -141,6 +148,9 @@ def residual_bound(
     """Branch and bound for max_{e in Y} |pi~(e) - K e| (per output), refined until every tile
     is below max(target, (1 + rel_tol) lower) or the tile budget runs out."""
     m, p = K.shape
+    # CROWN over Y itself (the support method's bound): sound, often enough on its own, and a
+    # cap on the tiles' answer when the tile budget runs out.
+    whole_u0, whole_lo, whole_hi = _whole_set_bounds(pi_tilde, K, Y)
     u_pts = pi_tilde(Y.points)
     lower = np.max(np.abs(u_pts - Y.points @ K.T), axis=0)
     # An absolute floor, far below any residual that matters: a residual that is exactly zero
@@ -153,7 +163,9 @@ def residual_bound(
     pool_c, pool_r, pool_u0 = np.zeros((0, p)), np.zeros((0, p)), np.zeros((0, m))
     pool_lo, pool_hi = np.zeros((0, m)), np.zeros((0, m))
     new_c, new_r = np.zeros((1, p)), Y.box[None].copy()
-    tiles, exhausted = 0, False
+    tiles, exhausted = 1, False
+    if np.all(whole_u0 <= target):
+        return ResidualBound(whole_u0, lower, whole_lo, whole_hi, tiles, False)
     while True:
         keep = ~Y.outside(new_c, new_r)
         new_c, new_r = new_c[keep], new_r[keep]
@@ -183,15 +195,25 @@ def residual_bound(
         rest[worst] = False
         pool_c, pool_r, pool_u0 = pool_c[rest], pool_r[rest], pool_u0[rest]
         pool_lo, pool_hi = pool_lo[rest], pool_hi[rest]
-    upper = pool_u0.max(axis=0, initial=0.0)
+    upper = np.minimum(outward(pool_u0.max(axis=0, initial=0.0)), whole_u0)
     return ResidualBound(
-        upper=outward(upper),
+        upper=upper,
         lower=lower,
-        u_lower=pool_lo.min(axis=0),  # the pool is never empty: no halfspace separates 0 from Y
-        u_upper=pool_hi.max(axis=0),
+        # The pool is never empty: no halfspace separates 0 from Y.
+        u_lower=np.maximum(pool_lo.min(axis=0), whole_lo),
+        u_upper=np.minimum(pool_hi.max(axis=0), whole_hi),
         tiles=tiles,
         exhausted=exhausted,
     )
+
+
+def _whole_set_bounds(pi_tilde: Policy, K: Matrix, Y: ReachableSet):
+    """|pi~(e) - K e| <= u0 and lo <= pi~(e) <= hi on all of Y, by CROWN over Y (support.py)."""
+    lb = crown_over(pi_tilde, SupportSet(Y.support, Y.p))
+    K_L, b_L, K_U, b_U = lb.K_L[0], lb.b_L[0], lb.K_U[0], lb.b_U[0]
+    linear = np.maximum(Y.support(K_U - K) + b_U, Y.support(K_L - K) - b_L)
+    ranged = np.maximum(np.abs(lb.lower[0]), np.abs(lb.upper[0])) + Y.support(K)
+    return outward(np.minimum(linear, ranged)), lb.lower[0], lb.upper[0]
 
 
 def _tile_bounds(pi_tilde: Policy, K: Matrix, centers: np.ndarray, radii: np.ndarray):

@@ -1,9 +1,12 @@
-"""Bounds of a ReLU MLP over input boxes: IBP, CROWN and interval Jacobians, in float64.
+"""Bounds of an MLP over input boxes: IBP, CROWN and interval Jacobians, in float64.
 
-All functions are vectorised over a leading batch of boxes: `center` and `radius` have shape
-(B, p) and every result has the batch axis first. CROWN follows Zhang et al. 2018 (backward
-linear relaxation with the adaptive lower slope); the intermediate pre-activation bounds are
-themselves CROWN bounds, so every layer is as tight as the method allows.
+All functions take a Network (layers with their activations; a Policy's is `policy.network`) and
+are vectorised over a leading batch of boxes: `center` and `radius` have shape (B, p) and every
+result has the batch axis first. CROWN follows Zhang et al. 2018 (backward linear relaxation:
+for relu the adaptive lower slope, for tanh / sigmoid tangent and chord lines; activations.py);
+the intermediate pre-activation bounds are themselves CROWN bounds, so every layer is as tight
+as the method allows. The activation-specific parts (value, derivative and line bounds over an
+interval) live in activations.py, each sound for the exact function despite libm's rounding.
 """
 
 from __future__ import annotations
@@ -12,7 +15,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nncert_cli.policy import Layer, Policy
+from nncert_cli.policy import Network, Policy
+
+
+def _network(net) -> Network:
+    # A bare tuple of layers says nothing about its activations: never assume relu.
+    if not isinstance(net, Network):
+        raise TypeError(f"expected a Network (layers with their activations), got {type(net).__name__}")
+    return net
 
 
 class BoxSet:
@@ -74,50 +84,52 @@ class LinearBounds:
     upper: np.ndarray
 
 
-def ibp(layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Interval bound propagation: (lower, upper) of the network output, each (B, m)."""
+def ibp(net: Network, center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Interval bound propagation: (lower, upper) of the network output, each (B, m).
+
+    Every activation is nondecreasing, so [sigma(l), sigma(u)] bounds it (activations.py).
+    """
+    net = _network(net)
     c, r = np.atleast_2d(center), np.atleast_2d(radius)
-    for k, (W, b) in enumerate(layers):
+    for k, (W, b) in enumerate(net.layers):
         c, r = c @ W.T + b, r @ np.abs(W).T
-        if k < len(layers) - 1:
-            lo, hi = np.maximum(c - r, 0.0), np.maximum(c + r, 0.0)
+        if k < len(net.activations):
+            lo, hi = net.activations[k].interval(c - r, c + r)
             c, r = (lo + hi) / 2.0, (hi - lo) / 2.0
     return c - r, c + r
 
 
-def preactivation_bounds(
-    layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray
-) -> list[tuple[np.ndarray, np.ndarray]]:
+def preactivation_bounds(net: Network, center: np.ndarray, radius: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """CROWN bounds (l, u) on the pre-activation of every hidden layer over boxes, each (B, n_k)."""
-    return _preactivation_bounds(layers, BoxSet(center, radius))
+    return _preactivation_bounds(_network(net), BoxSet(center, radius))
 
 
-def _preactivation_bounds(layers, inputs) -> list[tuple[np.ndarray, np.ndarray]]:
-    W1, b1 = layers[0]
+def _preactivation_bounds(net: Network, inputs) -> list[tuple[np.ndarray, np.ndarray]]:
+    W1, b1 = net.layers[0]
     lam = np.broadcast_to(W1, (inputs.batch, *W1.shape))
     z, rad = inputs.center_term(lam) + b1, inputs.radius_term(lam)
     bounds = [(z - rad, z + rad)]
-    for k in range(1, len(layers) - 1):
-        lb = _backward(layers[: k + 1], bounds, inputs)
+    for k in range(1, len(net.layers) - 1):
+        lb = _backward(net, k + 1, bounds, inputs)
         bounds.append((lb.lower, lb.upper))
     return bounds
 
 
-def crown(policy_or_layers: Policy | tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> LinearBounds:
+def crown(policy_or_net: Policy | Network, center: np.ndarray, radius: np.ndarray) -> LinearBounds:
     """CROWN linear bounds of the network output over the boxes |y - center| <= radius.
 
     Given a Policy, the bounds are those of pi itself: its continuous part (saturation included)
     widened by the quantisation error, since q(v) - v lies in a known interval.
     """
-    return crown_over(policy_or_layers, BoxSet(center, radius))
+    return crown_over(policy_or_net, BoxSet(center, radius))
 
 
-def crown_over(policy_or_layers: Policy | tuple[Layer, ...], inputs: BoxSet | SupportSet) -> LinearBounds:
+def crown_over(policy_or_net: Policy | Network, inputs: BoxSet | SupportSet) -> LinearBounds:
     """CROWN over any input set with a support function (a batch of boxes, or a SupportSet)."""
-    policy = policy_or_layers if isinstance(policy_or_layers, Policy) else None
-    layers = policy.relaxable_layers if policy is not None else policy_or_layers
-    bounds = _preactivation_bounds(layers, inputs)
-    lb = _backward(layers, bounds, inputs)
+    policy = policy_or_net if isinstance(policy_or_net, Policy) else None
+    net = policy.network if policy is not None else _network(policy_or_net)
+    bounds = _preactivation_bounds(net, inputs)
+    lb = _backward(net, len(net.layers), bounds, inputs)
     if policy is None:
         return lb
     off = 0.0 if policy.offset is None else policy.offset
@@ -145,8 +157,10 @@ def crown_over(policy_or_layers: Policy | tuple[Layer, ...], inputs: BoxSet | Su
     return LinearBounds(lb.K_L, b_L, lb.K_U, b_U, lower, upper)
 
 
-def _backward(layers, bounds, inputs) -> LinearBounds:
-    """Back-substitute the last layer of `layers` through the ReLU relaxations to the input."""
+def _backward(net: Network, depth: int, bounds, inputs) -> LinearBounds:
+    """Back-substitute layer `depth` - 1 of `net` (its output before any activation) through the
+    activation relaxations of the layers below it to the input."""
+    layers = net.layers[:depth]
     W_last, b_last = layers[-1]
     batch = inputs.batch
     lam_U = np.broadcast_to(W_last, (batch, *W_last.shape)).copy()
@@ -154,13 +168,18 @@ def _backward(layers, bounds, inputs) -> LinearBounds:
     const_U = np.broadcast_to(b_last, (batch, b_last.shape[0])).copy()
     const_L = const_U.copy()
     for k in range(len(layers) - 2, -1, -1):
-        slope_up, icpt_up, slope_lo = _relu_relaxation(*bounds[k])
+        # a_L z + c_L <= sigma_k(z) <= a_U z + c_U over the pre-activation bounds of layer k.
+        slope_lo, icpt_lo, slope_up, icpt_up = net.activations[k].relaxation(*bounds[k])
         # Upper bound: positive coefficients take the upper relaxation, negative the lower one.
         pos, neg = np.maximum(lam_U, 0.0), np.minimum(lam_U, 0.0)
         const_U = const_U + np.einsum("bij,bj->bi", pos, icpt_up)
+        if np.any(icpt_lo):  # relu's lower line passes through 0: skip the zero term
+            const_U = const_U + np.einsum("bij,bj->bi", neg, icpt_lo)
         lam_U = pos * slope_up[:, None, :] + neg * slope_lo[:, None, :]
         pos, neg = np.maximum(lam_L, 0.0), np.minimum(lam_L, 0.0)
         const_L = const_L + np.einsum("bij,bj->bi", neg, icpt_up)
+        if np.any(icpt_lo):
+            const_L = const_L + np.einsum("bij,bj->bi", pos, icpt_lo)
         lam_L = neg * slope_up[:, None, :] + pos * slope_lo[:, None, :]
         W, b = layers[k]
         const_U = const_U + lam_U @ b
@@ -172,31 +191,22 @@ def _backward(layers, bounds, inputs) -> LinearBounds:
     return LinearBounds(K_L=lam_L, b_L=const_L, K_U=lam_U, b_U=const_U, lower=lower, upper=upper)
 
 
-def _relu_relaxation(lo: np.ndarray, hi: np.ndarray):
-    """(upper slope, upper intercept, lower slope) of relu over [lo, hi], elementwise."""
-    active = lo >= 0.0
-    unstable = (lo < 0.0) & (hi > 0.0)
-    width = np.where(unstable, hi - lo, 1.0)
-    slope_up = np.where(active, 1.0, np.where(unstable, hi / width, 0.0))
-    icpt_up = np.where(unstable, -lo * hi / width, 0.0)
-    # Adaptive lower slope (CROWN-Ada): 1 when the neuron is more on than off.
-    slope_lo = np.where(active, 1.0, np.where(unstable & (hi >= -lo), 1.0, 0.0))
-    return slope_up, icpt_up, slope_lo
-
-
-def jacobian_bounds(layers: tuple[Layer, ...], center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def jacobian_bounds(net: Network, center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Elementwise interval [J_lo, J_hi] (each (B, m, p)) containing every (Clarke) Jacobian of
-    the network over the boxes, from interval products with each ReLU's derivative in {0, [0,1], 1}.
+    the network over the boxes, from interval products with each activation's derivative interval
+    over its pre-activation bounds (relu: {0}, [0, 1] or {1}; tanh / sigmoid: their derivative's
+    range, activations.py).
     """
+    net = _network(net)
+    layers = net.layers
     c, r = np.atleast_2d(center), np.atleast_2d(radius)
-    bounds = preactivation_bounds(layers, c, r)
+    bounds = preactivation_bounds(net, c, r)
     W1 = layers[0][0]
     mid = np.broadcast_to(W1, (c.shape[0], *W1.shape)).copy()
     rad = np.zeros_like(mid)
     for k in range(1, len(layers)):
-        z_lo, z_hi = bounds[k - 1]
-        d_lo = (z_lo > 0.0).astype(np.float64)[:, :, None]
-        d_hi = (z_hi > 0.0).astype(np.float64)[:, :, None]
+        d_lo, d_hi = net.activations[k - 1].derivative_interval(*bounds[k - 1])
+        d_lo, d_hi = d_lo[:, :, None], d_hi[:, :, None]
         lo_a, hi_a = mid - rad, mid + rad
         cands = np.stack([d_lo * lo_a, d_lo * hi_a, d_hi * lo_a, d_hi * hi_a])
         lo, hi = cands.min(axis=0), cands.max(axis=0)

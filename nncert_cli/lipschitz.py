@@ -28,7 +28,7 @@ def residual_gain(setup: Setup, K0: Matrix, y_inf: float, kind: str = "certified
     pi = setup.pi_tilde
     p = pi.n_in
     if kind == "certified":
-        J_lo, J_hi = jacobian_bounds(pi.relaxable_layers, np.zeros((1, p)), np.full((1, p), y_inf))
+        J_lo, J_hi = jacobian_bounds(pi.network, np.zeros((1, p)), np.full((1, p), y_inf))
         dev = np.maximum(np.abs(J_lo[0] - K0), np.abs(J_hi[0] - K0))
         return float(outward(dev.sum(axis=1)).max())
     rng = np.random.default_rng(seed)

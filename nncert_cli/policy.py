@@ -1,10 +1,11 @@
-"""The ReLU policy u = pi(y): an MLP with an optional saturation and quantisation of its output.
+"""The policy u = pi(y): an MLP with an optional saturation and quantisation of its output.
 
-    v = W_L relu(... relu(W_1 y + b_1) ...) + b_L      (input map and output scale folded in)
+    v = W_L sigma_{L-1}(... sigma_1(W_1 y + b_1) ...) + b_L   (input map and output scale folded in)
     u = quantise(clip(v, lo, hi)) + offset
 
-Saturation is written as two more ReLU layers, clip(v) = lo + relu(v - lo) - relu(v - hi), so the
-bound propagation treats it exactly (docs/method.md). Quantisation is not continuous: bounds widen by
+Each hidden layer has its own activation sigma_k (nncert_cli/activations.py: relu, tanh, sigmoid,
+leaky_relu, identity). Saturation is written as two more ReLU layers, clip(v) = lo + relu(v - lo)
+- relu(v - hi), so the bound propagation treats it exactly (docs/method.md). Quantisation is not continuous: bounds widen by
 its rounding error, and Lipschitz methods refuse it. `offset` is zero for a loaded policy; the
 equilibrium shift (docs/method.md, "The loop") sets it to -pi(y*).
 """
@@ -16,10 +17,68 @@ from functools import cached_property
 
 import numpy as np
 
+from nncert_cli.activations import RELU, Activation, parse_activation
 from nncert_cli.errors import PolicyError
 from nncert_cli.types import Matrix, Vector
 
-Layer = tuple[Matrix, Vector]  # (W, b) of one affine layer; a ReLU follows all but the last
+Layer = tuple[Matrix, Vector]  # (W, b) of one affine layer; an activation follows all but the last
+
+
+@dataclass(frozen=True)
+class Network:
+    """Affine layers with activations[k] applied after layers[k], for every layer but the last.
+
+    What bound propagation (bounds.py) takes: a Policy's continuous part is one (`Policy.network`).
+    """
+
+    layers: tuple[Layer, ...]
+    activations: tuple[Activation, ...]
+
+    def __post_init__(self):
+        if len(self.activations) != len(self.layers) - 1:
+            raise PolicyError(
+                f"a network of {len(self.layers)} layers needs {len(self.layers) - 1} hidden activations, "
+                f"got {len(self.activations)}"
+            )
+
+    @property
+    def n_in(self) -> int:
+        return self.layers[0][0].shape[1]
+
+    @property
+    def n_out(self) -> int:
+        return self.layers[-1][0].shape[0]
+
+    def __call__(self, y: np.ndarray) -> np.ndarray:
+        """The network's output at y (..., p), float64."""
+        h = np.asarray(y, dtype=np.float64)
+        for (W, b), act in zip(self.layers, self.activations):
+            h = act(h @ W.T + b)
+        W, b = self.layers[-1]
+        return h @ W.T + b
+
+    def float_error(self, magnitude: np.ndarray) -> np.ndarray:
+        """A bound on the float64 rounding error of evaluating the network at inputs with
+        |y| <= magnitude ((B, p) -> (B, m)).
+
+        Affine layers: the standard model |fl(a.b) - a.b| <= n eps |a|.|b| (n + 2 roundings with
+        the bias). An activation maps an error e on its input to lipschitz * e, plus its own
+        evaluation error (activations.py: zero for relu and identity, an ulp of a z for
+        leaky_relu, the libm allowance for tanh and sigmoid). `mag` bounds each computed value.
+        """
+        eps = np.finfo(np.float64).eps
+        mag = np.atleast_2d(np.asarray(magnitude, dtype=np.float64))
+        err = np.zeros_like(mag)
+        for k, (W, b) in enumerate(self.layers):
+            exact = mag @ np.abs(W).T + np.abs(b)
+            err = err @ np.abs(W).T + (W.shape[1] + 2) * eps * exact
+            mag = exact + err
+            if k < len(self.activations):
+                act = self.activations[k]
+                own = act.eval_error(mag)
+                err = act.lipschitz * err + own
+                mag = act.magnitude(mag) + own
+        return err
 
 
 @dataclass(frozen=True)
@@ -76,15 +135,20 @@ class Quantiser:
 
 @dataclass(frozen=True)
 class Policy:
-    """A ReLU MLP from measurement y (p) to control u (m), all float64."""
+    """An MLP from measurement y (p) to control u (m), all float64.
+
+    activations[k] follows layers[k] (one per hidden layer; none for a single affine layer).
+    """
 
     layers: tuple[Layer, ...]
+    activations: tuple[Activation, ...] = ()
     clip_lo: Vector | None = None
     clip_hi: Vector | None = None
     quantiser: Quantiser | None = None
     offset: Vector | None = field(default=None)
 
     def __post_init__(self):
+        Network(self.layers, self.activations)  # validates one activation per hidden layer
         self.clip_range  # noqa: B018 -- validates the saturation against the quantiser's levels
 
     @property
@@ -114,9 +178,13 @@ class Policy:
         return lo, hi
 
     @cached_property
-    def relaxable_layers(self) -> tuple[Layer, ...]:
-        """Affine layers (ReLU between) computing clip(v) + offset: the continuous part of pi."""
+    def network(self) -> Network:
+        """clip(v) + offset as one network: the continuous part of pi, what bounds.py propagates.
+
+        The saturation becomes two ReLU layers (module doc), the offset joins the last bias.
+        """
         layers = list(self.layers)
+        activations = list(self.activations)
         rng = self.clip_range
         if rng is not None:
             lo, hi = rng
@@ -124,16 +192,22 @@ class Policy:
             eye = np.eye(self.n_out)
             layers[-1] = (np.vstack([W, W]), np.concatenate([b - lo, b - hi]))
             layers.append((np.hstack([eye, -eye]), lo.copy()))
+            activations.append(RELU)
         if self.offset is not None:
             W, b = layers[-1]
             layers[-1] = (W, b + self.offset)
-        return tuple(layers)
+        return Network(tuple(layers), tuple(activations))
+
+    @property
+    def relaxable_layers(self) -> tuple[Layer, ...]:
+        """The affine layers of `network` (without their activations: use `network` to bound)."""
+        return self.network.layers
 
     def _net(self, y: np.ndarray) -> np.ndarray:
         h = np.asarray(y, dtype=np.float64)
         *hidden, (W, b) = self.layers
-        for Wk, bk in hidden:
-            h = np.maximum(h @ Wk.T + bk, 0.0)
+        for (Wk, bk), act in zip(hidden, self.activations):
+            h = act(h @ Wk.T + bk)
         return h @ W.T + b
 
     def _clipped(self, y: np.ndarray) -> np.ndarray:
@@ -158,7 +232,7 @@ class Policy:
     def jacobian(self, y: np.ndarray) -> np.ndarray:
         """d pi_c / dy at y (p,) -> (m, p), or at a batch (B, p) -> (B, m, p).
 
-        At a kink the inactive side is taken (a saturated output has derivative 0 at v = lo, 1 at
+        At a kink of relu / leaky_relu the inactive side is taken (a saturated output has derivative 0 at v = lo, 1 at
         v = hi, as clip(v) = lo + relu(v - lo) - relu(v - hi) gives with that rule).
         """
         h = np.asarray(y, dtype=np.float64)
@@ -166,10 +240,10 @@ class Policy:
         h = np.atleast_2d(h)
         J = np.broadcast_to(np.eye(self.n_in), (h.shape[0], self.n_in, self.n_in))
         *hidden, (W, b) = self.layers
-        for Wk, bk in hidden:
+        for (Wk, bk), act in zip(hidden, self.activations):
             z = h @ Wk.T + bk
-            J = ((z > 0)[:, :, None] * Wk) @ J
-            h = np.maximum(z, 0.0)
+            J = (act.derivative(z)[:, :, None] * Wk) @ J
+            h = act(z)
         J = W @ J
         rng = self.clip_range
         if rng is not None:
@@ -199,8 +273,8 @@ class Policy:
         layers, clip, off = self._torch_parts
         h = y
         *hidden, (W, b) = layers
-        for Wk, bk in hidden:
-            h = (h @ Wk.T + bk).clamp_min(0.0)
+        for (Wk, bk), act in zip(hidden, self.activations):
+            h = act.torch(h @ Wk.T + bk)
         u = h @ W.T + b
         if clip is not None:
             u = u.clamp(clip[0], clip[1])
@@ -210,29 +284,28 @@ class Policy:
 
     def float_error(self, magnitude: np.ndarray) -> np.ndarray:
         """A bound on the float64 rounding error of evaluating pi's network at inputs with
-        |y| <= magnitude ((B, p) -> (B, m)), from the standard model |fl(a.b) - a.b| <= n eps
-        |a|.|b|, layer by layer (ReLU and clip add no error)."""
-        eps = np.finfo(np.float64).eps
-        mag = np.atleast_2d(np.asarray(magnitude, dtype=np.float64))
-        err = np.zeros_like(mag)
-        for W, b in self.relaxable_layers:
-            exact = mag @ np.abs(W).T + np.abs(b)
-            err = err @ np.abs(W).T + (W.shape[1] + 2) * eps * exact
-            mag = exact + err
-        return err
+        |y| <= magnitude ((B, p) -> (B, m)): Network.float_error of `network` (the clip adds no
+        error: np.clip is exact)."""
+        return self.network.float_error(magnitude)
 
 
 def make_policy(
     layers: list[Layer],
     *,
+    activation: str | Activation | list[str | Activation] | tuple = "relu",
     input_offset: Vector | None = None,
     input_scale: Vector | None = None,
     output_scale: Vector | float | None = None,
     clip: tuple[Vector, Vector] | None = None,
     quantiser: Quantiser | None = None,
 ) -> Policy:
-    """Fold the input map v_in = (y - input_offset) * input_scale and the output scale into the net."""
+    """Fold the input map v_in = (y - input_offset) * input_scale and the output scale into the net.
+
+    activation: one activation for every hidden layer, or a list with one per hidden layer (names
+    as activations.parse_activation reads them, or Activation objects).
+    """
     layers = [(np.array(W, dtype=np.float64), np.array(b, dtype=np.float64)) for W, b in layers]
+    activations = hidden_activations(activation, len(layers) - 1)
     W1, b1 = layers[0]
     p = W1.shape[1]
     scale = np.ones(p) if input_scale is None else np.asarray(input_scale, dtype=np.float64)
@@ -249,4 +322,24 @@ def make_policy(
         hi = np.broadcast_to(np.asarray(clip[1], dtype=np.float64), (m,)).copy()
         if np.any(lo >= hi) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             raise PolicyError("policy.output.clip: expected finite [lo, hi] with lo < hi")
-    return Policy(layers=tuple(layers), clip_lo=lo, clip_hi=hi, quantiser=quantiser)
+    return Policy(layers=tuple(layers), activations=activations, clip_lo=lo, clip_hi=hi, quantiser=quantiser)
+
+
+def hidden_activations(activation, n_hidden: int) -> tuple[Activation, ...]:
+    """One Activation per hidden layer from a single name / Activation or a list of them."""
+
+    def one(a) -> Activation:
+        if isinstance(a, Activation):
+            return a
+        try:
+            return parse_activation(a)
+        except ValueError as exc:
+            raise PolicyError(f"policy.activation: {exc}") from None
+
+    if isinstance(activation, (list, tuple)):
+        if len(activation) != n_hidden:
+            raise PolicyError(
+                f"policy.activation: the network has {n_hidden} hidden layers, the list gives {len(activation)}"
+            )
+        return tuple(one(a) for a in activation)
+    return (one(activation),) * n_hidden

@@ -1,5 +1,15 @@
-"""Reading policy files: a plain torch state dict of an nn.Sequential of Linear/ReLU layers, or a
-stable-baselines3 PPO checkpoint (.zip), always with `weights_only=True`.
+"""Reading policy files into a PolicyFile (policy_file.py), never running code from them.
+
+  torch state dict (.pt, .pth: torch.save(model.state_dict()), loaded with weights_only=True):
+      the Linear layers of any module, applied in the order they were registered (nn.Sequential
+      keys '0.weight', '2.weight', ..., or names such as fc1, fc2, out under any wrapper prefix),
+      accepted when their shapes chain. A state dict does not record activations.
+  .safetensors (the safetensors package, no torch needed): the same tensors; the file does not
+      record their order, so it comes from Sequential indices or, for other names, from the one
+      order in which the shapes chain.
+  .onnx (policy_onnx.py, the optional onnx package): Gemm / MatMul + Add / activation chains.
+  stable-baselines3 .zip (policy_sb3.py): the deterministic actor, with its recorded activation.
+Refused, with a one-line reason: a pickled module (torch.save(model)), TorchScript, anything else.
 """
 
 from __future__ import annotations
@@ -7,6 +17,7 @@ from __future__ import annotations
 import io
 import json
 import re
+import struct
 import warnings
 import zipfile
 import zlib
@@ -16,33 +27,59 @@ import numpy as np
 
 from nncert_cli.errors import PolicyError, require_file
 from nncert_cli.policy import Layer
+from nncert_cli.policy_file import PolicyFile, check_chain
 
-_KEY = re.compile(r"^(?P<prefix>(?:.*\.)?)(?P<index>\d+)\.(?P<kind>weight|bias)$")
-_SB3_ACTOR = ("mlp_extractor.policy_net.", "action_net.")
+_SEQ = re.compile(r"^(?P<prefix>(?:.*\.)?)(?P<index>\d+)$")  # a module name ending in a Sequential index
+_SAFETENSORS_DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16}
+MAX_HEADER = 100_000_000  # bytes of a safetensors JSON header: far above any policy's
 
 
-def read_layers(path: Path, *, n_in: int, n_out: int) -> list[Layer]:
-    """The affine layers (W, b) of the policy file at `path`, checked against (n_in, n_out)."""
+def read_policy(path: Path, *, n_in: int, n_out: int) -> PolicyFile:
+    """The network in the policy file at `path`, checked to map n_in inputs to n_out outputs."""
     path = Path(path)
     require_file(path, "policy file", PolicyError)
     if path.stat().st_size == 0:
         raise PolicyError(f"policy file is empty: {path}")
+    suffix = path.suffix.lower()
+    if suffix == ".onnx":
+        from nncert_cli.policy_onnx import read_onnx
+
+        result = read_onnx(path)
+    elif suffix == ".safetensors":
+        result = PolicyFile(tuple(_module_layers(_safetensors(path), path, n_in, n_out, ordered=False)), None)
+    else:
+        result = _read_torch_or_zip(path, n_in, n_out)
+    check_chain(result.layers, path, n_in, n_out)
+    return result
+
+
+def read_layers(path: Path, *, n_in: int, n_out: int) -> list[Layer]:
+    """The affine layers (W, b) of the policy file at `path` (see read_policy)."""
+    return list(read_policy(path, n_in=n_in, n_out=n_out).layers)
+
+
+def _read_torch_or_zip(path: Path, n_in: int, n_out: int) -> PolicyFile:
     try:
         if zipfile.is_zipfile(path):
             with zipfile.ZipFile(path) as zf:
                 names = zf.namelist()
-                if "policy.pth" in names:
-                    layers = _sb3_layers(path, zf)
-                    return _checked(layers, path, n_in, n_out)
-                if "data" in names:  # SB3's other entries; a torch.save file has '<name>/data.pkl'
-                    raise PolicyError(f"{path}: SB3 checkpoint without policy.pth (nothing to certify)")
+                if "policy.pth" in names or "data" in names:  # SB3; a torch.save file has '<name>/data.pkl'
+                    from nncert_cli.policy_sb3 import read_sb3
+
+                    return read_sb3(path, zf, lambda raw: _torch_load(path, raw))
+                if any(re.match(r"^[^/]+/(code/|constants\.pkl$)", n) for n in names):
+                    raise PolicyError(
+                        f"{path}: a TorchScript module (torch.jit.save), which holds code; "
+                        "nncert reads weights only: save model.state_dict() instead"
+                    )
     except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError) as exc:
         raise PolicyError(f"{path}: corrupt zip archive ({exc})") from None
     state = _torch_load(path, path.read_bytes())
-    return _checked(_sequential_layers(state, path), path, n_in, n_out)
+    return PolicyFile(tuple(_module_layers(state, path, n_in, n_out, ordered=True)), None)
 
 
-def _torch_load(path: Path, raw: bytes) -> dict:
+def _torch_load(path: Path, raw: bytes) -> dict[str, np.ndarray]:
+    """A torch state dict of plain tensors, as float64 numpy arrays in the saved order."""
     import pickle
 
     import torch
@@ -59,8 +96,8 @@ def _torch_load(path: Path, raw: bytes) -> dict:
         wanted = re.search(r"GLOBAL ([\w.]+)", text)
         if wanted:
             raise PolicyError(
-                f"{path}: refused to load: the file asks to import {wanted[1]} "
-                "(a policy file must hold only tensors, never code)"
+                f"{path}: refused to load: the file asks to import {wanted[1]} (a policy file must hold only "
+                "tensors, never code; for a whole module saved with torch.save(model), save model.state_dict() instead)"
             ) from None
         detail = re.search(r"Unsupported operand \d+", text)
         raise PolicyError(
@@ -71,6 +108,7 @@ def _torch_load(path: Path, raw: bytes) -> dict:
         raise PolicyError(f"{path}: not a readable torch file ({type(exc).__name__})") from None
     if not isinstance(obj, dict):
         raise PolicyError(f"{path}: expected a state dict (a mapping of names to tensors), got {type(obj).__name__}")
+    out = {}
     for key, value in obj.items():
         if not isinstance(key, str):
             raise PolicyError(f"{path}: expected a state dict, but its keys must be strings (found {key!r:.40})")
@@ -82,67 +120,169 @@ def _torch_load(path: Path, raw: bytes) -> dict:
             raise PolicyError(
                 f"{path}: entry {key!r} has dtype {str(value.dtype).removeprefix('torch.')}, expected real numbers"
             )
-    return obj
+        out[key] = value.detach().to("cpu").double().numpy().copy()
+    return out
 
 
-def _sequential_layers(state: dict, path: Path) -> list[Layer]:
-    """Linear layers of an nn.Sequential, from keys like '0.weight', '2.bias' (any common prefix)."""
+def _safetensors(path: Path) -> dict[str, np.ndarray]:
+    """The tensors of a .safetensors file as float64 arrays, the header checked before any data."""
+    raw = path.read_bytes()
+    if len(raw) < 8:
+        raise PolicyError(f"{path}: not a safetensors file (shorter than its 8-byte header length)")
+    (size,) = struct.unpack("<Q", raw[:8])
+    if size > min(MAX_HEADER, len(raw) - 8):
+        raise PolicyError(f"{path}: malformed safetensors header (it claims {size} bytes; the file has {len(raw) - 8})")
+    try:
+        header = json.loads(raw[8 : 8 + size].decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        raise PolicyError(f"{path}: malformed safetensors header (not JSON)") from None
+    if not isinstance(header, dict):
+        raise PolicyError(f"{path}: malformed safetensors header (not a JSON object)")
+    data_len = len(raw) - 8 - size
+    for key, info in header.items():
+        if key == "__metadata__":
+            continue
+        if not (isinstance(info, dict) and {"dtype", "shape", "data_offsets"} <= set(info)):
+            raise PolicyError(f"{path}: malformed safetensors header entry {key!r:.60}")
+        dtype = info["dtype"]
+        if dtype not in _SAFETENSORS_DTYPES:
+            raise PolicyError(f"{path}: tensor {key!r:.60} has dtype {str(dtype):.12}, expected F64, F32 or F16")
+        shape, offsets = info["shape"], info["data_offsets"]
+        if not (isinstance(shape, list) and all(isinstance(d, int) and d >= 0 for d in shape)):
+            raise PolicyError(f"{path}: tensor {key!r:.60} has a malformed shape in the header")
+        if not (isinstance(offsets, list) and len(offsets) == 2 and all(isinstance(o, int) for o in offsets)):
+            raise PolicyError(f"{path}: tensor {key!r:.60} has malformed data offsets in the header")
+        need = int(np.prod(shape, dtype=object)) * np.dtype(_SAFETENSORS_DTYPES[dtype]).itemsize
+        if not (0 <= offsets[0] <= offsets[1] <= data_len) or offsets[1] - offsets[0] != need:
+            raise PolicyError(
+                f"{path}: tensor {key!r:.60} claims {need} bytes at offsets {offsets}, outside the file's {data_len}"
+            )
+    from safetensors import SafetensorError
+    from safetensors.numpy import load
+
+    try:
+        tensors = load(raw)
+    except (SafetensorError, ValueError, TypeError, OverflowError) as exc:
+        raise PolicyError(f"{path}: malformed safetensors file ({str(exc)[:80]})") from None
+    if not tensors:
+        raise PolicyError(f"{path}: the safetensors file holds no tensors")
+    return {k: np.asarray(v, dtype=np.float64) for k, v in tensors.items()}
+
+
+def _modules(state: dict[str, np.ndarray], path: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Tensors grouped by module name ('fc1', 'net.0'), in the order first seen."""
     if not state:
         raise PolicyError(f"{path}: the state dict is empty")
-    entries: dict[int, dict[str, object]] = {}
-    prefixes = set()
+    modules: dict[str, dict[str, np.ndarray]] = {}
     for key, tensor in state.items():
-        match = _KEY.match(key)
-        if match is None:
+        name, _, kind = key.rpartition(".")
+        if kind not in ("weight", "bias") or (not name and not kind):
             raise PolicyError(
-                f"{path}: unexpected tensor {key!r} (expected '<index>.weight' / '<index>.bias' of Linear layers)"
+                f"{path}: unexpected tensor {key!r} (expected the weight and bias of Linear layers, "
+                "e.g. '0.weight' / '0.bias' or 'fc1.weight' / 'fc1.bias')"
             )
+        modules.setdefault(name, {})[kind] = tensor
+    return modules
+
+
+def sequential_layers(state: dict[str, np.ndarray], path: Path) -> list[Layer]:
+    """Linear layers of an nn.Sequential, from keys like '0.weight', '2.bias' (any common prefix):
+    each two consecutive Linear layers must have exactly one module (the activation) between."""
+    modules = _modules(state, path)
+    for name in modules:
+        if _SEQ.match(name) is None:
+            raise PolicyError(f"{path}: unexpected tensor {name + '.weight'!r} (expected '<index>.weight' of Linear layers)")
+    return _sequential(modules, path)
+
+
+def _sequential(modules: dict[str, dict], path: Path) -> list[Layer]:
+    by_index, prefixes = {}, set()
+    for name, entry in modules.items():
+        match = _SEQ.match(name)
         prefixes.add(match["prefix"])
-        entries.setdefault(int(match["index"]), {})[match["kind"]] = tensor
+        by_index[int(match["index"])] = (name, entry)
     if len(prefixes) > 1:
         raise PolicyError(f"{path}: tensors come from more than one module ({', '.join(sorted(prefixes))})")
-    indices = sorted(entries)
+    indices = sorted(by_index)
     for a, b in zip(indices, indices[1:]):
         if b - a != 2:
             raise PolicyError(
                 f"{path}: layers {a} and {b} are not separated by exactly one activation "
-                "(expected nn.Sequential(Linear, ReLU, Linear, ...))"
+                "(expected nn.Sequential(Linear, activation, Linear, ...))"
             )
-    prefix = prefixes.pop()
-    return [_layer(entries[i], f"{prefix}{i}", path) for i in indices]
+    return [to_layer(by_index[i][1], by_index[i][0], path) for i in indices]
 
 
-def _sb3_layers(path: Path, zf: zipfile.ZipFile) -> list[Layer]:
-    """The deterministic actor of a stable-baselines3 ActorCriticPolicy: policy_net then action_net."""
-    _check_sb3_activation(path, zf)
-    state = _torch_load(path, zf.read("policy.pth"))
-    hidden = {k[len(_SB3_ACTOR[0]) :]: v for k, v in state.items() if k.startswith(_SB3_ACTOR[0])}
-    head = {k[len(_SB3_ACTOR[1]) :]: v for k, v in state.items() if k.startswith(_SB3_ACTOR[1])}
-    if not head:
-        raise PolicyError(f"{path}: no 'action_net' tensors in policy.pth (not an SB3 actor-critic checkpoint)")
-    layers = _sequential_layers(hidden, path) if hidden else []
-    return layers + [_layer(head, "action_net", path)]
+def _module_layers(state: dict[str, np.ndarray], path: Path, n_in: int, n_out: int, *, ordered: bool) -> list[Layer]:
+    """The Linear layers of a state dict in the order they apply (see the module doc).
+
+    ordered: the container kept the registration order (torch); a safetensors file does not.
+    """
+    modules = _modules(state, path)
+    if all(_SEQ.match(name) for name in modules):
+        return _sequential(modules, path)
+    names = list(modules)
+    layers = {name: to_layer(modules[name], name, path) for name in names}
+    if ordered:
+        order = names
+        if not _chains([layers[n] for n in order], n_in, n_out):
+            raise PolicyError(
+                f"{path}: the Linear layers, in the order saved, do not chain from {n_in} inputs to {n_out} "
+                f"outputs: {_listing(modules)}"
+            )
+        return [layers[n] for n in order]
+    orders = _chain_orders(layers, n_in, n_out)
+    if not orders:
+        raise PolicyError(
+            f"{path}: the Linear layers do not chain from {n_in} inputs to {n_out} outputs in any order: "
+            f"{_listing(modules)}"
+        )
+    if len(orders) > 1:
+        raise PolicyError(
+            f"{path}: the file does not record the order of its layers and their shapes allow more than one "
+            f"({_listing(modules)}): name them 0, 2, 4, ... as nn.Sequential does, or save a torch state dict"
+        )
+    return [layers[n] for n in orders[0]]
 
 
-def _check_sb3_activation(path: Path, zf: zipfile.ZipFile) -> None:
-    try:
-        data = json.loads(zf.read("data"))
-    except (KeyError, ValueError):
-        raise PolicyError(f"{path}: SB3 checkpoint without a readable 'data' entry") from None
-    kwargs = data.get("policy_kwargs", {}) if isinstance(data, dict) else {}
-    activation = kwargs.get("activation_fn") if isinstance(kwargs, dict) else None
-    # SB3's ActorCriticPolicy defaults to Tanh; only an explicit ReLU is certifiable here.
-    if not (isinstance(activation, str) and activation.endswith(".ReLU'>")):
-        found = activation if isinstance(activation, str) else "Tanh (SB3's default)"
-        raise PolicyError(f"{path}: the SB3 policy uses activation {found}; nncert certifies ReLU networks")
+def _chains(layers: list[Layer], n_in: int, n_out: int) -> bool:
+    sizes = [n_in] + [W.shape[0] for W, _ in layers]
+    takes = [W.shape[1] for W, _ in layers]
+    return takes == sizes[:-1] and sizes[-1] == n_out
 
 
-def _layer(entry: dict, name: str, path: Path) -> Layer:
+def _chain_orders(layers: dict[str, Layer], n_in: int, n_out: int) -> list[list[str]]:
+    """Up to two orders of all the layers in which the shapes chain from n_in to n_out."""
+    found: list[list[str]] = []
+
+    def extend(order: list[str], size: int) -> None:
+        if len(found) > 1:
+            return
+        if len(order) == len(layers):
+            if size == n_out:
+                found.append(order)
+            return
+        for name, (W, _) in layers.items():
+            if name not in order and W.shape[1] == size:
+                extend([*order, name], W.shape[0])
+
+    extend([], n_in)
+    return found
+
+
+def _listing(modules: dict[str, dict[str, np.ndarray]], limit: int = 12) -> str:
+    items = [f"{name}.{kind} {tuple(t.shape)}" for name, entry in modules.items() for kind, t in entry.items()]
+    more = f", ... ({len(items) - limit} more)" if len(items) > limit else ""
+    return ", ".join(items[:limit]) + more
+
+
+def to_layer(entry: dict, name: str, path: Path) -> Layer:
+    """(W, b) float64 from a module's 'weight' (out x in) and 'bias' (out,) arrays."""
     if "weight" not in entry or "bias" not in entry:
         missing = "weight" if "weight" not in entry else "bias"
         raise PolicyError(f"{path}: layer '{name}' has no {missing} tensor")
-    W = entry["weight"].detach().to("cpu").double().numpy()
-    b = entry["bias"].detach().to("cpu").double().numpy()
+    W = np.asarray(entry["weight"], dtype=np.float64)
+    b = np.asarray(entry["bias"], dtype=np.float64)
     if W.ndim != 2:
         raise PolicyError(
             f"{path}: '{name}.weight' has shape {tuple(W.shape)}, expected a 2-D Linear weight (not a Linear layer)"
@@ -154,19 +294,3 @@ def _layer(entry: dict, name: str, path: Path) -> Layer:
     if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
         raise PolicyError(f"{path}: layer '{name}' has NaN or infinite entries")
     return W.copy(), b.copy()
-
-
-def _checked(layers: list[Layer], path: Path, n_in: int, n_out: int) -> list[Layer]:
-    if layers[0][0].shape[1] != n_in:
-        raise PolicyError(
-            f"{path}: the first layer takes {layers[0][0].shape[1]} inputs, the spec's measurement y has {n_in}"
-        )
-    for k in range(1, len(layers)):
-        takes, gives = layers[k][0].shape[1], layers[k - 1][0].shape[0]
-        if takes != gives:
-            raise PolicyError(f"{path}: layer {k} takes {takes} inputs but layer {k - 1} gives {gives}")
-    if layers[-1][0].shape[0] != n_out:
-        raise PolicyError(
-            f"{path}: the last layer gives {layers[-1][0].shape[0]} outputs, the spec's control u has {n_out}"
-        )
-    return layers

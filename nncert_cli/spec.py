@@ -19,8 +19,10 @@ import yaml
 
 from nncert_cli.errors import SpecError, require_file
 from nncert_cli.plant import Plant, as_matrix, make_plant
+from nncert_cli.activations import Activation, parse_activation
 from nncert_cli.policy import Policy, Quantiser, make_policy
-from nncert_cli.policy_io import read_layers
+from nncert_cli.policy_file import PolicyFile
+from nncert_cli.policy_io import read_policy
 from nncert_cli.problem import Limits, Problem
 
 SCHEMA = 1
@@ -40,7 +42,7 @@ _TOP = {
     "data",
 }
 _PLANT = {"state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw"}
-_POLICY = {"file", "input", "output", "K_d"}
+_POLICY = {"file", "activation", "input", "output", "K_d"}
 _WATCH = re.compile(r"^(?P<signal>[xyu])\[(?P<index>\d+)\]$")
 SIMULATORS = ("cartpole",)
 
@@ -223,7 +225,8 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
 
 
 def _policy(raw: dict, policy_file: Path, plant: Plant) -> Policy:
-    layers = read_layers(policy_file, n_in=plant.p, n_out=plant.m)
+    read = read_policy(policy_file, n_in=plant.p, n_out=plant.m)
+    activations = _activations(raw.get("activation"), read, policy_file)
     inp = _mapping("policy.input", raw.get("input", {}), {"offset", "scale"})
     out = _mapping("policy.output", raw.get("output", {}), {"scale", "clip", "quantise"})
     offset = _vector("policy.input.offset", inp["offset"], plant.p) if "offset" in inp else None
@@ -238,10 +241,66 @@ def _policy(raw: dict, policy_file: Path, plant: Plant) -> Policy:
         if np.any(lo >= hi):
             raise SpecError("policy.output.clip: expected lo < hi")
         clip = (lo, hi)
+    if read.clip is not None:
+        clip = _with_file_clip(read, out_scale, clip, policy_file)
     quantiser = _quantiser(out["quantise"]) if "quantise" in out else None
     return make_policy(
-        layers, input_offset=offset, input_scale=in_scale, output_scale=out_scale, clip=clip, quantiser=quantiser
+        list(read.layers),
+        activation=activations,
+        input_offset=offset,
+        input_scale=in_scale,
+        output_scale=out_scale,
+        clip=clip,
+        quantiser=quantiser,
     )
+
+
+_ACTIVATION_HINT = "relu, tanh, sigmoid, leaky_relu(<slope>) or identity, or a list with one per hidden layer"
+
+
+def _activations(raw, read: PolicyFile, policy_file: Path) -> tuple[Activation, ...]:
+    """The hidden activations: recorded by the file, or declared by `policy.activation`.
+
+    A state dict records none, and nncert never assumes one: it must be declared. A declaration
+    for a file that records its own must agree with it.
+    """
+    n = read.n_hidden
+    declared = None
+    if raw is not None:
+        names = raw if isinstance(raw, list) else [raw] * n
+        if isinstance(raw, list) and len(raw) != n:
+            raise SpecError(f"policy.activation: the network has {n} hidden layers, the list gives {len(raw)}")
+        try:
+            declared = tuple(parse_activation(a) for a in names)
+        except ValueError as exc:
+            raise SpecError(f"policy.activation: {exc} (expected {_ACTIVATION_HINT})") from None
+    if read.activations is not None:
+        if declared is not None and declared != read.activations:
+            said = ", ".join(map(str, declared)) or "none"
+            has = ", ".join(map(str, read.activations))
+            raise SpecError(
+                f"policy.activation: the spec says {said}, but {policy_file.name} records {has} (remove the key to use the file's)"
+            )
+        return read.activations
+    if declared is None and n > 0:
+        raise SpecError(
+            f"policy.activation: {policy_file.name} is a {read.kind}, which does not record its activation "
+            f"functions: add `activation: relu` under `policy:` (or {_ACTIVATION_HINT.removeprefix('relu, ')})"
+        )
+    return declared or ()
+
+
+def _with_file_clip(read: PolicyFile, out_scale, clip, policy_file: Path):
+    """The file's own saturation (in network units) through the output scale, met with the spec's."""
+    s = np.ones(read.layers[-1][0].shape[0]) if out_scale is None else out_scale
+    lo, hi = np.minimum(s * read.clip[0], s * read.clip[1]), np.maximum(s * read.clip[0], s * read.clip[1])
+    if clip is not None:
+        lo, hi = np.maximum(lo, clip[0]), np.minimum(hi, clip[1])
+        if np.any(lo >= hi):
+            raise SpecError(
+                f"policy.output.clip: the range does not overlap the action range {policy_file.name} clips to"
+            )
+    return lo, hi
 
 
 def _quantiser(raw) -> Quantiser:

@@ -25,6 +25,7 @@ watch: theta
 simulator: cartpole            # the true nonlinear plant, for `--plant nonlinear`
 policy:
   file: ../nncert_cli/data/cartpole_policy.pt   # relative to this file
+  activation: relu             # a state dict does not record its activations: say which
   input:
     scale: [0.4166666666666667, 0.3333333333333333, 4.761904761904762, 0.3333333333333333]  # 1 / obs_scale
   output:

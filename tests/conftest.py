@@ -89,7 +89,7 @@ def base_spec(policy_file: str = "case_policy.pt") -> dict:
         "limits": {"x": {"theta": 50}},
         "attack": {"w_inf": 1.0},
         "watch": "theta",
-        "policy": {"file": policy_file},
+        "policy": {"file": policy_file, "activation": "relu"},
     }
 
 

@@ -9,6 +9,7 @@ binary and structural cases are generated here.
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import os
@@ -106,12 +107,25 @@ def sequential(*modules: torch.nn.Module) -> OrderedDict:
     return torch.nn.Sequential(*modules).state_dict()
 
 
+def sb3_global(name: str) -> str:
+    """policy_class's ':serialized:' entry as SB3 writes it: a pickle naming one class (protocol 0
+    GLOBAL opcode, base64), here built by hand so that the test needs no SB3."""
+    module, _, cls = name.rpartition(".")
+    return base64.b64encode(f"c{module}\n{cls}\n.".encode()).decode()
+
+
+BOX = "<class 'gymnasium.spaces.box.Box'>"
+
+
 def sb3_zip(
     *,
     activation: str | None = RELU,
     state: dict | None = None,
     data: bytes | None = None,
     with_policy: bool = True,
+    policy_class: str = "stable_baselines3.common.policies.ActorCriticPolicy",
+    action_space: dict | None = None,
+    extra_kwargs: dict | None = None,
 ) -> Callable[[Path], None]:
     """Write a stable-baselines3-like checkpoint by hand: a 'data' JSON and a 'policy.pth'."""
     if state is None:
@@ -126,10 +140,17 @@ def sb3_zip(
             "log_std": torch.zeros(1),
         }
     if data is None:
-        kwargs = {":type:": "<class 'dict'>", ":serialized:": "gAWVAAAA"}
+        kwargs = {":type:": "<class 'dict'>", ":serialized:": "gAWVAAAA", **(extra_kwargs or {})}
         if activation is not None:
             kwargs["activation_fn"] = activation
-        data = json.dumps({"policy_kwargs": kwargs, "n_envs": 1}).encode()
+        space = action_space or {":type:": BOX, "_shape": "[1]", "low": "[-inf]", "high": "[inf]"}
+        data = json.dumps({
+            "policy_class": {":type:": "<class 'abc.ABCMeta'>", ":serialized:": sb3_global(policy_class)},
+            "policy_kwargs": kwargs,
+            "action_space": space,
+            "observation_space": {":type:": BOX, "_shape": "[4]", "low": "[-inf -inf -inf -inf]"},
+            "n_envs": 1,
+        }).encode()
 
     def write(path: Path) -> None:
         buf = io.BytesIO()
@@ -347,9 +368,40 @@ state_dict_case("a whole nn.Module", torch.nn.Sequential(torch.nn.Linear(4, 8), 
                 "refused to load: the file asks to import torch.nn.modules.container.Sequential")
 
 # SB3-like checkpoints, built by hand.
+spec_case("state dict without policy.activation", {"policy": {"activation": DELETE}},
+          "policy.activation: case_policy.pt is a torch state dict, which does not record its activation",
+          "add `activation: relu` under `policy:`")
+spec_case("unknown activation", {"policy": {"activation": "gelu"}}, "policy.activation: unknown activation 'gelu'")
+spec_case("leaky_relu without its slope", {"policy": {"activation": "leaky_relu"}}, "leaky_relu needs its negative slope")
+spec_case("leaky_relu slope above 1", {"policy": {"activation": "leaky_relu(1.5)"}}, "slope must lie in [0, 1]")
+spec_case("activation list too long", {"policy": {"activation": ["relu", "tanh"]}},
+          "the network has 1 hidden layers, the list gives 2")
+spec_case("activation not a name", {"policy": {"activation": 3}}, "policy.activation: expected an activation name")
 policy_case("SB3 zip without policy.pth", sb3_zip(with_policy=False), "SB3 checkpoint without policy.pth")
-policy_case("SB3 zip with Tanh", sb3_zip(activation=TANH), "uses activation", "Tanh", "nncert certifies ReLU")
-policy_case("SB3 zip with default activation", sb3_zip(activation=None), "Tanh (SB3's default)")
+policy_case("SB3 zip with Tanh, spec says relu", sb3_zip(activation=TANH),
+            "the spec says relu, but case_policy.pt records tanh")
+policy_case("SB3 zip with the default (Tanh), spec says relu", sb3_zip(activation=None), "records tanh")
+policy_case("SB3 zip with ELU", sb3_zip(activation="<class 'torch.nn.modules.activation.ELU'>"),
+            "uses activation ELU", "nncert relaxes ReLU, Tanh")
+policy_case("SB3 zip of an unknown policy class", sb3_zip(policy_class="sb3_contrib.tqc.policies.TQCPolicy"),
+            "the SB3 policy class is sb3_contrib.tqc.policies.TQCPolicy")
+policy_case("SB3 zip of a CNN policy", sb3_zip(policy_class="stable_baselines3.common.policies.ActorCriticCnnPolicy"),
+            "policy class is stable_baselines3.common.policies.ActorCriticCnnPolicy")
+policy_case("SB3 zip with a Discrete action space",
+            sb3_zip(action_space={":type:": "<class 'gymnasium.spaces.discrete.Discrete'>", "n": "2"}),
+            "action space is gymnasium.spaces.discrete.Discrete", "continuous (Box)")
+policy_case("SB3 zip with an unreadable action bound",
+            sb3_zip(action_space={":type:": BOX, "_shape": "[1]", "low": "[-1. ...]", "high": "[1.]"}),
+            "SB3 action_space.low is not readable")
+policy_case("SB3 zip with an unknown policy_kwargs entry", sb3_zip(extra_kwargs={"features_extractor_class": "X"}),
+            "policy_kwargs has 'features_extractor_class'")
+policy_case("SB3 zip without policy_class", sb3_zip(data=b'{"policy_kwargs": {}}'), "without a readable policy_class")
+policy_case("SB3 zip with a squashing PPO", sb3_zip(extra_kwargs={"squash_output": "True"}), "squashes its output")
+policy_case("SB3 SAC zip without actor.mu", sb3_zip(policy_class="stable_baselines3.sac.policies.SACPolicy",
+                                                    action_space={":type:": BOX, "low": "[-2.]", "high": "[2.]"}),
+            "no 'actor.mu' tensors")
+policy_case("SB3 SAC zip with an unbounded action space",
+            sb3_zip(policy_class="stable_baselines3.sac.policies.SACPolicy"), "action space is unbounded")
 policy_case("SB3 zip with broken data", sb3_zip(data=b"{not json"), "without a readable 'data' entry")
 policy_case("SB3 zip without action_net", sb3_zip(state={"mlp_extractor.policy_net.0.weight": torch.zeros(8, 4),
                                                          "mlp_extractor.policy_net.0.bias": torch.zeros(8)}),

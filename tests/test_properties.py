@@ -40,7 +40,7 @@ def test_crown_and_ibp_contain_sampled_outputs(seed, depth, width, clip, quant):
     upper_lin = np.einsum("bij,bsj->bsi", lb.K_U, y) + lb.b_U[:, None]
     lower_lin = np.einsum("bij,bsj->bsi", lb.K_L, y) + lb.b_L[:, None]
     assert np.all(u <= upper_lin + tol) and np.all(u >= lower_lin - tol)
-    lo, hi = ibp(policy.relaxable_layers, center, radius)
+    lo, hi = ibp(policy.network, center, radius)
     v = policy.continuous(y)
     assert np.all(v <= hi[:, None] + tol) and np.all(v >= lo[:, None] - tol)
 
@@ -51,7 +51,7 @@ def test_jacobian_bounds_contain_sampled_jacobians(seed, depth, width):
     rng = np.random.default_rng(seed)
     policy = make_policy(random_mlp(rng, 3, 2, depth, width))
     center, radius = rng.normal(size=(1, 3)), np.abs(rng.normal(size=(1, 3)))
-    J_lo, J_hi = jacobian_bounds(policy.relaxable_layers, center, radius)
+    J_lo, J_hi = jacobian_bounds(policy.network, center, radius)
     for y in center + radius * rng.uniform(-1, 1, size=(50, 3)):
         J = policy.jacobian(y)
         assert np.all(J >= J_lo[0] - 1e-9) and np.all(J <= J_hi[0] + 1e-9)

@@ -7,7 +7,8 @@ from nncert_cli.bounds import crown, ibp
 from nncert_cli.certify import algorithm1
 from nncert_cli.lipschitz import lemma1
 from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
+from nncert_cli.activations import RELU
+from nncert_cli.policy import Network, make_policy
 from nncert_cli.problem import Limits, Problem
 
 
@@ -60,6 +61,7 @@ def test_two_neuron_abs_net_bounds():
     # f(y) = relu(y) + relu(-y) = |y| over [-1, 1]. Both neurons are unstable with l = -1, u = 1:
     # upper relaxation 0.5 y + 0.5 each (sum: 1), adaptive lower slope 1 each (sum: y - y = 0).
     layers = ((np.array([[1.0], [-1.0]]), np.zeros(2)), (np.array([[1.0, 1.0]]), np.zeros(1)))
+    layers = Network(layers, (RELU,))
     lb = crown(layers, np.zeros((1, 1)), np.ones((1, 1)))
     assert lb.K_U[0, 0, 0] == pytest.approx(0.0) and lb.b_U[0, 0] == pytest.approx(1.0)
     assert lb.K_L[0, 0, 0] == pytest.approx(0.0) and lb.b_L[0, 0] == pytest.approx(0.0)

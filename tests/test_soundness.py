@@ -77,7 +77,7 @@ def check_instance(seed: int, stats: dict) -> None:
     y = center[:, None] + radius[:, None] * rng.uniform(-1, 1, size=(2, 300, p))
     u = problem.policy(y)
     lb = crown(problem.policy, center, radius)
-    lo, hi = ibp(problem.policy.relaxable_layers, center, radius)
+    lo, hi = ibp(problem.policy.network, center, radius)
     tol = 1e-9 * (1 + np.abs(u))
     assert np.all(u <= lb.upper[:, None] + tol) and np.all(u >= lb.lower[:, None] - tol)
     assert np.all(u <= hi[:, None] + tol) and np.all(u >= lo[:, None] - tol)

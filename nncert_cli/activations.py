@@ -283,7 +283,11 @@ def _leaky_relaxation(lo, hi, a: float):
     unstable = ~(active | inactive)
     width = np.where(unstable, hi - lo, 1.0)
     slope_up = np.where(active, 1.0, np.where(unstable, (hi - a * lo) / width, a))
-    icpt_up = np.where(unstable, (a - 1.0) * lo * hi / width, 0.0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        icpt_up = (a - 1.0) * lo * hi / width
+        # lo * hi overflows on huge boxes where lo * (hi / width) does not (|hi / width| <= 1)
+        icpt_up = np.where(np.isfinite(icpt_up), icpt_up, (a - 1.0) * lo * (hi / width))
+    icpt_up = np.where(unstable, icpt_up, 0.0)
     slope_lo = np.where(active, 1.0, np.where(unstable & (hi >= -lo), 1.0, a))
     return slope_lo, np.zeros_like(lo), slope_up, icpt_up
 

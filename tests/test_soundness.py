@@ -1,7 +1,8 @@
 """Soundness suite: random closed loops, every certificate checked against attacks.
 
 Random plants (stable ones, and unstable ones stabilised by the network's linear part), random
-ReLU MLPs (depth 1-4, width up to 64, optional saturation) and random attack levels. Whenever a
+ReLU MLPs (depth 1-4, width up to 64, optional saturation) and random attack levels; then the
+same with Tanh, Sigmoid and LeakyReLU networks and per-layer mixes of them. Whenever a
 method says `certified`, no simulated attack (sign and its negation on every state, pgd, best,
 random i.i.d. and bang-bang) may leave the certified box, and CROWN and IBP contain every
 sampled output. The default run is a quick sample; `pytest -m slow` runs the long version.
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from nncert_cli.activations import Activation, parse_activation
 from nncert_cli.attack import AttackSettings, attack
 from nncert_cli.bounds import crown, ibp
 from nncert_cli.certify import algorithm1
@@ -68,8 +70,8 @@ def residual_mlp(rng, K, depth: int, width: int, scale: float, offset: float = 5
     return layers
 
 
-def check_instance(seed: int, stats: dict) -> None:
-    problem = random_loop(seed)
+def check_instance(seed: int, stats: dict, problem: Problem | None = None) -> None:
+    problem = random_loop(seed) if problem is None else problem
     rng = np.random.default_rng(seed + 1)
     # Static bounds contain sampled outputs.
     p = problem.plant.p
@@ -105,12 +107,12 @@ def check_instance(seed: int, stats: dict) -> None:
         stats["worst_ratio"] = max(stats["worst_ratio"], ratio)
 
 
-def run_suite(seeds) -> dict:
+def run_suite(seeds, make=None, label: str = "relu") -> dict:
     stats = {"instances": 0, "certified": 0, "attacks": 0, "worst_ratio": 0.0}
     for seed in seeds:
-        check_instance(seed, stats)
+        check_instance(seed, stats, None if make is None else make(seed))
     print(
-        f"\nsoundness: {stats['instances']} instances, {stats['certified']} certificates, "
+        f"\nsoundness ({label}): {stats['instances']} instances, {stats['certified']} certificates, "
         f"{stats['attacks']} attacks, worst attack/bound ratio {stats['worst_ratio']:.7f} "
         f"(1 - ratio = {1 - stats['worst_ratio']:.1e})"
     )
@@ -140,3 +142,89 @@ def test_levels_scale_with_seed_not_with_state():
     a, b = random_loop(5), random_loop(5)
     assert np.array_equal(a.plant.A, b.plant.A) and a.w_inf == b.w_inf
     assert replace(a, w_inf=1.0).w_inf == 1.0
+
+
+# ------------------------------------------------------------------ other activations
+# Smooth activations have no exactly linear region, so the stabilising K y is carried through
+# the network near an operating point z0 where sigma is nearly linear: a pass-through neuron
+# holds z0 + v / s, its output sigma(z0) + sigma'(z0) v / s + O((v / s)^2), and the next layer
+# undoes the affine part. The loop is then stabilised by about K, with a random residual.
+OPERATING_POINT = {"tanh": 0.0, "sigmoid": 0.0, "leaky_relu": 1.0, "identity": 0.0}
+ACTIVATION_SETS = {
+    "tanh": ["tanh"],
+    "sigmoid": ["sigmoid"],
+    "leaky_relu": ["leaky_relu(0.1)", "leaky_relu(0.01)", "leaky_relu(0.5)"],
+    "mixed": ["tanh", "sigmoid", "leaky_relu(0.2)", "relu", "identity"],
+}
+
+
+def activation_mlp(rng, K, acts: list[Activation], width: int, scale: float, carry: float = 20.0):
+    """Layers for u = K y + residual(y) through hidden layers with activations `acts`."""
+    m, p = K.shape
+    layers, prev_act = [], None
+    for k, act in enumerate(acts):
+        z0 = 50.0 if act.name == "relu" else OPERATING_POINT[act.name]
+        n_prev = p if k == 0 else m + width
+        W = np.zeros((m + width, n_prev))
+        b = np.concatenate([np.full(m, z0), rng.normal(size=width) * 0.1])
+        if k == 0:
+            W[:m, :p] = K / carry
+            W[m:, :p] = rng.normal(size=(width, p)) / np.sqrt(p)
+        else:
+            # undo the previous pass-through's affine part: (h - sigma(z0')) / sigma'(z0')
+            f0, d0 = _linear_part(prev_act)
+            W[:m, :m] = np.eye(m) / d0
+            b[:m] += -f0 / d0
+            W[m:, m:] = rng.normal(size=(width, width)) / np.sqrt(width)
+        layers.append((W, b))
+        prev_act = act
+    f0, d0 = _linear_part(prev_act)
+    W_out = np.hstack([np.eye(m) * carry / d0, rng.normal(size=(m, width)) * scale / np.sqrt(width)])
+    layers.append((W_out, np.full(m, -carry * f0 / d0)))
+    return layers
+
+
+def _linear_part(act: Activation) -> tuple[float, float]:
+    """sigma(z0) and sigma'(z0) at the pass-through operating point (0 when carry is exact)."""
+    z0 = 50.0 if act.name == "relu" else OPERATING_POINT[act.name]
+    # relu / leaky_relu at z0 > 0 pass z - z0: remove the offset the layer added.
+    if act.name in ("relu", "leaky_relu"):
+        return z0, 1.0
+    return float(act(np.array(z0))), float(act.derivative(np.array(z0)))
+
+
+def activation_loop(seed: int, family: str) -> Problem:
+    """random_loop's plant with a network whose hidden activations come from `family`."""
+    base = random_loop(seed)
+    rng = np.random.default_rng(seed + 7)
+    plant = base.plant
+    P = scipy.linalg.solve_discrete_are(plant.A, plant.B, np.eye(plant.n), np.eye(plant.m))
+    K = -np.linalg.solve(np.eye(plant.m) + plant.B.T @ P @ plant.B, plant.B.T @ P @ plant.A)
+    depth, width = int(rng.integers(1, 4)), int(rng.integers(2, 33))
+    names = ACTIVATION_SETS[family]
+    acts = [parse_activation(names[int(rng.integers(len(names)))]) for _ in range(depth)]
+    layers = activation_mlp(rng, K, acts, width, scale=rng.uniform(0.05, 0.5))
+    clip = ([-5.0] * plant.m, [5.0] * plant.m) if rng.random() < 0.3 else None
+    policy = make_policy(layers, activation=acts, clip=clip)
+    return replace(base, policy=policy)
+
+
+@pytest.mark.parametrize("family", list(ACTIVATION_SETS))
+def test_soundness_suite_activations(family):
+    stats = run_suite(range(10), lambda seed: activation_loop(seed, family), label=family)
+    assert stats["certified"] >= 4, stats
+    assert stats["worst_ratio"] > 0.2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", list(ACTIVATION_SETS))
+def test_soundness_suite_activations_long(family):
+    stats = run_suite(range(2000, 2100), lambda seed: activation_loop(seed, family), label=family)
+    assert stats["certified"] >= 40
+
+
+def test_activation_loops_use_their_activations():
+    # The suite must exercise the activations it names, not relu in disguise.
+    seen = {a.name for s in range(10) for a in activation_loop(s, "mixed").policy.activations}
+    assert {"tanh", "sigmoid", "leaky_relu"} <= seen
+    assert all(a.name == "tanh" for s in range(5) for a in activation_loop(s, "tanh").policy.activations)

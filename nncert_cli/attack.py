@@ -95,6 +95,7 @@ class AttackResult:
     peaks: dict[str, Vector]  # max_t |x|, |y|, |u| of every component
     K: Matrix
     candidates: tuple[tuple[str, float], ...] = field(default_factory=tuple)  # (name, max_deviation)
+    x0: Vector | None = None  # the start x[0] of the returned trajectory (in the initial set, if any)
 
 
 def attack(
@@ -127,16 +128,61 @@ def attack(
         raise SpecError("attack settings: pgd_steps and adjoint_steps must be >= 0 and pgd_step > 0")
     if loop is None:
         loop = closed_loop(problem, x0=setup.equilibrium.x_star)
-    run = _Runner(problem, loop, target, K, int(T), settings)
-    pattern = sign_pattern(problem.plant, K, target, int(T))
+    box = None
+    if setup.x0_dev is not None:  # the attack also picks the start in the initial set
+        c, r = setup.x0_dev
+        centre = setup.equilibrium.x_star + c
+        box = (centre, r)
+    run = _Runner(problem, loop, target, K, int(T), settings, box)
+    if box is None:
+        pattern = sign_pattern(problem.plant, K, target, int(T))
+    else:
+        pattern, run.x0_sign = worst_start(
+            problem, K, target, int(T), box, setup.equilibrium.x_star, rest_value(loop, *target)
+        )
     if method == "sign":
-        best = run.evaluate({"sign": problem.w_inf * pattern})
+        best = run.evaluate({"sign": run.w_bar * pattern})
     elif method == "pgd":
-        start = run.evaluate({"sign": problem.w_inf * pattern})
+        start = run.evaluate({"sign": run.w_bar * pattern})
         best = run.pgd(start)
     else:
         best = run.strongest(pattern)
     return run.result(method, best)
+
+
+def worst_start(
+    problem: Problem, K: Matrix, target: Target, T: int, box: tuple[Vector, Vector], x_star: Vector, z_star: float
+) -> tuple[Matrix, Vector]:
+    """The sign attack with the worst start of the initial set x0 in centre +/- r, on the loop
+    linearised around u = K y: for each time tau <= T and direction s = +-1, the target can reach
+        s (z* + c_z A^tau (centre - x*)) + |c_z A^tau| r + sum_{k<=tau} |Phi[k]| w_bar
+    (the free response of the start plus the sign attack aimed at tau). The best (tau, s) gives
+    w[t] = s sign(Phi[tau - t]) for t <= tau (0 after) and x0 = centre + s r sign(c_z A^tau).
+    Returns (pattern (T+1, q) in {-1, 0, 1}, x0 (n,)). z*: the target at x* with w = 0."""
+    plant = problem.plant
+    centre, r = box
+    c_z, d = _target_row(plant, K, target)
+    A_cl = closed_loop_matrix(plant, K)
+    B_cl = plant.B @ K @ plant.D_w + plant.B_w
+    w_bar = problem.w_bar
+    free = np.empty((T + 1, plant.n))  # c_z A^tau
+    v = c_z.copy()
+    with np.errstate(over="ignore", invalid="ignore"):
+        for tau in range(T + 1):
+            free[tau] = v
+            v = v @ A_cl
+        phi = np.vstack([d[None], free[:T] @ B_cl])  # Phi[0..T]
+        reach = np.cumsum(np.abs(phi) @ w_bar)  # sum_{k <= tau} |Phi[k]| w_bar
+        offset = free @ (centre - x_star)  # c_z A^tau (centre - x*): the free response of the centre
+        spread = np.abs(free) @ r
+        scores = np.stack([z_star + offset, -(z_star + offset)]) + spread + reach
+    scores = np.where(np.isfinite(scores), scores, -np.inf)
+    s_index, tau = np.unravel_index(int(np.argmax(scores)), scores.shape)
+    s = 1.0 if s_index == 0 else -1.0
+    pattern = np.zeros((T + 1, plant.q))
+    pattern[: tau + 1] = s * np.sign(phi[tau::-1])
+    x0 = centre + s * r * np.sign(free[tau])
+    return pattern, x0
 
 
 def sign_pattern(plant: Plant, K: Matrix, target: Target, T: int) -> Matrix:
@@ -251,7 +297,7 @@ def smallest_breaking_level(
         raise SpecError(f"--method: expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
     target = spec.watch if target is None else target
     signal, index = target
-    unit = spec.unit_of(signal)
+    unit = spec.unit_of(signal, index)
     lim = float(getattr(spec.problem.limits, signal)[index]) / unit if x_lim is None else float(x_lim)
     if not (np.isfinite(lim) and lim > 0):
         raise SpecError(f"x_lim: expected a positive finite limit on {signal}[{index}], got {lim:g}")
@@ -324,6 +370,11 @@ class _Scored:
     score: np.ndarray  # (N,), inf where the loop diverged
     t_peak: np.ndarray  # (N,)
 
+    @property
+    def x0(self) -> np.ndarray:
+        """(N, n) the start of each candidate."""
+        return self.traj.x[:, 0]
+
     def top(self) -> int:
         return int(np.argmax(self.score))
 
@@ -340,9 +391,22 @@ class _Scored:
 class _Runner:
     """Shared state of one attack: the loop, the target, the level and a log of candidates."""
 
-    def __init__(self, problem: Problem, loop: ClosedLoop, target: Target, K: Matrix, T: int, settings: AttackSettings):
+    def __init__(
+        self,
+        problem: Problem,
+        loop: ClosedLoop,
+        target: Target,
+        K: Matrix,
+        T: int,
+        settings: AttackSettings,
+        box: tuple[Vector, Vector] | None = None,
+    ):
         self.problem, self.loop, self.target, self.K, self.T, self.settings = problem, loop, target, K, T, settings
         self.w_inf = float(problem.w_inf)
+        self.w_bar = problem.w_bar  # (q,) per-channel bound: attack level and fixed noise
+        # The initial set (centre, r): candidates may start anywhere in it; None: at loop.x0.
+        self.box = box
+        self.x0_sign: Vector | None = None  # the sign attack's worst start (set with the box)
         self.log: list[tuple[str, float]] = []
         signal, index = target
         self.z_star = rest_value(loop, signal, index)
@@ -351,10 +415,14 @@ class _Runner:
             self._adjoint if grad == "adjoint" else self._torch_gradient
         )
 
-    def evaluate(self, named: dict[str, np.ndarray], log: bool = True) -> _Scored:
+    def evaluate(self, named: dict[str, np.ndarray], log: bool = True, x0: np.ndarray | None = None) -> _Scored:
+        """Simulate and score the named sequences; x0 (N, n) their starts (default: the sign
+        attack's worst start with an initial set, else loop.x0)."""
         names = list(named)
         w = np.stack([np.asarray(v, dtype=np.float64).reshape(self.T + 1, -1) for v in named.values()])
-        traj = simulate(self.loop, w)
+        if x0 is None and self.x0_sign is not None:
+            x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n))
+        traj = simulate(self.loop, w) if x0 is None else simulate(self.loop, w, x0=np.asarray(x0, dtype=np.float64))
         z = self._z(traj)
         mag = np.nan_to_num(np.abs(z), nan=np.inf)
         scored = _Scored(names, w, traj, mag.max(axis=1), mag.argmax(axis=1))
@@ -369,7 +437,7 @@ class _Runner:
     def strongest(self, pattern: Matrix) -> _Scored:
         """docs/method.md, "Attacks": try them all, keep the best."""
         s = self.settings
-        w_inf, T, q = self.w_inf, self.T, self.problem.plant.q
+        w_inf, T, q = self.w_bar, self.T, self.problem.plant.q
         # The sign candidate is scored by the very evaluation `method='sign'` makes (a batch of
         # one): batched matmuls round differently by batch size and CPU kernel, and `best` must
         # never fall below `sign`, not even by an ulp.
@@ -385,7 +453,11 @@ class _Runner:
             f, ph = divmod(i, s.square_phases)
             self.log.append((f"square(omega={omegas[f]:.4g}, phase={phases[ph]:.3g})", float(square.score[i])))
             cands["square"] = square.w[i]
-        scored = self.evaluate(cands, log=False)
+        starts = None
+        if self.x0_sign is not None:  # sign- starts from the mirrored vertex, the others at the sign start
+            centre = self.box[0]
+            starts = np.stack([2.0 * centre - self.x0_sign if n == "sign-" else self.x0_sign for n in cands])
+        scored = self.evaluate(cands, log=False, x0=starts)
         self.log.append(("sign", float(sign.score[0])))
         self.log.extend((n, float(v)) for n, v in zip(scored.names, scored.score) if n != "square")
         i = scored.top()
@@ -398,10 +470,17 @@ class _Runner:
         best = start
         for k in range(self.settings.adjoint_steps):
             g = self.gradient(best, *self._objective(best))
-            w_new = np.where(g != 0, self.w_inf * np.sign(g), best.w)
-            if np.array_equal(w_new, best.w):
+            w_new = np.where(g != 0, self.w_bar * np.sign(g), best.w)
+            x0_new = None
+            if self.box is not None:  # the start goes to the vertex its gradient points at
+                gx = self.start_gradient
+                centre, r = self.box
+                x0_new = np.where(gx != 0, centre + r * np.sign(gx), best.x0)
+                if np.array_equal(w_new, best.w) and np.array_equal(x0_new, best.x0):
+                    break
+            elif np.array_equal(w_new, best.w):
                 break
-            cand = self.evaluate({f"adjoint:{k + 1}": w_new[0]}, log=False)
+            cand = self.evaluate({f"adjoint:{k + 1}": w_new[0]}, log=False, x0=x0_new)
             if not cand.score[0] > best.score[0]:
                 break
             best = cand
@@ -418,13 +497,18 @@ class _Runner:
         """
         s = self.settings
         best = start
-        current = self.evaluate({"pgd:peak": start.w[0], "pgd:final": start.w[0]}, log=False)
+        x0 = None if self.box is None else np.repeat(start.x0, 2, axis=0)
+        current = self.evaluate({"pgd:peak": start.w[0], "pgd:final": start.w[0]}, log=False, x0=x0)
         at_final = np.array([False, True])
         for k in range(s.pgd_steps):
-            step = s.pgd_step * self.w_inf * (1.0 - k / s.pgd_steps)
+            decay = 1.0 - k / s.pgd_steps
+            step = s.pgd_step * self.w_bar * decay
             g = self.gradient(current, *self._objective(current, at_final))
-            w_new = np.clip(current.w + step * np.sign(g), -self.w_inf, self.w_inf)
-            current = self.evaluate({"pgd:peak": w_new[0], "pgd:final": w_new[1]}, log=False)
+            w_new = np.clip(current.w + step * np.sign(g), -self.w_bar, self.w_bar)
+            if self.box is not None:  # projected ascent on the start too, inside the initial set
+                centre, r = self.box
+                x0 = np.clip(current.x0 + s.pgd_step * r * decay * np.sign(self.start_gradient), centre - r, centre + r)
+            current = self.evaluate({"pgd:peak": w_new[0], "pgd:final": w_new[1]}, log=False, x0=x0)
             i = current.top()
             if current.score[i] > best.score[0]:
                 best = current.pick(i)
@@ -450,6 +534,7 @@ class _Runner:
         J = policy_jacobians(loop.policy, scored.traj.y)  # (N, T+1, m, p)
         F_x, F_u, F_w = plant_jacobians(loop, scored.traj, scored.w)
         grad = np.zeros_like(scored.w)
+        grad_x0 = np.zeros((scored.w.shape[0], loop.plant.n))
         for i in range(scored.w.shape[0]):
             ts = int(t_star[i])
             if signal == "x":
@@ -468,6 +553,8 @@ class _Runner:
                 grad[i, t] += lam @ B_t[t]
                 lam = lam @ A_t[t]
             grad[i] *= sgn[i]
+            grad_x0[i] = sgn[i] * lam  # d (s z[t*]) / d x[0]: what the start adds
+        self.start_gradient = grad_x0
         return grad
 
     def _torch_gradient(self, scored: _Scored, t_star: np.ndarray, sgn: np.ndarray) -> np.ndarray:
@@ -476,10 +563,12 @@ class _Runner:
 
         signal, index = self.target
         w = torch.tensor(scored.w, requires_grad=True)
-        x, y, u = simulate_torch(self.loop, w)
+        x0 = torch.tensor(np.ascontiguousarray(scored.x0), requires_grad=True)
+        x, y, u = simulate_torch(self.loop, w, x0=x0)
         z = {"x": x, "y": y, "u": u}[signal][:, :, index]
         rows = torch.arange(z.shape[0])
         (torch.from_numpy(sgn) * z[rows, torch.from_numpy(t_star)]).sum().backward()
+        self.start_gradient = x0.grad.numpy().copy()
         return w.grad.numpy().copy()
 
     def result(self, method: str, best: _Scored) -> AttackResult:
@@ -507,6 +596,7 @@ class _Runner:
             peaks=peaks,
             K=self.K,
             candidates=tuple(self.log),
+            x0=traj.x[0, 0].copy(),
         )
 
 
@@ -526,6 +616,8 @@ def plant_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
     M = loop._np
     if loop.step is None:
         return M["A"].T, M["B"].T, M["B_w"].T
+    if getattr(loop.step, "numpy_only", False):
+        return _difference_jacobians(loop, traj, w)
     import torch
 
     N, T = w.shape[:2]
@@ -541,6 +633,26 @@ def plant_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
         return np.stack(cols, axis=1).reshape(N, T, n, size)
 
     return stack(0, n), stack(1, m), stack(2, q)
+
+
+def _difference_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
+    """(F_x, F_u, F_w) of a numpy-only step by central differences, batched over every point: a
+    user's simulator need not be differentiable, and the attack only needs a search direction."""
+    N, T = w.shape[:2]
+    n, m, q = loop.plant.n, loop.plant.m, loop.plant.q
+    args = [traj.x[:, :T].reshape(-1, n), traj.u.reshape(-1, m), w.reshape(-1, q)]
+    out = []
+    for k, size in enumerate((n, m, q)):
+        cols = []
+        for j in range(size):
+            h = 1e-6 * np.maximum(1.0, np.abs(args[k][:, j]))
+            plus = [a.copy() for a in args]
+            minus = [a.copy() for a in args]
+            plus[k][:, j] += h
+            minus[k][:, j] -= h
+            cols.append((loop.step(*plus) - loop.step(*minus)) / (2.0 * h)[:, None])
+        out.append(np.stack(cols, axis=2).reshape(N, T, n, size) if size else np.zeros((N, T, n, 0)))
+    return tuple(out)
 
 
 def _at(F: np.ndarray, i: int, ts: int) -> np.ndarray:

@@ -14,6 +14,7 @@ import numpy as np
 
 from nncert_cli.bounds import crown
 from nncert_cli.equilibrium import Equilibrium, find_equilibrium
+from nncert_cli.initial import FreeResponse, active, free_response
 from nncert_cli.policy import Policy
 from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
 from nncert_cli.transfer import (
@@ -35,12 +36,16 @@ class Setup:
     pi_tilde: Policy
     K_d: Matrix
     rho_d: float
+    x0_dev: tuple[Vector, Vector] | None = None  # (c, r): xi[0] in c +/- r; None: xi[0] = 0
 
 
 def prepare(problem: Problem) -> Setup:
     eq = find_equilibrium(problem.plant, problem.policy, problem.equilibrium)
     K_d = problem.K_d if problem.K_d is not None else problem.policy.jacobian(eq.y_star)
-    return Setup(eq, problem.policy.shifted(eq.y_star), K_d, spectral_radius(closed_loop_matrix(problem.plant, K_d)))
+    x0_dev = problem.initial.deviation(eq.x_star) if active(problem.initial) else None
+    return Setup(
+        eq, problem.policy.shifted(eq.y_star), K_d, spectral_radius(closed_loop_matrix(problem.plant, K_d)), x0_dev
+    )
 
 
 @dataclass(frozen=True)
@@ -82,6 +87,7 @@ class ResponseCache:
     def __init__(self, problem: Problem):
         self.plant = problem.plant
         self._cache: dict[bytes, LoopResponse] = {}
+        self._free: dict[bytes, FreeResponse] = {}
 
     def __call__(self, K: Matrix) -> LoopResponse:
         key = K.tobytes()
@@ -91,6 +97,18 @@ class ResponseCache:
             self._cache[key] = loop_response(self.plant, K)
         return self._cache[key]
 
+    def free(self, K: Matrix, setup: Setup) -> FreeResponse | None:
+        """The initial set's free response around K (None without an initial set)."""
+        if setup.x0_dev is None:
+            return None
+        key = K.tobytes()
+        if key not in self._free:
+            if len(self._free) > 64:
+                self._free.clear()
+            resp = self(K)
+            self._free[key] = free_response(resp.A_cl, resp.C_all, *setup.x0_dev)
+        return self._free[key]
+
 
 @np.errstate(over="ignore", invalid="ignore")  # overflow is caught below as "bound not finite"
 def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None = None) -> Certificate:
@@ -98,7 +116,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
     plant = problem.plant
     setup = setup or prepare(problem)
     eq = setup.equilibrium
-    w_bar = np.full(plant.q, problem.w_inf)
+    w_bar = problem.w_bar
     r_abs = np.abs(eq.residual)
     e_ref = np.zeros(plant.p)
     a_ref = np.zeros(plant.na)
@@ -125,6 +143,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
             )
         try:
             resp = responses(net.K)
+            free = responses.free(net.K, setup)
         except TailBoundError as exc:
             return result(
                 INCONCLUSIVE,
@@ -137,7 +156,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
                 rho=spectral_radius(closed_loop_matrix(plant, net.K)),
             )
         d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
-        xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, net.u0_bar, d_bar, r_abs)
+        xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, net.u0_bar, d_bar, r_abs, free)
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
         y_bar = outward(np.abs(eq.y_star) + e_bar)
         u_bar = outward(np.maximum(np.abs(net.u_lower), np.abs(net.u_upper)))
@@ -166,18 +185,28 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)
 
 
-def deviation_bounds(resp: LoopResponse, w_bar: Vector, u0_bar: Vector, d_bar: Vector, r_abs: Vector):
+def deviation_bounds(
+    resp: LoopResponse,
+    w_bar: Vector,
+    u0_bar: Vector,
+    d_bar: Vector,
+    r_abs: Vector,
+    free: FreeResponse | None = None,
+):
     """[xi; e; a]_bar = abs(Phi_.w) w_bar + abs(Phi_.u0) u0_bar + abs(Phi_.d) d_bar + abs(Phi_.r) |r|
-    (Theorem 1's feedback condition, line 7 of Algorithm 1), rounded outward."""
-    return tuple(
-        outward(
-            resp.block(o, "w") @ w_bar
-            + resp.block(o, "u0") @ u0_bar
-            + resp.block(o, "d") @ d_bar
-            + resp.block(o, "r") @ r_abs
-        )
+    (Theorem 1's feedback condition, line 7 of Algorithm 1), rounded outward; with an initial set,
+    plus sup_t |C_. A_cl^t| of the start (docs/method.md, "Initial set")."""
+    forced = tuple(
+        resp.block(o, "w") @ w_bar
+        + resp.block(o, "u0") @ u0_bar
+        + resp.block(o, "d") @ d_bar
+        + resp.block(o, "r") @ r_abs
         for o in ("x", "y", "a")
     )
+    if free is None:
+        return tuple(outward(v) for v in forced)
+    F = free.bound()
+    return tuple(outward(v + F[resp.out_slices[o]]) for v, o in zip(forced, ("x", "y", "a")))
 
 
 def verdict(problem: Problem, last: dict, parts: tuple, invariant: bool, success: str) -> tuple[str, str] | None:

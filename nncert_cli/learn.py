@@ -10,8 +10,9 @@ so the learned spec has B_d = I, C_a = [I; 0], D_au = [0; I], Gamma = [Delta_A D
 (Appendix B, "Learned model for Experiment II"). The bootstrap bound is empirical: it covers the
 true model error with high probability, not with certainty (Section 5.2).
 
-Data come from the built-in nonlinear cart-pole (`cartpole_episodes`), any step function
-(`collect_episodes`), or a user's file (`read_trajectories`: npz or csv, format below).
+Data come from the simulator a spec names (`simulator_episodes`: the built-in nonlinear
+cart-pole, `cartpole_episodes`, or the user's own step), any step function (`collect_episodes`),
+or a user's file (`read_trajectories`: npz or csv, format below).
 Everything is validated here, once, with DataError messages that name the problem.
 
 File formats
@@ -191,6 +192,38 @@ def cartpole_episodes(
     return collect_episodes(step, 4, 1, episodes=episodes, steps=steps, control=control,
                             control_scale=control_scale, x0_range=x0_range, seed=seed,
                             source="cartpole simulator")
+
+
+def simulator_episodes(
+    spec,
+    episodes: int = EPISODES,
+    steps: int = STEPS,
+    *,
+    control: str = "uniform",
+    control_scale: float = CONTROL_SCALE,
+    x0_range: float | Vector | None = None,
+    seed: int | None = 0,
+) -> Trajectories:
+    """Episodes of the simulator the spec names (`simulator:`, simulator.py): the built-in
+    cart-pole exactly as `cartpole_episodes`, or the user's own step x+ = f(x, u), imported and
+    run here. x0_range None: the cart-pole's X0_RANGE, else the spec's initial box (0 without)."""
+    from nncert_cli.simulator import load_step
+
+    if spec.simulator is None:
+        raise DataError(
+            f"{spec.name}: the spec names no simulator: give --data FILE, or add `simulator:` to the template"
+        )
+    if spec.simulator == "cartpole":
+        return cartpole_episodes(episodes, steps, control=control, control_scale=control_scale,
+                                 x0_range=X0_RANGE if x0_range is None else x0_range, seed=seed)
+    n, m = spec.plant.n, spec.plant.m
+    if x0_range is None:
+        initial = spec.problem.initial
+        x0_range = initial.radius if initial is not None else 0.0
+    step = load_step(spec.simulator, n, m)
+    return collect_episodes(step, n, m, episodes=episodes, steps=steps, control=control,
+                            control_scale=control_scale, x0_range=x0_range, seed=seed,
+                            source=f"simulator {spec.simulator}")
 
 
 def validate_trajectories(states, inputs, *, source: str = "data", info: dict | None = None) -> Trajectories:

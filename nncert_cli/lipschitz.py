@@ -62,6 +62,8 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
 
     if not problem.policy.is_lipschitz:
         return result(INCONCLUSIVE, "policy not Lipschitz", 0)
+    if setup.x0_dev is not None:
+        return result(INCONCLUSIVE, "lemma1 takes no initial set (use alg1 or support)", 0)
     if not setup.rho_d < 1.0:
         return result(INCONCLUSIVE, "no stabilising K", 0)
     try:
@@ -70,6 +72,8 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
 
     norm = resp.l1_norm
+    # Lemma 1 speaks of ||w||_inf: the largest per-channel bound (noise channels included).
+    w_inf = float(problem.w_bar.max()) if plant.q else problem.w_inf
     gamma_D = float(plant.Gamma.sum(axis=1).max()) if plant.Gamma.size else 0.0
     beta1 = gamma_D * norm("a", "d")
     if not beta1 < 1.0:
@@ -79,7 +83,7 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
     through_d = gamma_D / (1.0 - beta1) * norm("y", "d")
     # Constant part of ||e||: the attack, the residual r and the uncertainty offset gamma_D ||a*||.
     c = (
-        (norm("y", "w") + through_d * norm("a", "w")) * problem.w_inf
+        (norm("y", "w") + through_d * norm("a", "w")) * w_inf
         + (norm("y", "r") + through_d * norm("a", "r")) * r_inf
         + (norm("y", "d") + through_d * norm("a", "d")) * gamma_D * a_star
     )
@@ -96,7 +100,7 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
         # ||u0|| <= gamma_pi ||e|| + float_err: the policy that runs is float64 (as in bounds.py).
         float_err = float(2.0 * setup.pi_tilde.float_error(np.full((1, plant.p), y_inf)).max())
         needed = float(outward(np.array((c + loop_gain * float_err) / (1.0 - beta2))))
-        bounds = _bounds(resp, eq, K0, problem.w_inf, g * y_inf + float_err, y_inf, gamma_D, a_star, norm, beta1)
+        bounds = _bounds(resp, eq, K0, w_inf, g * y_inf + float_err, y_inf, gamma_D, a_star, norm, beta1)
         info["y_inf"] = y_inf
         violation = first_violation(problem.limits, *bounds)
         if violation is not None:

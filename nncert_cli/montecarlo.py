@@ -1,7 +1,8 @@
 """Monte Carlo attacks (Section 5.1, Figure 3b): i.i.d. w[t], many trajectories in parallel.
 
 w[t] is uniform in [-w_inf, w_inf] or a random sign times w_inf, independently per step,
-trajectory and input. All trajectories start at the equilibrium x* and run side by side, one
+trajectory and input. All trajectories start at the equilibrium x* (or, with an initial set,
+each at a uniform random point of it) and run side by side, one
 numpy step per time step for the whole batch (the per-step Python cost is paid once per step,
 not once per trajectory). Samples are drawn at unit level from a seeded numpy Generator and
 scaled by w_inf: the same seed gives the same numbers, and the same random pattern at every
@@ -21,6 +22,7 @@ import numpy as np
 
 from nncert_cli.equilibrium import find_equilibrium
 from nncert_cli.errors import SpecError
+from nncert_cli.initial import active
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import SIGNALS, ClosedLoop, broken_limits, closed_loop, rest_value
 from nncert_cli.types import Vector
@@ -93,9 +95,16 @@ def montecarlo(
     last = int(steps) - (horizon - 1) * N  # trajectories counted in the final step
     rng = np.random.default_rng(seed)
     w_inf = float(problem.w_inf)
+    w_bar = problem.w_bar  # (q,): per-channel attack level and fixed noise bounds
     q = plant.q
 
     x = np.broadcast_to(loop.x0, (N, plant.n)).copy()
+    if active(problem.initial):
+        # Every trajectory starts at its own point of the initial set, drawn uniformly by a second
+        # stream of the seed, so the attack samples stay those of the same seed without the set.
+        x_star = find_equilibrium(plant, problem.policy, problem.equilibrium).x_star
+        c, r = problem.initial.deviation(x_star)
+        x = x_star + c + r * np.random.default_rng([seed, 1]).uniform(-1.0, 1.0, (N, plant.n))
     z_star = rest_value(loop, signal, index)
     acc = _Stats(z_star)
     peaks = {s: np.zeros(sizes[s]) for s in SIGNALS}
@@ -109,7 +118,7 @@ def montecarlo(
                 if dist == "uniform"
                 else rng.choice(np.array([-1.0, 1.0]), size=(count, N, q))
             )
-            w_chunk = w_inf * unit
+            w_chunk = w_bar * unit
             for k in range(count):
                 t = start + k
                 n_live = last if t == horizon - 1 else N

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nncert_cli.equilibrium import Equilibrium
+from nncert_cli.initial import InitialSet
 from nncert_cli.plant import Plant
 from nncert_cli.policy import Policy
 from nncert_cli.types import Matrix, Vector
@@ -41,6 +42,22 @@ class Problem:
     max_iter: int = 200
     eps: float = 1e-6
     equilibrium: str = "auto"  # 'auto' (Newton) or 'zero'
+    initial: InitialSet | None = None  # where x[0] may lie; None: at the equilibrium x*
+    # Per-channel attack bounds: |w_j| <= w_inf * w_dir[j] + w_fixed[j]. w_dir (default all 1)
+    # scales the attack level per channel (its unit), w_fixed is a sensor-noise bound that the
+    # attack level does not scale. Both None: |w_j| <= w_inf on every channel.
+    w_dir: Vector | None = None
+    w_fixed: Vector | None = None
+
+    @property
+    def w_bar(self) -> Vector:
+        """(q,) the bound of |w[t]| per channel, physical units."""
+        q = self.plant.q
+        if self.w_dir is None and self.w_fixed is None:
+            return np.full(q, self.w_inf)
+        w_dir = np.ones(q) if self.w_dir is None else self.w_dir
+        w_fixed = np.zeros(q) if self.w_fixed is None else self.w_fixed
+        return self.w_inf * w_dir + w_fixed
 
 
 @dataclass(frozen=True)

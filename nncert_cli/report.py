@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 
+from nncert_cli.initial import active
 from nncert_cli.problem import NOT_CERTIFIED, Certificate
 from nncert_cli.spec import Spec
 
@@ -41,12 +42,47 @@ def dumps(doc: dict) -> str:
 
 
 def units(spec: Spec) -> dict:
-    return {"scale": spec.scale, "name": spec.unit, "applies_to": ["w", "x", "y"]}
+    doc = {"scale": spec.scale, "name": spec.unit, "applies_to": ["w", "x", "y"]}
+    if not spec.uniform_units:  # one unit per component: these are the ones every number uses
+        doc = {"per_component": {s: spec.unit_names(s) for s in ("x", "y", "w", "u")}}
+    return doc
 
 
 def limits_dict(spec: Spec) -> dict:
     lim = spec.problem.limits
-    return {s: np.asarray(getattr(lim, s)) / spec.unit_of(s) for s in ("x", "y", "u")}
+    return {s: np.asarray(getattr(lim, s)) / spec.scales(s) for s in ("x", "y", "u")}
+
+
+def spec_sections(spec: Spec, x_star) -> dict:
+    """What a spec adds beyond the paper's setting, for the JSON of certify (absent when unused):
+    the discrete matrices of a continuous-time plant, the initial set, per-component units and
+    the sensor-noise channels beside the attack level."""
+    doc = {}
+    if spec.continuous is not None:
+        plant = spec.plant
+        doc["plant"] = {
+            "continuous": True,
+            "dt": spec.continuous["dt"],
+            "discretisation": "zero-order hold (python-control c2d)",
+            "A": plant.A,
+            "B": plant.B,
+            "B_w": plant.B_w,
+            "B_d": plant.B_d,
+        }
+    if active(spec.problem.initial):
+        lower, upper = spec.problem.initial.bounds(np.asarray(x_star))
+        doc["initial"] = {"lower": spec.to_units("x", lower), "upper": spec.to_units("x", upper)}
+    if not spec.uniform_units:
+        doc["units"] = units(spec)
+    if spec.noise_channels:
+        w_bar = spec.problem.w_bar
+        doc["noise"] = {
+            "channels": list(spec.noise_channels),
+            "bounds": [w_bar[j] / spec.scales("w")[j] for j in spec.noise_channels],
+            "attack_level": spec.w_inf,
+            "attacked_channels": [j for j in range(spec.plant.q) if j not in spec.noise_channels],
+        }
+    return doc
 
 
 def certificate_dict(cert: Certificate, spec: Spec) -> dict:
@@ -54,7 +90,9 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
 
     A claim that is not a proof (Lemma 1 with a sampled gain) is reported as not certified,
     with the claim beside it, so that status and exit code always agree."""
-    bounds = {"x": cert.x_bar / spec.scale, "y": cert.y_bar / spec.scale, "u": cert.u_bar}
+    bounds = {"x": spec.to_units("x", cert.x_bar), "y": spec.to_units("y", cert.y_bar), "u": cert.u_bar}
+    if not spec.uniform_units:
+        bounds["u"] = spec.to_units("u", cert.u_bar)
     status, reason = cert.status, named_reason(cert.reason, spec)
     if cert.claims and not cert.sound:
         status, reason = NOT_CERTIFIED, f"{reason}, but with a sampled (lower-bound) gain: not a proof"
@@ -65,7 +103,7 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
         "status": status,
         "reason": reason,
         "sound": cert.sound,
-        "w_inf": cert.w_inf / spec.scale,
+        "w_inf": cert.w_inf / spec.level_unit,
         "iterations": cert.iterations,
         "bounds": bounds,
         "limits": limits_dict(spec),
@@ -81,10 +119,10 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
         "u0_bar": cert.u0_bar,
         "horizon": cert.horizon,
         "equilibrium": {
-            "x": eq.x_star / spec.scale,
+            "x": spec.to_units("x", eq.x_star),
             "u": eq.u_star,
             "converged": eq.converged,
-            "residual": float(np.abs(eq.residual).max()) / spec.scale if eq.residual.size else 0.0,
+            "residual": float(np.abs(spec.to_units("x", eq.residual)).max()) if eq.residual.size else 0.0,
         },
     }
     extras = dict(cert.extras)
@@ -93,6 +131,7 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
     if cert.claims and not cert.sound:
         extras["claim"] = cert.status
     doc.update(extras)
+    doc.update(spec_sections(spec, eq.x_star))
     return doc
 
 

@@ -30,6 +30,7 @@ from nncert_cli.errors import SpecError
 from nncert_cli.plant import Plant
 from nncert_cli.policy import Policy
 from nncert_cli.problem import Limits, Problem
+from nncert_cli.simulator import load_step
 from nncert_cli.types import Matrix, Vector
 
 PLANTS = ("linear", "nonlinear")
@@ -117,7 +118,8 @@ def closed_loop(
     """The loop of `problem` (policy and measurement of its plant), started at its equilibrium.
 
     plant 'linear': the spec's linear model, or `true_plant` (e.g. a sampled model, same sizes)
-    or `step`; 'nonlinear': the spec's `simulator` (only 'cartpole' exists), x+ = f(x, u) + B_w w.
+    or `step`; 'nonlinear': the spec's `simulator` ('cartpole' or the user's own step, see
+    simulator.py), x+ = f(x, u) + B_w w.
     Delta: model-error realisation d = Delta a on the linear update. x0 overrides the start.
     """
     if plant not in PLANTS:
@@ -145,15 +147,21 @@ def closed_loop(
             )
         name = "perturbed"
     if plant == "nonlinear":
-        if simulator != "cartpole":
-            raise SpecError("--plant nonlinear: the spec names no nonlinear simulator (add `simulator: cartpole`)")
+        if simulator is None:
+            raise SpecError(
+                "--plant nonlinear: the spec names no nonlinear simulator "
+                "(add `simulator: cartpole` or `simulator: package.module:function`)"
+            )
         if step is not None or true_plant is not None or Delta is not None:
             raise SpecError("--plant nonlinear: cannot be combined with a true plant, step or Delta")
-        if (nominal.n, nominal.m) != (4, 1):
-            raise SpecError(
-                f"simulator cartpole: expects 4 states and 1 control, the plant has {nominal.n} and {nominal.m}"
-            )
-        step = cartpole_step(nominal.B_w)
+        if simulator == "cartpole":
+            if (nominal.n, nominal.m) != (4, 1):
+                raise SpecError(
+                    f"simulator cartpole: expects 4 states and 1 control, the plant has {nominal.n} and {nominal.m}"
+                )
+            step = cartpole_step(nominal.B_w)
+        else:
+            step = user_step(load_step(simulator, nominal.n, nominal.m, probe=x0), nominal.B_w)
         name = "nonlinear"
     return ClosedLoop(plant=sim_plant, policy=problem.policy, x0=x0, step=step, Delta=Delta, name=name)
 
@@ -176,6 +184,20 @@ def cartpole_step(B_w: Matrix) -> StepFn:
             cache["t"] = torch.from_numpy(B_wT)
         return x_next + w @ cache["t"]
 
+    return step
+
+
+def user_step(f, B_w: Matrix) -> StepFn:
+    """A user's numpy step x+ = f(x, u) (simulator.py) plus the direct input B_w w. It runs on
+    numpy arrays only: gradient attacks take its Jacobians by finite differences."""
+    B_wT = np.ascontiguousarray(B_w.T)
+
+    def step(x, u, w):
+        if not isinstance(x, np.ndarray):
+            raise SpecError("the spec's simulator runs on numpy arrays only: use the adjoint gradient")
+        return np.asarray(f(x, u), dtype=np.float64) + w @ B_wT
+
+    step.numpy_only = True
     return step
 
 
@@ -223,7 +245,10 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     N, T, _ = w.shape
     M = loop._torch
     start = loop.x0 if x0 is None else x0
-    x = torch.as_tensor(np.broadcast_to(start, (N, loop.plant.n)).copy(), dtype=torch.float64)
+    if torch.is_tensor(start):  # a start to differentiate in (the attack's choice of x[0])
+        x = start.expand(N, loop.plant.n) if start.dim() == 1 else start
+    else:
+        x = torch.as_tensor(np.broadcast_to(start, (N, loop.plant.n)).copy(), dtype=torch.float64)
     # All input terms at once, and fused multiply-adds below: a 2,500-step graph is a long chain
     # of tiny ops, so the number of autograd nodes per step is what sets the run time.
     wD = w @ M["D_w"]

@@ -1,8 +1,10 @@
 """The YAML spec (format v1, docs/spec.md): user files turned into a checked `Spec`.
 
 Every check happens here, once; messages name the field and what was expected. Unknown keys
-are errors. Values are converted to physical units on load: the attack level and the x / y
-limits are given in multiples of `units.scale`, u limits in the policy's output units.
+are errors. Values are converted to physical units on load: limits, the initial set and noise
+bounds are given in each component's unit (`units.x`, `units.y`, `units.w`, `units.u`, or the
+single `units.scale` for every x, y and w quantity), u limits by default in the policy's output
+units; the attack level in the unit of each attacked channel.
 """
 
 from __future__ import annotations
@@ -18,10 +20,14 @@ import numpy as np
 import yaml
 
 from nncert_cli.errors import SpecError, require_file
+from nncert_cli.initial import InitialSet
 from nncert_cli.plant import Plant, as_matrix, make_plant
+from nncert_cli.plant_io import discretise, read_matrix
 from nncert_cli.policy import Policy, Quantiser, make_policy
 from nncert_cli.policy_io import read_layers
 from nncert_cli.problem import Limits, Problem
+from nncert_cli.types import Vector
+from nncert_cli.units import Unit, parse_unit
 
 SCHEMA = 1
 SIGNALS = ("x", "y", "u")
@@ -38,11 +44,17 @@ _TOP = {
     "certify",
     "simulator",
     "data",
+    "initial",
 }
-_PLANT = {"state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw"}
+_MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
+_PLANT = {"state_names", "continuous", "dt", *_MATRICES}
 _POLICY = {"file", "input", "output", "K_d"}
 _WATCH = re.compile(r"^(?P<signal>[xyu])\[(?P<index>\d+)\]$")
-SIMULATORS = ("cartpole",)
+SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
+_SIMULATOR = re.compile(
+    r"^(?:(?P<module>[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*)|(?P<file>[^:]+\.py))"
+    r":(?P<function>[A-Za-z_][A-Za-z0-9_]*)$"
+)
 
 
 @dataclass(frozen=True)
@@ -51,13 +63,18 @@ class Spec:
 
     name: str
     problem: Problem
-    scale: float  # physical value of one spec unit for w, x and y
+    scale: float  # physical value of one spec unit (`units.scale`): the default for w, x and y
     unit: str
     state_names: tuple[str, ...]
     watch: tuple[str, int]  # (signal, index), e.g. ('x', 2)
     policy_file: Path
-    simulator: str | None  # name of the true nonlinear plant, if the spec has one
+    simulator: str | None  # the true nonlinear plant: 'cartpole', 'package.module:function' or 'file.py:function'
     path: Path | None = None
+    # Per component: {'x': (n,), 'y': (p,), 'w': (q,), 'u': (m,)} Units; None: `scale` for x, y, w, 1 for u.
+    units: dict[str, tuple[Unit, ...]] | None = None
+    w_ref: float | None = None  # physical value of one unit of the attack level (default: scale)
+    noise_channels: tuple[int, ...] = ()  # channels of w with a fixed noise bound (not scaled by w_inf)
+    continuous: dict | None = None  # {'dt': ..., 'A': ..., ...} the continuous-time model, when given so
 
     @property
     def plant(self) -> Plant:
@@ -68,23 +85,71 @@ class Spec:
         return self.problem.policy
 
     @property
+    def level_unit(self) -> float:
+        """Physical value of one unit of the attack level w_inf."""
+        return self.scale if self.w_ref is None else self.w_ref
+
+    @property
     def w_inf(self) -> float:
         """The attack level in spec units."""
-        return self.problem.w_inf / self.scale
+        return self.problem.w_inf / self.level_unit
 
-    def unit_of(self, signal: str) -> float:
-        return 1.0 if signal == "u" else self.scale
+    @property
+    def uniform_units(self) -> bool:
+        """True when every x, y and w quantity is in the one unit `scale` (the format before units.x)."""
+        return self.units is None
+
+    def scales(self, signal: str) -> Vector:
+        """Physical value of one spec unit of each component of signal ('x', 'y', 'w', 'u')."""
+        if self.units is None:
+            size = {"x": self.plant.n, "y": self.plant.p, "w": self.plant.q, "u": self.plant.m}[signal]
+            return np.full(size, 1.0 if signal == "u" else self.scale)
+        return np.array([u.scale for u in self.units[signal]])
+
+    def unit_names(self, signal: str) -> list[str]:
+        if self.units is None:
+            size = {"x": self.plant.n, "y": self.plant.p, "w": self.plant.q, "u": self.plant.m}[signal]
+            return ["policy units" if signal == "u" else self.unit] * size
+        return [u.name for u in self.units[signal]]
+
+    @property
+    def watch_unit(self) -> str:
+        """The unit name of the watched component (limits and bounds on it are in this unit)."""
+        signal, index = self.watch
+        return self.unit if self.units is None else self.units[signal][index].name
+
+    @property
+    def level_name(self) -> str:
+        """The unit name of the attack level: that of the attacked channels."""
+        if self.units is None:
+            return self.unit
+        names = [u.name for j, u in enumerate(self.units["w"]) if j not in self.noise_channels]
+        return ", ".join(dict.fromkeys(names)) or self.unit
+
+    def unit_of(self, signal: str, index: int | None = None) -> float:
+        """Physical value of one spec unit of signal[index] (index may be left out only when the
+        signal's components share one unit)."""
+        if index is not None:
+            return float(self.scales(signal)[index])
+        values = self.scales(signal)
+        if values.size and np.any(values != values[0]):
+            raise ValueError(f"the components of {signal} have different units: give the index")
+        return float(values[0]) if values.size else (1.0 if signal == "u" else self.scale)
+
+    def to_units(self, signal: str, value) -> np.ndarray:
+        """A physical vector of signal ((..., size)) in the spec's units."""
+        return np.asarray(value) / self.scales(signal)
 
     def with_w(self, w_inf: float) -> Spec:
-        """The same spec at attack level w_inf (spec units)."""
-        return replace(self, problem=replace(self.problem, w_inf=_nonneg("w_inf", w_inf) * self.scale))
+        """The same spec at attack level w_inf (spec units); noise bounds stay as they are."""
+        return replace(self, problem=replace(self.problem, w_inf=_nonneg("w_inf", w_inf) * self.level_unit))
 
     def with_limit(self, value: float, watch: tuple[str, int] | None = None) -> Spec:
         """The same spec with the limit on the watched component set to `value` (spec units)."""
         signal, index = watch or self.watch
         limits = self.problem.limits
         arr = getattr(limits, signal).copy()
-        arr[index] = _positive(f"limit on {signal}[{index}]", value) * self.unit_of(signal)
+        arr[index] = _positive(f"limit on {signal}[{index}]", value) * self.unit_of(signal, index)
         return replace(self, problem=replace(self.problem, limits=replace(limits, **{signal: arr})))
 
     def watch_label(self) -> str:
@@ -155,28 +220,55 @@ def read_spec_yaml(path: str | Path):
 
 
 def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
-    """Build a Spec from parsed YAML; the policy file is resolved against base_dir."""
+    """Build a Spec from parsed YAML; the policy file (and matrix files) resolve against base_dir."""
     _mapping("spec", raw, _TOP, required={"plant", "policy"})
     version = raw.get("nncert", SCHEMA)
     if isinstance(version, bool) or version != SCHEMA:
         raise SpecError(f"nncert: unsupported spec format version {version!r} (this nncert reads {SCHEMA})")
     name = str(raw.get("name", path.stem if path else "spec"))
-    units = _mapping("units", raw.get("units", {}), {"scale", "name"})
-    scale = _positive("units.scale", units.get("scale", 1.0))
-    unit = str(units.get("name", "physical units" if scale == 1.0 else f"x {scale:g}"))
+    units_raw = _mapping("units", raw.get("units", {}), {"scale", "name", *_UNIT_SIGNALS})
+    scale = _positive("units.scale", units_raw.get("scale", 1.0))
+    unit = str(units_raw.get("name", "physical units" if scale == 1.0 else f"x {scale:g}"))
 
     plant_raw = _mapping("plant", raw["plant"], _PLANT, required={"A", "B"})
     unc = _mapping("uncertainty", raw.get("uncertainty", {}), {"Gamma"})
-    plant = make_plant(
-        **{k: v for k, v in plant_raw.items() if k != "state_names"},
-        Gamma=unc.get("Gamma"),
-    )
+    matrices = {
+        k: read_matrix(f"plant.{k}" if isinstance(v, dict) else k, v, Path(base_dir))
+        for k, v in plant_raw.items()
+        if k in _MATRICES
+    }
+    gamma = unc.get("Gamma")
+    if isinstance(gamma, dict):
+        gamma = read_matrix("uncertainty.Gamma", gamma, Path(base_dir))
+    continuous = None
+    if "dt" in plant_raw and not plant_raw.get("continuous", False):
+        raise SpecError("plant.dt: only a continuous-time plant (continuous: true) takes a sample time")
+    if plant_raw.get("continuous", False) is not False:
+        if plant_raw["continuous"] is not True:
+            raise SpecError(f"plant.continuous: expected true or false, got {plant_raw['continuous']!r:.40}")
+        if "dt" not in plant_raw:
+            raise SpecError("plant.dt: a continuous-time plant needs the sample time dt (seconds)")
+        dt = _positive("plant.dt", plant_raw["dt"])
+        checked = make_plant(**matrices, Gamma=gamma)  # shapes checked on the model as written
+        continuous = {"dt": dt, **{k: getattr(checked, k) for k in ("A", "B", "B_w", "B_d")}}
+        matrices.update(discretise(checked, dt))
+    plant = make_plant(**matrices, Gamma=gamma)
     state_names = _state_names(plant_raw.get("state_names"), plant.n)
+    units = _units(units_raw, plant, state_names, Unit(scale, unit))
+    sizes = {"x": plant.n, "y": plant.p, "w": plant.q, "u": plant.m}
+    scales = {
+        s: np.full(size, 1.0 if s == "u" else scale) if units is None else np.array([u.scale for u in units[s]])
+        for s, size in sizes.items()
+    }
 
-    limits = _limits(raw.get("limits", {}), plant, state_names, scale)
-    attack = _mapping("attack", raw.get("attack", {}), {"w_inf"})
-    w_inf = _nonneg("attack.w_inf", attack.get("w_inf", 0.0)) * scale
+    limits = _limits(raw.get("limits", {}), plant, state_names, scales)
+    attack = _mapping("attack", raw.get("attack", {}), {"w_inf", "noise"})
+    w_level = _nonneg("attack.w_inf", attack.get("w_inf", 0.0))
+    noise = _noise(attack.get("noise"), plant, scales["w"])
+    w_ref, w_dir, w_fixed = _attack_channels(units, noise, scales["w"])
+    w_inf = w_level * (scale if w_ref is None else w_ref)
     watch = _watch(raw.get("watch"), limits, state_names, plant)
+    initial = _initial(raw.get("initial"), plant, state_names, scales["x"], limits)
 
     policy_raw = _mapping("policy", raw["policy"], _POLICY, required={"file"})
     policy_file = Path(base_dir) / _string("policy.file", policy_raw["file"])
@@ -200,14 +292,22 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
     mode = cert.get("equilibrium", "auto")
     if mode not in ("auto", "zero"):
         raise SpecError(f"certify.equilibrium: expected 'auto' or 'zero', got {mode!r}")
-    simulator = raw.get("simulator")
-    if simulator is not None and simulator not in SIMULATORS:
-        raise SpecError(f"simulator: expected one of {', '.join(SIMULATORS)}, got {simulator!r}")
+    simulator = _simulator(raw.get("simulator"), base_dir)
     if "data" in raw and not isinstance(raw["data"], dict):
         raise SpecError("data: expected a mapping (a summary of the data a model was learned from)")
 
     problem = Problem(
-        plant=plant, policy=policy, limits=limits, w_inf=w_inf, K_d=K_d, max_iter=max_iter, eps=eps, equilibrium=mode
+        plant=plant,
+        policy=policy,
+        limits=limits,
+        w_inf=w_inf,
+        K_d=K_d,
+        max_iter=max_iter,
+        eps=eps,
+        equilibrium=mode,
+        initial=initial,
+        w_dir=w_dir,
+        w_fixed=w_fixed,
     )
     return Spec(
         name=name,
@@ -219,6 +319,172 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
         policy_file=policy_file,
         simulator=simulator,
         path=path,
+        units=units,
+        w_ref=w_ref,
+        noise_channels=tuple(sorted(noise)),
+        continuous=continuous,
+    )
+
+
+_UNIT_SIGNALS = ("x", "y", "w", "u")
+
+
+def _units(raw: dict, plant: Plant, names: tuple[str, ...], default: Unit) -> dict[str, tuple[Unit, ...]] | None:
+    """Per-component units, or None when the spec gives only the single `units.scale` (every x, y
+    and w quantity in that unit, u in the policy's output units: the format before units.x).
+
+    Unlisted components: y_i takes the unit of x_k when its row of C is e_k (it measures x_k),
+    else the default; w_j the unit of the measurement (or state) it enters alone with
+    coefficient 1 (D_w column e_i, else B_w column e_i), else the default; u the policy's units."""
+    if not any(s in raw for s in _UNIT_SIGNALS):
+        return None
+    sizes = {"x": plant.n, "y": plant.p, "w": plant.q, "u": plant.m}
+    given = {s: _component_units(f"units.{s}", raw.get(s), sizes[s], names if s == "x" else ()) for s in sizes}
+    x = tuple(given["x"].get(i, default) for i in range(plant.n))
+    y = tuple(given["y"].get(i, _picked(plant.C[i], x, default)) for i in range(plant.p))
+    w = []
+    for j in range(plant.q):
+        if j in given["w"]:
+            w.append(given["w"][j])
+        elif np.any(plant.D_w[:, j]):
+            w.append(_picked(plant.D_w[:, j], y, default))
+        else:
+            w.append(_picked(plant.B_w[:, j], x, default))
+    u = tuple(given["u"].get(i, Unit(1.0, "policy units")) for i in range(plant.m))
+    return {"x": x, "y": y, "w": tuple(w), "u": u}
+
+
+def _picked(column: np.ndarray, units: tuple[Unit, ...], default: Unit) -> Unit:
+    """The unit of component k when `column` is the unit vector e_k, else the default."""
+    nonzero = np.flatnonzero(column)
+    if nonzero.size == 1 and column[nonzero[0]] == 1.0:
+        return units[int(nonzero[0])]
+    return default
+
+
+def _component_units(field: str, raw, size: int, names: tuple[str, ...]) -> dict[int, Unit]:
+    if raw is None:
+        return {}
+    if isinstance(raw, (str, int, float)) and not isinstance(raw, bool):
+        unit = parse_unit(field, raw)
+        return dict.fromkeys(range(size), unit)
+    if isinstance(raw, list):
+        if len(raw) != size:
+            raise SpecError(f"{field}: expected {size} units (one per component), got {len(raw)}")
+        return {i: parse_unit(f"{field}[{i}]", v) for i, v in enumerate(raw) if v is not None}
+    if isinstance(raw, dict):
+        return {_component(field, k, size, names): parse_unit(f"{field}.{k}", v) for k, v in raw.items()}
+    raise SpecError(f"{field}: expected a unit, a list of units or a mapping (component -> unit)")
+
+
+def _attack_channels(units, noise: dict[int, float], w_scale: Vector):
+    """(w_ref, w_dir, w_fixed) of Problem: |w_j| <= w_inf w_dir[j] + w_fixed[j], w_inf = level * w_ref.
+
+    Without per-channel units or noise: (None, None, None), |w_j| <= w_inf = level * scale."""
+    if units is None and not noise:
+        return None, None, None
+    q = w_scale.size
+    attacked = [j for j in range(q) if j not in noise]
+    ref = w_scale[attacked]
+    w_ref = float(ref[0]) if ref.size and np.all(ref == ref[0]) else 1.0
+    w_dir = np.where(np.isin(np.arange(q), attacked), w_scale / w_ref, 0.0)
+    w_fixed = np.zeros(q)
+    for j, bound in noise.items():
+        w_fixed[j] = bound
+    if not noise and np.all(w_dir == 1.0):
+        return w_ref, None, None
+    return w_ref, w_dir, (w_fixed if noise else None)
+
+
+def _noise(raw, plant: Plant, w_scale: Vector) -> dict[int, float]:
+    """attack.noise: {channel: bound} (or a list with null): a sensor-noise bound, in the channel's
+    unit, on channels the attack level does not scale."""
+    if raw is None:
+        return {}
+    q = plant.q
+    if isinstance(raw, list):
+        if len(raw) != q:
+            raise SpecError(f"attack.noise: expected {q} entries (null for an attacked channel), got {len(raw)}")
+        items = [(i, v) for i, v in enumerate(raw) if v is not None]
+    elif isinstance(raw, dict):
+        items = [(_component("attack.noise", k, q, ()), v) for k, v in raw.items()]
+    else:
+        raise SpecError("attack.noise: expected a mapping {channel: bound} or a list with null entries")
+    out = {}
+    for j, v in items:
+        out[j] = _nonneg(f"attack.noise[{j}]", v) * float(w_scale[j])
+    return out
+
+
+def _initial(raw, plant: Plant, names: tuple[str, ...], x_scale: Vector, limits: Limits) -> InitialSet | None:
+    """initial: {box: ...} (|x[0] - x*| <= box, unlisted states start at x*) or {lower, upper}
+    (x[0] in [lower, upper], absolute), in the states' units. None when absent."""
+    if raw is None:
+        return None
+    spec = _mapping("initial", raw, {"box", "lower", "upper"})
+    if ("box" in spec) == ("lower" in spec or "upper" in spec):
+        raise SpecError("initial: give either box (around the equilibrium) or lower and upper (absolute)")
+    n = plant.n
+
+    def vector(field: str, value, *, full: bool) -> np.ndarray:
+        if isinstance(value, list):
+            if len(value) != n:
+                raise SpecError(f"{field}: expected {n} entries, got {len(value)}")
+            items = list(enumerate(value))
+        elif isinstance(value, dict) and not full:
+            items = [(_component(field, k, n, names), v) for k, v in value.items()]
+        else:
+            kind = "a list of numbers" if full else "a mapping like {theta: 10} or a list"
+            raise SpecError(f"{field}: expected {kind} (one entry per state)")
+        out = np.zeros(n)
+        for i, v in items:
+            out[i] = _number(f"{field}[{i}]", v)
+        return out
+
+    def physical(v: np.ndarray) -> np.ndarray:
+        return v * x_scale
+
+    if "box" in spec:
+        box = vector("initial.box", spec["box"], full=False)
+        if np.any(box < 0):
+            i = int(np.flatnonzero(box < 0)[0])
+            raise SpecError(f"initial.box[{i}]: expected a nonnegative half-width, got {box[i]:g}")
+        radius = physical(box)
+        over = np.flatnonzero(radius > limits.x)
+        if over.size:
+            i = int(over[0])
+            raise SpecError(f"initial.box: {names[i]} is outside its limit (half-width above the limit on x[{i}])")
+        return InitialSet(center=np.zeros(n), radius=radius, relative=True)
+    if "lower" not in spec or "upper" not in spec:
+        raise SpecError("initial: an absolute box needs both lower and upper")
+    lower = physical(vector("initial.lower", spec["lower"], full=True))
+    upper = physical(vector("initial.upper", spec["upper"], full=True))
+    if np.any(lower > upper):
+        i = int(np.flatnonzero(lower > upper)[0])
+        raise SpecError(f"initial: lower[{i}] is above upper[{i}]")
+    outside = np.flatnonzero(np.maximum(np.abs(lower), np.abs(upper)) > limits.x)
+    if outside.size:
+        i = int(outside[0])
+        raise SpecError(f"initial: {names[i]} is outside its limit (the box reaches beyond the limit on x[{i}])")
+    return InitialSet(center=(lower + upper) / 2.0, radius=(upper - lower) / 2.0, relative=False)
+
+
+def _simulator(raw, base_dir: Path) -> str | None:
+    """'cartpole', 'package.module:function' or 'file.py:function' (a file relative to the spec).
+    Checked for form only: certify never imports it; attacks and learn do (simulate.py)."""
+    if raw is None:
+        return None
+    if raw in SIMULATORS:
+        return raw
+    if isinstance(raw, str) and _SIMULATOR.match(raw.strip()):
+        text = raw.strip()
+        match = _SIMULATOR.match(text)
+        if match["file"]:
+            return f"{(Path(base_dir) / match['file']).as_posix()}:{match['function']}"
+        return text
+    raise SpecError(
+        f"simulator: expected one of {', '.join(SIMULATORS)}, package.module:function or file.py:function "
+        f"(a step x, u -> x+ of your own), got {raw!r:.60}"
     )
 
 
@@ -262,13 +528,12 @@ def _quantiser(raw) -> Quantiser:
     return Quantiser(levels=tuple(vals))
 
 
-def _limits(raw, plant: Plant, names: tuple[str, ...], scale: float) -> Limits:
+def _limits(raw, plant: Plant, names: tuple[str, ...], scales: dict[str, Vector]) -> Limits:
     lim = _mapping("limits", raw, set(SIGNALS))
     sizes = {"x": plant.n, "y": plant.p, "u": plant.m}
     out = {}
     for signal in SIGNALS:
         arr = np.full(sizes[signal], np.inf)
-        unit = 1.0 if signal == "u" else scale
         value = lim.get(signal)
         if value is None:
             out[signal] = arr
@@ -287,7 +552,7 @@ def _limits(raw, plant: Plant, names: tuple[str, ...], scale: float) -> Limits:
         for i, v in items:
             if np.isfinite(arr[i]):
                 raise SpecError(f"limits.{signal}: component {i} is given twice")
-            arr[i] = _positive(f"limits.{signal}[{i}]", v) * unit
+            arr[i] = _positive(f"limits.{signal}[{i}]", v) * float(scales[signal][i])
         out[signal] = arr
     return Limits(**out)
 

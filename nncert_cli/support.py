@@ -16,6 +16,7 @@ import numpy as np
 
 from nncert_cli.bounds import SupportSet, crown_over
 from nncert_cli.certify import Setup, deviation_bounds, prepare, verdict
+from nncert_cli.initial import FreeResponse, free_response
 from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem
 from nncert_cli.transfer import (
     LoopResponse,
@@ -28,14 +29,16 @@ from nncert_cli.transfer import (
 from nncert_cli.types import Matrix, Vector
 
 
-def measurement_support(resp: LoopResponse, bounds: Vector):
-    """h_Y for the set of deviations e driven by inputs bounded by `bounds` ([w; u0; d; r])."""
+def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse | None = None):
+    """h_Y for the set of deviations e driven by inputs bounded by `bounds` ([w; u0; d; r]), plus
+    the support of the initial set's free response {C A^t xi0} (a union over t) when given."""
     o = resp.out_slices["y"]
     D, H, C = resp.D[o], resp.H[:, o], resp.C_all[o]
 
     def h(L: np.ndarray) -> np.ndarray:
         head = np.abs(L @ D) + np.abs(np.matmul(L, H)).sum(axis=0)
-        return outward((head + np.abs(L @ C) @ resp.tail_factor) @ bounds)
+        forced = outward((head + np.abs(L @ C) @ resp.tail_factor) @ bounds)
+        return forced if free is None else outward(forced + free.support(L, o))
 
     return h
 
@@ -58,23 +61,24 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         return result(INCONCLUSIVE, "no stabilising K", 0)
     try:
         resp = loop_response(plant, K)
+        free = None if setup.x0_dev is None else free_response(resp.A_cl, resp.C_all, *setup.x0_dev)
     except TailBoundError as exc:
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
 
-    w_bar = np.full(plant.q, problem.w_inf)
+    w_bar = problem.w_bar
     r_abs = np.abs(eq.residual)
     u0_bar = np.zeros(plant.m)
     a_ref = np.zeros(plant.na)
     last = {}
     for k in range(1, problem.max_iter + 1):
         d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
-        h = measurement_support(resp, np.concatenate([w_bar, u0_bar, d_bar, r_abs]))
+        h = measurement_support(resp, np.concatenate([w_bar, u0_bar, d_bar, r_abs]), free)
         lb = crown_over(setup.pi_tilde, SupportSet(h, plant.p))
         K_L, b_L, K_U, b_U = lb.K_L[0], lb.b_L[0], lb.K_U[0], lb.b_U[0]
         u0_linear = np.maximum(h(K_U - K) + b_U, h(K_L - K) - b_L)
         u0_range = np.maximum(np.abs(lb.lower[0]), np.abs(lb.upper[0])) + h(K)
         u0_new = outward(np.minimum(u0_linear, u0_range))
-        xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, u0_bar, d_bar, r_abs)
+        xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, u0_bar, d_bar, r_abs, free)
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
         y_bar = outward(np.abs(eq.y_star) + e_bar)
         u_bar = outward(np.maximum(np.abs(eq.u_star + lb.lower[0]), np.abs(eq.u_star + lb.upper[0])))

@@ -224,7 +224,7 @@ spec_case("bad equilibrium mode", {"certify": {"equilibrium": "yes"}}, "certify.
 plant_case("state_names too short", {"state_names": ["a", "b"]}, "plant.state_names: expected a list of 4 strings")
 spec_case("unknown watch", {"watch": "phi"}, "watch: expected a state name", "'phi'")
 spec_case("watch out of range", {"watch": "x[7]"}, "watch: x[7] is out of range (x has 4 components)")
-spec_case("unknown simulator", {"simulator": "pendulum"}, "simulator: expected one of cartpole, got 'pendulum'")
+spec_case("unknown simulator", {"simulator": "pendulum"}, "simulator: expected one of cartpole", "got 'pendulum'")
 
 # Wrong shapes.
 plant_case("A not square", {"A": [[1.0, 0.0, 0.0]] * 4}, "A: expected 4x4, got 4x3")

@@ -217,7 +217,8 @@ def test_bad_simulation_options(kwargs, match):
 # --- CLI ----------------------------------------------------------------------------------------
 
 
-def test_cli_learn_writes_a_spec_equal_to_the_library_result(tmp_path, case, cli):
+def test_cli_learn_writes_a_spec_equal_to_the_library_result(tmp_path, make_case, cli):
+    case = make_case(tmp_path, spec={"simulator": "cartpole"})  # learn runs the simulator the template names
     out = tmp_path / "out.yaml"
     result = cli("learn", "--episodes", 20, "--bootstrap", 10, "--seed", 5, "--template", case, "-o", out, "--json")
     assert result.exit_code == 0, result.output
@@ -246,15 +247,22 @@ def test_cli_learn_from_a_data_file(tmp_path, case, cli, suffix):
     np.testing.assert_array_equal(load_spec(out).plant.B, learn_model(traj, bootstrap=5).B0)
 
 
+def test_cli_learn_without_data_needs_a_simulator(tmp_path, case, cli):
+    result = cli("learn", "--template", case, "-o", tmp_path / "out.yaml")
+    assert result.exit_code == 2
+    assert "names no simulator" in result.stderr and "--data" in result.stderr
+
+
 @pytest.mark.parametrize("args, match", [
     (["--data", "DATA", "--episodes", "5"], "--episodes is for the simulator"),
     (["--data", "MISSING"], "data file not found"),
     (["--episodes", "0"], "episodes: expected a positive integer"),
     (["--bootstrap", "0"], "bootstrap: expected a positive integer"),
-    (["--x0-range", "1,2"], "--x0-range: expected one nonnegative number or four"),
+    (["--x0-range", "1,2"], "--x0-range: expected one nonnegative number or 4"),
     (["--template", "MISSING"], "spec file not found"),
 ])
-def test_cli_learn_bad_input_exits_2(tmp_path, case, cli, args, match):
+def test_cli_learn_bad_input_exits_2(tmp_path, make_case, cli, args, match):
+    case = make_case(tmp_path, spec={"simulator": "cartpole"})
     data = tmp_path / "traj.npz"
     write_trajectories(cartpole_episodes(3, 5, seed=0), data)
     args = [str(data) if a == "DATA" else str(tmp_path / "missing.npz") if a == "MISSING" else a for a in args]

@@ -24,6 +24,7 @@ from nncert_cli.cli.main import (
 )
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
+from nncert_cli.initial import active
 from nncert_cli.plot import pyplot, save_figure
 from nncert_cli.report import limits_dict, schema, units
 from nncert_cli.simulate import closed_loop
@@ -83,7 +84,7 @@ def attack_cmd(spec, w, T, method, target, plant, pgd_steps, as_json, plot, save
     elapsed = time.perf_counter() - started
     doc = {"schema": schema("attack"), "spec": spec.name, **attack_dict(result, spec)}
     if save_sequence is not None:
-        write_sequence(save_sequence, result.w / spec.scale)
+        write_sequence(save_sequence, spec.to_units("w", result.w))
     if plot is not None:
         attack_plot(result, spec, plot)
     if as_json:
@@ -105,12 +106,12 @@ def target_label(spec: Spec, target: tuple[str, int]) -> str:
 def attack_dict(result: AttackResult, spec: Spec) -> dict:
     """The attack in spec units (u in policy units)."""
     signal, index = result.target
-    unit = spec.unit_of(signal)
+    unit = spec.unit_of(signal, index)
     limit = limits_dict(spec)[signal][index]
-    return {
+    doc = {
         "method": result.method,
         "plant": result.plant,
-        "w_inf": result.w_inf / spec.scale,
+        "w_inf": result.w_inf / spec.level_unit,
         "T": result.T,
         "target": {
             "signal": signal,
@@ -124,12 +125,15 @@ def attack_dict(result: AttackResult, spec: Spec) -> dict:
         "t_max": result.t_max,
         "violates": result.violates,
         "violations": list(result.violations),
-        "peaks": {s: np.asarray(result.peaks[s]) / spec.unit_of(s) for s in ("x", "y", "u")},
+        "peaks": {s: spec.to_units(s, result.peaks[s]) for s in ("x", "y", "u")},
         "limits": limits_dict(spec),
         "candidates": [{"name": n, "max_deviation": v / unit} for n, v in result.candidates],
         "K": result.K,
         "units": units(spec),
     }
+    if active(spec.problem.initial) and result.x0 is not None:  # the start the attack chose
+        doc["start"] = spec.to_units("x", result.x0)
+    return doc
 
 
 def attack_table(doc: dict) -> Table:
@@ -172,18 +176,18 @@ def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:
     """Two panels over time: the attack sequence and the target, with its limit."""
     plt = pyplot()
     signal, index = result.target
-    unit = spec.unit_of(signal)
+    unit = spec.unit_of(signal, index)
     z = result.trajectory.signal(signal)[0, :, index] / unit
     limit = float(getattr(spec.problem.limits, signal)[index]) / unit
     fig, (ax_w, ax_z) = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True)
-    ax_w.plot(np.arange(result.w.shape[0]), result.w / spec.scale, lw=0.6)
-    ax_w.set_ylabel(f"w ({spec.unit})")
-    ax_w.set_title(f"{spec.name}: {result.method} attack at w_inf = {result.w_inf / spec.scale:g}")
+    ax_w.plot(np.arange(result.w.shape[0]), spec.to_units("w", result.w), lw=0.6)
+    ax_w.set_ylabel(f"w ({', '.join(dict.fromkeys(spec.unit_names('w')))})")
+    ax_w.set_title(f"{spec.name}: {result.method} attack at w_inf = {result.w_inf / spec.level_unit:g}")
     ax_z.plot(np.arange(z.size), z, lw=0.8, color="tab:red")
     if np.isfinite(limit):
         for sgn in (1, -1):
             ax_z.axhline(sgn * limit, color="k", ls="--", lw=0.8)
-    ax_z.set_ylabel(f"{target_label(spec, result.target)} ({spec.unit if signal != 'u' else 'policy units'})")
+    ax_z.set_ylabel(f"{target_label(spec, result.target)} ({spec.unit_names(signal)[index]})")
     ax_z.set_xlabel("step t")
     for ax in (ax_w, ax_z):
         ax.grid(alpha=0.3)

@@ -105,8 +105,8 @@ def bisect(spec, xlim, methods, tol, tune_k, mc_steps, as_json, plot):
         level_plot(
             curves,
             plot,
-            xlabel=f"limit on {spec.watch_label()} ({spec.unit})",
-            ylabel=f"attack level w_inf ({spec.unit})",
+            xlabel=f"limit on {spec.watch_label()} ({spec.watch_unit})",
+            ylabel=f"attack level w_inf ({spec.level_name})",
             title=f"{spec.name}: certified (solid) and broken (dashed) attack levels"
             if any(n in BREAKING_METHODS for n in names)
             else f"{spec.name}: certified attack levels",
@@ -117,7 +117,8 @@ def bisect(spec, xlim, methods, tol, tune_k, mc_steps, as_json, plot):
     else:
         stderr.print(bisect_table(doc, names))
     stderr.print(
-        f"units: {spec.unit}; relative tolerance {tol:g}\n"
+        f"units: {spec.unit if spec.uniform_units else f'limit in {spec.watch_unit}, level in {spec.level_name}'}; "
+        f"relative tolerance {tol:g}\n"
         f"[dim]{len(limits)} limit(s) x {len(names)} method(s) in {elapsed:.2f} s[/]"
     )
 
@@ -161,7 +162,7 @@ def method_entry(found, spec) -> dict:
     cert = found.certificate
     if cert is not None:
         signal, index = spec.watch
-        entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal)
+        entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal, index)
         entry["iterations"] = cert.iterations
         for key in ("gamma_kind", "sound", "gamma_pi"):
             if key in cert.extras:

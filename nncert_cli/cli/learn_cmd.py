@@ -19,11 +19,12 @@ from nncert_cli.learn import (
     EPISODES,
     STEPS,
     X0_RANGE,
-    cartpole_episodes,
     learn_model,
     read_trajectories,
+    simulator_episodes,
     write_learned_spec,
 )
+from nncert_cli.spec import default_spec_path, load_spec
 from nncert_cli.report import schema
 
 SIMULATION_OPTIONS = ("episodes", "steps", "control", "control_scale", "x0_range")
@@ -31,14 +32,16 @@ SIMULATION_OPTIONS = ("episodes", "steps", "control", "control_scale", "x0_range
 
 @main.command()
 @click.option("--episodes", "-N", type=int, default=EPISODES, show_default=True,
-              help="Episodes of the built-in nonlinear cart-pole.")
+              help="Episodes of the template's simulator (`simulator:`, the shipped cart-pole by default).")
 @click.option("--steps", "-T", type=int, default=STEPS, show_default=True, help="Steps per episode.")
 @click.option("--control", type=click.Choice(CONTROLS), default="uniform", show_default=True,
               help="Distribution of the random force.")
 @click.option("--control-scale", type=float, default=CONTROL_SCALE, show_default=True,
               help="Random force in N: uniform in [-F, F], or the standard deviation (gaussian).")
-@click.option("--x0-range", default=",".join(f"{v:g}" for v in np.broadcast_to(X0_RANGE, 4)), show_default=True,
-              help="Initial states uniform in [-r, r]: one number or one per state (comma-separated).")
+@click.option("--x0-range", default=None,
+              help="Initial states uniform in [-r, r]: one number or one per state (comma-separated); default "
+                   + ",".join(f"{v:g}" for v in np.broadcast_to(X0_RANGE, 4))
+                   + " for the cart-pole, else the template's initial box (0 without one).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the simulation and of the bootstrap.")
 @click.option("--bootstrap", "-B", type=int, default=BOOTSTRAP, show_default=True,
               help="Bootstrap resamples of the episodes for Gamma.")
@@ -64,8 +67,10 @@ def learn(ctx, episodes, steps, control, control_scale, x0_range, seed, bootstra
             raise NNCertError(f"{given[0]} is for the simulator: with --data the file fixes the episodes")
         traj = read_trajectories(data)
     else:
-        traj = cartpole_episodes(episodes, steps, control=control, control_scale=control_scale,
-                                 x0_range=_ranges(x0_range), seed=seed)
+        source = load_spec(template if template is not None else default_spec_path())
+        traj = simulator_episodes(source, episodes, steps, control=control, control_scale=control_scale,
+                                  x0_range=None if x0_range is None else _ranges(x0_range, source.plant.n),
+                                  seed=seed)
     model = learn_model(traj, bootstrap=bootstrap, seed=seed)
     doc = write_learned_spec(model, output, template)
     summary = {
@@ -107,11 +112,11 @@ def learn_table(doc: dict) -> Table:
     return table
 
 
-def _ranges(text: str) -> list[float] | float:
+def _ranges(text: str, n: int = 4) -> list[float] | float:
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         values = []
-    if len(values) not in (1, 4) or not all(np.isfinite(v) and v >= 0 for v in values):
-        raise NNCertError(f"--x0-range: expected one nonnegative number or four (one per state), got {text!r}")
+    if len(values) not in (1, n) or not all(np.isfinite(v) and v >= 0 for v in values):
+        raise NNCertError(f"--x0-range: expected one nonnegative number or {n} (one per state), got {text!r}")
     return values[0] if len(values) == 1 else values

@@ -104,11 +104,11 @@ def montecarlo_cmd(spec, w, steps, dist, seed, trajectories, target, plant, as_j
 def montecarlo_dict(result: MonteCarloResult, spec: Spec) -> dict:
     """The run in spec units (u in policy units); no timings, so the same seed gives the same JSON."""
     signal, index = result.target
-    unit = spec.unit_of(signal)
+    unit = spec.unit_of(signal, index)
     return {
         "dist": result.dist,
         "plant": result.plant,
-        "w_inf": result.w_inf / spec.scale,
+        "w_inf": result.w_inf / spec.level_unit,
         "seed": result.seed,
         "steps": result.steps,
         "trajectories": result.trajectories,
@@ -126,7 +126,7 @@ def montecarlo_dict(result: MonteCarloResult, spec: Spec) -> dict:
         "t_max": result.t_max,
         "violates": result.violates,
         "violations": list(result.violations),
-        "peaks": {s: np.asarray(result.peaks[s]) / spec.unit_of(s) for s in ("x", "y", "u")},
+        "peaks": {s: spec.to_units(s, result.peaks[s]) for s in ("x", "y", "u")},
         "limits": limits_dict(spec),
         "units": units(spec),
     }

@@ -1,0 +1,113 @@
+"""Initial-state sets (docs/method.md, "Initial set"): the loop may start anywhere in a box.
+
+In deviation coordinates xi = x - x* the start is xi[0] = c + delta, |delta| <= r (c = 0 for a
+box around x*; c = (lower + upper)/2 - x* for an absolute box). Its contribution to every
+output of the loop around K is the free response C_out A_cl^t xi[0], so for all t
+
+    |C_out A_cl^t xi[0]| <= F = sup_t ( |C_out A_cl^t c| + |C_out A_cl^t| r )      (elementwise)
+
+is added to each bound (a sup over t, not a sum: the free response is one trajectory).
+
+The sup runs over ALL t >= 0; a maximum over the first T steps alone is a lower bound, so the
+tail is bounded like transfer.py bounds its sums. With P = |A_cl^T| (elementwise) and
+t = k T + s (k >= 1, s < T), A^t = A^s (A^T)^k gives
+    |C A^t c| + |C A^t| r <= |C| P^k v,     v = max_{s<T} ( |A^s c| + |A^s| r )   (elementwise),
+and sup_{k>=1} P^k v <= sum_{k>=1} P^k v = P (I - P)^-1 v when rho(P) < 1. F is then the
+elementwise max of the head (t < T) and that tail, rounded outward. T doubles until rho(P) < 1
+and the tail is no larger than the head (then F is the head itself, exact up to rounding).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nncert_cli.transfer import T_MAX, T_MIN, TailBoundError, outward, spectral_radius
+from nncert_cli.types import Matrix, Vector
+
+
+@dataclass(frozen=True)
+class InitialSet:
+    """x[0] in center +/- radius: around the equilibrium (relative) or in absolute coordinates.
+
+    center, radius (n,), physical units, radius >= 0.
+    """
+
+    center: Vector
+    radius: Vector
+    relative: bool = True
+
+    @property
+    def is_equilibrium(self) -> bool:
+        """The set {x*}: the loop starts at its equilibrium, as without an initial set."""
+        return self.relative and not np.any(self.radius) and not np.any(self.center)
+
+    def deviation(self, x_star: Vector) -> tuple[Vector, Vector]:
+        """(c, r): xi[0] = x[0] - x* lies in c +/- r."""
+        c = self.center if self.relative else self.center - x_star
+        return np.asarray(c, dtype=np.float64), np.asarray(self.radius, dtype=np.float64)
+
+    def bounds(self, x_star: Vector) -> tuple[Vector, Vector]:
+        """(lower, upper) of x[0], absolute."""
+        c, r = self.deviation(x_star)
+        return x_star + c - r, x_star + c + r
+
+
+def active(initial: InitialSet | None) -> bool:
+    """True when the set is more than the equilibrium (and so changes any result)."""
+    return initial is not None and not initial.is_equilibrium
+
+
+@dataclass(frozen=True)
+class FreeResponse:
+    """The free response C_all A_cl^t of the loop, for the initial-set terms.
+
+    G (T, n_out, n) = C_all A_cl^s for s < T; tail_v (n,) = P (I - P)^-1 v, so that for any rows L
+    over the outputs, sup_{t >= T} |L C_all A^t xi0| <= |L C_all| tail_v for every xi0 in c +/- r.
+    """
+
+    G: np.ndarray
+    C_all: Matrix
+    c: Vector
+    r: Vector
+    tail_v: Vector
+
+    def bound(self) -> Vector:
+        """F (n_out,): sup over t of |C_all A^t xi0| over the set, rounded outward."""
+        return self.support(np.eye(self.C_all.shape[0]))
+
+    def support(self, L: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
+        """sup_t max over the set of |L C_rows A^t xi0| for rows L (k, len(rows)) -> (k,), with
+        C_rows the outputs `rows` of C_all (e.g. the measurement block y)."""
+        LG = np.matmul(L, self.G[:, rows])  # (T, k, n)
+        head = (np.abs(LG @ self.c) + np.abs(LG) @ self.r).max(axis=0)
+        tail = np.abs(L @ self.C_all[rows]) @ self.tail_v
+        return outward(np.maximum(head, tail))
+
+
+def free_response(A_cl: Matrix, C_all: Matrix, c: Vector, r: Vector) -> FreeResponse:
+    """The sound free-response bound of the module docstring; TailBoundError when rho(P) >= 1
+    up to T_MAX (the loop does not decay fast enough to be bounded)."""
+    n = A_cl.shape[0]
+    if not spectral_radius(A_cl) < 1.0:
+        raise TailBoundError(f"initial set: the loop is not stable (rho(A_cl) = {spectral_radius(A_cl):.6g})")
+    powers = np.eye(n)[None]  # A^s for s < T
+    A_T = A_cl.copy()
+    while True:
+        T = powers.shape[0]
+        if T >= T_MIN:
+            P = np.abs(A_T)
+            if spectral_radius(P) < 1.0:
+                v = (np.abs(powers @ c) + np.abs(powers) @ r).max(axis=0)
+                tail_v = P @ np.linalg.solve(np.eye(n) - P, v)
+                if np.all(tail_v >= 0) and np.all(np.isfinite(tail_v)):
+                    G = C_all @ powers
+                    head = (np.abs(G @ c) + np.abs(G) @ r).max(axis=0)
+                    tail = np.abs(C_all) @ tail_v
+                    if np.all(tail <= head) or 2 * T > T_MAX:
+                        return FreeResponse(G=G, C_all=C_all, c=c, r=r, tail_v=tail_v)
+        if 2 * T > T_MAX or not np.all(np.isfinite(A_T)):
+            raise TailBoundError(f"initial set: rho(|A_cl^T|) >= 1 up to T = {T}")
+        powers = np.concatenate([powers, powers @ A_T])
+        A_T = A_T @ A_T

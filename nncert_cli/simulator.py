@@ -50,7 +50,7 @@ def check_step(name: str, fn: StepXU, x: np.ndarray, u: np.ndarray) -> None:
     """One call on (x (N, n), u (N, m)): it must return N finite states of size n."""
     try:
         out = fn(x.copy(), u.copy())
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:  # a user's step may call exit()
         raise SpecError(f"simulator {name}: raised {type(exc).__name__} on a probe step ({exc})") from None
     try:
         arr = np.asarray(out, dtype=np.float64)
@@ -79,7 +79,7 @@ def _import(simulator: str, base_dir: Path | None) -> StepXU:
             module = importlib.util.module_from_spec(spec)
             sys.modules[mod_name] = module
             spec.loader.exec_module(module)
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:  # a user's file may call exit() at import
             sys.modules.pop(mod_name, None)
             raise SpecError(f"simulator {simulator}: cannot import {path.name} ({type(exc).__name__}: {exc})") from None
     else:
@@ -88,7 +88,7 @@ def _import(simulator: str, base_dir: Path | None) -> StepXU:
             sys.path.insert(0, str(base_dir))
         try:
             module = importlib.import_module(target)
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:  # a user's file may call exit() at import
             raise SpecError(f"simulator {simulator}: cannot import {target} ({type(exc).__name__}: {exc})") from None
         finally:
             if added:

@@ -52,7 +52,7 @@ _POLICY = {"file", "input", "output", "K_d"}
 _WATCH = re.compile(r"^(?P<signal>[xyu])\[(?P<index>\d+)\]$")
 SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
 _SIMULATOR = re.compile(
-    r"^(?:(?P<module>[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*)|(?P<file>[^:]+\.py))"
+    r"^(?:(?P<file>[^:]+\.py)|(?P<module>[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*))"
     r":(?P<function>[A-Za-z_][A-Za-z0-9_]*)$"
 )
 

@@ -12,7 +12,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
 
 from nncert_cli.bisect import largest_certified
 from nncert_cli.problem import Certificate
@@ -56,6 +55,9 @@ def tune_k(
         return K_start + scale * z.reshape(K_start.shape)
 
     w_start = level(K_start)
+    # scipy.optimize costs 0.3 s to import: only the K search pays for it.
+    from scipy.optimize import minimize
+
     res = minimize(
         lambda z: -level(to_k(z)),
         np.zeros(K_start.size),

@@ -1,0 +1,45 @@
+"""Benchmark: start-up of the command line (wall time of whole processes, medians).
+
+    python benchmarks/bench_startup.py [--repeat 7] [--tree OLD --tree NEW]
+
+Targets (issue 15): `nncert --help` under 0.3 s; torch imported only to read .pt/.zip policies
+or to run torch; scipy.optimize only by the K search. Rows: `--help`, `certify` of the shipped
+cart-pole (a .pt policy: torch is needed to read it), and the import of the CLI with which
+heavy modules it loaded.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _compare import NEUTRAL_CWD, compare, env_for, median_s  # noqa: E402
+
+
+def _wall(cmd: list[str], repeat: int) -> float:
+    env = env_for(None)
+    return median_s(lambda: subprocess.run(cmd, env=env, capture_output=True, check=False, cwd=NEUTRAL_CWD), repeat)[0]
+
+
+def measure() -> list[tuple[str, float, str]]:
+    repeat = int(sys.argv[sys.argv.index("--repeat") + 1]) if "--repeat" in sys.argv else 7
+    py = sys.executable
+    rows = [
+        ("nncert --help", _wall([py, "-m", "nncert_cli", "--help"], repeat), "s"),
+        ("nncert certify (shipped cart-pole, .pt policy)", _wall([py, "-m", "nncert_cli", "certify"], repeat), "s"),
+    ]
+    code = (
+        "import sys; sys.argv=['nncert','--help']\nfrom nncert_cli.cli.main import main\n"
+        "try:\n main()\nexcept SystemExit:\n pass\n"
+        "print('MODULES', *(m for m in ('torch','scipy.optimize','scipy.linalg','matplotlib') if m in sys.modules))"
+    )
+    out = subprocess.run([py, "-c", code], env=env_for(None), capture_output=True, text=True, cwd=NEUTRAL_CWD)
+    heavy = [ln for ln in out.stdout.splitlines() if ln.startswith("MODULES")][-1].split()[1:]
+    rows.append(("heavy modules loaded by --help (count)", float(len(heavy)), " ".join(heavy) or "none"))
+    return rows
+
+
+if __name__ == "__main__":
+    compare(__file__, sys.argv[1:], measure)

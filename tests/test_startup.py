@@ -1,0 +1,75 @@
+"""What a command imports, and the YAML loader's two parsers.
+
+Import cost is measured by benchmarks/bench_startup.py; these tests only check WHICH heavy
+modules a command pulls in, which does not depend on the machine.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from nncert_cli import spec as spec_module
+from nncert_cli.errors import SpecError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _imported_after(code: str) -> set[str]:
+    out = subprocess.run(
+        [sys.executable, "-c", f"{code}\nimport sys; print(' '.join(sys.modules))"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=True,
+    )
+    return set(out.stdout.split())
+
+
+def test_help_imports_neither_torch_nor_scipy_optimize():
+    code = (
+        "import sys; sys.argv = ['nncert', '--help']\n"
+        "from nncert_cli.cli.main import main\n"
+        "try:\n    main()\nexcept SystemExit:\n    pass"
+    )
+    mods = _imported_after(code)
+    assert "click" in mods  # the check itself works: the CLI was loaded
+    assert "torch" not in mods
+    assert "scipy.optimize" not in mods
+
+
+def test_ksearch_imports_scipy_optimize_only_when_searching():
+    mods = _imported_after("import nncert_cli.ksearch")
+    assert "nncert_cli.ksearch" in mods and "scipy.optimize" not in mods
+
+
+def test_cli_defaults_to_one_blas_thread_but_keeps_the_users_choice():
+    code = "import os; os.environ['OPENBLAS_NUM_THREADS'] = '3'\nimport nncert_cli.cli\nprint(os.environ['OPENBLAS_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])"
+    env_free = {k: v for k, v in __import__("os").environ.items() if not k.endswith("_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env_free, check=True)
+    assert out.stdout.split() == ["3", "1"]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "specs").glob("*.yaml")) + [ROOT / "nncert_cli/data/cartpole.yaml"])
+def test_both_parsers_read_every_shipped_spec_alike(path):
+    text = path.read_text()
+    assert yaml.load(text, Loader=spec_module._SpecLoader) == yaml.load(text, Loader=spec_module._PySpecLoader)
+
+
+@pytest.mark.skipif(not getattr(yaml, "__with_libyaml__", False), reason="PyYAML without libyaml")
+def test_libyaml_loader_keeps_the_checks(tmp_path):
+    assert issubclass(spec_module._SpecLoader, yaml.CSafeLoader)
+    text = "a: 1e-3\nb: 1\n"
+    assert yaml.load(text, Loader=spec_module._SpecLoader) == {"a": 1e-3, "b": 1}  # a YAML 1.2 float
+    with pytest.raises(yaml.constructor.ConstructorError, match="duplicate key 'b'"):
+        yaml.load("b: 1\nb: 2\n", Loader=spec_module._SpecLoader)
+    with pytest.raises(yaml.constructor.ConstructorError):
+        yaml.load("!!python/object:os.system x\n", Loader=spec_module._SpecLoader)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("plant:\n  A: [1, 2\n")
+    with pytest.raises(SpecError, match="malformed YAML at line 3"):
+        spec_module.read_spec_yaml(bad)

@@ -228,7 +228,7 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     # of tiny ops, so the number of autograd nodes per step is what sets the run time.
     wD = w @ M["D_w"]
     wB = w @ M["B_w"] if loop.step is None else None
-    net = _policy_forward_torch(loop.policy)
+    net = loop.policy.torch_forward
     xs, ys, us = [x], [], []
     for t in range(T):
         yt = torch.addmm(wD[:, t], x, M["C"])
@@ -241,11 +241,6 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
         ys.append(yt)
         us.append(ut)
     return torch.stack(xs, 1), torch.stack(ys, 1), torch.stack(us, 1)
-
-
-def _policy_forward_torch(policy: Policy) -> Callable:
-    """pi(y) on torch (N, p): Policy.torch_forward, the same arithmetic as the numpy policy."""
-    return policy.torch_forward
 
 
 def broken_limits(limits: Limits, peaks: dict[str, np.ndarray]) -> tuple[str, ...]:

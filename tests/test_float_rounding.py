@@ -41,9 +41,13 @@ def test_saturated_output_on_a_rounding_boundary_cannot_jump_a_level():
     plant = make_plant([[0.5]], [[0.1]], B_w=[[1.0]])
     problem = Problem(plant, policy, Limits(np.array([np.inf]), np.array([np.inf]), np.array([0.25])), 1.0)
     w = np.random.default_rng(0).uniform(-1, 1, (16, 500, 1))
-    for method in METHODS:
-        cert = method(problem)
-        _, u_max = peaks(problem, w)
+    traj = simulate(closed_loop(problem), w)
+    # The runs drive the clip to its edge, where the float arithmetic decides the level.
+    assert policy._clipped(traj.y.reshape(-1, 1)).max() == 0.3
+    certs = [method(problem) for method in METHODS]
+    assert any(cert.certified for cert in certs)  # otherwise the check below proves nothing
+    u_max = np.abs(traj.u).max()
+    for cert in certs:
         assert not cert.certified or u_max <= cert.u_bar[0]
 
 

@@ -35,11 +35,18 @@ def test_limit_on_the_exact_bound_boundary(method):
     assert cert.certified and cert.x_bar[0] >= exact
 
 
-def test_outward_rounding_is_what_rejects_the_boundary(monkeypatch):
-    # The computed sum itself lands within float error of 2; the rounding margin covers it.
+@pytest.mark.parametrize("method", [algorithm1, support_certificate])
+def test_outward_rounding_widens_every_bound(method, monkeypatch):
+    # The computed sums land within float error of the exact x_bar = 2; on top of them every bound
+    # is rounded outward by ROUND_REL, the margin that float error in the sums cannot cross.
+    rounded = method(scalar_problem(4.0))
     monkeypatch.setattr(transfer, "ROUND_REL", 0.0)
-    cert = algorithm1(scalar_problem(4.0))
-    assert abs(cert.x_bar[0] - 2.0) < 1e-12
+    bare = method(scalar_problem(4.0))
+    assert rounded.certified and bare.certified
+    assert abs(bare.x_bar[0] - 2.0) < 1e-12
+    for name in ("x_bar", "y_bar", "u_bar"):
+        # far above the float error of the sums (1e-16 relative), so it is the margin that shows
+        assert np.all(getattr(rounded, name) >= getattr(bare, name) * (1 + 1e-10)), name
 
 
 def test_iteration_limit_is_inconclusive():

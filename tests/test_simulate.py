@@ -14,7 +14,6 @@ from nncert_cli.plant import make_plant
 from nncert_cli.policy import Quantiser, make_policy
 from nncert_cli.problem import Limits, Problem
 from nncert_cli.simulate import (
-    _policy_forward_torch,
     broken_limits,
     closed_loop,
     rest_value,
@@ -122,9 +121,10 @@ def test_torch_engine_matches_numpy(quantised):
     np.testing.assert_allclose(x.numpy(), ref.x, rtol=0, atol=1e-12)
     np.testing.assert_allclose(y.numpy(), ref.y, rtol=0, atol=1e-12)
     np.testing.assert_allclose(u.numpy(), ref.u, rtol=0, atol=1e-12)
-    # The fused forward used in the simulation is Policy.torch_forward.
-    ys = torch.tensor(rng.standard_normal((50, 3)))
-    np.testing.assert_allclose(_policy_forward_torch(policy)(ys).numpy(), policy.torch_forward(ys).numpy(), atol=1e-14)
+    # The torch forward is the numpy policy: the same operations in the same order, so equal to
+    # rounding (1e-14 allows for a BLAS kernel summing in another order).
+    ys = rng.standard_normal((50, 3))
+    np.testing.assert_allclose(policy.torch_forward(torch.tensor(ys)).numpy(), policy(ys), rtol=0, atol=1e-14)
 
 
 def test_nonlinear_cartpole(case):

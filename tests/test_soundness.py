@@ -10,8 +10,6 @@ A summary line (instances, certified, attacked, worst attack/bound ratio) is pri
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import scipy.linalg
@@ -135,8 +133,15 @@ def test_unstable_plants_are_in_the_sample():
     assert unstable >= 4
 
 
-def test_levels_scale_with_seed_not_with_state():
-    # The generator is deterministic: the same seed gives the same loop (so reports are reproducible).
+def test_random_loops_are_reproducible_varied_and_stabilised():
+    # The same seed gives the same loop (so reports are reproducible), different seeds different
+    # loops, and the network's linear part stabilises every plant, as the generator promises.
     a, b = random_loop(5), random_loop(5)
     assert np.array_equal(a.plant.A, b.plant.A) and a.w_inf == b.w_inf
-    assert replace(a, w_inf=1.0).w_inf == 1.0
+    assert all(np.array_equal(Wa, Wb) for (Wa, _), (Wb, _) in zip(a.policy.layers, b.policy.layers))
+    loops = [random_loop(s) for s in range(12)]
+    assert len({lp.plant.A.tobytes() for lp in loops}) == 12 and len({lp.w_inf for lp in loops}) == 12
+    for lp in loops:
+        J = lp.policy.jacobian(np.zeros(lp.plant.p))
+        assert np.abs(np.linalg.eigvals(lp.plant.A + lp.plant.B @ J @ lp.plant.C)).max() < 1
+        assert 0.001 <= lp.w_inf <= 0.3

@@ -20,7 +20,7 @@ convex), used only to decide when refinement is pointless; it is never a bound.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -157,26 +157,25 @@ def residual_bound(
     # (a linear policy against its own K) leaves CROWN's float margin to refine forever.
     floor = 1e-10 * (1.0 + np.abs(K) @ Y.box)
     threshold = np.maximum(np.maximum(target, floor), (1.0 + rel_tol) * lower)
-    W1 = pi_tilde.layers[0][0]
-    weight = np.abs(W1).sum(axis=0) + np.abs(K).sum(axis=0)  # how much input j moves the network
+    if np.all(whole_u0 <= target):
+        return ResidualBound(whole_u0, lower, whole_lo, whole_hi, 1, False)
+    frame = _Frame(pi_tilde, K, Y)
     # The pool covers Y: every tile dropped was separated from Y, every split keeps the cover.
     pool_c, pool_r, pool_u0 = np.zeros((0, p)), np.zeros((0, p)), np.zeros((0, m))
     pool_lo, pool_hi = np.zeros((0, m)), np.zeros((0, m))
-    new_c, new_r = np.zeros((1, p)), Y.box[None].copy()
+    new_c, new_r = np.zeros((1, p)), frame.box[None].copy()
     tiles, exhausted = 1, False
-    if np.all(whole_u0 <= target):
-        return ResidualBound(whole_u0, lower, whole_lo, whole_hi, tiles, False)
     while True:
-        keep = ~Y.outside(new_c, new_r)
+        keep = ~frame.outside(new_c, new_r)
         new_c, new_r = new_c[keep], new_r[keep]
         if new_c.shape[0]:
-            tile_u0, tile_lo, tile_hi = _tile_bounds(pi_tilde, K, new_c, new_r)
+            tile_u0, tile_lo, tile_hi = frame.tile_bounds(new_c, new_r)
             tiles += new_c.shape[0]
             # Centres inside the polytope are (nearly always) in Y: they sharpen the estimate
             # that decides when to stop, and only that (the bound is the pool's maximum).
-            inside = ~Y.outside(new_c, np.zeros_like(new_r))
+            inside = ~frame.outside(new_c, np.zeros_like(new_r))
             if np.any(inside):
-                c = new_c[inside]
+                c = new_c[inside] @ frame.T.T
                 lower = np.maximum(lower, np.max(np.abs(pi_tilde(c) - c @ K.T), axis=0))
                 threshold = np.maximum(np.maximum(target, floor), (1.0 + rel_tol) * lower)
             pool_c, pool_r = np.vstack([pool_c, new_c]), np.vstack([pool_r, new_r])
@@ -190,7 +189,7 @@ def residual_bound(
             exhausted = True
             break
         worst = open_[np.argsort(-excess[open_])[:SPLIT_BATCH]]
-        new_c, new_r = _split(pool_c[worst], pool_r[worst], weight)
+        new_c, new_r = _split(pool_c[worst], pool_r[worst], frame.weight)
         rest = np.ones(pool_c.shape[0], dtype=bool)
         rest[worst] = False
         pool_c, pool_r, pool_u0 = pool_c[rest], pool_r[rest], pool_u0[rest]
@@ -205,6 +204,49 @@ def residual_bound(
         tiles=tiles,
         exhausted=exhausted,
     )
+
+
+class _Frame:
+    """Tiles live in coordinates s aligned with Y: e = T s, T orthonormal (Y's principal axes,
+    from its points), so that boxes waste less outside a thin, tilted Y than axis boxes do.
+
+    Soundness does not need T exact: the network seen by the tiles is s -> pi~(T s) (T folded
+    into the first layer), the s-box bounds T^-1 e over Y by its support in T's columns with a
+    margin for T^-1 != T' in float, and the float error of evaluating pi~ at e (the policy that
+    runs) is added per tile on top of CROWN's own margin for the folded network.
+    """
+
+    def __init__(self, pi_tilde: Policy, K: Matrix, Y: ReachableSet):
+        p = Y.p
+        if p > 1:
+            _, _, Vt = np.linalg.svd(Y.points, full_matrices=False)
+            T = Vt.T if Vt.shape[0] == p else np.eye(p)
+        else:
+            T = np.eye(1)
+        self.T, self.K, self.pi, self.Y = T, K, pi_tilde, Y
+        (W1, b1), *rest = pi_tilde.layers
+        self.pi_s = replace(pi_tilde, layers=((W1 @ T, b1), *rest))
+        self.K_s = K @ T
+        # |s_j| = |(T^-1 e)_j| <= h_Y(T_j) + |T^-1 - T'| |e|: the second term is a few ulps.
+        ortho = np.abs(T.T @ T - np.eye(p)).max()
+        self.box = outward(Y.support(T.T) + (p * ortho + 8 * np.finfo(float).eps) * 4.0 * Y.box.sum() + 1e-300)
+        self.L = Y.directions @ T
+        self.weight = np.abs(W1 @ T).sum(axis=0) + np.abs(self.K_s).sum(axis=0)
+
+    def outside(self, center: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """Tiles separated from Y by a support halfspace: min_tile (L T) s > h_Y(L)."""
+        L, off = self.L, self.Y.offsets
+        lo = center @ L.T - radius @ np.abs(L).T
+        # Margin for the float error of lo and of L T (a few ulps of their terms).
+        scale = np.abs(center) @ np.abs(L).T + radius @ np.abs(L).T + np.abs(off)
+        return np.any(lo > off + 1e-9 * scale, axis=1)
+
+    def tile_bounds(self, centers: np.ndarray, radii: np.ndarray):
+        u0, lo, hi = _tile_bounds(self.pi_s, self.K_s, centers, radii)
+        # The running policy evaluates pi~ at e, not at s: add its own float error bound.
+        mag = (np.abs(centers) + radii) @ np.abs(self.T).T
+        err = 2.0 * self.pi.float_error(mag)
+        return u0 + err, lo - err, hi + err
 
 
 def _whole_set_bounds(pi_tilde: Policy, K: Matrix, Y: ReachableSet):

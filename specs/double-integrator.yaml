@@ -19,3 +19,4 @@ attack:
 watch: position
 policy:
   file: ../examples/double_integrator/lqr_clone.pt   # relative to this file
+  activation: relu             # a state dict does not record its activations: say which

@@ -39,5 +39,6 @@ attack:
 watch: pz
 policy:
   file: ../examples/quadrotor/lqr_clone.pt   # relative to this file
+  activation: relu             # a state dict does not record its activations: say which
   output:
     clip: [[-0.36397023426620234, -0.36397023426620234, -9.81], [0.36397023426620234, 0.36397023426620234, 9.81]]

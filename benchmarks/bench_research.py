@@ -1,0 +1,128 @@
+"""Benchmark: the tight-residual certificate (`--method tight`), its speed and how it grows.
+
+    python benchmarks/bench_research.py [--quick]
+
+1. the shipped cart-pole: one `tight` certificate at x_lim = 50 (target: under 30 s) and a
+   bisection at x_lim = 50 (target: under 5 min), beside `support`;
+2. the double integrator (specs/double-integrator.yaml): w* per limit for support, tight with
+   K = the Jacobian at x*, and tight with the fitted K, with the time of each bisection;
+3. growth with the state size n: chains of n integrators with an LQR gain carried by a ReLU
+   network plus a random ReLU residual (time, tiles, of one certificate);
+4. growth with the number of switching neurons: the double-integrator LQR gain plus k neurons
+   c relu(a.y - b) whose kinks lie inside the reachable set.
+All single-threaded; wall times on whatever machine runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+
+from nncert_cli.bisect import largest_certified
+from nncert_cli.certify import prepare
+from nncert_cli.plant import make_plant
+from nncert_cli.policy import make_policy
+from nncert_cli.problem import Limits, Problem
+from nncert_cli.spec import load_spec
+from nncert_cli.support import support_certificate
+from nncert_cli.tight import tight_certificate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t
+
+
+def cartpole(quick: bool) -> None:
+    spec = load_spec(ROOT / "specs" / "cartpole.yaml").with_limit(50.0)
+    setup = prepare(spec.problem)
+    for w in (3.0, 3.7):
+        cert, s = timed(lambda: tight_certificate(spec.with_w(w).problem, setup=setup))
+        print(f"cart-pole x_lim 50, w = {w}: tight {cert.status}, tiles {cert.extras['tiles']}, {s:.2f} s")
+    if quick:
+        return
+    for name, fn in (("support", support_certificate), ("tight", tight_certificate)):
+        found, s = timed(lambda: largest_certified(lambda w: fn(spec.with_w(w).problem, setup=setup)))
+        print(f"cart-pole x_lim 50: {name} w* = {found.w_star:.4f} ({found.evaluations} certificates, {s:.1f} s)")
+
+
+def double_integrator(quick: bool) -> None:
+    spec = load_spec(ROOT / "specs" / "double-integrator.yaml")
+    setup = prepare(spec.problem)
+    methods = {
+        "support": lambda p: support_certificate(p, setup=setup),
+        "tight, K = Jacobian": lambda p: tight_certificate(p, setup=setup, fit=False),
+        "tight, fitted K": lambda p: tight_certificate(p, setup=setup),
+    }
+    for lim in (1.0, 2.0) if quick else (1.0, 2.0, 5.0):
+        limited = spec.with_limit(lim)
+        cells = []
+        for name, fn in methods.items():
+            found, s = timed(lambda: largest_certified(lambda w: fn(limited.with_w(w).problem)))
+            cells.append(f"{name} {found.w_star:.4f} ({s:.1f} s)")
+        print(f"double integrator, limit {lim:g}: " + "; ".join(cells))
+
+
+def chain(n: int, seed: int = 0, width: int = 32) -> Problem:
+    """n integrators in a chain (dt = 0.1), LQR gain carried through pass-through neurons, a
+    random ReLU residual of amplitude about 0.02, attack on the first measurement."""
+    rng = np.random.default_rng(seed)
+    A = np.eye(n) + np.diag(np.full(n - 1, 0.1), 1)
+    B = np.zeros((n, 1))
+    B[-1, 0] = 0.1
+    P = scipy.linalg.solve_discrete_are(A, B, np.eye(n), np.eye(1))
+    K = -np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
+    W1 = np.vstack([K, rng.normal(size=(width, n))])
+    b1 = np.concatenate([[50.0], rng.normal(size=width) * 0.2])
+    W2 = np.hstack([[[1.0]], rng.normal(size=(1, width)) * 0.02 / np.sqrt(width)])
+    policy = make_policy([(W1, b1), (W2, np.array([-50.0]))])
+    D_w = np.zeros((n, 1))
+    D_w[0, 0] = 1.0
+    plant = make_plant(A, B, D_w=D_w)
+    return Problem(plant, policy, Limits.none(plant), 0.05)
+
+
+def switching(k: int, w: float = 0.5) -> Problem:
+    """Double integrator, LQR gain plus k neurons 0.05 relu(a_i.y - b_i) with kinks inside Y."""
+    rng = np.random.default_rng(k)
+    A = np.array([[1.0, 1.0], [0.0, 1.0]])
+    B = np.array([[0.5], [1.0]])
+    P = scipy.linalg.solve_discrete_are(A, B, np.eye(2), np.eye(1))
+    K = -np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
+    a = rng.normal(size=(k, 2))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    W1 = np.vstack([K, a])
+    b1 = np.concatenate([[50.0], -rng.uniform(0.05, 0.5, size=k)])
+    W2 = np.hstack([[[1.0]], np.full((1, k), 0.05)])
+    plant = make_plant(A, B, D_w=[[1.0], [0.0]])
+    return Problem(plant, make_policy([(W1, b1), (W2, np.array([-50.0]))]), Limits.none(plant), w)
+
+
+def growth(quick: bool) -> None:
+    for n in (2, 3, 4) if quick else (2, 3, 4, 5, 6):
+        cert, s = timed(lambda: tight_certificate(chain(n)))
+        print(f"chain of {n} integrators: tight {cert.status}, tiles {cert.extras['tiles']}, {s:.2f} s")
+    for k in (1, 4, 16) if quick else (1, 2, 4, 8, 16, 32, 64):
+        cert, s = timed(lambda: tight_certificate(switching(k)))
+        print(f"{k:2d} switching neurons: tight {cert.status}, tiles {cert.extras['tiles']}, {s:.2f} s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer cases, no cart-pole bisection")
+    ap.add_argument("--only", choices=("cartpole", "double_integrator", "growth"), default=None)
+    args = ap.parse_args()
+    for name, fn in (("cartpole", cartpole), ("double_integrator", double_integrator), ("growth", growth)):
+        if args.only in (None, name):
+            fn(args.quick)
+
+
+if __name__ == "__main__":
+    main()

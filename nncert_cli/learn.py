@@ -395,7 +395,7 @@ def learn_model(traj: Trajectories, *, bootstrap: int = BOOTSTRAP, seed: int | N
 # --- the learned spec ------------------------------------------------------------------------
 
 # What a learned spec takes from its template: everything but the dynamics and their uncertainty.
-_COPIED = ("units", "limits", "attack", "watch", "simulator", "certify")
+_COPIED = ("units", "limits", "attack", "initial", "watch", "simulator", "certify")
 _COPIED_PLANT = ("state_names", "C", "D_w", "B_w")
 _PLANT_ORDER = ("state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au")
 
@@ -405,7 +405,7 @@ def learned_spec_dict(model: LearnedModel, out_dir: str | Path, template: str | 
     """The spec (as parsed YAML) of the learned model, for a file written into out_dir.
 
     plant: A0, B0, B_d = I, C_a = [I; 0], D_au = [0; I]; uncertainty: Gamma = [Delta_A Delta_B];
-    units, limits, attack, watch, simulator, certify, the policy and the plant's state_names,
+    units, limits, attack, initial, watch, simulator, certify, the policy and the plant's state_names,
     C, D_w, B_w come from the template spec (default: the shipped cart-pole spec). The policy
     path is rewritten to resolve from out_dir. The data summary goes under `data`.
     """
@@ -417,6 +417,11 @@ def learned_spec_dict(model: LearnedModel, out_dir: str | Path, template: str | 
                         f"{template.name} has n = {checked.plant.n}, m = {checked.plant.m}")
     n, m = model.n, model.m
     plant = {k: raw["plant"][k] for k in _COPIED_PLANT if k in raw["plant"]}
+    for k in ("C", "D_w", "B_w"):
+        # Matrices read from files, and B_w of a continuous-time template (discretised on load),
+        # are written out as the numbers the template's certificate used.
+        if k in plant and (isinstance(plant[k], dict) or (k == "B_w" and checked.continuous is not None)):
+            plant[k] = _rows(getattr(checked.plant, k))
     plant.update({
         "A": _rows(model.A0),
         "B": _rows(model.B0),
@@ -434,10 +439,14 @@ def learned_spec_dict(model: LearnedModel, out_dir: str | Path, template: str | 
     doc["plant"] = plant
     doc["uncertainty"] = {"Gamma": _rows(model.Gamma)}
     doc["policy"] = policy
+    if checked.simulator is not None and checked.simulator.rpartition(":")[0].endswith(".py"):
+        # A simulator file resolves from the spec that names it: rewrite it like the policy path.
+        file, _, function = checked.simulator.rpartition(":")
+        doc["simulator"] = f"{policy_path_for(Path(file), out_dir)}:{function}"
     doc["data"] = data_summary(model, template)
     # Order as in docs/spec.md, so the file reads like a hand-written spec.
-    order = ("nncert", "name", "units", "plant", "uncertainty", "limits", "attack", "watch", "simulator",
-             "policy", "certify", "data")
+    order = ("nncert", "name", "units", "plant", "uncertainty", "limits", "attack", "initial", "watch",
+             "simulator", "policy", "certify", "data")
     return {k: doc[k] for k in order if k in doc}
 
 

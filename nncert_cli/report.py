@@ -44,7 +44,12 @@ def dumps(doc: dict) -> str:
 def units(spec: Spec) -> dict:
     doc = {"scale": spec.scale, "name": spec.unit, "applies_to": ["w", "x", "y"]}
     if not spec.uniform_units:  # one unit per component: these are the ones every number uses
-        doc = {"per_component": {s: spec.unit_names(s) for s in ("x", "y", "w", "u")}}
+        doc = {
+            "scale": spec.level_unit,
+            "name": spec.level_name,
+            "applies_to": ["w"],
+            "per_component": {s: spec.unit_names(s) for s in ("x", "y", "w", "u")},
+        }
     return doc
 
 

@@ -31,6 +31,7 @@ initial:
 watch: gap_error
 policy:
   file: ../examples/acc/policy.pt
+  activation: relu             # a state dict does not record its activations: say which
   input:
     scale: [0.125, 0.25, 0.3333333333333333]   # the network sees x / [8 m, 4 m/s, 3 m/s^2] (train.py BOX)
   output:

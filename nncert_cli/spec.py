@@ -10,6 +10,7 @@ units; the attack level in the unit of each attacked channel.
 from __future__ import annotations
 
 import math
+import os
 import re
 import sys
 from dataclasses import dataclass, replace
@@ -495,7 +496,7 @@ def _simulator(raw, base_dir: Path) -> str | None:
         text = raw.strip()
         match = _SIMULATOR.match(text)
         if match["file"]:
-            return f"{(Path(base_dir) / match['file']).as_posix()}:{match['function']}"
+            return f"{Path(os.path.normpath(Path(base_dir) / match['file'])).as_posix()}:{match['function']}"
         return text
     raise SpecError(
         f"simulator: expected one of {', '.join(SIMULATORS)}, package.module:function or file.py:function "

@@ -120,3 +120,17 @@ def test_bad_simulators_exit_2_with_one_line(tmp_path, make_case, cli, body, ref
 def test_malformed_simulator_names_are_refused_at_load(tmp_path, make_case, cli, ref):
     result = cli("certify", make_case(tmp_path, spec={"simulator": ref}))
     assert result.exit_code == 2 and "simulator: expected one of cartpole" in result.stderr
+
+
+def test_a_learned_spec_keeps_the_simulator_file_and_the_initial_set(tmp_path, make_case, cli):
+    write_module(tmp_path, CARTPOLE_MODULE)
+    template = make_case(tmp_path, spec={"simulator": "model.py:step", "initial": {"box": {"theta": 2}}})
+    out = tmp_path / "elsewhere" / "learned.yaml"
+    out.parent.mkdir()
+    result = cli("learn", "--template", template, "--episodes", 30, "--bootstrap", 5, "--x0-range", "0.05", "-o", out)
+    assert result.exit_code == 0, result.output
+    learned = load_spec(out)
+    assert learned.simulator == (tmp_path / "model.py").as_posix() + ":step"
+    np.testing.assert_array_equal(learned.problem.initial.radius, load_spec(template).problem.initial.radius)
+    run = cli("attack", out, "--plant", "nonlinear", "--T", 100, "--json")
+    assert run.exit_code in (0, 1), run.output

@@ -130,3 +130,24 @@ def test_fitted_k_beats_the_jacobian_on_a_clone_with_a_kink_near_zero():
     assert fitted.status == CERTIFIED and jac.status == NOT_CERTIFIED
     assert abs(fitted.K[0, 0] - 1.0) < 0.1
     assert fitted.u0_bar[0] < 0.5 * jac.u0_bar[0]
+
+
+def test_shipped_double_integrator_certificate_holds_against_attacks():
+    from pathlib import Path
+
+    from nncert_cli.attack import attack
+    from nncert_cli.spec import load_spec
+    from nncert_cli.support import support_certificate
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "specs" / "double-integrator.yaml")
+    problem = spec.with_limit(2.0).with_w(1.7).problem
+    setup = prepare(problem)
+    cert = tight_certificate(problem, setup=setup)
+    assert cert.status == CERTIFIED
+    assert support_certificate(problem, setup=setup).status == NOT_CERTIFIED  # the box-free CROWN bound is 4x loose
+    for how in ("sign", "best"):
+        for i in range(2):
+            res = attack(problem, ("x", i), how, T=400)
+            assert np.all(res.peaks["x"] <= cert.x_bar) and np.all(res.peaks["u"] <= cert.u_bar), (how, i)
+    # The bound is close to what the attack reaches: within the 7% the bisection table shows.
+    assert attack(problem, ("x", 0), "best", T=400).peaks["x"][0] >= 0.8 * cert.x_bar[0]

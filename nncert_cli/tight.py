@@ -27,8 +27,9 @@ from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, res
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
-SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the estimate; grows when the tile budget runs out
-SLACK_MAX = 0.1
+SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the current value; doubles when the tile budget runs out
+SLACK_MAX = 0.05
+WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconclusive`
 FIT_ROUNDS = 4
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
 
@@ -176,7 +177,7 @@ def tight_certificate(
         if done is not None:
             return result(*done, 0, **last)
         return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
-    slack, history, jumps, jumped = SLACK, [], True, False
+    slack, history, jumps, jumped, widened = SLACK, [], True, False, 0
     last = {}
     for k in range(1, problem.max_iter + 1):
         budget = min(max_tiles, total_tiles - tiles)
@@ -209,17 +210,20 @@ def tight_certificate(
             continue
         if done is not None:
             return result(*done, k, **last)
-        if rb.exhausted and np.all(rb.lower <= u_c) and np.all(a_bar <= a_c):
-            # Undecided: the tiles could not settle the candidate. Give the proof more room.
-            slack *= 4.0
-            if slack > SLACK_MAX:
+        if rb.exhausted and np.all(rb.lower <= u_c):
+            # Undecided: the tiles could not settle the candidate within the budget. Their bound
+            # is still sound, so take it as the next candidate (looser, and easier to prove).
+            widened += 1
+            if widened > WIDEN_MAX:
                 return result(
                     INCONCLUSIVE,
-                    f"tile budget ({budget} tiles) ran out: the residual bound stayed "
-                    f"{_excess(rb.upper, u_c)} above the assumed u0_bar",
+                    f"tile budget ({budget} tiles per bound) ran out {WIDEN_MAX} times: the residual "
+                    f"bound stayed {_excess(rb.upper, u_c)} above the assumed u0_bar",
                     k,
                     **last,
                 )
+            u, a = np.maximum(u, rb.upper), np.maximum(a, a_bar)
+            slack = min(2.0 * slack, SLACK_MAX)
             continue
         history.append(np.concatenate([rb.upper, a_bar]))
         z = _extrapolate(history) if jumps else history[-1]

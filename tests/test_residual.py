@@ -74,9 +74,13 @@ def test_tile_budget_exhaustion_is_inconclusive_and_says_so():
     plant = make_plant([[0.5, 0.1], [0.0, 0.6]], [[0.0], [0.1]], B_w=[[1.0], [0.5]], D_w=[[0.3], [0.0]])
     policy = make_policy(random_mlp(rng, 2, 1, 2, 32, scale=1.0))
     problem = Problem(plant, policy, Limits.none(plant), 0.5)
-    assert tight_certificate(problem).status == CERTIFIED
-    cert = tight_certificate(problem, max_tiles=4)
-    assert cert.status == INCONCLUSIVE and "tile budget (4 tiles) ran out" in cert.reason
+    full = tight_certificate(problem)
+    assert full.status == CERTIFIED
+    # A small budget per bound: the bound of the unrefined tiles is taken instead (sound, looser).
+    coarse = tight_certificate(problem, max_tiles=4)
+    assert coarse.status == CERTIFIED and np.all(coarse.u0_bar >= full.u0_bar)
+    cert = tight_certificate(problem, max_tiles=4, total_tiles=4)
+    assert cert.status == INCONCLUSIVE and cert.reason.startswith("tile budget (4 tiles in all) ran out")
 
 
 def test_no_stabilising_k_is_never_certified():

@@ -9,7 +9,7 @@
 3. growth with the state size n: chains of n integrators with an LQR gain carried by a ReLU
    network plus a random ReLU residual (time, tiles, of one certificate);
 4. growth with the number of switching neurons: the double-integrator LQR gain plus k neurons
-   c relu(a.y - b) whose kinks lie inside the reachable set.
+   (0.4 / k) relu(a.y - b) whose kinks lie inside the reachable set.
 All single-threaded; wall times on whatever machine runs it.
 """
 
@@ -90,7 +90,8 @@ def chain(n: int, seed: int = 0, width: int = 32) -> Problem:
 
 
 def switching(k: int, w: float = 0.5) -> Problem:
-    """Double integrator, LQR gain plus k neurons 0.05 relu(a_i.y - b_i) with kinks inside Y."""
+    """Double integrator, LQR gain plus k neurons (0.4 / k) relu(a_i.y - b_i) with kinks inside
+    Y (the total slope they add stays 0.4, so every k is certifiable and only the cost grows)."""
     rng = np.random.default_rng(k)
     A = np.array([[1.0, 1.0], [0.0, 1.0]])
     B = np.array([[0.5], [1.0]])
@@ -100,7 +101,7 @@ def switching(k: int, w: float = 0.5) -> Problem:
     a /= np.linalg.norm(a, axis=1, keepdims=True)
     W1 = np.vstack([K, a])
     b1 = np.concatenate([[50.0], -rng.uniform(0.05, 0.5, size=k)])
-    W2 = np.hstack([[[1.0]], np.full((1, k), 0.05)])
+    W2 = np.hstack([[[1.0]], np.full((1, k), 0.4 / k)])
     plant = make_plant(A, B, D_w=[[1.0], [0.0]])
     return Problem(plant, make_policy([(W1, b1), (W2, np.array([-50.0]))]), Limits.none(plant), w)
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from nncert_cli.bounds import SupportSet, crown, crown_over
+from nncert_cli.initial import FreeResponse
 from nncert_cli.policy import Policy
 from nncert_cli.support import measurement_support
 from nncert_cli.transfer import LoopResponse, outward
@@ -57,11 +58,18 @@ class ReachableSet:
     (sums over the horizon) is done once and every set of bounds costs a matrix product.
     """
 
-    def __init__(self, resp: LoopResponse, directions: np.ndarray, rows: np.ndarray | None = None):
-        """rows: further directions (e.g. the rows of K) whose support is wanted as `row_support`."""
+    def __init__(
+        self,
+        resp: LoopResponse,
+        directions: np.ndarray,
+        rows: np.ndarray | None = None,
+        free: FreeResponse | None = None,
+    ):
+        """rows: further directions (e.g. the rows of K) whose support is wanted as `row_support`;
+        free: the initial set's free response, whose support is added (support.py does the same)."""
         o = resp.out_slices["y"]
         D, H, C = resp.D[o], resp.H[:, o], resp.C_all[o]
-        self._resp = resp
+        self._resp, self._free = resp, free
         self.p = directions.shape[1]
         self._rows = 0 if rows is None else rows.shape[0]
         if rows is not None:
@@ -69,6 +77,8 @@ class ReachableSet:
         self.directions = directions
         L = np.vstack([np.eye(self.p), directions])
         LH = np.einsum("kp,tpi->tki", L, H)
+        # sup_t |L C A^t xi0| over the initial set: a constant of the set, added to every h_Y(L).
+        self._free_h = np.zeros(L.shape[0]) if free is None else free.support(L, o)
         # h_Y(L) = G(L) @ bounds: the exact support function of measurement_support (with tail).
         self._G = np.abs(L @ D) + np.abs(LH).sum(axis=0) + np.abs(L @ C) @ resp.tail_factor
         # e*(L) = M(L) @ bounds: inputs at their bounds with the signs of L Phi[t] (horizon T).
@@ -82,7 +92,7 @@ class ReachableSet:
 
     def set_bounds(self, bounds: Vector) -> ReachableSet:
         self.bounds = bounds
-        h = outward(self._G @ bounds)
+        h = outward(self._G @ bounds + self._free_h)
         self.box, self.offsets = h[: self.p], h[self.p :]  # |e_j| <= box_j, L_k e <= offsets_k
         k = self.offsets.size - 2 * self._rows
         self.row_support = self.offsets[k : k + self._rows]  # max_{e in Y} rows_j e
@@ -100,7 +110,7 @@ class ReachableSet:
 
     def support(self, L: np.ndarray) -> np.ndarray:
         """h_Y(L) for rows L (k, p): exact, with the tail bound (support.measurement_support)."""
-        return measurement_support(self._resp, self.bounds)(L)
+        return measurement_support(self._resp, self.bounds, self._free)(L)
 
     def outside(self, center: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """Tiles (B, p) that a support halfspace separates from Y: min_tile L e > h_Y(L)."""

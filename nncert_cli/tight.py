@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.certify import Setup, deviation_bounds, prepare, verdict
+from nncert_cli.initial import free_response
 from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
@@ -41,9 +42,11 @@ class _Loop:
         plant = problem.plant
         self.problem, self.setup, self.K = problem, setup, K
         self.resp = loop_response(plant, K)
-        self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K)
+        # The start anywhere in the initial set: its free response joins every bound.
+        self.free = None if setup.x0_dev is None else free_response(self.resp.A_cl, self.resp.C_all, *setup.x0_dev)
+        self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K, free=self.free)
         eq = setup.equilibrium
-        self.w_bar = np.full(plant.q, problem.w_inf)
+        self.w_bar = problem.w_bar
         self.r_abs = np.abs(eq.residual)
         self.a_star = np.abs(eq.a_star)
 
@@ -54,7 +57,7 @@ class _Loop:
         return self.Y.set_bounds(np.concatenate([self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs]))
 
     def bounds(self, u0_bar: Vector, a_ref: Vector):
-        return deviation_bounds(self.resp, self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs)
+        return deviation_bounds(self.resp, self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs, self.free)
 
     def estimate(self, iterations: int = 200, rtol: float = 1e-6) -> tuple[Vector, Vector, bool]:
         """The fixed point of u0_bar -> max |u0| at points of Y(u0_bar) (and a_ref -> a_bar):

@@ -339,3 +339,31 @@ def test_tight_soundness_quick():
 def test_tight_soundness_long():
     stats = run_tight_suite(range(2000, 2080))
     assert stats["certified"] >= 30
+
+
+def test_tight_covers_the_initial_set():
+    """With an initial box around x*, trajectories started anywhere in it, under attack, stay in
+    the certified bounds (the free response of the start is part of the reachable set)."""
+    from nncert_cli.initial import InitialSet
+
+    checked = 0
+    for seed in range(6):
+        base = random_general_loop(seed)
+        rng = np.random.default_rng(seed + 100)
+        radius = rng.uniform(0.0, 0.5, size=base.plant.n)
+        problem = replace(base, initial=InitialSet(np.zeros(base.plant.n), radius))
+        cert = tight_certificate(problem)
+        if not cert.certified:
+            continue
+        plain = tight_certificate(base)
+        assert np.all(cert.x_bar >= plain.x_bar * (1 - 1e-9))  # a larger start cannot bound less
+        x_star = cert.equilibrium.x_star
+        for _ in range(6):
+            x0 = x_star + radius * rng.choice([-1.0, 1.0], size=radius.size)
+            loop = closed_loop(problem, x0=x0)
+            for i in range(problem.plant.n):
+                res = attack(problem, ("x", i), "sign", T=T, settings=SETTINGS, loop=loop)
+                assert np.all(res.peaks["x"] <= cert.x_bar), (seed, i)
+                assert np.all(res.peaks["u"] <= cert.u_bar), (seed, i)
+        checked += 1
+    assert checked >= 2

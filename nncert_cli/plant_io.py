@@ -13,6 +13,7 @@ a sampled controller applies them (the attack on a sensor is constant between sa
 
 from __future__ import annotations
 
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -113,9 +114,14 @@ def discretise(plant: Plant, dt: float) -> dict[str, Matrix]:
     n = plant.n
     widths = (plant.m, plant.q, plant.nd)
     B_all = np.hstack([plant.B, plant.B_w, plant.B_d])
-    sysc = control.ss(plant.A, B_all, np.eye(n), np.zeros((n, B_all.shape[1])))
-    sysd = control.c2d(sysc, dt, method="zoh")
-    A_d, B_d_all = np.asarray(sysd.A, dtype=np.float64), np.asarray(sysd.B, dtype=np.float64)
+    try:
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # overflow in expm is reported below, in one line
+            sysc = control.ss(plant.A, B_all, np.eye(n), np.zeros((n, B_all.shape[1])))
+            sysd = control.c2d(sysc, dt, method="zoh")
+            A_d, B_d_all = np.asarray(sysd.A, dtype=np.float64), np.asarray(sysd.B, dtype=np.float64)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        raise SpecError(f"plant: cannot discretise at dt = {dt:g} ({type(exc).__name__}: {exc})") from None
     if not (np.all(np.isfinite(A_d)) and np.all(np.isfinite(B_d_all))):
         raise SpecError(f"plant: the zero-order-hold model at dt = {dt:g} is not finite (dt too large for A)")
     cols = np.cumsum((0, *widths))

@@ -32,6 +32,7 @@ KEYS = sorted({
     "simulator", "data", "scale", "state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw",
     "Gamma", "file", "input", "output", "K_d", "offset", "clip", "quantise", "step", "levels", "rule", "x", "y",
     "u", "w_inf", "max_iter", "eps", "equilibrium", "theta", "eta",
+    "initial", "box", "lower", "upper", "noise", "continuous", "dt", "key", "w",
 })
 
 scalars = st.one_of(
@@ -43,7 +44,7 @@ scalars = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.sampled_from([0.0, -0.0, 1e-300, 1e300, 2.5, -1.0]),
     st.text(max_size=12),
-    st.sampled_from(["case_policy.pt", "theta", "x[2]", "auto", "zero", "nearest", "cartpole", "1e-3", ".nan",
+    st.sampled_from(["case_policy.pt", "theta", "x[2]", "auto", "zero", "nearest", "cartpole", "deg", "0.014 deg", "m/s", "m.npy", "x.py:f", "1e-3", ".nan",
                      "p" * 300, "a\x00b", "/", "."]),  # file names the OS refuses or that are directories
 )
 keys = st.one_of(st.sampled_from(KEYS), st.text(max_size=6), st.integers(-2, 5), st.booleans(), st.none())

@@ -437,18 +437,18 @@ class _Runner:
     def strongest(self, pattern: Matrix) -> _Scored:
         """docs/method.md, "Attacks": try them all, keep the best."""
         s = self.settings
-        w_inf, T, q = self.w_bar, self.T, self.problem.plant.q
+        w_bar, T, q = self.w_bar, self.T, self.problem.plant.q
         # The sign candidate is scored by the very evaluation `method='sign'` makes (a batch of
         # one): batched matmuls round differently by batch size and CPU kernel, and `best` must
         # never fall below `sign`, not even by an ulp.
-        sign = self.evaluate({"sign": w_inf * pattern}, log=False)
-        cands = {"sign-": -w_inf * pattern}
+        sign = self.evaluate({"sign": w_bar * pattern}, log=False)
+        cands = {"sign-": -w_bar * pattern}
         if s.square_freqs > 0 and s.square_phases > 0:
             omega_r = resonance(self.problem.plant, self.K, self.target, T=T)
             omegas = np.clip(omega_r * np.geomspace(0.5, 2.0, s.square_freqs), np.pi / T, np.pi)
             phases = 2 * np.pi * np.arange(s.square_phases) / s.square_phases
             waves = square_waves(omegas, phases, T, q)
-            square = self.evaluate({f"square:{i}": wv for i, wv in enumerate(w_inf * waves)}, log=False)
+            square = self.evaluate({f"square:{i}": wv for i, wv in enumerate(w_bar * waves)}, log=False)
             i = square.top()
             f, ph = divmod(i, s.square_phases)
             self.log.append((f"square(omega={omegas[f]:.4g}, phase={phases[ph]:.3g})", float(square.score[i])))

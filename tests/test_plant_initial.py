@@ -215,3 +215,20 @@ def test_bad_initial_sets_exit_2_with_one_line(tmp_path, make_case, cli, initial
     assert result.exit_code == 2
     line = result.stderr.strip()
     assert "\n" not in line and message in line, line
+
+
+def test_shipped_cartpole_with_a_set_is_never_attacked_past_its_bound():
+    """The paper's cart-pole policy (PPO, saturated), starting up to 10 units of angle and 20 of
+    angular rate off its equilibrium: the strongest attack from the worst start stays inside."""
+    from nncert_cli.spec import default_spec_path, read_spec_yaml, spec_from_dict
+
+    path = default_spec_path()
+    raw = read_spec_yaml(path)
+    raw["initial"] = {"box": {"theta": 10, "theta_dot": 20}}
+    spec = spec_from_dict(raw, base_dir=path.parent, path=path).with_w(1.0)
+    best = attack(spec.problem, spec.watch, "best", T=1000)
+    assert best.max_deviation > 10.0 * spec.scale  # the start alone is 10 units off
+    for fn in (algorithm1, support_certificate):
+        cert = fn(spec.problem)
+        assert cert.certified
+        assert best.max_deviation <= cert.x_bar[2]

@@ -28,11 +28,11 @@ from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import Spec, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
-# (spec file in specs/, what it shows). Specs not present are skipped and listed as such.
+# (spec files in specs/ (a glob), what they show). Patterns with no file are listed as missing.
 GALLERY = (
     ("cartpole.yaml", "PPO policy (16-16 ReLU), saturated force; the paper's case study"),
-    ("double-integrator.yaml", "the double integrator of the closed-loop reachability literature"),
-    ("quadrotor.yaml", "6-state quadrotor, 3 outputs"),
+    ("double-integrator*.yaml", "the double integrator of the closed-loop reachability literature"),
+    ("quadrotor*.yaml", "the 6-state quadrotor of the same literature, 3 outputs"),
     ("acc.yaml", "LQR clone (32-32 ReLU), saturated at +-3 m/s^2; continuous-time, noise channel, initial set"),
     ("lane-keeping.yaml", "LQR clone (24-24 ReLU); matrices from a .mat file, continuous-time, own simulator, "
      "initial set"),
@@ -114,14 +114,13 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "gallery.md")
     args = parser.parse_args()
     only = None if args.only is None else {s.strip() for s in args.only.split(",")}
-    rows, missing, sections = [], [], []
+    rows, sections = [], []
     total = time.perf_counter()
-    for file, what in GALLERY:
-        path = ROOT / "specs" / file
+    found = [(path, what) for pattern, what in GALLERY for path in sorted((ROOT / "specs").glob(pattern))]
+    missing = [p for p, _ in GALLERY if not any((ROOT / "specs").glob(p))]
+    for path, what in found:
+        file = path.name
         if only is not None and path.stem not in only:
-            continue
-        if not path.is_file():
-            missing.append(file)
             continue
         spec = load_spec(path)
         row = run_system(spec, args.tol)
@@ -158,8 +157,8 @@ def main() -> None:
         "and its shipped policy. Per system, at the spec's limit on its watched component: the largest\n"
         "attack level each certifier proves, the smallest level the strongest attack (`best`) and the\n"
         "paper's sign attack break, and `gap_ratio` = smallest breaking / best certified level (1 settles\n"
-        "the question). Levels are in each spec's attack unit; a level 0 means even no attack is\n"
-        "certified, n/a that the method does not apply (lemma1 takes no initial set). Bisection to a relative tolerance of "
+        "the question). Levels are in each spec's attack unit; a level 0 means that not even w = 0\n"
+        "certifies, n/a that the method does not apply (lemma1 takes no initial set). Bisection to a relative tolerance of "
         f"{args.tol:g}; timings on one core ({platform.machine()}, one BLAS thread).\n\n"
         "Regenerate with `python examples/gallery.py` (about "
         f"{(time.perf_counter() - total) / 60:.0f} minutes).\n\n"

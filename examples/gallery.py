@@ -37,7 +37,8 @@ GALLERY = (
     ("lane-keeping.yaml", "LQR clone (24-24 ReLU); matrices from a .mat file, continuous-time, own simulator, "
      "initial set"),
 )
-CERTIFIERS = ("alg1", "support", "lemma1")
+# The sound certifiers, in this order, with any further ones registered in nncert_cli.methods.
+CERTIFIERS = tuple(dict.fromkeys(("alg1", "support", "lemma1", *(n for n in METHODS if n != "lemma1-sampled"))))
 ATTACKS = {"attack": "best", "attack-sign": "sign"}
 
 
@@ -146,9 +147,9 @@ def main() -> None:
         )
         print(f"{spec.name}: done in {sum(s.values()):.1f} s", flush=True)
     header = (
-        "| system | limit | level in | alg1 | support | lemma1 | best attack breaks | sign attack breaks | "
-        "gap_ratio | seconds (alg1 / support / lemma1 / best / sign) |\n"
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+        "| system | limit | level in | " + " | ".join(CERTIFIERS) + " | best attack breaks | sign attack breaks | "
+        f"gap_ratio | seconds ({' / '.join(CERTIFIERS)} / best / sign) |\n"
+        + "| --- " * (len(CERTIFIERS) + 7) + "|"
     )
     note = f"\n\nNot in this run (spec not found): {', '.join(missing)}." if missing else ""
     text = (

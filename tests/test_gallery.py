@@ -134,7 +134,9 @@ def test_gallery_script_writes_a_row_per_system():
         capture_output=True, text=True, timeout=600,
     )
     assert out.returncode == 0, out.stderr
-    row = next(line for line in out.stdout.splitlines() if line.startswith("| [lane-keeping]"))
-    cells = [c.strip() for c in row.split("|")[1:-1]]
-    certified, breaking, gap = float(cells[4]), float(cells[6]), float(cells[8])
+    lines = out.stdout.splitlines()
+    header = [c.strip() for c in next(line for line in lines if line.startswith("| system")).split("|")[1:-1]]
+    row = next(line for line in lines if line.startswith("| [lane-keeping]"))
+    cells = dict(zip(header, (c.strip() for c in row.split("|")[1:-1])))
+    certified, breaking, gap = float(cells["support"]), float(cells["best attack breaks"]), float(cells["gap_ratio"])
     assert certified > 0 and breaking >= certified and gap == pytest.approx(breaking / certified, rel=0.02)

@@ -42,7 +42,7 @@ class _Loop:
         self.resp = loop_response(plant, K)
         self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K)
         eq = setup.equilibrium
-        self.w_bar = np.full(plant.q, problem.w_inf)
+        self.w_bar = problem.w_bar  # per channel: the attack level and any fixed noise bound
         self.r_abs = np.abs(eq.residual)
         self.a_star = np.abs(eq.a_star)
 
@@ -132,6 +132,7 @@ def tight_certificate(
     plant = problem.plant
     setup = setup or prepare(problem)
     eq = setup.equilibrium
+    fit = fit and setup.x0_dev is None  # no K to fit for a question answered below
     if K is None:
         K = setup.K_d
         if fit and spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
@@ -152,6 +153,8 @@ def tight_certificate(
             **fields,
         )
 
+    if setup.x0_dev is not None:  # its reachable set has no initial-set term: no proof
+        return result(INCONCLUSIVE, "tight takes no initial set (use alg1 or support)", 0)
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
         return result(INCONCLUSIVE, "no stabilising K", 0)
     try:

@@ -19,7 +19,6 @@ from hypothesis import strategies as st
 from nncert_cli.attack import attack
 from nncert_cli.certify import algorithm1
 from nncert_cli.initial import InitialSet, free_response
-from nncert_cli.lipschitz import lemma1
 from nncert_cli.montecarlo import montecarlo
 from nncert_cli.report import certificate_dict, dumps
 from nncert_cli.simulate import closed_loop, simulate
@@ -127,8 +126,14 @@ def test_an_absolute_box_is_its_centre_plus_radius(tmp_path, make_case):
     assert b.x_bar == pytest.approx(a.x_bar, rel=1e-9, abs=1e-15)  # the same set, two spellings
 
 
-def test_lemma1_answers_inconclusive_with_a_set(boxed):
-    cert = lemma1(boxed.problem)
+@pytest.mark.parametrize("method", ["lemma1", "lemma1-sampled", "tight"])
+def test_methods_without_the_set_answer_inconclusive(boxed, method):
+    from nncert_cli.certify import prepare
+    from nncert_cli.methods import METHODS
+
+    if method not in METHODS:
+        pytest.skip(f"{method} is not registered")
+    cert = METHODS[method](boxed.problem, prepare(boxed.problem))
     assert cert.status == "inconclusive" and "initial set" in cert.reason
 
 

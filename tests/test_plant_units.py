@@ -95,7 +95,19 @@ def test_noise_stays_fixed_while_the_attack_level_scales(tmp_path, make_case, cl
     noisy = load_spec(make_case(tmp_path / "b", spec={**TWO_CHANNELS, "attack": {"w_inf": 1.0, "noise": {1: 1.0}}}))
     # At level 1, noise 1 on channel 1 is the same bound as attacking it at level 1.
     np.testing.assert_array_equal(noisy.problem.w_bar, both.problem.w_bar)
+    from nncert_cli.certify import prepare
+    from nncert_cli.methods import METHODS
+
     assert algorithm1(noisy.problem).x_bar.tolist() == algorithm1(both.problem).x_bar.tolist()
+    # The same bounds |w| <= [s, s/2] spelled as noise and as per-channel units: every method
+    # must see them alike (one that read w_inf alone would see [s, s] and [1, 1]).
+    s = noisy.scale
+    half = load_spec(make_case(tmp_path / "h", spec={**TWO_CHANNELS, "attack": {"w_inf": 1.0, "noise": {1: 0.5}}}))
+    units = load_spec(make_case(tmp_path / "u", spec={**TWO_CHANNELS, "units": {"w": [s, s / 2]}}))
+    np.testing.assert_array_equal(half.problem.w_bar, units.problem.w_bar)
+    for name, fn in METHODS.items():
+        a, b = fn(half.problem, prepare(half.problem)), fn(units.problem, prepare(units.problem))
+        assert (a.status, np.nan_to_num(a.x_bar).tolist()) == (b.status, np.nan_to_num(b.x_bar).tolist()), name
     # At level 0 the noise remains, and with --w 3 only channel 0 grows.
     assert noisy.with_w(0.0).problem.w_bar.tolist() == [0.0, noisy.scale]
     assert noisy.with_w(3.0).problem.w_bar.tolist() == [3.0 * noisy.scale, noisy.scale]

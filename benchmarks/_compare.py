@@ -83,9 +83,16 @@ def compare(script: str, argv: list[str], measure: Callable[[], list[tuple[str, 
 
 
 def _table(columns: list[str], table: dict[str, tuple[list, str]]) -> None:
+    """One row per measurement; with two trees also new / old (peaks: >= 1 means no weaker)."""
     width = max(len(w) for w in table)
     cols = [Path(c).name or c for c in columns]
-    print(f"{'what':{width}s}  " + "  ".join(f"{c:>14s}" for c in cols) + "  unit / note")
+    ratio = len(columns) == 2
+    head = "  ".join(f"{c:>14s}" for c in cols) + (f"  {'new/old':>10s}" if ratio else "")
+    print(f"{'what':{width}s}  {head}  unit / note")
     for what, (vals, note) in table.items():
-        cells = "  ".join(f"{'-':>14s}" if v is None else f"{v:14.4g}" for v in vals)
+        cells = "  ".join(f"{'-':>14s}" if v is None else f"{v:14.7g}" for v in vals)
+        if ratio:
+            old, new = vals
+            r = new / old if old not in (None, 0) and new is not None else float("nan")
+            cells += f"  {r:10.6f}"
         print(f"{what:{width}s}  {cells}  {note}")

@@ -12,49 +12,60 @@ max_t |z[t]|, the quantity a limit |z| <= z_lim bounds (absolute, like the certi
     best  every attack of docs/method.md, "Attacks": both signs, a square wave at the
           closed-loop resonance (frequency and phase scanned), the adjoint iteration
           (re-linearise along the current worst trajectory, take the sign of the new impulse
-          response, repeat) and pgd from the best of these; the strongest wins.
+          response, repeat) and pgd, both run from the `restarts` strongest of these at once
+          (one batched simulation per step); pgd stops after `best_patience` steps without a
+          gain. The strongest wins; the sign candidate is always a start, so best >= sign.
 
-Gradients: the loop is piecewise linear in w on a linear plant (ReLU network, saturation; a
-quantiser passes its gradient straight through), so d z[t*] / d w is the impulse response of
-the loop re-linearised along the trajectory (on the nonlinear plant, with the plant's own
-Jacobians along it). `gradient='adjoint'` computes it by the backward (adjoint) recursion in
-numpy (plant Jacobians of a step function by one batched torch pass), `gradient='torch'` by
-autograd through the whole `simulate_torch` graph. They agree to rounding (tested); 'auto' is the
-adjoint, about 25x faster at T = 2500 (a 2,500-step autograd graph of tiny ops is slow on CPU).
+Candidates (attack_candidates.py), the iterative optimisers (attack_optimisers.py) and the
+loop gradient they follow (loop_gradient.py: the adjoint recursion, or torch autograd) each live
+in a module of their own; this one runs them and reports the strongest.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from nncert_cli.attack_candidates import (
+    Scored,
+    Target,
+    evaluate,
+    join,
+    resonance,
+    sign_pattern,
+    square_grid,
+    square_waves,
+    target_row,
+)
+from nncert_cli.attack_optimisers import adjoint_iteration, pgd
 from nncert_cli.certify import prepare
 from nncert_cli.errors import SpecError
-from nncert_cli.montecarlo import STEPS_DEFAULT, MonteCarloResult, montecarlo
+from nncert_cli.loop_gradient import GRADIENTS, loop_gradient
 from nncert_cli.plant import Plant
-from nncert_cli.policy import Policy
 from nncert_cli.problem import Problem
-from nncert_cli.simulate import (
-    SIGNALS,
-    ClosedLoop,
-    Trajectory,
-    broken_limits,
-    closed_loop,
-    rest_value,
-    simulate,
-    simulate_torch,
-)
-from nncert_cli.spec import Spec
-from nncert_cli.transfer import closed_loop_matrix
+from nncert_cli.simulate import SIGNALS, ClosedLoop, Trajectory, broken_limits, closed_loop, rest_value
 from nncert_cli.types import Matrix, Vector
 
-METHODS = ("sign", "pgd", "best")
-GRADIENTS = ("auto", "adjoint", "torch")
-T_DEFAULT = 2500
+if TYPE_CHECKING:
+    from nncert_cli.spec import Spec
 
-Target = tuple[str, int]  # (signal, index), like Spec.watch: ('x', 2) is the pole angle
+__all__ = [
+    "METHODS",
+    "T_DEFAULT",
+    "AttackResult",
+    "AttackSettings",
+    "attack",
+    "resolve_target",
+    "resonance",
+    "sign_pattern",
+    "square_waves",
+    "target_row",
+]
+
+METHODS = ("sign", "pgd", "best")
+T_DEFAULT = 2500
 
 
 @dataclass(frozen=True)
@@ -66,6 +77,9 @@ class AttackSettings:
     adjoint_steps: int = 10
     square_freqs: int = 25  # frequencies scanned over [0.5, 2] x the resonance (geometric grid)
     square_phases: int = 4
+    restarts: int = 4  # best: the adjoint iteration and pgd run from this many of the strongest candidates
+    pgd_scales: tuple[float, ...] = (1.0,)  # each pgd step tries these multiples of its step at once
+    best_patience: int = 10  # best's pgd stage stops after this many steps without a gain (0: never)
     gradient: str = "auto"
 
 
@@ -123,63 +137,31 @@ def attack(
     K = setup.K_d if K is None else np.asarray(K, dtype=np.float64)
     if K.shape != (problem.plant.m, problem.plant.p):
         raise SpecError(f"K: expected {problem.plant.m}x{problem.plant.p}, got {'x'.join(map(str, K.shape))}")
-    if settings.pgd_steps < 0 or settings.adjoint_steps < 0 or not settings.pgd_step > 0:
-        raise SpecError("attack settings: pgd_steps and adjoint_steps must be >= 0 and pgd_step > 0")
+    if (
+        settings.pgd_steps < 0
+        or settings.adjoint_steps < 0
+        or not settings.pgd_step > 0
+        or settings.restarts < 1
+        or settings.best_patience < 0
+    ):
+        raise SpecError(
+            "attack settings: pgd_steps, adjoint_steps and best_patience must be >= 0, pgd_step > 0, restarts >= 1"
+        )
     if loop is None:
         loop = closed_loop(problem, x0=setup.equilibrium.x_star)
-    run = _Runner(problem, loop, target, K, int(T), settings)
+    run = _Attack(problem, loop, target, K, int(T), settings)
     pattern = sign_pattern(problem.plant, K, target, int(T))
+    # The sign candidate is scored by this one evaluation (a batch of one) whatever the method:
+    # batched matmuls round differently by batch size and CPU kernel, and pgd and best keep it as
+    # a start, so they can never fall below `sign`, not even by an ulp.
+    sign = run.evaluate(["sign"], problem.w_inf * pattern[None])
     if method == "sign":
-        best = run.evaluate({"sign": problem.w_inf * pattern})
+        best = sign
     elif method == "pgd":
-        start = run.evaluate({"sign": problem.w_inf * pattern})
-        best = run.pgd(start)
+        best = run.pgd(sign)
     else:
-        best = run.strongest(pattern)
+        best = run.strongest(sign, pattern)
     return run.result(method, best)
-
-
-def sign_pattern(plant: Plant, K: Matrix, target: Target, T: int) -> Matrix:
-    """sign((Phi_zw[T - t])_j) for t = 0..T -> (T+1, q) in {-1, 0, 1} (Section 4.2, eq. wattack).
-
-    Phi_zw is the target's impulse response in the loop u = K y: Phi[0] the feedthrough,
-    Phi[k] = c A_cl^(k-1) B_cl with B_cl = B K D_w + B_w and c = e_i (x), C_i (y) or K_i C (u).
-    """
-    c, d = _target_row(plant, K, target)
-    A_cl = closed_loop_matrix(plant, K)
-    B_cl = plant.B @ K @ plant.D_w + plant.B_w
-    phi = np.empty((T + 1, plant.q))
-    phi[0] = d
-    v = c.copy()
-    for k in range(1, T + 1):
-        phi[k] = v @ B_cl
-        v = v @ A_cl
-        # Only signs matter: rescale so an unstable or slow loop cannot overflow.
-        scale = np.abs(v).max()
-        if scale > 0 and np.isfinite(scale):
-            v /= scale
-    return np.sign(phi[::-1])
-
-
-def resonance(plant: Plant, K: Matrix, target: Target, n_grid: int = 2048, T: int = T_DEFAULT) -> float:
-    """The frequency (rad/step) maximising sum_j |G_j(e^{i omega})| of the target's channel in the
-    loop around K, on a geometric grid over [pi / T, pi]."""
-    c, d = _target_row(plant, K, target)
-    A_cl = closed_loop_matrix(plant, K)
-    B_cl = plant.B @ K @ plant.D_w + plant.B_w
-    omega = np.geomspace(np.pi / max(T, 2), np.pi, n_grid)
-    z = np.exp(1j * omega)
-    resolvent = np.linalg.solve(z[:, None, None] * np.eye(plant.n) - A_cl, np.broadcast_to(B_cl, (n_grid, *B_cl.shape)))
-    gain = np.abs(np.einsum("i,kij->kj", c, resolvent) + d).sum(axis=1)
-    return float(omega[int(np.argmax(gain))])
-
-
-def square_waves(omegas: Vector, phases: Vector, T: int, q: int) -> np.ndarray:
-    """Unit square waves sign(cos(omega (t - T) + phase)) for every (omega, phase) -> (F*P, T+1, q)."""
-    t = np.arange(T + 1) - T
-    arg = omegas[:, None, None] * t[None, None, :] + phases[None, :, None]
-    waves = np.where(np.cos(arg) >= 0.0, 1.0, -1.0).reshape(-1, T + 1)
-    return np.repeat(waves[:, :, None], q, axis=2)
 
 
 def resolve_target(spec: Spec, target: str | int | None) -> Target:
@@ -208,288 +190,66 @@ def resolve_target(spec: Spec, target: str | int | None) -> Target:
     return found
 
 
-@dataclass(frozen=True)
-class BreakingLevel:
-    """The smallest attack level (spec units) found to push the target past z_lim.
-
-    w_break: the smallest level that broke it (None: none up to w_max); w_hold: the largest level
-    below it that did not; result: the attack (or Monte Carlo run) at w_break. Attacks are not
-    monotone in w in general, so this is the edge of the bracket the search followed, to rel_tol.
-    """
-
-    x_lim: float
-    method: str
-    w_break: float | None
-    w_hold: float
-    result: AttackResult | MonteCarloResult | None
-    evaluations: int
-    rel_tol: float
-
-
-def smallest_breaking_level(
-    spec: Spec,
-    x_lim: float | None = None,
-    *,
-    method: str = "sign",
-    T: int = T_DEFAULT,
-    plant: str = "linear",
-    target: Target | None = None,
-    settings: AttackSettings = AttackSettings(),
-    rel_tol: float = 1e-3,
-    w_max: float = 1e9,
-    mc_steps: int = STEPS_DEFAULT,
-    mc_dist: str = "uniform",
-    seed: int = 0,
-) -> BreakingLevel:
-    """Bisect w (spec units) on "the attack's max |z| exceeds x_lim" (Figure 3b's unsafe curves).
-
-    method: one of METHODS, or 'montecarlo' (i.i.d. attacks, mc_steps steps, mc_dist, seed: the
-    same random pattern scaled at every level). x_lim in spec units (default: the spec's limit
-    on the target); target default the spec's watch. Only the target's limit counts here.
-    """
-    if method not in (*METHODS, "montecarlo"):
-        raise SpecError(f"--method: expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
-    target = spec.watch if target is None else target
-    signal, index = target
-    unit = spec.unit_of(signal)
-    lim = float(getattr(spec.problem.limits, signal)[index]) / unit if x_lim is None else float(x_lim)
-    if not (np.isfinite(lim) and lim > 0):
-        raise SpecError(f"x_lim: expected a positive finite limit on {signal}[{index}], got {lim:g}")
-    if not (0 < rel_tol < 1):
-        raise SpecError(f"rel_tol: expected a number in (0, 1), got {rel_tol:g}")
-    loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
-    evals = 0
-
-    def broken(w: float) -> tuple[bool, AttackResult | MonteCarloResult]:
-        nonlocal evals
-        evals += 1
-        problem = spec.with_w(w).problem
-        if method == "montecarlo":
-            res = montecarlo(problem, target, loop=loop, steps=mc_steps, dist=mc_dist, seed=seed)
-            return not (res.max_abs <= lim * unit), res
-        res = attack(problem, target, method, T=T, loop=loop, settings=settings)
-        return not (res.max_deviation <= lim * unit), res
-
-    # A first guess from the response at one unit: exact for a linear loop, a good start otherwise.
-    _, probe = broken(1.0)
-    rest = abs(probe.equilibrium_value) / unit
-    peak = probe.max_abs if isinstance(probe, MonteCarloResult) else probe.max_from_equilibrium
-    gain = (peak if isinstance(probe, AttackResult) else peak - abs(probe.equilibrium_value)) / unit
-    w = (lim - rest) / gain if gain > 0 and np.isfinite(gain) and lim > rest else 1.0
-    w = float(min(max(w, 1e-9), w_max))
-    hold, hi, hi_res = 0.0, None, None
-    ok, res = broken(w)
-    if ok:
-        hi, hi_res = w, res
-    else:
-        hold = w
-    while hi is None:  # grow until the attack breaks the limit
-        w = hold * 2.0
-        if w > w_max:
-            return BreakingLevel(lim, method, None, hold, None, evals, rel_tol)
-        ok, res = broken(w)
-        if ok:
-            hi, hi_res = w, res
-        else:
-            hold = w
-    while hold == 0.0:  # shrink until it holds (or the level is negligible)
-        w = hi / 2.0
-        if w < 1e-9 * max(hi, 1.0):
-            break
-        ok, res = broken(w)
-        if ok:
-            hi, hi_res = w, res
-        else:
-            hold = w
-    while hi - hold > rel_tol * hi:
-        mid = 0.5 * (hold + hi)
-        ok, res = broken(mid)
-        if ok:
-            hi, hi_res = mid, res
-        else:
-            hold = mid
-    return BreakingLevel(lim, method, hi, hold, hi_res, evals, rel_tol)
-
-
-# --- internals ----------------------------------------------------------------------------------
-
-
-@dataclass
-class _Scored:
-    """Candidate sequences (N, T+1, q) with their trajectories and scores (max |z| each)."""
-
-    names: list[str]
-    w: np.ndarray
-    traj: Trajectory
-    score: np.ndarray  # (N,), inf where the loop diverged
-    t_peak: np.ndarray  # (N,)
-
-    def top(self) -> int:
-        return int(np.argmax(self.score))
-
-    def pick(self, i: int) -> _Scored:
-        return _Scored(
-            [self.names[i]],
-            self.w[i : i + 1],
-            Trajectory(self.traj.x[i : i + 1], self.traj.y[i : i + 1], self.traj.u[i : i + 1]),
-            self.score[i : i + 1],
-            self.t_peak[i : i + 1],
-        )
-
-
-class _Runner:
-    """Shared state of one attack: the loop, the target, the level and a log of candidates."""
+class _Attack:
+    """One attack: the loop, the target, the level, and a log of the candidates' scores."""
 
     def __init__(self, problem: Problem, loop: ClosedLoop, target: Target, K: Matrix, T: int, settings: AttackSettings):
         self.problem, self.loop, self.target, self.K, self.T, self.settings = problem, loop, target, K, T, settings
         self.w_inf = float(problem.w_inf)
         self.log: list[tuple[str, float]] = []
-        signal, index = target
-        self.z_star = rest_value(loop, signal, index)
-        grad = "adjoint" if settings.gradient == "auto" else settings.gradient
-        self.gradient: Callable[[_Scored, np.ndarray, np.ndarray], np.ndarray] = (
-            self._adjoint if grad == "adjoint" else self._torch_gradient
-        )
+        self.z_star = rest_value(loop, *target)
+        method = "adjoint" if settings.gradient == "auto" else settings.gradient
 
-    def evaluate(self, named: dict[str, np.ndarray], log: bool = True) -> _Scored:
-        names = list(named)
-        w = np.stack([np.asarray(v, dtype=np.float64).reshape(self.T + 1, -1) for v in named.values()])
-        traj = simulate(self.loop, w)
-        z = self._z(traj)
-        mag = np.nan_to_num(np.abs(z), nan=np.inf)
-        scored = _Scored(names, w, traj, mag.max(axis=1), mag.argmax(axis=1))
-        if log:
-            self.log.extend((n, float(s)) for n, s in zip(names, scored.score))
-        return scored
+        def gradient(scored: Scored, t_star: np.ndarray, sgn: np.ndarray) -> np.ndarray:
+            return loop_gradient(loop, scored.w, scored.traj, target, t_star, sgn, method)
 
-    def _z(self, traj: Trajectory) -> np.ndarray:
-        signal, index = self.target
-        return traj.signal(signal)[:, :, index]
+        self.gradient = gradient
 
-    def strongest(self, pattern: Matrix) -> _Scored:
-        """docs/method.md, "Attacks": try them all, keep the best."""
+    def evaluate(self, names: list[str], w: np.ndarray) -> Scored:
+        return evaluate(self.loop, self.target, names, w)
+
+    def pgd(self, starts: Scored, patience: int = 0) -> Scored:
         s = self.settings
-        w_inf, T, q = self.w_inf, self.T, self.problem.plant.q
-        # The sign candidate is scored by the very evaluation `method='sign'` makes (a batch of
-        # one): batched matmuls round differently by batch size and CPU kernel, and `best` must
-        # never fall below `sign`, not even by an ulp.
-        sign = self.evaluate({"sign": w_inf * pattern}, log=False)
-        cands = {"sign-": -w_inf * pattern}
-        if s.square_freqs > 0 and s.square_phases > 0:
-            omega_r = resonance(self.problem.plant, self.K, self.target, T=T)
-            omegas = np.clip(omega_r * np.geomspace(0.5, 2.0, s.square_freqs), np.pi / T, np.pi)
-            phases = 2 * np.pi * np.arange(s.square_phases) / s.square_phases
-            waves = square_waves(omegas, phases, T, q)
-            square = self.evaluate({f"square:{i}": wv for i, wv in enumerate(w_inf * waves)}, log=False)
-            i = square.top()
-            f, ph = divmod(i, s.square_phases)
-            self.log.append((f"square(omega={omegas[f]:.4g}, phase={phases[ph]:.3g})", float(square.score[i])))
-            cands["square"] = square.w[i]
-        scored = self.evaluate(cands, log=False)
-        self.log.append(("sign", float(sign.score[0])))
-        self.log.extend((n, float(v)) for n, v in zip(scored.names, scored.score) if n != "square")
-        i = scored.top()
-        best = scored.pick(i) if scored.score[i] > sign.score[0] else sign
-        best = self.adjoint_iteration(best)
-        return self.pgd(best)
-
-    def adjoint_iteration(self, start: _Scored) -> _Scored:
-        """Re-linearise along the worst trajectory, take the sign of its impulse response, repeat."""
-        best = start
-        for k in range(self.settings.adjoint_steps):
-            g = self.gradient(best, *self._objective(best))
-            w_new = np.where(g != 0, self.w_inf * np.sign(g), best.w)
-            if np.array_equal(w_new, best.w):
-                break
-            cand = self.evaluate({f"adjoint:{k + 1}": w_new[0]}, log=False)
-            if not cand.score[0] > best.score[0]:
-                break
-            best = cand
-        if best is not start:
-            self.log.append(("adjoint", float(best.score[0])))
-        return best
-
-    def pgd(self, start: _Scored) -> _Scored:
-        """Projected sign-gradient ascent on max_t |z[t]| from `start`, keeping the best iterate.
-
-        Two chains run side by side (one batched simulation): one ascends z at its current peak,
-        the other at the designed time T. The peak's gradient alone stalls when the network's
-        nonlinearity moves the peak early (measured on a saturating loop: 3.9 against 7.8).
-        """
-        s = self.settings
-        best = start
-        current = self.evaluate({"pgd:peak": start.w[0], "pgd:final": start.w[0]}, log=False)
-        at_final = np.array([False, True])
-        for k in range(s.pgd_steps):
-            step = s.pgd_step * self.w_inf * (1.0 - k / s.pgd_steps)
-            g = self.gradient(current, *self._objective(current, at_final))
-            w_new = np.clip(current.w + step * np.sign(g), -self.w_inf, self.w_inf)
-            current = self.evaluate({"pgd:peak": w_new[0], "pgd:final": w_new[1]}, log=False)
-            i = current.top()
-            if current.score[i] > best.score[0]:
-                best = current.pick(i)
-            if not np.all(np.isfinite(current.score)):
-                break
+        best = pgd(self.evaluate, self.gradient, starts, self.w_inf, s.pgd_steps, s.pgd_step, s.pgd_scales, patience)
+        best = best.pick(best.top())
         self.log.append(("pgd", float(best.score[0])))
         return best
 
-    def _objective(self, scored: _Scored, at_final: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(t*, s) per candidate: ascend s z[t*], t* the peak of |z| (or the designed time T)."""
-        z = self._z(scored.traj)
-        t = scored.t_peak.copy()
-        if at_final is not None:
-            t[at_final] = self.T
-        return t, np.where(z[np.arange(z.shape[0]), t] >= 0, 1.0, -1.0)
+    def strongest(self, sign: Scored, pattern: Matrix) -> Scored:
+        """docs/method.md, "Attacks": the designed candidates in one batch, then the adjoint
+        iteration and pgd from the strongest few of them at once; the best wins."""
+        s = self.settings
+        w_inf, T, q = self.w_inf, self.T, self.problem.plant.q
+        names, seqs = ["sign-"], [-w_inf * pattern[None]]
+        omegas = phases = None
+        if s.square_freqs > 0 and s.square_phases > 0:
+            omegas, phases = square_grid(self.problem.plant, self.K, self.target, T, s.square_freqs, s.square_phases)
+            waves = square_waves(omegas, phases, T, q)
+            names += [f"square:{i}" for i in range(len(waves))]
+            seqs.append(w_inf * waves)
+        designed = self.evaluate(names, np.concatenate(seqs))
+        if omegas is not None:
+            i = 1 + int(np.argmax(designed.score[1:]))
+            f, ph = divmod(i - 1, s.square_phases)
+            self.log.append((f"square(omega={omegas[f]:.4g}, phase={phases[ph]:.3g})", float(designed.score[i])))
+        self.log.append(("sign", float(sign.score[0])))
+        self.log.append(("sign-", float(designed.score[0])))
+        # Starts: the sign attack first (so ties keep it), then the strongest other candidates.
+        pool = join(sign, designed)
+        order = np.argsort(-pool.score[1:], kind="stable")[: s.restarts - 1] + 1
+        starts = pool.pick(np.concatenate([[0], order]))
+        chains = adjoint_iteration(self.evaluate, self.gradient, starts, w_inf, s.adjoint_steps)
+        if chains.score.max() > starts.score.max():
+            self.log.append(("adjoint", float(chains.score.max())))
+        return self.pgd(chains, s.best_patience)
 
-    def _adjoint(self, scored: _Scored, t_star: np.ndarray, sgn: np.ndarray) -> np.ndarray:
-        """d (s z[t*]) / d w for each candidate (N, T+1, q): the backward recursion of the loop
-        linearised along its trajectory, lambda_t = lambda_{t+1} (F_x + F_u J_t C)."""
-        loop, (signal, index) = self.loop, self.target
-        M = loop._np  # transposed (effective) matrices: A^T, B^T, B_w^T, C^T, D_w^T
-        C, D_w = M["C"].T, M["D_w"].T
-        J = policy_jacobians(loop.policy, scored.traj.y)  # (N, T+1, m, p)
-        F_x, F_u, F_w = plant_jacobians(loop, scored.traj, scored.w)
-        grad = np.zeros_like(scored.w)
-        for i in range(scored.w.shape[0]):
-            ts = int(t_star[i])
-            if signal == "x":
-                lam, direct = np.eye(loop.plant.n)[index], None
-            elif signal == "y":
-                lam, direct = C[index].copy(), D_w[index]
-            else:
-                lam, direct = J[i, ts, index] @ C, J[i, ts, index] @ D_w
-            if direct is not None:
-                grad[i, ts] += direct
-            # x[t+1] = f(x, pi(C x + D_w w), w): one backward sweep over t < t*.
-            Fu_J = _at(F_u, i, ts) @ J[i, :ts]  # (ts, n, p)
-            A_t = _at(F_x, i, ts) + Fu_J @ C  # (ts, n, n)
-            B_t = Fu_J @ D_w + _at(F_w, i, ts)  # (ts, n, q)
-            for t in range(ts - 1, -1, -1):
-                grad[i, t] += lam @ B_t[t]
-                lam = lam @ A_t[t]
-            grad[i] *= sgn[i]
-        return grad
-
-    def _torch_gradient(self, scored: _Scored, t_star: np.ndarray, sgn: np.ndarray) -> np.ndarray:
-        """The same gradient by autograd through the whole torch simulation."""
-        import torch
-
-        signal, index = self.target
-        w = torch.tensor(scored.w, requires_grad=True)
-        x, y, u = simulate_torch(self.loop, w)
-        z = {"x": x, "y": y, "u": u}[signal][:, :, index]
-        rows = torch.arange(z.shape[0])
-        (torch.from_numpy(sgn) * z[rows, torch.from_numpy(t_star)]).sum().backward()
-        return w.grad.numpy().copy()
-
-    def result(self, method: str, best: _Scored) -> AttackResult:
+    def result(self, method: str, best: Scored) -> AttackResult:
         signal, index = self.target
         i = best.top()
         traj = Trajectory(best.traj.x[i : i + 1], best.traj.y[i : i + 1], best.traj.u[i : i + 1])
-        z = self._z(traj)[0]
         peaks = {k: v[0] for k, v in traj.peaks().items()}
         violations = broken_limits(self.problem.limits, peaks)
-        dev = np.nan_to_num(np.abs(z - self.z_star), nan=np.inf)
+        dev = np.nan_to_num(np.abs(best.z[i] - self.z_star), nan=np.inf)
         return AttackResult(
             method=method,
             target=(signal, index),
@@ -508,54 +268,6 @@ class _Runner:
             K=self.K,
             candidates=tuple(self.log),
         )
-
-
-def policy_jacobians(policy: Policy, y: np.ndarray) -> np.ndarray:
-    """d pi_c / d y at every point of y (..., p) -> (..., m, p): Policy.jacobian, batched over any
-    leading axes; pi_c is pi without its quantiser (straight-through)."""
-    y = np.asarray(y, dtype=np.float64)
-    J = policy.jacobian(y.reshape(-1, y.shape[-1]))
-    return J.reshape(*y.shape[:-1], *J.shape[1:])
-
-
-def plant_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
-    """Jacobians of the state update x+ = f(x, u, w) along trajectories: (F_x, F_u, F_w), each
-    (N, T, n, .) for a step function (by torch autograd on the whole batch at once: rows are
-    independent, so n backward passes give every Jacobian), or the constant (n, .) matrices of
-    a linear update."""
-    M = loop._np
-    if loop.step is None:
-        return M["A"].T, M["B"].T, M["B_w"].T
-    import torch
-
-    N, T = w.shape[:2]
-    n, m, q = loop.plant.n, loop.plant.m, loop.plant.q
-    x = torch.tensor(traj.x[:, :T].reshape(-1, n), requires_grad=True)
-    u = torch.tensor(traj.u.reshape(-1, m), requires_grad=True)
-    ww = torch.tensor(w.reshape(-1, q), requires_grad=True)
-    out = loop.step(x, u, ww)
-    rows = [torch.autograd.grad(out[:, k].sum(), (x, u, ww), retain_graph=True, allow_unused=True) for k in range(n)]
-
-    def stack(j: int, size: int) -> np.ndarray:
-        cols = [np.zeros((N * T, size)) if r[j] is None else r[j].numpy() for r in rows]
-        return np.stack(cols, axis=1).reshape(N, T, n, size)
-
-    return stack(0, n), stack(1, m), stack(2, q)
-
-
-def _at(F: np.ndarray, i: int, ts: int) -> np.ndarray:
-    """The first ts Jacobians of candidate i, or the constant matrix of a linear update."""
-    return F if F.ndim == 2 else F[i, :ts]
-
-
-def _target_row(plant: Plant, K: Matrix, target: Target) -> tuple[Vector, Vector]:
-    """(c, d): z = c x + d w in the loop u = K y (+ u0), so Phi[0] = d, Phi[k] = c A_cl^(k-1) B_cl."""
-    signal, i = target
-    if signal == "x":
-        return np.eye(plant.n)[i], np.zeros(plant.q)
-    if signal == "y":
-        return plant.C[i].copy(), plant.D_w[i].copy()
-    return K[i] @ plant.C, K[i] @ plant.D_w
 
 
 def _check_target(plant: Plant, target: Target) -> None:

@@ -12,10 +12,87 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 from nncert_cli.problem import Certificate
 
 W_MAX = 1e9  # spec units: beyond this the level is reported as unbounded
+R = TypeVar("R")
+
+
+@dataclass(frozen=True)
+class Edge(Generic[R]):
+    """The edge between good levels (below) and bad levels (above) that a search followed.
+
+    good: the largest level found good (0.0 when none above w_min was); bad: the smallest level
+    found bad above it (None: good up to w_max); each with the result computed there.
+    """
+
+    good: float
+    bad: float | None
+    good_result: R | None
+    bad_result: R | None
+    evaluations: int
+
+
+def find_edge(
+    is_good: Callable[[float], tuple[bool, R]],
+    w_start: float,
+    *,
+    rel_tol: float,
+    w_max: float = W_MAX,
+    w_min: float | None = None,
+    try_zero: bool = False,
+) -> Edge[R]:
+    """Bracket [good, bad] by doubling or halving from w_start, then bisect until
+    bad - good <= rel_tol * bad. The one level search of nncert: the largest certified level
+    (good = certified) and the smallest breaking level of an attack (good = the limit holds).
+
+    Halving stops below w_min (default w_start * 1e-9): then level 0 is tried when try_zero,
+    else the search returns good = 0 with the smallest bad level found.
+    """
+    evals = 0
+
+    def check(w: float) -> tuple[bool, R]:
+        nonlocal evals
+        evals += 1
+        return is_good(w)
+
+    floor = w_start * 1e-9 if w_min is None else w_min
+    ok, res = check(w_start)
+    lo, lo_res, hi, hi_res = (w_start, res, None, None) if ok else (None, None, w_start, res)
+    while lo is None:  # halve until a level is good (or give up near 0)
+        w = hi / 2.0
+        if w < floor:
+            if try_zero:
+                ok, res = check(0.0)
+                if ok:
+                    lo, lo_res = 0.0, res
+                    break
+                return Edge(0.0, 0.0, None, res, evals)
+            return Edge(0.0, hi, None, hi_res, evals)
+        ok, res = check(w)
+        if ok:
+            lo, lo_res = w, res
+        else:
+            hi, hi_res = w, res
+    while hi is None:  # double until a level is bad
+        w = lo * 2.0
+        if w > w_max:
+            return Edge(lo, None, lo_res, None, evals)
+        ok, res = check(w)
+        if ok:
+            lo, lo_res = w, res
+        else:
+            hi, hi_res = w, res
+    while hi - lo > rel_tol * hi:
+        mid = (lo + hi) / 2.0
+        ok, res = check(mid)
+        if ok:
+            lo, lo_res = mid, res
+        else:
+            hi, hi_res = mid, res
+    return Edge(lo, hi, lo_res, hi_res, evals)
 
 
 @dataclass(frozen=True)
@@ -37,48 +114,14 @@ def largest_certified(
     rel_tol: float = 1e-3,
 ) -> SearchResult:
     """Bracket [certified, failing] by doubling/halving from w_start, then bisect to rel_tol."""
-    evals = 0
 
     def ok(w: float) -> tuple[bool, Certificate]:
-        nonlocal evals
-        evals += 1
         cert = certify_at(w)
         # A method's own claim: a sampled-gain Lemma 1 is bisected too, and labelled unsound.
         return cert.claims, cert
 
-    passed, cert = ok(w_start)
-    lo, lo_cert, hi = (w_start, cert, None) if passed else (None, None, w_start)
-    hi_cert = None if passed else cert
-    while lo is None:  # halve until a level certifies (or give up near 0)
-        w = hi / 2.0
-        if w < w_start * 1e-9:
-            zero_ok, zero_cert = ok(0.0)
-            if zero_ok:
-                lo, lo_cert = 0.0, zero_cert
-                break
-            return SearchResult(0.0, 0.0, None, evals, rel_tol, zero_cert)
-        passed, cert = ok(w)
-        if passed:
-            lo, lo_cert = w, cert
-        else:
-            hi, hi_cert = w, cert
-    while hi is None:  # double until a level fails
-        w = lo * 2.0
-        if w > W_MAX:
-            return SearchResult(lo, None, lo_cert, evals, rel_tol)
-        passed, cert = ok(w)
-        if passed:
-            lo, lo_cert = w, cert
-        else:
-            hi, hi_cert = w, cert
-    while hi - lo > rel_tol * hi:
-        mid = (lo + hi) / 2.0
-        passed, cert = ok(mid)
-        if passed:
-            lo, lo_cert = mid, cert
-        else:
-            hi, hi_cert = mid, cert
-    return SearchResult(lo, hi, lo_cert, evals, rel_tol, hi_cert)
+    edge = find_edge(ok, w_start, rel_tol=rel_tol, w_max=W_MAX, try_zero=True)
+    return SearchResult(edge.good, edge.bad, edge.good_result, edge.evaluations, rel_tol, edge.bad_result)
 
 
 def parse_levels(text: str) -> list[float]:

@@ -22,7 +22,7 @@ import numpy as np
 from nncert_cli.equilibrium import find_equilibrium
 from nncert_cli.errors import SpecError
 from nncert_cli.problem import Problem
-from nncert_cli.simulate import SIGNALS, ClosedLoop, broken_limits, closed_loop, rest_value
+from nncert_cli.simulate import SIGNALS, ClosedLoop, broken_limits, closed_loop, policy_forward, rest_value
 from nncert_cli.types import Vector
 
 DISTS = ("uniform", "sign")
@@ -99,7 +99,7 @@ def montecarlo(
     z_star = rest_value(loop, signal, index)
     acc = _Stats(z_star)
     peaks = {s: np.zeros(sizes[s]) for s in SIGNALS}
-    policy = loop.policy
+    policy = policy_forward(loop.policy)  # pi(y) with its lookups done once (bit-identical)
     done = 0
     with np.errstate(over="ignore", invalid="ignore"):
         for start in range(0, horizon, CHUNK):

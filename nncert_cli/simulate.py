@@ -205,11 +205,52 @@ def simulate(loop: ClosedLoop, w: np.ndarray, *, x0: Vector | np.ndarray | None 
 
 
 def _run(loop: ClosedLoop, policy: Policy, w: np.ndarray, x: np.ndarray, y: np.ndarray, u: np.ndarray) -> None:
+    # The arithmetic of loop.output, policy(y) and loop.advance, step by step, with every lookup
+    # done once: a step is a dozen tiny numpy calls, so their overhead is the run time.
+    # The input terms w D_w and w B_w of every step are one product each, before the loop.
+    pi = policy_forward(policy)
+    M = loop._np
+    C, A, B = M["C"], M["A"], M["B"]
+    step = loop.step
+    wD = w @ M["D_w"]
+    xt = x[:, 0]
+    if step is not None:
+        for t in range(w.shape[1]):
+            y[:, t] = yt = xt @ C + wD[:, t]
+            u[:, t] = ut = pi(yt)
+            x[:, t + 1] = xt = step(xt, ut, w[:, t])
+        return
+    wB = w @ M["B_w"]
     for t in range(w.shape[1]):
-        wt = w[:, t]
-        y[:, t] = yt = loop.output(x[:, t], wt)
-        u[:, t] = ut = policy(yt)
-        x[:, t + 1] = loop.advance(x[:, t], ut, wt)
+        y[:, t] = yt = xt @ C + wD[:, t]
+        u[:, t] = ut = pi(yt)
+        x[:, t + 1] = xt = xt @ A + ut @ B + wB[:, t]
+
+
+def policy_forward(policy: Policy) -> Callable[[np.ndarray], np.ndarray]:
+    """pi(y) for numpy y (N, p): Policy.__call__'s arithmetic, operation for operation (so the
+    values are bit-identical, tested), with the layer list, the clip range and the quantiser
+    looked up once instead of on every call. A policy of another shape is called as it is."""
+    activations = getattr(policy, "activations", ())
+    if type(policy) is not Policy or any(getattr(a, "name", None) != "relu" for a in activations):
+        return policy
+    *hidden, (W, b) = [(Wk.T, bk) for Wk, bk in policy.layers]
+    rng = policy.clip_range
+    lo, hi = (None, None) if rng is None else rng
+    quant, offset = policy.quantiser, policy.offset
+
+    def forward(y: np.ndarray) -> np.ndarray:
+        h = y
+        for WkT, bk in hidden:
+            h = np.maximum(h @ WkT + bk, 0.0)
+        v = h @ W + b
+        if lo is not None:  # np.clip's value, without its wrapper's overhead
+            v = np.minimum(np.maximum(v, lo), hi)
+        if quant is not None:
+            v = quant.apply(v)
+        return v if offset is None else v + offset
+
+    return forward
 
 
 def simulate_torch(loop: ClosedLoop, w, *, x0=None):

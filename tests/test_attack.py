@@ -15,17 +15,18 @@ from hypothesis import strategies as st
 
 from nncert_cli.attack import (
     AttackSettings,
-    _Runner,
     attack,
-    policy_jacobians,
     resolve_target,
     resonance,
     sign_pattern,
-    smallest_breaking_level,
     square_waves,
 )
+from nncert_cli.attack_candidates import evaluate
+from nncert_cli.attack_optimisers import objective
+from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.certify import algorithm1, prepare
 from nncert_cli.errors import SpecError
+from nncert_cli.loop_gradient import loop_gradient, policy_jacobians
 from nncert_cli.montecarlo import montecarlo
 from nncert_cli.plant import make_plant
 from nncert_cli.policy import Quantiser, make_policy
@@ -106,19 +107,23 @@ def test_targets_y_and_u(make_case, tmp_path):
     K = prepare(spec.problem).K_d
     resp = loop_response(spec.plant, K)
     o, i = resp.out_slices["y"], resp.in_slices["w"]
-    l1 = (np.abs(K @ resp.D[o, i]) + np.abs(np.einsum("mp,tpq->tmq", K, resp.H[:, o, i])).sum(axis=0))[0, 0]
+    l1 = (np.abs(K @ resp.D[o, i]) + np.abs(np.einsum("mp,tpq->tmq", K, resp.impulse("y")[:, :, i])).sum(axis=0))[0, 0]
     assert res.max_deviation == pytest.approx(l1 * spec.problem.w_inf, rel=1e-3)
 
 
 # --- gradients -----------------------------------------------------------------------------------
 
 
-def _runner(problem, loop, target, T):
-    return _Runner(problem, loop, target, prepare(problem).K_d, T, AttackSettings())
+def _gradients(loop, target, scored, T):
+    """The loop gradient at each candidate's peak, by the adjoint and by torch autograd."""
+    t, s = objective(scored, T)
+    adj = loop_gradient(loop, scored.w, scored.traj, target, t, s, "adjoint")
+    tor = loop_gradient(loop, scored.w, scored.traj, target, t, s, "torch")
+    return t, s, adj, tor
 
 
 @pytest.mark.parametrize("target", [("x", 0), ("y", 1), ("u", 0)])
-def test_adjoint_gradient_equals_autograd_and_finite_differences(target):
+def test_adjoint_gradient_equals_autograd(target):
     rng = np.random.default_rng(11)
     plant = make_plant(
         0.5 * np.eye(3) + 0.15 * rng.standard_normal((3, 3)),
@@ -130,42 +135,53 @@ def test_adjoint_gradient_equals_autograd_and_finite_differences(target):
     problem = problem_of(plant, make_policy(layers, clip=(-0.3, 0.3), quantiser=Quantiser(step=1e-3)), 0.3)
     loop = closed_loop(problem)
     assert prepare(problem).equilibrium.converged
-    run = _runner(problem, loop, target, 60)
-    scored = run.evaluate({"a": rng.uniform(-0.3, 0.3, (61, 1)), "b": rng.uniform(-0.3, 0.3, (61, 1))})
-    t, s = run._objective(scored)
-    g_adj = run._adjoint(scored, t, s)
-    g_torch = run._torch_gradient(scored, t, s)
+    # Three candidates with their peaks at different steps: the batched sweep seeds each at its own.
+    w = rng.uniform(-0.3, 0.3, (3, 61, 1))
+    w[2, 40:] = 0.0
+    scored = evaluate(loop, target, ["a", "b", "c"], w)
+    t, s, g_adj, g_torch = _gradients(loop, target, scored, 60)
     np.testing.assert_allclose(g_adj, g_torch, rtol=0, atol=1e-12 * np.abs(g_torch).max())
     assert np.abs(g_adj).max() > 0
+    # Each candidate's gradient is that of a batch of one (no leak between the sweeps).
+    for i in range(3):
+        one = evaluate(loop, target, ["one"], w[i : i + 1])
+        g_one = loop_gradient(loop, one.w, one.traj, target, t[i : i + 1], s[i : i + 1], "adjoint")
+        np.testing.assert_allclose(g_one[0], g_adj[i], rtol=0, atol=1e-13 * np.abs(g_adj[i]).max())
+    assert len(set(t.tolist())) > 1
 
 
 def test_adjoint_gradient_finite_differences_nonlinear(case):
     spec = load_spec(case).with_w(5.0)
     loop = closed_loop(spec.problem, plant="nonlinear", simulator="cartpole")
-    run = _runner(spec.problem, loop, ("x", 2), 200)
-    w0 = spec.problem.w_inf * np.random.default_rng(0).uniform(-1, 1, (201, 1))
-    scored = run.evaluate({"w": w0})
-    t, s = run._objective(scored)
-    g = run._adjoint(scored, t, s)[0]
-    np.testing.assert_allclose(g, run._torch_gradient(scored, t, s)[0], atol=1e-12 * np.abs(g).max())
+    target = ("x", 2)
+    w0 = spec.problem.w_inf * np.random.default_rng(0).uniform(-1, 1, (1, 201, 1))
+    scored = evaluate(loop, target, ["w"], w0)
+    t, s, g_all, g_torch = _gradients(loop, target, scored, 200)
+    g = g_all[0]
+    np.testing.assert_allclose(g, g_torch[0], atol=1e-12 * np.abs(g).max())
     h = 1e-3 * spec.problem.w_inf
     for j in (0, 50, int(t[0]) - 1):
         wp, wm = w0.copy(), w0.copy()
-        wp[j] += h
-        wm[j] -= h
-        zp = run.evaluate({"p": wp}).traj.x[0, t[0], 2]
-        zm = run.evaluate({"m": wm}).traj.x[0, t[0], 2]
+        wp[0, j] += h
+        wm[0, j] -= h
+        zp = evaluate(loop, target, ["p"], wp).traj.x[0, t[0], 2]
+        zm = evaluate(loop, target, ["m"], wm).traj.x[0, t[0], 2]
         assert s[0] * (zp - zm) / (2 * h) == pytest.approx(g[j, 0], rel=1e-5, abs=1e-9 * np.abs(g).max())
 
 
-def test_policy_jacobians_match_policy_jacobian():
+@pytest.mark.parametrize("sizes, clip", [((3, 5, 2), (-0.3, 0.3)), ((2, 6, 6, 4), None), ((4, 7, 4, 3), (-1.0, 1.0))])
+def test_policy_jacobians_match_policy_jacobian(sizes, clip):
+    # Both directions of the batched product (m <= p from the output end, m > p from the input
+    # end), against Policy.jacobian point by point; kinks and saturation are hit (biases O(1)).
     rng = np.random.default_rng(4)
-    layers = [(rng.standard_normal((5, 3)), rng.standard_normal(5)), (rng.standard_normal((2, 5)), [0.1, 0.2])]
-    policy = make_policy(layers, clip=(-0.3, 0.3))
-    y = rng.standard_normal((4, 7, 3))
+    layers = [(rng.standard_normal((b, a)), rng.standard_normal(b)) for a, b in zip(sizes[:-1], sizes[1:])]
+    policy = make_policy(layers, clip=clip)
+    y = rng.standard_normal((4, 7, sizes[0]))
     J = policy_jacobians(policy, y)
+    assert J.shape == (4, 7, sizes[-1], sizes[0])
     for idx in np.ndindex(4, 7):
-        np.testing.assert_allclose(J[idx], policy.jacobian(y[idx]), atol=1e-14)
+        np.testing.assert_allclose(J[idx], policy.jacobian(y[idx]), rtol=0, atol=1e-13)
+    assert np.ptp(J.reshape(28, -1), axis=0).max() > 0.1  # different linear pieces were visited
 
 
 # --- pgd and best ----------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from nncert_cli.problem import Limits, Problem
 from nncert_cli.simulate import (
     broken_limits,
     closed_loop,
+    policy_forward,
     rest_value,
     simulate,
     simulate_torch,
@@ -194,3 +195,64 @@ def test_broken_limits_names_each_and_counts_divergence():
     assert broken_limits(limits, {"x": np.array([np.nan, 0.0]), "y": np.array([0.0]), "u": np.array([0.0])}) == (
         "x[0]",
     )
+
+
+# --- the fast engine is the reference arithmetic ---------------------------------------------------
+
+
+def _variants():
+    rng = np.random.default_rng(3)
+    layers = [
+        (rng.standard_normal((6, 3)), rng.standard_normal(6)),
+        (rng.standard_normal((2, 6)), rng.standard_normal(2)),
+    ]
+    plain = make_policy(layers)
+    yield "plain", plain
+    yield "clip", make_policy(layers, clip=(-0.5, 0.4))
+    yield "quantised", make_policy(layers, clip=(-0.5, 0.4), quantiser=Quantiser(step=0.05))
+    yield "floor", make_policy(layers, quantiser=Quantiser(step=0.1, rule="floor"))
+    yield "levels", make_policy(layers, quantiser=Quantiser(levels=(-0.3, 0.0, 0.2)))
+    yield "shifted", make_policy(layers, clip=(-0.5, 0.4)).shifted(np.array([0.1, -0.2, 0.3]))
+
+
+@pytest.mark.parametrize("name", ["plain", "clip", "quantised", "floor", "levels", "shifted"])
+def test_policy_forward_is_bit_identical_to_the_policy(name):
+    policy = dict(_variants())[name]
+    y = np.random.default_rng(5).standard_normal((200, 3)) * 2
+    y[0] = np.nan  # a diverged loop: nan must stay nan
+    fast, ref = policy_forward(policy)(y), policy(y)
+    assert fast is not ref
+    np.testing.assert_array_equal(fast, ref)  # exact: the same operations in the same order
+    assert not np.all(fast[1:] == fast[1])  # not a constant map
+
+
+@pytest.mark.parametrize("q", [1, 2])
+def test_simulate_equals_the_plain_step_loop(q):
+    # simulate() against loop.output / policy / loop.advance one step at a time. With one attack
+    # channel the input terms are single products, so the results are bit-identical; with two,
+    # the batched input product may round its two-term sums differently: 1e-14 relative.
+    rng = np.random.default_rng(q)
+    plant = make_plant(
+        0.7 * np.eye(3) + 0.1 * rng.standard_normal((3, 3)),
+        rng.standard_normal((3, 2)),
+        B_w=rng.standard_normal((3, q)),
+        D_w=rng.standard_normal((3, q)),
+    )
+    policy = dict(_variants())["quantised"]
+    problem = Problem(plant=plant, policy=policy, limits=Limits.none(plant), w_inf=0.3)
+    loop = closed_loop(problem, x0=np.zeros(3))
+    w = rng.uniform(-0.3, 0.3, (4, 50, q))
+    traj = simulate(loop, w)
+    x = np.zeros((4, 3))
+    for t in range(50):
+        y = loop.output(x, w[:, t])
+        u = policy(y)
+        if q == 1:
+            np.testing.assert_array_equal(traj.y[:, t], y)
+            np.testing.assert_array_equal(traj.u[:, t], u)
+        else:
+            np.testing.assert_allclose(traj.y[:, t], y, rtol=1e-14, atol=1e-14)
+        x = loop.advance(x, u, w[:, t])
+        if q == 2:  # keep the two runs on the same rounding path
+            x = traj.x[:, t + 1].copy()
+    assert np.abs(traj.x).max() > 0

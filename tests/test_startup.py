@@ -6,6 +6,7 @@ modules a command pulls in, which does not depend on the machine.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -48,9 +49,14 @@ def test_ksearch_imports_scipy_optimize_only_when_searching():
 
 
 def test_cli_defaults_to_one_blas_thread_but_keeps_the_users_choice():
-    code = "import os; os.environ['OPENBLAS_NUM_THREADS'] = '3'\nimport nncert_cli.cli\nprint(os.environ['OPENBLAS_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])"
-    env_free = {k: v for k, v in __import__("os").environ.items() if not k.endswith("_NUM_THREADS")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env_free, check=True)
+    code = (
+        "import os; os.environ['OPENBLAS_NUM_THREADS'] = '3'\nimport nncert_cli.cli\n"
+        "print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])"
+    )
+    env_free = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env_free, check=True
+    )
     assert out.stdout.split() == ["3", "1"]
 
 

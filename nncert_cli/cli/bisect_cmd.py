@@ -9,8 +9,8 @@ import click
 from rich.progress import Progress
 from rich.table import Table
 
-from nncert_cli.attack import smallest_breaking_level
 from nncert_cli.bisect import gap_summary, largest_certified, parse_levels
+from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.certify import algorithm1, prepare
 from nncert_cli.cli.main import emit_json, main, resolve_spec, spec_argument, stderr
 from nncert_cli.cli.render import fmt

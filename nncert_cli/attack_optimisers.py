@@ -1,0 +1,128 @@
+"""Iterative attacks: ascend the peak of the target from given start sequences, all at once.
+
+Both optimisers run several chains side by side: one batched simulation and one batched
+gradient per iteration, whatever the number of chains (a step of the loop costs about the same
+for one sequence or for dozens, since the time loop is what takes the time).
+
+    adjoint iteration  re-linearise along a chain's trajectory, take the sign of the new impulse
+                       response (w_inf sign(gradient)), repeat while the peak grows;
+    pgd                projected sign-gradient ascent with a linearly decaying step, keeping the
+                       best iterate; every start runs two chains, one ascending z at its current
+                       peak, the other at the designed time T (the peak's gradient alone stalls
+                       when the network's nonlinearity moves the peak early: measured on a
+                       saturating loop, 3.9 against 7.8).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from nncert_cli.attack_candidates import Scored
+from nncert_cli.simulate import Trajectory
+
+# evaluate(names, w (N, T+1, q)) -> Scored; gradient(scored, t_star, sign) -> (N, T+1, q)
+Evaluate = Callable[[list[str], np.ndarray], Scored]
+Gradient = Callable[[Scored, np.ndarray, np.ndarray], np.ndarray]
+
+
+def objective(scored: Scored, T: int, at_final: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(t*, s) per candidate: ascend s z[t*], t* the peak of |z| (or the designed time T)."""
+    t = scored.t_peak.copy()
+    if at_final is not None:
+        t[at_final] = T
+    z = scored.z[np.arange(t.size), t]
+    return t, np.where(z >= 0, 1.0, -1.0)
+
+
+def adjoint_iteration(evaluate: Evaluate, gradient: Gradient, starts: Scored, w_inf: float, steps: int) -> Scored:
+    """Each start's chain: w <- w_inf sign(d z[t*] / d w) while that raises its peak. Returns the
+    chains' final (best) sequences, in the order of `starts`."""
+    best = starts
+    active = np.ones(len(starts.names), dtype=bool)
+    T = starts.w.shape[1] - 1
+    for k in range(steps):
+        idx = np.nonzero(active)[0]
+        if idx.size == 0:
+            break
+        cur = best.pick(idx)
+        g = gradient(cur, *objective(cur, T))
+        w_new = np.where(g != 0, w_inf * np.sign(g), cur.w)
+        changed = ~np.all(w_new.reshape(idx.size, -1) == cur.w.reshape(idx.size, -1), axis=1)
+        active[idx[~changed]] = False
+        idx, w_new = idx[changed], w_new[changed]
+        if idx.size == 0:
+            break
+        cand = evaluate([f"adjoint:{k + 1}"] * idx.size, w_new)
+        better = cand.score > best.score[idx]
+        active[idx[~better]] = False
+        if np.any(better):
+            best = _replace(best, idx[better], cand.pick(np.nonzero(better)[0]))
+    return best
+
+
+def pgd(
+    evaluate: Evaluate,
+    gradient: Gradient,
+    starts: Scored,
+    w_inf: float,
+    steps: int,
+    step0: float,
+    scales: tuple[float, ...] = (1.0,),
+    patience: int = 0,
+) -> Scored:
+    """Projected sign-gradient ascent from every start (two chains each); the best iterate seen
+    by each start's chains, in the order of `starts` (never below the start itself).
+
+    Step k is step0 w_inf (1 - k / steps) times each of `scales`, all tried in the same batch;
+    each chain moves to the strongest of its tries (one scale: plain pgd). patience > 0 stops
+    once that many steps in a row raised no start's best (0: run every step)."""
+    S, R = len(starts.names), len(scales)
+    best = starts
+    at_final = np.tile([False, True], S)
+    current = starts.pick(np.repeat(np.arange(S), 2))
+    T = starts.w.shape[1] - 1
+    factors = np.asarray(scales, dtype=np.float64)
+    live = np.isfinite(current.score)
+    stale = 0
+    for k in range(steps):
+        idx = np.nonzero(live)[0]
+        if idx.size == 0:
+            break
+        step = step0 * w_inf * (1.0 - k / steps)
+        cur = current.pick(idx)
+        direction = np.sign(gradient(cur, *objective(cur, T, at_final[idx])))
+        tries = np.clip(cur.w[:, None] + (step * factors)[None, :, None, None] * direction[:, None], -w_inf, w_inf)
+        tried = evaluate(["pgd"] * idx.size * R, tries.reshape(-1, *cur.w.shape[1:]))
+        pick = np.arange(idx.size) * R + tried.score.reshape(idx.size, R).argmax(axis=1)
+        moved = tried.pick(pick)
+        current = _replace(current, idx, moved)
+        # Each start's better chain (the peak chain on a tie) against the start's best so far.
+        by_chain = np.full(2 * S, -np.inf)
+        by_chain[idx] = moved.score
+        pair = by_chain.reshape(S, 2)
+        chain = 2 * np.arange(S) + pair.argmax(axis=1)
+        improved = np.nonzero(pair.max(axis=1) > best.score)[0]
+        if improved.size:
+            best = _replace(best, improved, moved.pick(np.searchsorted(idx, chain[improved])))
+            stale = 0
+        else:
+            stale += 1
+            if patience and stale >= patience:
+                break
+        # A chain whose loop diverged (score inf) has reached the strongest attack there is.
+        live &= np.isfinite(current.score)
+    return best
+
+
+def _replace(batch: Scored, idx: np.ndarray, new: Scored) -> Scored:
+    """`batch` with the candidates at idx replaced by those of `new` (same order)."""
+    w, score, t_peak, z = batch.w.copy(), batch.score.copy(), batch.t_peak.copy(), batch.z.copy()
+    x, y, u = batch.traj.x.copy(), batch.traj.y.copy(), batch.traj.u.copy()
+    names = list(batch.names)
+    for j, i in enumerate(idx):
+        names[i] = new.names[j]
+    w[idx], score[idx], t_peak[idx], z[idx] = new.w, new.score, new.t_peak, new.z
+    x[idx], y[idx], u[idx] = new.traj.x, new.traj.y, new.traj.u
+    return Scored(tuple(names), w, Trajectory(x, y, u), score, t_peak, z)

@@ -1,0 +1,188 @@
+"""The gradient of one sample of the closed loop's response with respect to the whole attack.
+
+For attack sequences w (N, T, q) with their trajectories, d (s_i z_i[t*_i]) / d w_i, where z is a
+state, measurement or control component, t*_i a step and s_i = +-1. The loop is piecewise linear
+in w on a linear plant (ReLU network, saturation; a quantiser passes its gradient straight
+through), so this is the impulse response of the loop re-linearised along the trajectory (on a
+nonlinear plant, with the plant's own Jacobians along it). Two ways, equal to rounding (tested):
+
+    adjoint  the backward recursion lambda_t = lambda_{t+1} (F_x + F_u J_t C), grad_t =
+             lambda_{t+1} (F_u J_t D_w + F_w), batched over the N sequences. On a linear plant F_u J_t C
+             has rank m, so one step is lambda F_x + (lambda F_u) (J_t C): two products with the
+             plant's matrices and m rows, never an n x n matrix per step.
+    torch    autograd through the whole `simulate_torch` graph (slow at T = 2500: a long chain of
+             tiny operations).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nncert_cli.errors import SpecError
+from nncert_cli.policy import Policy
+from nncert_cli.simulate import ClosedLoop, Trajectory, simulate_torch
+
+GRADIENTS = ("auto", "adjoint", "torch")
+Target = tuple[str, int]  # (signal, index): ('x', 2) is the third state
+
+
+def loop_gradient(
+    loop: ClosedLoop,
+    w: np.ndarray,
+    traj: Trajectory,
+    target: Target,
+    t_star: np.ndarray,
+    sign: np.ndarray,
+    method: str = "auto",
+) -> np.ndarray:
+    """d (sign_i z_i[t*_i]) / d w_i -> (N, T, q), z the target of trajectories `traj` of `loop`
+    under w (N, T, q). t_star (N,) indexes x[0..T] for a state target, y / u [0..T-1] otherwise."""
+    if method not in GRADIENTS:
+        raise SpecError(f"gradient: expected one of {', '.join(GRADIENTS)}, got {method!r}")
+    t_star = np.asarray(t_star, dtype=np.int64)
+    sign = np.asarray(sign, dtype=np.float64)
+    if method == "torch":
+        return _torch_gradient(loop, w, target, t_star, sign)
+    return _adjoint(loop, w, traj, target, t_star, sign)
+
+
+def policy_jacobians(policy: Policy, y: np.ndarray) -> np.ndarray:
+    """d pi_c / d y at every point of y (..., p) -> (..., m, p): Policy.jacobian, batched over any
+    leading axes; pi_c is pi without its quantiser (straight-through).
+
+    For a ReLU policy the product W_L D_k W_k ... D_1 W_1 is carried through the layers as
+    min(m, p) rows per point (from the output end when m <= p, else from the input end): plain
+    matrix products of (points x rows, width) blocks, never a small product per point. The same
+    kink rule as Policy.jacobian (z > 0 active; a saturated output has derivative 0 at lo, 1 at hi).
+    """
+    y = np.asarray(y, dtype=np.float64)
+    flat = y.reshape(-1, y.shape[-1])
+    activations = getattr(policy, "activations", ())
+    if type(policy) is Policy and all(getattr(a, "name", None) == "relu" for a in activations):
+        J = _relu_jacobian(policy, flat)
+    else:
+        J = policy.jacobian(flat)
+    return J.reshape(*y.shape[:-1], *J.shape[1:])
+
+
+def _relu_jacobian(policy: Policy, y: np.ndarray) -> np.ndarray:
+    *hidden, (W, b) = policy.layers
+    h, masks = y, []
+    for Wk, bk in hidden:
+        z = h @ Wk.T + bk
+        masks.append(z > 0)
+        h = np.maximum(z, 0.0)
+    B, m, p = y.shape[0], policy.n_out, policy.n_in
+    out_mask = None
+    rng = policy.clip_range
+    if rng is not None:
+        v = h @ W.T + b
+        out_mask = (v > rng[0]) & (v <= rng[1])  # (B, m)
+    if m <= p:  # rows d v_i / d h, from the output end
+        G = np.broadcast_to(W, (B, *W.shape))
+        if out_mask is not None:
+            G = G * out_mask[:, :, None]
+        for (Wk, _), mask in zip(reversed(hidden), reversed(masks)):
+            G = ((G * mask[:, None, :]).reshape(B * m, -1) @ Wk).reshape(B, m, -1)
+        return np.ascontiguousarray(G)
+    # columns d h / d y_j, from the input end: G (B, p, width)
+    G = np.broadcast_to(np.eye(p), (B, p, p))
+    for (Wk, _), mask in zip(hidden, masks):
+        G = (G.reshape(B * p, -1) @ Wk.T).reshape(B, p, -1) * mask[:, None, :]
+    G = (G.reshape(B * p, -1) @ W.T).reshape(B, p, m)
+    if out_mask is not None:
+        G = G * out_mask[:, None, :]
+    return np.ascontiguousarray(G.transpose(0, 2, 1))
+
+
+def plant_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
+    """Jacobians of the state update x+ = f(x, u, w) along trajectories: (F_x, F_u, F_w), each
+    (N, T, n, .) for a step function (by torch autograd on the whole batch at once: rows are
+    independent, so n backward passes give every Jacobian), or the constant (n, .) matrices of
+    a linear update."""
+    M = loop._np
+    if loop.step is None:
+        return M["A"].T, M["B"].T, M["B_w"].T
+    import torch
+
+    N, T = w.shape[:2]
+    n, m, q = loop.plant.n, loop.plant.m, loop.plant.q
+    x = torch.tensor(traj.x[:, :T].reshape(-1, n), requires_grad=True)
+    u = torch.tensor(traj.u.reshape(-1, m), requires_grad=True)
+    ww = torch.tensor(w.reshape(-1, q), requires_grad=True)
+    out = loop.step(x, u, ww)
+    rows = [torch.autograd.grad(out[:, k].sum(), (x, u, ww), retain_graph=True, allow_unused=True) for k in range(n)]
+
+    def stack(j: int, size: int) -> np.ndarray:
+        cols = [np.zeros((N * T, size)) if r[j] is None else r[j].numpy() for r in rows]
+        return np.stack(cols, axis=1).reshape(N, T, n, size)
+
+    return stack(0, n), stack(1, m), stack(2, q)
+
+
+def _adjoint(
+    loop: ClosedLoop, w: np.ndarray, traj: Trajectory, target: Target, t_star: np.ndarray, sgn: np.ndarray
+) -> np.ndarray:
+    signal, index = target
+    M = loop._np  # transposed (effective) matrices: A^T, B^T, B_w^T, C^T, D_w^T
+    C, D_w = M["C"].T, M["D_w"].T
+    N, T, q = w.shape
+    n, m = loop.plant.n, loop.plant.m
+    J = policy_jacobians(loop.policy, traj.y)  # (N, T, m, p)
+    JC, JD = J @ C, J @ D_w  # (N, T, m, n), (N, T, m, q)
+    F_x, F_u, F_w = plant_jacobians(loop, traj, w)
+    varying = F_x.ndim == 4
+    rows = np.arange(N)
+    grad = np.zeros_like(w)
+    # Seeds lambda_{t*} = d z / d x[t*], and the direct term of z[t*] on w[t*].
+    if signal == "x":
+        seed = np.broadcast_to(np.eye(n)[index], (N, n))
+    elif signal == "y":
+        seed = np.broadcast_to(C[index], (N, n))
+        grad[rows, t_star] += D_w[index]
+    else:
+        seed = JC[rows, t_star, index]
+        grad[rows, t_star] += JD[rows, t_star, index]
+    t_end = int(t_star.max()) if N else 0
+    starts: dict[int, np.ndarray] = {}
+    for t in np.unique(t_star):
+        starts[int(t)] = np.nonzero(t_star == t)[0]
+    lam = np.zeros((N, n))
+    L = np.zeros((N, max(t_end, 1), n))  # lambda_{t+1}, for the w terms after the sweep
+    G = np.zeros((N, max(t_end, 1), m))  # lambda_{t+1} F_u
+    JC1 = JC[:, :, 0, :] if m == 1 else None
+    # x[t+1] = f(x, pi(C x + D_w w), w): one backward sweep over t < t*, every sequence at once
+    # (a sequence whose t* lies below t still has lambda = 0 there).
+    for t in range(t_end - 1, -1, -1):
+        idx = starts.get(t + 1)
+        if idx is not None:
+            lam[idx] += seed[idx]
+        L[:, t] = lam
+        if varying:
+            g = np.matmul(lam[:, None, :], F_u[:, t])[:, 0]
+            lam_x = np.matmul(lam[:, None, :], F_x[:, t])[:, 0]
+        else:
+            g = lam @ F_u
+            lam_x = lam @ F_x
+        G[:, t] = g
+        lam = lam_x + (g * JC1[:, t] if JC1 is not None else np.matmul(g[:, None, :], JC[:, t])[:, 0])
+    if t_end > 0:
+        direct = np.matmul(G[:, :t_end, None, :], JD[:, :t_end])[:, :, 0, :]
+        if varying:
+            direct += np.matmul(L[:, :t_end, None, :], F_w[:, :t_end])[:, :, 0, :]
+        else:
+            direct += L[:, :t_end] @ F_w
+        grad[:, :t_end] += direct
+    return grad * sgn[:, None, None]
+
+
+def _torch_gradient(loop: ClosedLoop, w: np.ndarray, target: Target, t_star: np.ndarray, sgn: np.ndarray) -> np.ndarray:
+    import torch
+
+    signal, index = target
+    wt = torch.tensor(w, requires_grad=True)
+    x, y, u = simulate_torch(loop, wt)
+    z = {"x": x, "y": y, "u": u}[signal][:, :, index]
+    rows = torch.arange(z.shape[0])
+    (torch.from_numpy(sgn) * z[rows, torch.from_numpy(t_star)]).sum().backward()
+    return wt.grad.numpy().copy()

@@ -31,7 +31,7 @@ from nncert_cli.types import Matrix, Vector
 def measurement_support(resp: LoopResponse, bounds: Vector):
     """h_Y for the set of deviations e driven by inputs bounded by `bounds` ([w; u0; d; r])."""
     o = resp.out_slices["y"]
-    D, H, C = resp.D[o], resp.H[:, o], resp.C_all[o]
+    D, H, C = resp.D[o], resp.measurement_impulse, resp.C_all[o]
 
     def h(L: np.ndarray) -> np.ndarray:
         head = np.abs(L @ D) + np.abs(np.matmul(L, H)).sum(axis=0)

@@ -10,11 +10,19 @@ abs(Phi) = sum_t |Phi[t]| is an infinite sum. A truncated sum is a LOWER bound, 
 certificate unsound, so we add the elementwise tail bound of docs/method.md: with P = |A_cl^T|,
     sum_{s >= T} |C A^s B| <= |C| P (I - P)^-1 sum_{s < T} |A^s B|     when rho(P) < 1,
 doubling T until rho(P) < 1 and the tail is small against the sum.
+
+The sums are streamed: A^t B_all is advanced a block of BLOCK steps at a time (one matrix product
+per block with the stored powers A^0..A^(BLOCK-1)), and only the running sums |A^t B_all| and
+|C_all A^t B_all| are kept, never the (T, n, n) powers: memory O(BLOCK n (n + n_in)) whatever T,
+and doubling T continues the sums instead of recomputing them. The checks happen at the same
+T = 64, 128, ... with the same tail bound. Responses are cached per (plant, K) (a few entries):
+the iterations and a bisection ask for the same K again and again.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -45,30 +53,23 @@ def closed_loop_matrix(plant: Plant, K: Matrix) -> Matrix:
 
 @dataclass(frozen=True)
 class LoopResponse:
-    """Impulse responses of the closed loop around K, with the tail bound.
+    """Impulse responses of the closed loop around K, summed, with the tail bound.
 
-    H[t] (T, n_out, n_in) = C_all A_cl^t B_all for t < T (so Phi[t+1] = H[t]); D the feedthrough;
-    tail_factor (n, n_in) = P (I - P)^-1 sum_{s<T} |A^s B_all|, so that for any row vector L over
-    the outputs, sum_{s>=T} |L C_all A^s B_all| <= |L C_all| tail_factor.
+    Phi[0] = D (the feedthrough), Phi[t+1] = C_all A_cl^t B_all; T the number of terms summed
+    before the tail bound; tail_factor (n, n_in) = P (I - P)^-1 sum_{s<T} |A^s B_all|, so that for
+    any row vector L over the outputs, sum_{s>=T} |L C_all A^s B_all| <= |L C_all| tail_factor.
     """
 
     K: Matrix
     A_cl: Matrix
+    B_all: Matrix
     C_all: Matrix
     D: Matrix
-    H: np.ndarray
+    T: int
     tail_factor: Matrix
-    abs_sum: Matrix  # |D| + sum_t |H[t]| + |C_all| tail_factor, rounded outward
+    abs_sum: Matrix  # |D| + sum_t |C_all A^t B_all| + |C_all| tail_factor, rounded outward
     out_slices: dict[str, slice]
     in_slices: dict[str, slice]
-
-    @property
-    def T(self) -> int:
-        return self.H.shape[0]
-
-    @property
-    def tail(self) -> Matrix:
-        return np.abs(self.C_all) @ self.tail_factor
 
     def block(self, out: str, inp: str) -> Matrix:
         """abs(Phi_{out,inp}): the sound elementwise bound of sum_t |Phi[t]|."""
@@ -79,12 +80,22 @@ class LoopResponse:
         blk = self.block(out, inp)
         return float(blk.sum(axis=1).max()) if blk.size else 0.0
 
-    def support(self, L: np.ndarray, out: str, inp: str) -> np.ndarray:
-        """sum_t |L Phi_{out,inp}[t]| for rows L (k, n_out_block) -> (k, n_in_block), with tail."""
-        o, i = self.out_slices[out], self.in_slices[inp]
-        LC = L @ self.C_all[o]
-        head = np.abs(L @ self.D[o, i]) + np.abs(np.matmul(L, self.H[:, o, i])).sum(axis=0)
-        return outward(head + np.abs(LC) @ self.tail_factor[:, i])
+    def impulse(self, out: str | None = None, steps: int | None = None) -> np.ndarray:
+        """H[t] = C_out A_cl^t B_all for t < steps (default: the T terms summed) -> (steps, n_out, n_in):
+        Phi[t+1] of the outputs `out` (default all), computed on demand (memory steps n_out n_in)."""
+        C = self.C_all if out is None else self.C_all[self.out_slices[out]]
+        steps = self.T if steps is None else int(steps)
+        H = np.empty((steps, C.shape[0], self.B_all.shape[1]))
+        X = self.B_all.copy()
+        for t in range(steps):
+            H[t] = C @ X
+            X = self.A_cl @ X
+        return H
+
+    @cached_property
+    def measurement_impulse(self) -> np.ndarray:
+        """impulse('y'): (T, p, n_in), computed once (the support certificate's h_Y needs it)."""
+        return self.impulse("y")
 
 
 def closed_loop_ss(plant: Plant, K: Matrix, dt: float | bool = True):
@@ -108,8 +119,32 @@ class TailBoundError(Exception):
     """The tail of the infinite sum could not be bounded (rho(|A^T|) >= 1 up to T_MAX)."""
 
 
+BLOCK = 64  # steps per block of the streamed sums; divides T_MIN, so the checks fall on block ends
+_CACHE_SIZE = 8
+_cache: dict[bytes, LoopResponse] = {}
+
+
 def loop_response(plant: Plant, K: Matrix) -> LoopResponse:
-    """Closed-loop impulse responses around u = K y + u0 (Section 3.3, eqs. LLTI1-3)."""
+    """Closed-loop impulse responses around u = K y + u0 (Section 3.3, eqs. LLTI1-3), summed with
+    the sound tail bound. Cached per (plant, K): the result is a pure function of both."""
+    K = np.asarray(K, dtype=np.float64)
+    key = _key(plant, K)
+    hit = _cache.get(key)
+    if hit is not None:
+        return hit
+    resp = _loop_response(plant, K)
+    if len(_cache) >= _CACHE_SIZE:
+        _cache.pop(next(iter(_cache)))
+    _cache[key] = resp
+    return resp
+
+
+def _key(plant: Plant, K: Matrix) -> bytes:
+    parts = [K, plant.A, plant.B, plant.C, plant.B_w, plant.D_w, plant.B_d, plant.C_a, plant.D_au, plant.D_aw]
+    return b"|".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() + repr(a.shape).encode() for a in parts)
+
+
+def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     n, m = plant.n, plant.m
     A_cl = closed_loop_matrix(plant, K)
     B_all = np.hstack([plant.B @ K @ plant.D_w + plant.B_w, plant.B, plant.B_d, np.eye(n)])
@@ -124,36 +159,52 @@ def loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     D[out_slices["a"], in_slices["w"]] = plant.D_au @ K @ plant.D_w + plant.D_aw
     D[out_slices["a"], in_slices["u0"]] = plant.D_au
 
-    powers = np.eye(n)[None]  # A^s for s < T
-    A_T = A_cl.copy()  # A^T
+    # The x rows of C_all are the identity: their sums are S_A itself; only [C; C_a_cl] is applied.
+    C_rest = C_all[n:]
+    n_in, n_rest = B_all.shape[1], C_rest.shape[0]
+    powers = np.empty((BLOCK, n, n))  # A^j, j < BLOCK
+    powers[0] = np.eye(n)
+    for j in range(1, BLOCK):
+        powers[j] = powers[j - 1] @ A_cl
+    C_powers = (C_rest @ powers).reshape(BLOCK * n_rest, n)  # C_rest A^j, stacked
+    powers_flat = powers.reshape(BLOCK * n, n)
+    A_block = powers[-1] @ A_cl  # A^BLOCK
+    X = B_all.copy()  # A^T B_all
+    A_T = np.eye(n)  # A^T
+    S_A = np.zeros((n, n_in))  # sum_{s<T} |A^s B_all|
+    S_rest = np.zeros((n_rest, n_in))  # sum_{s<T} |C_rest A^s B_all|
+    T = 0
     while True:
-        T = powers.shape[0]
         if T >= T_MIN:
             P = np.abs(A_T)
             if spectral_radius(P) < 1.0:
-                AsB = powers @ B_all
-                S_A = np.abs(AsB).sum(axis=0)
                 tail_factor = P @ np.linalg.solve(np.eye(n) - P, S_A)
                 if np.all(tail_factor >= 0) and np.all(np.isfinite(tail_factor)):
-                    H = C_all @ AsB
-                    head = np.abs(D) + np.abs(H).sum(axis=0)
+                    head = np.abs(D) + np.vstack([S_A, S_rest])
                     tail = np.abs(C_all) @ tail_factor
                     if tail.sum() <= TAIL_RTOL * max(head.sum(), np.finfo(float).tiny) or 2 * T > T_MAX:
                         return LoopResponse(
                             K=K,
                             A_cl=A_cl,
+                            B_all=B_all,
                             C_all=C_all,
                             D=D,
-                            H=H,
+                            T=T,
                             tail_factor=tail_factor,
                             abs_sum=outward(head + tail),
                             out_slices=out_slices,
                             in_slices=in_slices,
                         )
-        if 2 * T > T_MAX:
-            raise TailBoundError(f"rho(|A_cl^T|) >= 1 up to T = {T}")
-        powers = np.concatenate([powers, powers @ A_T])
-        A_T = A_T @ A_T
+            if 2 * T > T_MAX:
+                raise TailBoundError(f"rho(|A_cl^T|) >= 1 up to T = {T}")
+        target = max(2 * T, T_MIN)
+        while T < target:  # one block: A^(T+j) B_all for j < BLOCK, two matrix products
+            S_A += np.abs(powers_flat @ X).reshape(BLOCK, n, n_in).sum(axis=0)
+            if n_rest:
+                S_rest += np.abs(C_powers @ X).reshape(BLOCK, n_rest, n_in).sum(axis=0)
+            X = A_block @ X
+            A_T = A_block @ A_T
+            T += BLOCK
 
 
 def _slices(names, sizes) -> dict[str, slice]:

@@ -83,7 +83,7 @@ def simulate_worst(problem, cert, steps, rng, n_random=64):
     worst = np.zeros(plant.n), np.zeros(plant.p), np.zeros(plant.m)
     # Sign-pattern attack of Section 4.2 for each state, built from the certificate's K.
     resp = loop_response(plant, cert.K)
-    phi_xw = np.concatenate([resp.D[None, : plant.n, : plant.q], resp.H[:steps, : plant.n, : plant.q]])
+    phi_xw = np.concatenate([resp.D[None, : plant.n, : plant.q], resp.impulse("x", steps)[:, :, : plant.q]])
     sign_seq = w * np.sign(phi_xw[::-1, 0, :])  # drives x_0 at time `steps`
     for t in range(steps):
         ws = (

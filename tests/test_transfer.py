@@ -26,13 +26,13 @@ def test_impulse_response_matches_python_control():
     out = control.impulse_response(sys, T=np.arange(T))
     y = np.asarray(out.outputs)  # (n_out, n_in, T): y[t] = D at t = 0, C A^(t-1) B after
     assert np.allclose(y[:, :, 0], resp.D)
-    assert np.allclose(np.moveaxis(y[:, :, 1:], 2, 0), resp.H[: T - 1])
+    assert np.allclose(np.moveaxis(y[:, :, 1:], 2, 0), resp.impulse(steps=T - 1))
 
 
 def test_abs_sum_is_an_upper_bound_and_nearly_tight():
     plant = example_plant()
     resp = loop_response(plant, np.zeros((1, 3)))
-    truncated = np.abs(resp.D) + np.abs(resp.H).sum(axis=0)
+    truncated = np.abs(resp.D) + np.abs(resp.impulse()).sum(axis=0)
     assert np.all(resp.abs_sum >= truncated)
     assert np.allclose(resp.abs_sum, truncated, rtol=1e-6, atol=1e-12)
     # The L1 norm is the max row sum of abs(Phi).

@@ -38,11 +38,12 @@ from nncert_cli.attack_candidates import (
     square_grid,
     square_waves,
     target_row,
+    worst_start,
 )
 from nncert_cli.attack_optimisers import adjoint_iteration, pgd
 from nncert_cli.certify import prepare
 from nncert_cli.errors import SpecError
-from nncert_cli.loop_gradient import GRADIENTS, loop_gradient
+from nncert_cli.loop_gradient import GRADIENTS, LoopGradient, loop_gradient
 from nncert_cli.plant import Plant
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import SIGNALS, ClosedLoop, Trajectory, broken_limits, closed_loop, rest_value
@@ -109,6 +110,7 @@ class AttackResult:
     peaks: dict[str, Vector]  # max_t |x|, |y|, |u| of every component
     K: Matrix
     candidates: tuple[tuple[str, float], ...] = field(default_factory=tuple)  # (name, max_deviation)
+    x0: Vector | None = None  # the start x[0] of the returned trajectory (in the initial set, if any)
 
 
 def attack(
@@ -149,12 +151,21 @@ def attack(
         )
     if loop is None:
         loop = closed_loop(problem, x0=setup.equilibrium.x_star)
-    run = _Attack(problem, loop, target, K, int(T), settings)
-    pattern = sign_pattern(problem.plant, K, target, int(T))
+    box = None
+    if setup.x0_dev is not None:  # the attack also picks the start in the initial set
+        c, r = setup.x0_dev
+        box = (setup.equilibrium.x_star + c, r)
+    run = _Attack(problem, loop, target, K, int(T), settings, box)
+    if box is None:
+        pattern = sign_pattern(problem.plant, K, target, int(T))
+    else:
+        pattern, run.x0_sign = worst_start(
+            problem.plant, K, target, int(T), problem.w_bar, box, setup.equilibrium.x_star, run.z_star
+        )
     # The sign candidate is scored by this one evaluation (a batch of one) whatever the method:
     # batched matmuls round differently by batch size and CPU kernel, and pgd and best keep it as
     # a start, so they can never fall below `sign`, not even by an ulp.
-    sign = run.evaluate(["sign"], problem.w_inf * pattern[None])
+    sign = run.evaluate(["sign"], run.w_bar * pattern[None])
     if method == "sign":
         best = sign
     elif method == "pgd":
@@ -193,24 +204,51 @@ def resolve_target(spec: Spec, target: str | int | None) -> Target:
 class _Attack:
     """One attack: the loop, the target, the level, and a log of the candidates' scores."""
 
-    def __init__(self, problem: Problem, loop: ClosedLoop, target: Target, K: Matrix, T: int, settings: AttackSettings):
+    def __init__(
+        self,
+        problem: Problem,
+        loop: ClosedLoop,
+        target: Target,
+        K: Matrix,
+        T: int,
+        settings: AttackSettings,
+        box: tuple[Vector, Vector] | None = None,
+    ):
         self.problem, self.loop, self.target, self.K, self.T, self.settings = problem, loop, target, K, T, settings
         self.w_inf = float(problem.w_inf)
+        self.w_bar = problem.w_bar  # (q,) per-channel bound: attack level and fixed noise
+        # The initial set (centre, r): candidates may start anywhere in it; None: at loop.x0.
+        self.box = box
+        self.x0_sign: Vector | None = None  # the sign attack's worst start (set with the box)
         self.log: list[tuple[str, float]] = []
         self.z_star = rest_value(loop, *target)
         method = "adjoint" if settings.gradient == "auto" else settings.gradient
 
-        def gradient(scored: Scored, t_star: np.ndarray, sgn: np.ndarray) -> np.ndarray:
+        def gradient(scored: Scored, t_star: np.ndarray, sgn: np.ndarray) -> LoopGradient:
             return loop_gradient(loop, scored.w, scored.traj, target, t_star, sgn, method)
 
         self.gradient = gradient
 
-    def evaluate(self, names: list[str], w: np.ndarray) -> Scored:
-        return evaluate(self.loop, self.target, names, w)
+    def evaluate(self, names: list[str], w: np.ndarray, x0: np.ndarray | None = None) -> Scored:
+        """Simulate and score; x0 (N, n) the starts (default: the sign attack's worst start with
+        an initial set, else loop.x0)."""
+        if x0 is None and self.x0_sign is not None:
+            x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n))
+        return evaluate(self.loop, self.target, names, w, x0)
 
     def pgd(self, starts: Scored, patience: int = 0) -> Scored:
         s = self.settings
-        best = pgd(self.evaluate, self.gradient, starts, self.w_inf, s.pgd_steps, s.pgd_step, s.pgd_scales, patience)
+        best = pgd(
+            self.evaluate,
+            self.gradient,
+            starts,
+            self.w_bar,
+            s.pgd_steps,
+            s.pgd_step,
+            s.pgd_scales,
+            patience,
+            self.box,
+        )
         best = best.pick(best.top())
         self.log.append(("pgd", float(best.score[0])))
         return best
@@ -219,15 +257,19 @@ class _Attack:
         """docs/method.md, "Attacks": the designed candidates in one batch, then the adjoint
         iteration and pgd from the strongest few of them at once; the best wins."""
         s = self.settings
-        w_inf, T, q = self.w_inf, self.T, self.problem.plant.q
-        names, seqs = ["sign-"], [-w_inf * pattern[None]]
+        w_bar, T, q = self.w_bar, self.T, self.problem.plant.q
+        names, seqs = ["sign-"], [-w_bar * pattern[None]]
         omegas = phases = None
         if s.square_freqs > 0 and s.square_phases > 0:
             omegas, phases = square_grid(self.problem.plant, self.K, self.target, T, s.square_freqs, s.square_phases)
             waves = square_waves(omegas, phases, T, q)
             names += [f"square:{i}" for i in range(len(waves))]
-            seqs.append(w_inf * waves)
-        designed = self.evaluate(names, np.concatenate(seqs))
+            seqs.append(w_bar * waves)
+        x0 = None
+        if self.x0_sign is not None:  # sign- starts from the mirrored vertex, the others at the sign start
+            x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n)).copy()
+            x0[0] = 2.0 * self.box[0] - self.x0_sign
+        designed = self.evaluate(names, np.concatenate(seqs), x0)
         if omegas is not None:
             i = 1 + int(np.argmax(designed.score[1:]))
             f, ph = divmod(i - 1, s.square_phases)
@@ -238,7 +280,7 @@ class _Attack:
         pool = join(sign, designed)
         order = np.argsort(-pool.score[1:], kind="stable")[: s.restarts - 1] + 1
         starts = pool.pick(np.concatenate([[0], order]))
-        chains = adjoint_iteration(self.evaluate, self.gradient, starts, w_inf, s.adjoint_steps)
+        chains = adjoint_iteration(self.evaluate, self.gradient, starts, w_bar, s.adjoint_steps, self.box)
         if chains.score.max() > starts.score.max():
             self.log.append(("adjoint", float(chains.score.max())))
         return self.pgd(chains, s.best_patience)
@@ -267,6 +309,7 @@ class _Attack:
             peaks=peaks,
             K=self.K,
             candidates=tuple(self.log),
+            x0=traj.x[0, 0].copy(),
         )
 
 

@@ -7,6 +7,9 @@ max_t |z[t]|, in the TRUE closed loop (`simulate.py`). The designed ones:
              target's impulse response in the loop linearised around u = K y;
     sign-    its negation (the loop around x* need not be symmetric);
     square   square waves at the closed-loop resonance, frequencies and phases scanned.
+
+With an initial set the sign attack also picks its start (worst_start): the vertex of the set and
+the aim time that the linearised loop says reach farthest.
 """
 
 from __future__ import annotations
@@ -34,6 +37,11 @@ class Scored:
     t_peak: np.ndarray  # (N,)
     z: np.ndarray  # (N, len) the target along each trajectory
 
+    @property
+    def x0(self) -> np.ndarray:
+        """(N, n) the start of each candidate."""
+        return self.traj.x[:, 0]
+
     def top(self) -> int:
         return int(np.argmax(self.score))
 
@@ -50,11 +58,12 @@ class Scored:
         )
 
 
-def evaluate(loop: ClosedLoop, target: Target, names, w: np.ndarray) -> Scored:
-    """Simulate the sequences w (N, T+1, q) in one batch and score them."""
+def evaluate(loop: ClosedLoop, target: Target, names, w: np.ndarray, x0: np.ndarray | None = None) -> Scored:
+    """Simulate the sequences w (N, T+1, q) in one batch, from x0 (N, n) (default loop.x0), and
+    score them."""
     signal, index = target
     w = np.asarray(w, dtype=np.float64)
-    traj = simulate(loop, w)
+    traj = simulate(loop, w) if x0 is None else simulate(loop, w, x0=np.asarray(x0, dtype=np.float64))
     z = traj.signal(signal)[:, :, index]
     mag = np.nan_to_num(np.abs(z), nan=np.inf)
     return Scored(tuple(names), w, traj, mag.max(axis=1), mag.argmax(axis=1), z)
@@ -92,6 +101,46 @@ def sign_pattern(plant: Plant, K: Matrix, target: Target, T: int) -> Matrix:
         if scale > 0 and np.isfinite(scale):
             v /= scale
     return np.sign(phi[::-1])
+
+
+def worst_start(
+    plant: Plant,
+    K: Matrix,
+    target: Target,
+    T: int,
+    w_bar: Vector,
+    box: tuple[Vector, Vector],
+    x_star: Vector,
+    z_star: float,
+) -> tuple[Matrix, Vector]:
+    """The sign attack with the worst start of the initial set x0 in centre +/- r, on the loop
+    linearised around u = K y: for each time tau <= T and direction s = +-1, the target can reach
+        s (z* + c_z A^tau (centre - x*)) + |c_z A^tau| r + sum_{k<=tau} |Phi[k]| w_bar
+    (the free response of the start plus the sign attack aimed at tau). The best (tau, s) gives
+    w[t] = s sign(Phi[tau - t]) for t <= tau (0 after) and x0 = centre + s r sign(c_z A^tau).
+    Returns (pattern (T+1, q) in {-1, 0, 1}, x0 (n,)). z*: the target at x* with w = 0."""
+    centre, r = box
+    c_z, d = target_row(plant, K, target)
+    A_cl = closed_loop_matrix(plant, K)
+    B_cl = plant.B @ K @ plant.D_w + plant.B_w
+    free = np.empty((T + 1, plant.n))  # c_z A^tau
+    v = c_z.copy()
+    with np.errstate(over="ignore", invalid="ignore"):
+        for tau in range(T + 1):
+            free[tau] = v
+            v = v @ A_cl
+        phi = np.vstack([d[None], free[:T] @ B_cl])  # Phi[0..T]
+        reach = np.cumsum(np.abs(phi) @ w_bar)  # sum_{k <= tau} |Phi[k]| w_bar
+        offset = free @ (centre - x_star)  # c_z A^tau (centre - x*): the free response of the centre
+        spread = np.abs(free) @ r
+        scores = np.stack([z_star + offset, -(z_star + offset)]) + spread + reach
+    scores = np.where(np.isfinite(scores), scores, -np.inf)
+    s_index, tau = np.unravel_index(int(np.argmax(scores)), scores.shape)
+    s = 1.0 if s_index == 0 else -1.0
+    pattern = np.zeros((T + 1, plant.q))
+    pattern[: tau + 1] = s * np.sign(phi[tau::-1])
+    x0 = centre + s * r * np.sign(free[tau])
+    return pattern, x0
 
 
 def resonance(plant: Plant, K: Matrix, target: Target, n_grid: int = 2048, T: int = 2500) -> float:

@@ -11,6 +11,10 @@ for one sequence or for dozens, since the time loop is what takes the time).
                        peak, the other at the designed time T (the peak's gradient alone stalls
                        when the network's nonlinearity moves the peak early: measured on a
                        saturating loop, 3.9 against 7.8).
+
+w_bar (q,) bounds each channel, |w_j[t]| <= w_bar_j. With an initial set (box), the start x[0]
+moves too: to the vertex its gradient points at (adjoint iteration), or by projected ascent
+inside the box (pgd).
 """
 
 from __future__ import annotations
@@ -20,11 +24,14 @@ from collections.abc import Callable
 import numpy as np
 
 from nncert_cli.attack_candidates import Scored
+from nncert_cli.loop_gradient import LoopGradient
 from nncert_cli.simulate import Trajectory
 
-# evaluate(names, w (N, T+1, q)) -> Scored; gradient(scored, t_star, sign) -> (N, T+1, q)
-Evaluate = Callable[[list[str], np.ndarray], Scored]
-Gradient = Callable[[Scored, np.ndarray, np.ndarray], np.ndarray]
+# evaluate(names, w (N, T+1, q), x0 (N, n) or None) -> Scored;
+# gradient(scored, t_star, sign) -> LoopGradient (d / d w (N, T+1, q), d / d x[0] (N, n))
+Evaluate = Callable[[list[str], np.ndarray, np.ndarray | None], Scored]
+Gradient = Callable[[Scored, np.ndarray, np.ndarray], LoopGradient]
+Box = tuple[np.ndarray, np.ndarray]  # (centre, r): the initial set the start may move in
 
 
 def objective(scored: Scored, T: int, at_final: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -36,8 +43,10 @@ def objective(scored: Scored, T: int, at_final: np.ndarray | None = None) -> tup
     return t, np.where(z >= 0, 1.0, -1.0)
 
 
-def adjoint_iteration(evaluate: Evaluate, gradient: Gradient, starts: Scored, w_inf: float, steps: int) -> Scored:
-    """Each start's chain: w <- w_inf sign(d z[t*] / d w) while that raises its peak. Returns the
+def adjoint_iteration(
+    evaluate: Evaluate, gradient: Gradient, starts: Scored, w_bar: np.ndarray, steps: int, box: Box | None = None
+) -> Scored:
+    """Each start's chain: w <- w_bar sign(d z[t*] / d w) while that raises its peak. Returns the
     chains' final (best) sequences, in the order of `starts`."""
     best = starts
     active = np.ones(len(starts.names), dtype=bool)
@@ -48,13 +57,19 @@ def adjoint_iteration(evaluate: Evaluate, gradient: Gradient, starts: Scored, w_
             break
         cur = best.pick(idx)
         g = gradient(cur, *objective(cur, T))
-        w_new = np.where(g != 0, w_inf * np.sign(g), cur.w)
+        w_new = np.where(g.w != 0, w_bar * np.sign(g.w), cur.w)
         changed = ~np.all(w_new.reshape(idx.size, -1) == cur.w.reshape(idx.size, -1), axis=1)
+        x0_new = None
+        if box is not None:  # the start goes to the vertex its gradient points at
+            centre, r = box
+            x0_new = np.where(g.x0 != 0, centre + r * np.sign(g.x0), cur.x0)
+            changed |= ~np.all(x0_new == cur.x0, axis=1)
+            x0_new = x0_new[changed]
         active[idx[~changed]] = False
         idx, w_new = idx[changed], w_new[changed]
         if idx.size == 0:
             break
-        cand = evaluate([f"adjoint:{k + 1}"] * idx.size, w_new)
+        cand = evaluate([f"adjoint:{k + 1}"] * idx.size, w_new, x0_new)
         better = cand.score > best.score[idx]
         active[idx[~better]] = False
         if np.any(better):
@@ -66,16 +81,17 @@ def pgd(
     evaluate: Evaluate,
     gradient: Gradient,
     starts: Scored,
-    w_inf: float,
+    w_bar: np.ndarray,
     steps: int,
     step0: float,
     scales: tuple[float, ...] = (1.0,),
     patience: int = 0,
+    box: Box | None = None,
 ) -> Scored:
     """Projected sign-gradient ascent from every start (two chains each); the best iterate seen
     by each start's chains, in the order of `starts` (never below the start itself).
 
-    Step k is step0 w_inf (1 - k / steps) times each of `scales`, all tried in the same batch;
+    Step k is step0 w_bar (1 - k / steps) times each of `scales`, all tried in the same batch;
     each chain moves to the strongest of its tries (one scale: plain pgd). patience > 0 stops
     once that many steps in a row raised no start's best (0: run every step)."""
     S, R = len(starts.names), len(scales)
@@ -90,11 +106,17 @@ def pgd(
         idx = np.nonzero(live)[0]
         if idx.size == 0:
             break
-        step = step0 * w_inf * (1.0 - k / steps)
+        decay = 1.0 - k / steps
         cur = current.pick(idx)
-        direction = np.sign(gradient(cur, *objective(cur, T, at_final[idx])))
-        tries = np.clip(cur.w[:, None] + (step * factors)[None, :, None, None] * direction[:, None], -w_inf, w_inf)
-        tried = evaluate(["pgd"] * idx.size * R, tries.reshape(-1, *cur.w.shape[1:]))
+        g = gradient(cur, *objective(cur, T, at_final[idx]))
+        size = (step0 * decay * factors)[None, :, None, None]
+        tries = np.clip(cur.w[:, None] + size * w_bar * np.sign(g.w)[:, None], -w_bar, w_bar)
+        x0_tries = None
+        if box is not None:  # projected ascent on the start too, inside the initial set
+            centre, r = box
+            moved_x0 = cur.x0[:, None] + (step0 * decay * factors)[None, :, None] * r * np.sign(g.x0)[:, None]
+            x0_tries = np.clip(moved_x0, centre - r, centre + r).reshape(-1, cur.x0.shape[1])
+        tried = evaluate(["pgd"] * idx.size * R, tries.reshape(-1, *cur.w.shape[1:]), x0_tries)
         pick = np.arange(idx.size) * R + tried.score.reshape(idx.size, R).argmax(axis=1)
         moved = tried.pick(pick)
         current = _replace(current, idx, moved)

@@ -62,7 +62,7 @@ def smallest_breaking_level(
         raise SpecError(f"--method: expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
     target = spec.watch if target is None else target
     signal, index = target
-    unit = spec.unit_of(signal)
+    unit = spec.unit_of(signal, index)
     lim = float(getattr(spec.problem.limits, signal)[index]) / unit if x_lim is None else float(x_lim)
     if not (np.isfinite(lim) and lim > 0):
         raise SpecError(f"x_lim: expected a positive finite limit on {signal}[{index}], got {lim:g}")

@@ -16,6 +16,8 @@ nonlinear plant, with the plant's own Jacobians along it). Two ways, equal to ro
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from nncert_cli.errors import SpecError
@@ -26,6 +28,13 @@ GRADIENTS = ("auto", "adjoint", "torch")
 Target = tuple[str, int]  # (signal, index): ('x', 2) is the third state
 
 
+class LoopGradient(NamedTuple):
+    """d (s z[t*]) / d w (N, T, q) and d (s z[t*]) / d x[0] (N, n): what the start adds."""
+
+    w: np.ndarray
+    x0: np.ndarray
+
+
 def loop_gradient(
     loop: ClosedLoop,
     w: np.ndarray,
@@ -34,15 +43,16 @@ def loop_gradient(
     t_star: np.ndarray,
     sign: np.ndarray,
     method: str = "auto",
-) -> np.ndarray:
-    """d (sign_i z_i[t*_i]) / d w_i -> (N, T, q), z the target of trajectories `traj` of `loop`
-    under w (N, T, q). t_star (N,) indexes x[0..T] for a state target, y / u [0..T-1] otherwise."""
+) -> LoopGradient:
+    """d (sign_i z_i[t*_i]) / d w_i (N, T, q) and / d x_i[0] (N, n), z the target of trajectories
+    `traj` of `loop` under w (N, T, q) from traj.x[:, 0]. t_star (N,) indexes x[0..T] for a state
+    target, y / u [0..T-1] otherwise."""
     if method not in GRADIENTS:
         raise SpecError(f"gradient: expected one of {', '.join(GRADIENTS)}, got {method!r}")
     t_star = np.asarray(t_star, dtype=np.int64)
     sign = np.asarray(sign, dtype=np.float64)
     if method == "torch":
-        return _torch_gradient(loop, w, target, t_star, sign)
+        return _torch_gradient(loop, w, traj.x[:, 0], target, t_star, sign)
     return _adjoint(loop, w, traj, target, t_star, sign)
 
 
@@ -50,28 +60,30 @@ def policy_jacobians(policy: Policy, y: np.ndarray) -> np.ndarray:
     """d pi_c / d y at every point of y (..., p) -> (..., m, p): Policy.jacobian, batched over any
     leading axes; pi_c is pi without its quantiser (straight-through).
 
-    For a ReLU policy the product W_L D_k W_k ... D_1 W_1 is carried through the layers as
-    min(m, p) rows per point (from the output end when m <= p, else from the input end): plain
-    matrix products of (points x rows, width) blocks, never a small product per point. The same
-    kink rule as Policy.jacobian (z > 0 active; a saturated output has derivative 0 at lo, 1 at hi).
+    The product W_L S_k W_k ... S_1 W_1 (S_k the activations' derivatives) is carried through the
+    layers as min(m, p) rows per point (from the output end when m <= p, else from the input end):
+    plain matrix products of (points x rows, width) blocks, never a small product per point. The
+    same derivative rule as Policy.jacobian (the inactive side at a kink; a saturated output has
+    derivative 0 at lo, 1 at hi).
     """
     y = np.asarray(y, dtype=np.float64)
     flat = y.reshape(-1, y.shape[-1])
-    activations = getattr(policy, "activations", ())
-    if type(policy) is Policy and all(getattr(a, "name", None) == "relu" for a in activations):
-        J = _relu_jacobian(policy, flat)
-    else:
-        J = policy.jacobian(flat)
+    J = _batched_jacobian(policy, flat) if type(policy) is Policy else policy.jacobian(flat)
     return J.reshape(*y.shape[:-1], *J.shape[1:])
 
 
-def _relu_jacobian(policy: Policy, y: np.ndarray) -> np.ndarray:
+def _batched_jacobian(policy: Policy, y: np.ndarray) -> np.ndarray:
     *hidden, (W, b) = policy.layers
-    h, masks = y, []
-    for Wk, bk in hidden:
+    activations = getattr(policy, "activations", None)
+    h, slopes = y, []
+    for k, (Wk, bk) in enumerate(hidden):
         z = h @ Wk.T + bk
-        masks.append(z > 0)
-        h = np.maximum(z, 0.0)
+        if activations is None:
+            slopes.append((z > 0).astype(np.float64))
+            h = np.maximum(z, 0.0)
+        else:
+            slopes.append(activations[k].derivative(z))
+            h = activations[k](z)
     B, m, p = y.shape[0], policy.n_out, policy.n_in
     out_mask = None
     rng = policy.clip_range
@@ -82,13 +94,13 @@ def _relu_jacobian(policy: Policy, y: np.ndarray) -> np.ndarray:
         G = np.broadcast_to(W, (B, *W.shape))
         if out_mask is not None:
             G = G * out_mask[:, :, None]
-        for (Wk, _), mask in zip(reversed(hidden), reversed(masks)):
-            G = ((G * mask[:, None, :]).reshape(B * m, -1) @ Wk).reshape(B, m, -1)
+        for (Wk, _), slope in zip(reversed(hidden), reversed(slopes)):
+            G = ((G * slope[:, None, :]).reshape(B * m, -1) @ Wk).reshape(B, m, -1)
         return np.ascontiguousarray(G)
     # columns d h / d y_j, from the input end: G (B, p, width)
     G = np.broadcast_to(np.eye(p), (B, p, p))
-    for (Wk, _), mask in zip(hidden, masks):
-        G = (G.reshape(B * p, -1) @ Wk.T).reshape(B, p, -1) * mask[:, None, :]
+    for (Wk, _), slope in zip(hidden, slopes):
+        G = (G.reshape(B * p, -1) @ Wk.T).reshape(B, p, -1) * slope[:, None, :]
     G = (G.reshape(B * p, -1) @ W.T).reshape(B, p, m)
     if out_mask is not None:
         G = G * out_mask[:, None, :]
@@ -103,6 +115,8 @@ def plant_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
     M = loop._np
     if loop.step is None:
         return M["A"].T, M["B"].T, M["B_w"].T
+    if getattr(loop.step, "numpy_only", False):
+        return _difference_jacobians(loop, traj, w)
     import torch
 
     N, T = w.shape[:2]
@@ -118,6 +132,26 @@ def plant_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
         return np.stack(cols, axis=1).reshape(N, T, n, size)
 
     return stack(0, n), stack(1, m), stack(2, q)
+
+
+def _difference_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
+    """(F_x, F_u, F_w) of a numpy-only step by central differences, batched over every point: a
+    user's simulator need not be differentiable, and the attack only needs a search direction."""
+    N, T = w.shape[:2]
+    n, m, q = loop.plant.n, loop.plant.m, loop.plant.q
+    args = [traj.x[:, :T].reshape(-1, n), traj.u.reshape(-1, m), w.reshape(-1, q)]
+    out = []
+    for k, size in enumerate((n, m, q)):
+        cols = []
+        for j in range(size):
+            h = 1e-6 * np.maximum(1.0, np.abs(args[k][:, j]))
+            plus = [a.copy() for a in args]
+            minus = [a.copy() for a in args]
+            plus[k][:, j] += h
+            minus[k][:, j] -= h
+            cols.append((loop.step(*plus) - loop.step(*minus)) / (2.0 * h)[:, None])
+        out.append(np.stack(cols, axis=2).reshape(N, T, n, size) if size else np.zeros((N, T, n, 0)))
+    return tuple(out)
 
 
 def _adjoint(
@@ -166,6 +200,9 @@ def _adjoint(
             lam_x = lam @ F_x
         G[:, t] = g
         lam = lam_x + (g * JC1[:, t] if JC1 is not None else np.matmul(g[:, None, :], JC[:, t])[:, 0])
+    zero = starts.get(0)  # a target at the start itself: lambda_0 is its seed
+    if zero is not None:
+        lam[zero] += seed[zero]
     if t_end > 0:
         direct = np.matmul(G[:, :t_end, None, :], JD[:, :t_end])[:, :, 0, :]
         if varying:
@@ -173,16 +210,19 @@ def _adjoint(
         else:
             direct += L[:, :t_end] @ F_w
         grad[:, :t_end] += direct
-    return grad * sgn[:, None, None]
+    return LoopGradient(grad * sgn[:, None, None], lam * sgn[:, None])
 
 
-def _torch_gradient(loop: ClosedLoop, w: np.ndarray, target: Target, t_star: np.ndarray, sgn: np.ndarray) -> np.ndarray:
+def _torch_gradient(
+    loop: ClosedLoop, w: np.ndarray, x0: np.ndarray, target: Target, t_star: np.ndarray, sgn: np.ndarray
+) -> LoopGradient:
     import torch
 
     signal, index = target
     wt = torch.tensor(w, requires_grad=True)
-    x, y, u = simulate_torch(loop, wt)
+    xt = torch.tensor(np.ascontiguousarray(x0), requires_grad=True)
+    x, y, u = simulate_torch(loop, wt, x0=xt)
     z = {"x": x, "y": y, "u": u}[signal][:, :, index]
     rows = torch.arange(z.shape[0])
     (torch.from_numpy(sgn) * z[rows, torch.from_numpy(t_star)]).sum().backward()
-    return wt.grad.numpy().copy()
+    return LoopGradient(wt.grad.numpy().copy(), xt.grad.numpy().copy())

@@ -119,7 +119,9 @@ def _gradients(loop, target, scored, T):
     t, s = objective(scored, T)
     adj = loop_gradient(loop, scored.w, scored.traj, target, t, s, "adjoint")
     tor = loop_gradient(loop, scored.w, scored.traj, target, t, s, "torch")
-    return t, s, adj, tor
+    # d / d x[0] as well (what an initial set's start adds), same tolerance
+    np.testing.assert_allclose(adj.x0, tor.x0, rtol=0, atol=1e-12 * np.abs(tor.x0).max())
+    return t, s, adj.w, tor.w
 
 
 @pytest.mark.parametrize("target", [("x", 0), ("y", 1), ("u", 0)])
@@ -138,14 +140,15 @@ def test_adjoint_gradient_equals_autograd(target):
     # Three candidates with their peaks at different steps: the batched sweep seeds each at its own.
     w = rng.uniform(-0.3, 0.3, (3, 61, 1))
     w[2, 40:] = 0.0
-    scored = evaluate(loop, target, ["a", "b", "c"], w)
+    x0 = loop.x0 + rng.uniform(-0.05, 0.05, (3, 3))  # three different starts
+    scored = evaluate(loop, target, ["a", "b", "c"], w, x0)
     t, s, g_adj, g_torch = _gradients(loop, target, scored, 60)
     np.testing.assert_allclose(g_adj, g_torch, rtol=0, atol=1e-12 * np.abs(g_torch).max())
     assert np.abs(g_adj).max() > 0
     # Each candidate's gradient is that of a batch of one (no leak between the sweeps).
     for i in range(3):
-        one = evaluate(loop, target, ["one"], w[i : i + 1])
-        g_one = loop_gradient(loop, one.w, one.traj, target, t[i : i + 1], s[i : i + 1], "adjoint")
+        one = evaluate(loop, target, ["one"], w[i : i + 1], x0[i : i + 1])
+        g_one = loop_gradient(loop, one.w, one.traj, target, t[i : i + 1], s[i : i + 1], "adjoint").w
         np.testing.assert_allclose(g_one[0], g_adj[i], rtol=0, atol=1e-13 * np.abs(g_adj[i]).max())
     assert len(set(t.tolist())) > 1
 
@@ -169,13 +172,22 @@ def test_adjoint_gradient_finite_differences_nonlinear(case):
         assert s[0] * (zp - zm) / (2 * h) == pytest.approx(g[j, 0], rel=1e-5, abs=1e-9 * np.abs(g).max())
 
 
-@pytest.mark.parametrize("sizes, clip", [((3, 5, 2), (-0.3, 0.3)), ((2, 6, 6, 4), None), ((4, 7, 4, 3), (-1.0, 1.0))])
-def test_policy_jacobians_match_policy_jacobian(sizes, clip):
+@pytest.mark.parametrize(
+    "sizes, clip, act",
+    [
+        ((3, 5, 2), (-0.3, 0.3), "relu"),
+        ((2, 6, 6, 4), None, "relu"),
+        ((4, 7, 4, 3), (-1.0, 1.0), "relu"),
+        ((3, 5, 5, 2), (-0.3, 0.3), "tanh"),
+        ((2, 5, 3), None, "leaky_relu(0.2)"),
+    ],
+)
+def test_policy_jacobians_match_policy_jacobian(sizes, clip, act):
     # Both directions of the batched product (m <= p from the output end, m > p from the input
     # end), against Policy.jacobian point by point; kinks and saturation are hit (biases O(1)).
     rng = np.random.default_rng(4)
     layers = [(rng.standard_normal((b, a)), rng.standard_normal(b)) for a, b in zip(sizes[:-1], sizes[1:])]
-    policy = make_policy(layers, clip=clip)
+    policy = make_policy(layers, clip=clip, activation=act)
     y = rng.standard_normal((4, 7, sizes[0]))
     J = policy_jacobians(policy, y)
     assert J.shape == (4, 7, sizes[-1], sizes[0])

@@ -213,9 +213,13 @@ def _variants():
     yield "floor", make_policy(layers, quantiser=Quantiser(step=0.1, rule="floor"))
     yield "levels", make_policy(layers, quantiser=Quantiser(levels=(-0.3, 0.0, 0.2)))
     yield "shifted", make_policy(layers, clip=(-0.5, 0.4)).shifted(np.array([0.1, -0.2, 0.3]))
+    for act in ("tanh", "sigmoid", "leaky_relu"):
+        yield act, make_policy(layers, activation=act if act != "leaky_relu" else "leaky_relu(0.1)", clip=(-0.5, 0.4))
 
 
-@pytest.mark.parametrize("name", ["plain", "clip", "quantised", "floor", "levels", "shifted"])
+@pytest.mark.parametrize(
+    "name", ["plain", "clip", "quantised", "floor", "levels", "shifted", "tanh", "sigmoid", "leaky_relu"]
+)
 def test_policy_forward_is_bit_identical_to_the_policy(name):
     policy = dict(_variants())[name]
     y = np.random.default_rng(5).standard_normal((200, 3)) * 2

@@ -141,7 +141,11 @@ def loop_response(plant: Plant, K: Matrix) -> LoopResponse:
 
 def _key(plant: Plant, K: Matrix) -> bytes:
     parts = [K, plant.A, plant.B, plant.C, plant.B_w, plant.D_w, plant.B_d, plant.C_a, plant.D_au, plant.D_aw]
-    return b"|".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() + repr(a.shape).encode() for a in parts)
+    # The module's constants are part of the result (a caller may change them, as tests do).
+    settings = repr((ROUND_REL, TAIL_RTOL, T_MIN, T_MAX, BLOCK)).encode()
+    return settings + b"".join(
+        np.ascontiguousarray(a, dtype=np.float64).tobytes() + repr(np.shape(a)).encode() for a in parts
+    )
 
 
 def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:

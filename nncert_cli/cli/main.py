@@ -103,6 +103,7 @@ def register() -> None:
     """Import the command modules: each adds its command to `main`."""
     from nncert_cli.cli import (  # noqa: F401
         attack_cmd,  # noqa: F401
+        batch_cmd,  # noqa: F401
         bisect_cmd,
         certify_cmd,
         learn_cmd,  # noqa: F401

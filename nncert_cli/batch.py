@@ -1,0 +1,364 @@
+"""Many certificates (or attacks) in one run: specs, policies and manifests, on local worker
+processes or a Dask cluster, resumable after an interruption.
+
+Entries come from paths (`entries`):
+    spec.yaml            certify that spec;
+    policy file          (.pt, .zip, .safetensors, .npz, .onnx) certified in the loop of a base
+                         spec (`base=`), its `policy.file` replaced, everything else kept;
+    folder               every spec in it (*.yaml, sorted), or with a base spec every policy file
+                         in it (every checkpoint of a training run);
+    glob pattern         'runs/*/policy.zip', expanded here as well as by a shell;
+    manifest             a YAML or JSON file {batch: [{spec: ..., policy: ..., command: ...,
+                         method: ..., w: ...}, ...]}: each entry names its command (certify, the
+                         default, or attack) and its options; paths relative to the manifest.
+Every entry runs in a worker (`run_entry`, a plain function of a plain dict, so it pickles to a
+process or to a Dask worker) and answers a plain dict: one JSON line each. Bad input in one entry
+is that entry's answer (status 'error', a one-line reason), never the end of the batch.
+
+Resuming: with a results file, each answer is appended to it as one JSON line (flushed) as soon
+as it arrives; a rerun of the same batch skips the entries already there (keyed by `key`) and
+reports them from the file. An interrupted run leaves at most a partial last line, ignored.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from nncert_cli.errors import NNCertError, SpecError
+
+POLICY_SUFFIXES = (".pt", ".zip", ".safetensors", ".npz", ".onnx")
+SPEC_SUFFIXES = (".yaml", ".yml")
+COMMANDS = ("certify", "attack")
+ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target"}
+
+Entry = dict  # {"spec": str, "policy": str | None, "command": str, "method": str | None, "w": float | None, ...}
+
+
+def key(entry: Entry) -> str:
+    """The identity of an entry in a results file: what it runs on and what it runs."""
+    parts = [entry["command"], entry["spec"], entry.get("policy") or "", entry.get("method") or ""]
+    for opt in ("w", "T", "target"):
+        if entry.get(opt) is not None:
+            parts.append(f"{opt}={entry[opt]}")
+    return "|".join(str(p) for p in parts)
+
+
+def collect(
+    paths: Iterable[str | Path], *, base: str | Path | None = None, command: str = "certify", **options
+) -> list[Entry]:
+    """The entries named by `paths` (see the module doc), in order, each with `command` and the
+    default options (method, w, T, target) unless a manifest entry sets its own."""
+    if command not in COMMANDS:
+        raise SpecError(f"--command: expected one of {', '.join(COMMANDS)}, got {command!r}")
+    base_path = None if base is None else str(Path(base).resolve())
+    if base_path is not None and not Path(base_path).is_file():
+        raise SpecError(f"--spec: no spec file {base}")
+    defaults = {"command": command, **{k: v for k, v in options.items() if v is not None}}
+    entries: list[Entry] = []
+    for raw in paths:
+        text = str(raw)
+        matches = sorted(glob.glob(text)) if any(c in text for c in "*?[") else [text]
+        if not matches:
+            raise SpecError(f"{text}: no file matches")
+        for found in matches:
+            entries.extend(_entries_of(Path(found), base_path, defaults))
+    if not entries:
+        raise SpecError("batch: no specs or policies found in the paths given")
+    return entries
+
+
+def _entries_of(path: Path, base: str | None, defaults: dict) -> list[Entry]:
+    if path.is_dir():
+        if base is not None:
+            files = sorted(p for p in path.iterdir() if p.suffix.lower() in POLICY_SUFFIXES and p.is_file())
+            return [{**defaults, "spec": base, "policy": str(p.resolve())} for p in files]
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in SPEC_SUFFIXES and p.is_file())
+        out = []
+        for p in files:
+            out.extend(_entries_of(p, None, defaults))
+        return out
+    if not path.is_file():
+        raise SpecError(f"{path}: no such file or folder")
+    suffix = path.suffix.lower()
+    if suffix in POLICY_SUFFIXES:
+        if base is None:
+            raise SpecError(f"{path}: a policy file needs the spec of its loop (add --spec BASE.yaml)")
+        return [{**defaults, "spec": base, "policy": str(path.resolve())}]
+    if suffix == ".json" or suffix in SPEC_SUFFIXES:
+        doc = _read_manifest(path) if suffix == ".json" else _maybe_manifest(path)
+        if doc is None:  # a spec
+            return [{**defaults, "spec": str(path.resolve()), "policy": None}]
+        return _manifest_entries(path, doc, base, defaults)
+    raise SpecError(
+        f"{path}: expected a spec (.yaml), a policy file ({', '.join(POLICY_SUFFIXES)}), a folder or a manifest"
+    )
+
+
+def _read_manifest(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SpecError(f"{path}: cannot read the manifest ({type(exc).__name__})") from None
+
+
+def _maybe_manifest(path: Path):
+    """The parsed manifest if the YAML file is one ({batch: [...]}), else None (a spec)."""
+    from nncert_cli.spec import read_spec_yaml
+
+    try:
+        raw = read_spec_yaml(path)
+    except SpecError:  # unreadable: an entry whose answer names the problem, not the batch's end
+        return None
+    return raw if isinstance(raw, dict) and "batch" in raw else None
+
+
+def _manifest_entries(path: Path, doc, base: str | None, defaults: dict) -> list[Entry]:
+    if not isinstance(doc, dict) or not isinstance(doc.get("batch"), list) or set(doc) - {"batch", "spec"}:
+        raise SpecError(f"{path}: a manifest is {{batch: [entries]}} (and optionally a default spec:)")
+    folder = path.resolve().parent
+
+    def resolve(p) -> str:
+        if not isinstance(p, str) or not p:
+            raise SpecError(f"{path}: expected a path, got {p!r:.40}")
+        q = Path(p)
+        return str(q if q.is_absolute() else (folder / q).resolve())
+
+    default_spec = resolve(doc["spec"]) if "spec" in doc else base
+    out = []
+    for i, item in enumerate(doc["batch"]):
+        where = f"{path}: batch[{i}]"
+        if not isinstance(item, dict):
+            raise SpecError(f"{where}: expected a mapping with spec/policy/command, got {type(item).__name__}")
+        unknown = set(item) - ENTRY_KEYS
+        if unknown:
+            raise SpecError(
+                f"{where}: unknown key(s) {', '.join(sorted(map(str, unknown)))} "
+                f"(known: {', '.join(sorted(ENTRY_KEYS))})"
+            )
+        entry = {**defaults, **{k: v for k, v in item.items() if k not in ("spec", "policy")}}
+        entry["spec"] = resolve(item["spec"]) if "spec" in item else default_spec
+        entry["policy"] = resolve(item["policy"]) if item.get("policy") is not None else None
+        if entry["spec"] is None:
+            raise SpecError(f"{where}: no spec (name one, or a default spec: at the top)")
+        if entry["command"] not in COMMANDS:
+            raise SpecError(f"{where}: command: expected one of {', '.join(COMMANDS)}, got {entry['command']!r}")
+        out.append(entry)
+    return out
+
+
+# --- one entry (runs in a worker) -----------------------------------------------------------------
+
+
+def run_entry(entry: Entry) -> dict:
+    """Run one entry and answer a plain dict (JSON-ready): the entry, its key, the result, or
+    status 'error' with a one-line reason when its input is bad. Runs in a worker process."""
+    t0 = time.perf_counter()
+    out = {"key": key(entry), **{k: entry.get(k) for k in ("command", "spec", "policy", "method", "w")}}
+    try:
+        spec = _load(entry)
+        if entry["command"] == "certify":
+            out.update(_certify(spec, entry))
+        else:
+            out.update(_attack(spec, entry))
+    except NNCertError as exc:
+        out.update(status="error", reason=" ".join(str(exc).split()))
+    except (ValueError, OSError) as exc:  # bad input a library call did not name: still one line
+        out.update(status="error", reason=f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+    out["seconds"] = time.perf_counter() - t0
+    out["worker"] = os.getpid()
+    return out
+
+
+def _load(entry: Entry):
+    from nncert_cli.spec import load_spec, read_spec_yaml, spec_from_dict
+
+    spec_path = Path(entry["spec"])
+    if entry.get("policy") is None:
+        spec = load_spec(spec_path)
+    else:
+        raw = read_spec_yaml(spec_path)
+        if not isinstance(raw, dict) or not isinstance(raw.get("policy"), dict):
+            raise SpecError(f"{spec_path}: the base spec needs a policy: section to put {entry['policy']} in")
+        raw = {**raw, "policy": {**raw["policy"], "file": str(entry["policy"])}}
+        spec = spec_from_dict(raw, base_dir=spec_path.parent, path=spec_path)
+    if entry.get("w") is not None:
+        spec = spec.with_w(float(entry["w"]))
+    return spec
+
+
+def _certify(spec, entry: Entry) -> dict:
+    from nncert_cli.certify import prepare
+    from nncert_cli.methods import METHODS
+    from nncert_cli.report import certificate_dict, clean
+
+    method = entry.get("method") or "alg1"
+    if method not in METHODS:
+        raise SpecError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    cert = METHODS[method](spec.problem, prepare(spec.problem))
+    doc = certificate_dict(cert, spec)
+    return clean({"name": spec.name, "method": method, **doc})
+
+
+def _attack(spec, entry: Entry) -> dict:
+    from nncert_cli.attack import T_DEFAULT, attack, resolve_target
+    from nncert_cli.report import clean
+
+    method = entry.get("method") or "sign"
+    target = resolve_target(spec, entry.get("target"))
+    res = attack(spec.problem, target, method, T=int(entry.get("T") or T_DEFAULT))
+    signal, index = target
+    unit = spec.unit_of(signal, index)
+    return clean(
+        {
+            "name": spec.name,
+            "method": method,
+            "status": "broken" if res.violates else "holds",
+            "target": f"{signal}[{index}]",
+            "max_deviation": res.max_deviation / unit,
+            "violations": list(res.violations),
+        }
+    )
+
+
+# --- the batch -----------------------------------------------------------------------------------
+
+
+def read_results(path: str | Path) -> dict[str, dict]:
+    """The answers already in a results file, by key (a partial last line is ignored)."""
+    done: dict[str, dict] = {}
+    p = Path(path)
+    if not p.exists():
+        return done
+    for line in p.read_text(encoding="utf-8").splitlines():
+        try:
+            doc = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # the line an interruption cut short
+        if isinstance(doc, dict) and "key" in doc:
+            done[doc["key"]] = doc
+    return done
+
+
+def run_batch(
+    entries: list[Entry],
+    *,
+    workers: int = 1,
+    scheduler: str | object | None = None,
+    results: str | Path | None = None,
+    on_result: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Run every entry not yet in `results`; call on_result with each answer as it arrives
+    (resumed answers first, marked resumed: true); return all answers in entry order.
+
+    workers: local processes (1: in this process); scheduler: a Dask scheduler address
+    ('tcp://host:8786') or a distributed.Client, which runs the entries instead."""
+    done = read_results(results) if results is not None else {}
+    answers: dict[str, dict] = {}
+    todo = []
+    for entry in entries:
+        k = key(entry)
+        if k in answers:
+            continue  # the same entry twice: run once
+        if k in done:
+            answers[k] = {**done[k], "resumed": True}
+            if on_result:
+                on_result(answers[k])
+        else:
+            answers[k] = None
+            todo.append(entry)
+    sink = None
+    if results is not None:
+        sink = open(results, "a+", encoding="utf-8")  # noqa: SIM115
+        if sink.tell() > 0:  # an interruption may have cut the last line: start on a fresh one
+            sink.seek(sink.tell() - 1)
+            if sink.read(1) != "\n":
+                sink.write("\n")
+    try:
+
+        def record(answer: dict) -> None:
+            answers[answer["key"]] = answer
+            if sink is not None:
+                sink.write(json_line(answer) + "\n")
+                sink.flush()
+            if on_result:
+                on_result(answer)
+
+        if scheduler is not None:
+            _run_dask(todo, scheduler, record)
+        elif workers <= 1 or len(todo) <= 1:
+            for entry in todo:
+                record(run_entry(entry))
+        else:
+            with ProcessPoolExecutor(max_workers=int(workers), initializer=_one_blas_thread) as pool:
+                futures = [pool.submit(run_entry, e) for e in todo]
+                for fut in as_completed(futures):
+                    record(fut.result())
+    finally:
+        if sink is not None:
+            sink.close()
+    return [answers[key(e)] for e in _unique(entries)]
+
+
+def json_line(answer: dict) -> str:
+    """One answer as one line of strict JSON (non-finite numbers as null)."""
+    from nncert_cli.report import clean
+
+    return json.dumps(clean(answer), allow_nan=False)
+
+
+def _unique(entries: list[Entry]) -> list[Entry]:
+    seen, out = set(), []
+    for e in entries:
+        k = key(e)
+        if k not in seen:
+            seen.add(k)
+            out.append(e)
+    return out
+
+
+def _one_blas_thread() -> None:
+    # Workers share the cores: one BLAS thread each (docs/performance.md, "Threads"); the
+    # variables matter only if numpy is not loaded yet in this worker, as with spawn.
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
+
+
+def _run_dask(todo: list[Entry], scheduler, record: Callable[[dict], None]) -> None:
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise SpecError("--scheduler: needs the distributed package (pip install 'nncert[cluster]')") from None
+    client = scheduler if isinstance(scheduler, Client) else None
+    own = client is None
+    if own:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise SpecError(f"--scheduler: cannot reach {scheduler} ({type(exc).__name__})") from None
+    try:
+        # pure=False: the same entry twice in two runs is computed again, not taken from a cache.
+        futures = client.map(run_entry, todo, pure=False)
+        for fut in dask_completed(futures):
+            record(fut.result())
+    finally:
+        if own:
+            client.close()
+
+
+def summary(answers: list[dict]) -> dict:
+    """Counts by status and the throughput: {"entries", "by_status", "seconds_sum"}."""
+    by_status: dict[str, int] = {}
+    for a in answers:
+        by_status[a.get("status", "?")] = by_status.get(a.get("status", "?"), 0) + 1
+    return {
+        "entries": len(answers),
+        "by_status": by_status,
+        "seconds_sum": sum(a.get("seconds", 0.0) for a in answers if not a.get("resumed")),
+    }

@@ -1,0 +1,128 @@
+"""`nncert batch`: entries from paths, the same answers with 1 or 2 workers and on a Dask
+cluster, resuming after an interruption, one JSON line per result, exit codes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nncert_cli.batch import collect, key, read_results, run_batch, run_entry
+from nncert_cli.errors import SpecError
+from nncert_cli.spec import default_spec_path
+
+safetensors_numpy = pytest.importorskip("safetensors.numpy")
+
+
+def shipped_tensors() -> dict[str, np.ndarray]:
+    import torch
+
+    sd = torch.load(default_spec_path().parent / "cartpole_policy.pt", weights_only=True)
+    return {k: v.numpy().astype(np.float64) for k, v in sd.items()}
+
+
+def perturbed_policies(folder: Path, count: int, rel: float = 0.05) -> list[Path]:
+    """`count` random perturbations of the shipped policy (each weight times 1 + rel N(0, 1))."""
+    base = shipped_tensors()
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in range(count):
+        rng = np.random.default_rng(i)
+        tensors = {k: v * (1.0 + rel * rng.standard_normal(v.shape)) for k, v in base.items()}
+        path = folder / f"policy_{i:03d}.safetensors"
+        safetensors_numpy.save_file(tensors, str(path))
+        paths.append(path)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("runs")
+    perturbed_policies(folder / "checkpoints", 4)
+    return folder
+
+
+def _comparable(answers):
+    # Everything but where and how long it ran.
+    return [{k: v for k, v in a.items() if k not in ("seconds", "worker", "resumed")} for a in answers]
+
+
+def test_collect_a_folder_of_policies_and_refuse_what_it_cannot_place(runs, tmp_path):
+    entries = collect([runs / "checkpoints"], base=default_spec_path())
+    assert [Path(e["policy"]).name for e in entries] == [f"policy_{i:03d}.safetensors" for i in range(4)]
+    assert all(e["command"] == "certify" and e["spec"] == str(default_spec_path().resolve()) for e in entries)
+    with pytest.raises(SpecError, match="needs the spec of its loop"):
+        collect([runs / "checkpoints" / "policy_000.safetensors"])
+    with pytest.raises(SpecError, match="no file matches"):
+        collect([str(tmp_path / "nothing*.yaml")])
+    assert len(collect([str(runs / "checkpoints" / "*.safetensors")], base=default_spec_path())) == 4
+
+
+def test_one_and_two_workers_and_a_dask_cluster_give_the_same_answers(runs):
+    distributed = pytest.importorskip("distributed")
+    entries = collect([runs / "checkpoints"], base=default_spec_path())
+    one = run_batch(entries, workers=1)
+    two = run_batch(entries, workers=2)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cl:
+        with distributed.Client(cl) as client:
+            dask = run_batch(entries, scheduler=client)
+    assert _comparable(one) == _comparable(two) == _comparable(dask)
+    # The answers are certificates of different policies, not one answer copied.
+    statuses = {a["status"] for a in one}
+    assert statuses <= {"certified", "not_certified", "inconclusive"}
+    bounds = {a["watch"]["bound"] for a in one}
+    assert len(bounds) == len(one)
+    assert len({a["worker"] for a in two}) >= 1
+
+
+def test_an_entry_equals_the_certificate_of_its_own_spec(runs, tmp_path):
+    # The policy put into the base spec is the same as a spec written with that policy file.
+    import yaml
+
+    policy = runs / "checkpoints" / "policy_002.safetensors"
+    raw = yaml.safe_load(default_spec_path().read_text())
+    raw["policy"]["file"] = str(policy)
+    spec = tmp_path / "own.yaml"
+    spec.write_text(yaml.safe_dump(raw))
+    via_base = run_entry(collect([policy], base=default_spec_path())[0])
+    own = run_entry(collect([spec])[0])
+    assert via_base["bounds"] == own["bounds"] and via_base["status"] == own["status"]
+
+
+def test_resume_skips_what_is_done_and_ignores_a_cut_line(runs, tmp_path):
+    entries = collect([runs / "checkpoints"], base=default_spec_path())
+    results = tmp_path / "results.jsonl"
+    first = run_batch(entries[:2], results=results)
+    with open(results, "a") as f:
+        f.write('{"key": "cut sho')  # what an interruption leaves
+    seen = []
+    again = run_batch(entries, results=results, on_result=seen.append)
+    assert [a.get("resumed", False) for a in again] == [True, True, False, False]
+    assert _comparable(again[:2]) == _comparable(first)
+    assert set(read_results(results)) == {key(e) for e in entries}
+    assert len(seen) == 4
+
+
+def test_cli_json_lines_summary_and_exit_codes(cli, runs, tmp_path):
+    manifest = tmp_path / "batch.yaml"
+    manifest.write_text(
+        "batch:\n"
+        f"  - {{spec: {default_spec_path()}, w: 0.5}}\n"
+        f"  - {{spec: {default_spec_path()}, w: 100.0}}\n"
+        f"  - {{spec: {default_spec_path()}, command: attack, method: sign, w: 0.5}}\n"
+    )
+    res = cli("batch", str(manifest), "--json")
+    lines = [json.loads(line) for line in res.stdout.splitlines()]
+    assert [d["status"] for d in lines] == ["certified", "not_certified", "holds"]
+    assert res.exit_code == 1  # one entry is not certified
+    assert "nncert batch: 3 entries" in res.stderr
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("plant: [1, 2\n")
+    res = cli("batch", str(bad), str(manifest), "--json")
+    docs = [json.loads(line) for line in res.stdout.splitlines()]
+    assert docs[0]["status"] == "error" and "malformed YAML" in docs[0]["reason"]
+    assert len(docs) == 4 and res.exit_code == 2
+    res = cli("batch", str(runs / "checkpoints"))
+    assert res.exit_code == 2 and "Error:" in res.stderr and "\n" not in res.stderr.strip()

@@ -5,8 +5,9 @@
 Targets (issue 15): `best` under 1 s on the shipped cart-pole with the same strength: the same
 or higher peaks on the shipped case and on the soundness suite's random specs
 (tests/test_soundness.py's random_loop, T = 300, default settings: the peak of `best` on x[0]).
-Only the public API is used (attack(), simulate()), so any two trees can be compared. Rows:
-wall times (medians over --repeat) and peaks (absolute, spec units for the cart-pole).
+Only the public API is used (attack(), simulate(), montecarlo()), so any two trees can be
+compared. Rows: wall times (medians over --repeat) and peaks (absolute, spec units for the
+cart-pole); also 1M Monte Carlo steps (docs/reproduction.md quotes that row).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ def _random_loop():
 
 def measure() -> list[tuple[str, float, str]]:
     from nncert_cli.attack import attack
+    from nncert_cli.montecarlo import montecarlo
     from nncert_cli.simulate import closed_loop, simulate
     from nncert_cli.spec import default_spec_path, load_spec
 
@@ -46,6 +48,9 @@ def measure() -> list[tuple[str, float, str]]:
     loop = closed_loop(spec.problem)
     w = np.random.default_rng(0).uniform(-1, 1, (1, 2501, 1)) * spec.problem.w_inf
     rows.append(("simulate 1 x 2500 steps, cart-pole", median_s(lambda: simulate(loop, w), repeat)[0], "s"))
+    mc_problem = spec.with_w(5.0).problem
+    sec, mc = median_s(lambda: montecarlo(mc_problem, spec.watch, loop=loop, steps=1_000_000), repeat)
+    rows.append((f"montecarlo 1,000,000 steps ({mc.trajectories} x {mc.horizon}), w=5", sec, "s"))
     w8 = np.repeat(w, 8, axis=0)
     rows.append(("simulate 8 x 2500 steps, cart-pole", median_s(lambda: simulate(loop, w8), repeat)[0], "s"))
     for level in (1.0, 5.0):

@@ -54,7 +54,7 @@ def edited(draw):
         except (KeyError, IndexError, TypeError):
             continue
         parent[path[-1]] = draw(scalars if draw(st.booleans()) else structures)
-    if draw(st.booleans()):  # also a continuous-time reading of the same numbers
+    if isinstance(spec.get("plant"), dict) and draw(st.booleans()):  # a continuous-time reading too
         spec["plant"]["continuous"], spec["plant"]["dt"] = True, draw(st.sampled_from([0.02, 1e300, -1, 0, "x"]))
     return spec
 

@@ -39,11 +39,21 @@ def _module(path: Path):
 
 @pytest.mark.parametrize("path", SPECS, ids=[p.stem for p in SPECS])
 def test_every_shipped_spec_certifies_soundly_at_its_level(path):
+    """The first sound method (alg1, support, then any other registered) that certifies the spec
+    at its own level; no attack at that level passes its bound."""
+    from nncert_cli.certify import prepare
+    from nncert_cli.methods import METHODS
+
     spec = load_spec(path)
-    cert = algorithm1(spec.problem)
-    assert cert.status in ("certified", "not_certified", "inconclusive")
-    if not cert.certified:
-        pytest.skip(f"{path.name}: not certified at its own level ({cert.reason})")
+    setup = prepare(spec.problem)
+    names = ["alg1", "support", *(n for n in METHODS if n not in ("alg1", "support") and not n.startswith("lemma1"))]
+    for name in names:
+        cert = METHODS[name](spec.problem, setup)
+        assert cert.status in ("certified", "not_certified", "inconclusive")
+        if cert.certified:
+            break
+    else:
+        pytest.skip(f"{path.name}: no method certifies it at its own level ({cert.reason})")
     signal, index = spec.watch
     bound = getattr(cert, f"{signal}_bar")[index]
     for how in ("sign", "best"):

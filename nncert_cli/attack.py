@@ -31,13 +31,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nncert_cli.certify import prepare
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError, NumericError
 from nncert_cli.montecarlo import STEPS_DEFAULT, MonteCarloResult, montecarlo
 from nncert_cli.plant import Plant
 from nncert_cli.policy import Policy
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import (
-    SIGNALS,
     ClosedLoop,
     Trajectory,
     broken_limits,
@@ -47,15 +46,13 @@ from nncert_cli.simulate import (
     simulate_torch,
 )
 from nncert_cli.spec import Spec
+from nncert_cli.target import Target
 from nncert_cli.transfer import closed_loop_matrix
 from nncert_cli.types import Matrix, Vector
 
 METHODS = ("sign", "pgd", "best")
 GRADIENTS = ("auto", "adjoint", "torch")
 T_DEFAULT = 2500
-
-Target = tuple[str, int]  # (signal, index), like Spec.watch: ('x', 2) is the pole angle
-
 
 @dataclass(frozen=True)
 class AttackSettings:
@@ -113,18 +110,20 @@ def attack(
     loop: what is simulated (default: the problem's linear plant from its equilibrium).
     """
     if method not in METHODS:
-        raise SpecError(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
+        raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     if settings.gradient not in GRADIENTS:
-        raise SpecError(f"gradient: expected one of {', '.join(GRADIENTS)}, got {settings.gradient!r}")
+        raise ArgumentError("gradient", f"expected one of {', '.join(GRADIENTS)}, got {settings.gradient!r}")
     _check_target(problem.plant, target)
     if not isinstance(T, (int, np.integer)) or isinstance(T, bool) or T < 1:
-        raise SpecError(f"--T: expected a positive integer, got {T!r}")
+        raise ArgumentError("T", f"expected a positive integer, got {T!r}")
     setup = prepare(problem)
     K = setup.K_d if K is None else np.asarray(K, dtype=np.float64)
     if K.shape != (problem.plant.m, problem.plant.p):
-        raise SpecError(f"K: expected {problem.plant.m}x{problem.plant.p}, got {'x'.join(map(str, K.shape))}")
+        raise ArgumentError("K", f"expected {problem.plant.m}x{problem.plant.p}, got {'x'.join(map(str, K.shape))}")
+    if not np.all(np.isfinite(K)):  # the sign attack is built on K: nothing to build on
+        raise NumericError("K: the policy's Jacobian at the equilibrium overflows float64 (give policy.K_d)")
     if settings.pgd_steps < 0 or settings.adjoint_steps < 0 or not settings.pgd_step > 0:
-        raise SpecError("attack settings: pgd_steps and adjoint_steps must be >= 0 and pgd_step > 0")
+        raise ArgumentError("settings", "pgd_steps and adjoint_steps must be >= 0 and pgd_step > 0")
     if loop is None:
         loop = closed_loop(problem, x0=setup.equilibrium.x_star)
     run = _Runner(problem, loop, target, K, int(T), settings)
@@ -182,32 +181,6 @@ def square_waves(omegas: Vector, phases: Vector, T: int, q: int) -> np.ndarray:
     return np.repeat(waves[:, :, None], q, axis=2)
 
 
-def resolve_target(spec: Spec, target: str | int | None) -> Target:
-    """None -> the spec's watch; an int -> that component of the watched signal; 'x[2]', 'u[0]'
-    or a state name (e.g. 'theta')."""
-    signal, index = spec.watch
-    sizes = {"x": spec.plant.n, "y": spec.plant.p, "u": spec.plant.m}
-    if target is None:
-        return signal, index
-    text = str(target).strip()
-    if text.isdigit():
-        found = (signal, int(text))
-    elif text in spec.state_names:
-        found = ("x", spec.state_names.index(text))
-    elif len(text) >= 4 and text[0] in SIGNALS and text[1] == "[" and text[-1] == "]" and text[2:-1].isdigit():
-        found = (text[0], int(text[2:-1]))
-    else:
-        raise SpecError(
-            f"--target: expected an index, x[i], y[i], u[i] or a state name "
-            f"({', '.join(spec.state_names)}), got {text!r}"
-        )
-    if found[1] >= sizes[found[0]]:
-        raise SpecError(
-            f"--target: {found[0]}[{found[1]}] is out of range ({found[0]} has {sizes[found[0]]} components)"
-        )
-    return found
-
-
 @dataclass(frozen=True)
 class BreakingLevel:
     """The smallest attack level (spec units) found to push the target past z_lim.
@@ -248,15 +221,15 @@ def smallest_breaking_level(
     on the target); target default the spec's watch. Only the target's limit counts here.
     """
     if method not in (*METHODS, "montecarlo"):
-        raise SpecError(f"--method: expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
+        raise ArgumentError("method", f"expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
     target = spec.watch if target is None else target
     signal, index = target
     unit = spec.unit_of(signal)
     lim = float(getattr(spec.problem.limits, signal)[index]) / unit if x_lim is None else float(x_lim)
     if not (np.isfinite(lim) and lim > 0):
-        raise SpecError(f"x_lim: expected a positive finite limit on {signal}[{index}], got {lim:g}")
+        raise ArgumentError("x_lim", f"expected a positive finite limit on {signal}[{index}], got {lim:g}")
     if not (0 < rel_tol < 1):
-        raise SpecError(f"rel_tol: expected a number in (0, 1), got {rel_tol:g}")
+        raise ArgumentError("rel_tol", f"expected a number in (0, 1), got {rel_tol:g}")
     loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
     evals = 0
 
@@ -563,8 +536,8 @@ def _check_target(plant: Plant, target: Target) -> None:
     try:
         signal, index = target
     except (TypeError, ValueError):
-        raise SpecError(f"target: expected (signal, index), got {target!r}") from None
+        raise ArgumentError("target", f"expected (signal, index), got {target!r}") from None
     if signal not in sizes or not isinstance(index, (int, np.integer)) or not 0 <= index < sizes[signal]:
-        raise SpecError(
-            f"target: expected x[0..{plant.n - 1}], y[0..{plant.p - 1}] or u[0..{plant.m - 1}], got {target!r}"
+        raise ArgumentError(
+            "target", f"expected x[0..{plant.n - 1}], y[0..{plant.p - 1}] or u[0..{plant.m - 1}], got {target!r}"
         )

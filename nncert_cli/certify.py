@@ -37,10 +37,18 @@ class Setup:
     rho_d: float
 
 
+@np.errstate(over="ignore", invalid="ignore")  # a policy that overflows float64 gives a non-finite K_d
 def prepare(problem: Problem) -> Setup:
     eq = find_equilibrium(problem.plant, problem.policy, problem.equilibrium)
     K_d = problem.K_d if problem.K_d is not None else problem.policy.jacobian(eq.y_star)
     return Setup(eq, problem.policy.shifted(eq.y_star), K_d, spectral_radius(closed_loop_matrix(problem.plant, K_d)))
+
+
+def no_stabilising_k(setup: Setup) -> str:
+    """The reason when no stabilising K is available, saying so when K_d itself overflowed."""
+    if np.all(np.isfinite(setup.K_d)):
+        return "no stabilising K"
+    return "no stabilising K (the policy's Jacobian at the equilibrium overflows float64)"
 
 
 @dataclass(frozen=True)
@@ -115,7 +123,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
         if net is None:
             return result(
                 INCONCLUSIVE,
-                "no stabilising K",
+                no_stabilising_k(setup),
                 k,
                 x_bar=_nan(plant.n),
                 y_bar=_nan(plant.p),

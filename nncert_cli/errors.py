@@ -1,7 +1,21 @@
-"""The one exception family of nncert. Only the CLI turns these into exit codes."""
+"""The one exception family of nncert, by kind. Only the CLI turns these into exit codes.
+
+Every kind is also a ValueError (bad input, not a bug), so a library caller may write
+`except ValueError`. Messages name the library's own field or argument (`attack.w_inf`,
+`horizon`), never a command-line option: the CLI, which knows its options, adds those.
+
+    NNCertError                  base: a problem with the user's input nncert names in one line
+      SpecError                  the YAML spec (a file or a dict) is malformed
+      PolicyError                the policy (a file, a module or weight arrays) does not fit
+      DataError                  trajectory data for `learn` is malformed
+      ArgumentError              a function argument (a CLI option) is out of its range
+      NumericError               the input cannot be represented in float64 (overflow)
+"""
+
+from __future__ import annotations
 
 
-class NNCertError(Exception):
+class NNCertError(ValueError):
     """Base class: a problem with the user's input that nncert can name in one line."""
 
 
@@ -10,11 +24,27 @@ class SpecError(NNCertError):
 
 
 class PolicyError(NNCertError):
-    """The policy file cannot be read as a ReLU MLP that fits the spec."""
+    """The policy file cannot be read as a network that fits the spec."""
 
 
 class DataError(NNCertError):
     """Trajectory data for `nncert learn` is malformed."""
+
+
+class ArgumentError(NNCertError):
+    """An argument of a library call is out of range: `argument` names the parameter (e.g.
+    'horizon', 'w_inf', 'target'), `message` says what was expected. str() is
+    'argument: message'; the CLI shows the option that set the argument instead."""
+
+    def __init__(self, argument: str, message: str):
+        super().__init__(f"{argument}: {message}")
+        self.argument = argument
+        self.message = message
+
+
+class NumericError(NNCertError):
+    """A value the computation needs overflows float64 (e.g. a policy whose Jacobian is inf):
+    the input cannot be represented, so there is nothing sound to compute."""
 
 
 def require_file(path, what: str, error: type[NNCertError]) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.bounds import jacobian_bounds
-from nncert_cli.certify import Setup, prepare
+from nncert_cli.certify import Setup, no_stabilising_k, prepare
 from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
 from nncert_cli.transfer import TailBoundError, loop_response, outward
 from nncert_cli.types import Matrix
@@ -36,6 +36,7 @@ def residual_gain(setup: Setup, K0: Matrix, y_inf: float, kind: str = "certified
     return float(np.abs(pi.jacobian(points) - K0).sum(axis=2).max())
 
 
+@np.errstate(over="ignore", invalid="ignore")  # overflow is caught as a non-finite bound or gain
 def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = None, seed: int = 0) -> Certificate:
     """Lemma 1 with the search over y_inf (a fixed-point iteration like Algorithm 1's)."""
     if gamma not in GAMMA_KINDS:
@@ -63,7 +64,7 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
     if not problem.policy.is_lipschitz:
         return result(INCONCLUSIVE, "policy not Lipschitz", 0)
     if not setup.rho_d < 1.0:
-        return result(INCONCLUSIVE, "no stabilising K", 0)
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
         resp = loop_response(plant, K0)
     except TailBoundError as exc:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nncert_cli.equilibrium import find_equilibrium
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import SIGNALS, ClosedLoop, broken_limits, closed_loop, rest_value
 from nncert_cli.types import Vector
@@ -73,17 +73,17 @@ def montecarlo(
     steps; the last step counts only as many trajectories as make exactly `steps` samples.
     """
     if dist not in DISTS:
-        raise SpecError(f"--dist: expected one of {', '.join(DISTS)}, got {dist!r}")
+        raise ArgumentError("dist", f"expected one of {', '.join(DISTS)}, got {dist!r}")
     for name, value in (("steps", steps), ("trajectories", trajectories)):
         if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-            raise SpecError(f"--{name}: expected a positive integer, got {value!r}")
+            raise ArgumentError(name, f"expected a positive integer, got {value!r}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-        raise SpecError(f"--seed: expected a nonnegative integer, got {seed!r}")
+        raise ArgumentError("seed", f"expected a nonnegative integer, got {seed!r}")
     plant = problem.plant
     signal, index = target
     sizes = {"x": plant.n, "y": plant.p, "u": plant.m}
     if signal not in sizes or not 0 <= index < sizes[signal]:
-        raise SpecError(f"target: {signal}[{index}] is not a component of the plant")
+        raise ArgumentError("target", f"{signal}[{index}] is not a component of the plant")
     if loop is None:
         loop = closed_loop(problem, x0=find_equilibrium(plant, problem.policy, problem.equilibrium).x_star)
     # Up to `trajectories` side by side, but each at least MIN_HORIZON steps long when the budget

@@ -5,11 +5,16 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Callable
 
 import numpy as np
 
+from nncert_cli.attack import AttackResult
+from nncert_cli.montecarlo import MonteCarloResult
 from nncert_cli.problem import NOT_CERTIFIED, Certificate
 from nncert_cli.spec import Spec
+from nncert_cli.sweep import Sweep
+from nncert_cli.target import label
 
 SCHEMA_PREFIX = "nncert"
 
@@ -102,3 +107,87 @@ def named_reason(reason: str, spec: Spec) -> str:
     if match and int(match[1]) < len(spec.state_names) and spec.state_names[int(match[1])] != f"x{match[1]}":
         return f"x[{match[1]}] ({spec.state_names[int(match[1])]}){reason[match.end():]}"
     return reason
+
+
+def target_dict(spec: Spec, target: tuple[str, int], equilibrium_value: float) -> dict:
+    """The attacked / watched component in spec units: its name, limit and rest value."""
+    signal, index = target
+    return {
+        "signal": signal,
+        "index": index,
+        "name": label(target, spec.state_names),
+        "limit": limits_dict(spec)[signal][index],
+        "equilibrium": equilibrium_value / spec.unit_of(signal),
+    }
+
+
+def peak_to_limit(spec: Spec, target: tuple[str, int], peak: float) -> float | None:
+    """peak / limit of the target (> 1: broken); None where the target has no limit."""
+    signal, index = target
+    limit = float(getattr(spec.problem.limits, signal)[index])
+    return float(peak) / limit if np.isfinite(limit) else None
+
+
+def attack_dict(result: AttackResult, spec: Spec) -> dict:
+    """One attack in spec units (u in policy units)."""
+    unit = spec.unit_of(result.target[0])
+    return {
+        "method": result.method,
+        "plant": result.plant,
+        "w_inf": result.w_inf / spec.scale,
+        "T": result.T,
+        "target": target_dict(spec, result.target, result.equilibrium_value),
+        "max_deviation": result.max_deviation / unit,
+        "max_from_equilibrium": result.max_from_equilibrium / unit,
+        "peak_to_limit": peak_to_limit(spec, result.target, result.max_deviation),
+        "t_max": result.t_max,
+        "violates": result.violates,
+        "violations": list(result.violations),
+        "peaks": {s: np.asarray(result.peaks[s]) / spec.unit_of(s) for s in ("x", "y", "u")},
+        "limits": limits_dict(spec),
+        "candidates": [{"name": n, "max_deviation": v / unit} for n, v in result.candidates],
+        "K": result.K,
+        "units": units(spec),
+    }
+
+
+def montecarlo_dict(result: MonteCarloResult, spec: Spec) -> dict:
+    """One run in spec units (u in policy units); no timings, so the same seed gives the same JSON."""
+    unit = spec.unit_of(result.target[0])
+    return {
+        "dist": result.dist,
+        "plant": result.plant,
+        "w_inf": result.w_inf / spec.scale,
+        "seed": result.seed,
+        "steps": result.steps,
+        "trajectories": result.trajectories,
+        "horizon": result.horizon,
+        "target": target_dict(spec, result.target, result.equilibrium_value),
+        "mean": result.mean / unit,
+        "std": result.std / unit,
+        "max_abs": result.max_abs / unit,
+        "peak_to_limit": peak_to_limit(spec, result.target, result.max_abs),
+        "t_max": result.t_max,
+        "violates": result.violates,
+        "violations": list(result.violations),
+        "peaks": {s: np.asarray(result.peaks[s]) / spec.unit_of(s) for s in ("x", "y", "u")},
+        "limits": limits_dict(spec),
+        "units": units(spec),
+    }
+
+
+# Fields every target of one run shares: kept once, at the top of a multi-target document.
+_SHARED = ("method", "dist", "plant", "w_inf", "T", "seed", "steps", "trajectories", "horizon", "limits", "units")
+
+
+def sweep_dict(sweep: Sweep, spec: Spec, one: Callable[[object, Spec], dict]) -> dict:
+    """Attacks (or Monte Carlo runs) on several targets: the worst one's document at the top
+    level (so a reader of a single-target document reads it unchanged), each target under
+    `targets`, and `violates` / `violations` over all of them."""
+    docs = [one(r, spec) for r in sweep.results]
+    doc = dict(docs[sweep.worst])
+    doc["violates"] = sweep.violates
+    doc["violations"] = list(sweep.violations)
+    doc["worst"] = docs[sweep.worst]["target"]["name"]
+    doc["targets"] = [{k: v for k, v in d.items() if k not in _SHARED} for d in docs]
+    return doc

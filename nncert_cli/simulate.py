@@ -26,7 +26,7 @@ import numpy as np
 
 from nncert_cli import cartpole
 from nncert_cli.equilibrium import find_equilibrium
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError, SpecError
 from nncert_cli.plant import Plant
 from nncert_cli.policy import Policy
 from nncert_cli.problem import Limits, Problem
@@ -121,7 +121,7 @@ def closed_loop(
     Delta: model-error realisation d = Delta a on the linear update. x0 overrides the start.
     """
     if plant not in PLANTS:
-        raise SpecError(f"--plant: expected one of {', '.join(PLANTS)}, got {plant!r}")
+        raise ArgumentError("plant", f"expected one of {', '.join(PLANTS)}, got {plant!r}")
     nominal = problem.plant
     if x0 is None:
         x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium).x_star
@@ -146,9 +146,11 @@ def closed_loop(
         name = "perturbed"
     if plant == "nonlinear":
         if simulator != "cartpole":
-            raise SpecError("--plant nonlinear: the spec names no nonlinear simulator (add `simulator: cartpole`)")
+            raise ArgumentError(
+                "plant", "'nonlinear' needs a simulator, and the spec names none (add `simulator: cartpole`)"
+            )
         if step is not None or true_plant is not None or Delta is not None:
-            raise SpecError("--plant nonlinear: cannot be combined with a true plant, step or Delta")
+            raise ArgumentError("plant", "'nonlinear' cannot be combined with a true plant, step or Delta")
         if (nominal.n, nominal.m) != (4, 1):
             raise SpecError(
                 f"simulator cartpole: expects 4 states and 1 control, the plant has {nominal.n} and {nominal.m}"

@@ -17,11 +17,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from nncert_cli.errors import SpecError, require_file
+from nncert_cli.errors import ArgumentError, SpecError, require_file
 from nncert_cli.plant import Plant, as_matrix, make_plant
 from nncert_cli.policy import Policy, Quantiser, make_policy
 from nncert_cli.policy_io import read_layers
 from nncert_cli.problem import Limits, Problem
+from nncert_cli.target import label, parse_target, signal_sizes
 
 SCHEMA = 1
 SIGNALS = ("x", "y", "u")
@@ -41,7 +42,6 @@ _TOP = {
 }
 _PLANT = {"state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw"}
 _POLICY = {"file", "input", "output", "K_d"}
-_WATCH = re.compile(r"^(?P<signal>[xyu])\[(?P<index>\d+)\]$")
 SIMULATORS = ("cartpole",)
 
 
@@ -77,21 +77,18 @@ class Spec:
 
     def with_w(self, w_inf: float) -> Spec:
         """The same spec at attack level w_inf (spec units)."""
-        return replace(self, problem=replace(self.problem, w_inf=_nonneg("w_inf", w_inf) * self.scale))
+        return replace(self, problem=replace(self.problem, w_inf=_argument("w_inf", _nonneg, w_inf) * self.scale))
 
     def with_limit(self, value: float, watch: tuple[str, int] | None = None) -> Spec:
         """The same spec with the limit on the watched component set to `value` (spec units)."""
         signal, index = watch or self.watch
         limits = self.problem.limits
         arr = getattr(limits, signal).copy()
-        arr[index] = _positive(f"limit on {signal}[{index}]", value) * self.unit_of(signal)
+        arr[index] = _argument("x_lim", _positive, value, f" (the limit on {signal}[{index}])") * self.unit_of(signal)
         return replace(self, problem=replace(self.problem, limits=replace(limits, **{signal: arr})))
 
     def watch_label(self) -> str:
-        signal, index = self.watch
-        if signal == "x" and index < len(self.state_names):
-            return self.state_names[index]
-        return f"{signal}[{index}]"
+        return label(self.watch, self.state_names)
 
 
 def default_spec_path() -> Path:
@@ -293,23 +290,18 @@ def _limits(raw, plant: Plant, names: tuple[str, ...], scale: float) -> Limits:
 
 
 def _watch(raw, limits: Limits, names: tuple[str, ...], plant: Plant) -> tuple[str, int]:
-    sizes = {"x": plant.n, "y": plant.p, "u": plant.m}
     if raw is None:
         for signal in SIGNALS:
             finite = np.nonzero(np.isfinite(getattr(limits, signal)))[0]
             if finite.size:
                 return signal, int(finite[0])
         return "x", 0
-    if isinstance(raw, str):
-        match = _WATCH.match(raw)
-        if match:
-            signal, index = match["signal"], int(match["index"])
-            if index >= sizes[signal]:
-                raise SpecError(f"watch: {raw} is out of range ({signal} has {sizes[signal]} components)")
-            return signal, index
-        if raw in names:
-            return "x", names.index(raw)
-    raise SpecError(f"watch: expected a state name ({', '.join(names)}) or x[i], y[i], u[i], got {raw!r}")
+    if not isinstance(raw, str):
+        raise SpecError(f"watch: expected a state name ({', '.join(names)}) or x[i], y[i], u[i], got {raw!r}")
+    try:
+        return parse_target(raw, sizes=signal_sizes(plant), names=names, argument="watch")
+    except ArgumentError as exc:
+        raise SpecError(str(exc)) from None
 
 
 def _state_names(raw, n: int) -> tuple[str, ...]:
@@ -354,6 +346,15 @@ def _number(field: str, value) -> float:
     if not math.isfinite(value):
         raise SpecError(f"{field}: expected a finite number, got {value}")
     return value
+
+
+def _argument(argument: str, check, value, where: str = "") -> float:
+    """A value passed as an argument (not read from the file), checked by `check`: its error is
+    an ArgumentError naming the argument (the CLI shows its option instead)."""
+    try:
+        return check(argument, value)
+    except SpecError as exc:
+        raise ArgumentError(argument, str(exc).removeprefix(f"{argument}: ") + where) from None
 
 
 def _positive(field: str, value) -> float:

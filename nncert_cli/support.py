@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.bounds import SupportSet, crown_over
-from nncert_cli.certify import Setup, deviation_bounds, prepare, verdict
+from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem
 from nncert_cli.transfer import (
     LoopResponse,
@@ -55,7 +55,7 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         )
 
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
-        return result(INCONCLUSIVE, "no stabilising K", 0)
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
         resp = loop_response(plant, K)
     except TailBoundError as exc:

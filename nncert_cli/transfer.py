@@ -36,7 +36,12 @@ def outward(v: np.ndarray) -> np.ndarray:
 
 
 def spectral_radius(M: Matrix) -> float:
-    return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
+    """max |eigenvalue|; inf for a matrix that overflowed float64 (no stability can be shown)."""
+    if not M.size:
+        return 0.0
+    if not np.all(np.isfinite(M)):
+        return float("inf")
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
 
 
 def closed_loop_matrix(plant: Plant, K: Matrix) -> Matrix:
@@ -108,8 +113,12 @@ class TailBoundError(Exception):
     """The tail of the infinite sum could not be bounded (rho(|A^T|) >= 1 up to T_MAX)."""
 
 
+@np.errstate(over="ignore", invalid="ignore")  # overflow is detected below and named
 def loop_response(plant: Plant, K: Matrix) -> LoopResponse:
-    """Closed-loop impulse responses around u = K y + u0 (Section 3.3, eqs. LLTI1-3)."""
+    """Closed-loop impulse responses around u = K y + u0 (Section 3.3, eqs. LLTI1-3).
+
+    Raises TailBoundError when no sound tail bound can be had, including when the powers of
+    A_cl overflow float64 (a stable loop with huge entries): then no sum can be bounded."""
     n, m = plant.n, plant.m
     A_cl = closed_loop_matrix(plant, K)
     B_all = np.hstack([plant.B @ K @ plant.D_w + plant.B_w, plant.B, plant.B_d, np.eye(n)])
@@ -128,6 +137,8 @@ def loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     A_T = A_cl.copy()  # A^T
     while True:
         T = powers.shape[0]
+        if not (np.all(np.isfinite(A_T)) and np.all(np.isfinite(powers[-1])) and np.all(np.isfinite(B_all))):
+            raise TailBoundError(f"the powers of A_cl overflow float64 before T = {2 * T}")
         if T >= T_MIN:
             P = np.abs(A_T)
             if spectral_radius(P) < 1.0:

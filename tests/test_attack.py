@@ -18,20 +18,20 @@ from nncert_cli.attack import (
     _Runner,
     attack,
     policy_jacobians,
-    resolve_target,
     resonance,
     sign_pattern,
     smallest_breaking_level,
     square_waves,
 )
 from nncert_cli.certify import algorithm1, prepare
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError
 from nncert_cli.montecarlo import montecarlo
 from nncert_cli.plant import make_plant
 from nncert_cli.policy import Quantiser, make_policy
 from nncert_cli.problem import Limits, Problem
 from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.target import resolve_target
 from nncert_cli.transfer import spectral_radius
 
 FAST = AttackSettings(pgd_steps=6, adjoint_steps=3, square_freqs=5, square_phases=2)
@@ -326,11 +326,11 @@ def test_smallest_breaking_level_of_a_linear_loop(make_case, tmp_path):
 
 def test_smallest_breaking_level_errors(make_case, tmp_path):
     spec = load_spec(make_case(tmp_path))
-    with pytest.raises(SpecError, match="x_lim"):
+    with pytest.raises(ArgumentError, match="x_lim"):
         smallest_breaking_level(spec, target=("x", 0))  # no limit on the cart position
-    with pytest.raises(SpecError, match="rel_tol"):
+    with pytest.raises(ArgumentError, match="rel_tol"):
         smallest_breaking_level(spec, 50.0, rel_tol=2.0)
-    with pytest.raises(SpecError, match="--method"):
+    with pytest.raises(ArgumentError, match="^method"):
         smallest_breaking_level(spec, 50.0, method="lemma1")
 
 
@@ -345,19 +345,19 @@ def test_resolve_target(case):
     assert resolve_target(spec, "u[0]") == ("u", 0)
     assert resolve_target(spec, "y[3]") == ("y", 3)
     for bad, msg in (("u[1]", "out of range"), ("7", "out of range"), ("z[0]", "expected"), ("", "expected")):
-        with pytest.raises(SpecError, match=msg):
+        with pytest.raises(ArgumentError, match=msg):
             resolve_target(spec, bad)
 
 
 def test_attack_errors(case):
     spec = load_spec(case)
-    with pytest.raises(SpecError, match="--method"):
+    with pytest.raises(ArgumentError, match="^method: "):
         attack(spec.problem, spec.watch, "fgsm")
-    with pytest.raises(SpecError, match="target"):
+    with pytest.raises(ArgumentError, match="^target: "):
         attack(spec.problem, ("x", 9), "sign")
-    with pytest.raises(SpecError, match="--T"):
+    with pytest.raises(ArgumentError, match="^T: "):
         attack(spec.problem, spec.watch, "sign", T=0)
-    with pytest.raises(SpecError, match="gradient"):
+    with pytest.raises(ArgumentError, match="^gradient: "):
         attack(spec.problem, spec.watch, "pgd", settings=AttackSettings(gradient="fd"))
 
 
@@ -396,8 +396,9 @@ def test_cli_attack_exit_codes_and_outputs(cli, case, tmp_path):
     assert nonlinear.exit_code == 2 and "simulator" in nonlinear.stderr
     for args, msg in (
         (("--target", "omega"), "--target"),
-        (("--T", "0"), "--T"),
-        (("--w", "-1"), "w_inf"),
+        (("--T", "0"), "'--horizon'"),
+        (("--horizon", "0"), "'--horizon'"),
+        (("--w", "-1"), "'--w'"),
         (("--method", "fgsm"), "--method"),
     ):
         bad = cli("attack", case, *args)

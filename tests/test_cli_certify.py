@@ -48,9 +48,9 @@ def test_not_certified_exits_one_and_names_the_limit():
     assert doc["reason"] == "x[2] (theta) bound exceeds its limit"
 
 
-def test_table_goes_to_stderr_and_stdout_stays_empty():
+def test_table_goes_to_stdout_and_stderr_stays_empty():
     code, out, err = run("certify", "--w", "0.5")
-    assert code == 0 and out == "" and "certified" in err
+    assert code == 0 and err == "" and "certified" in out and "bound" in out
 
 
 def test_shipped_spec_file_matches_the_packaged_one():

@@ -44,14 +44,15 @@ def assert_input_error(result, *expect: str) -> str:
 @pytest.mark.parametrize(
     "option,value,expect",
     [
-        ("--w", "-1", "w_inf: expected a nonnegative number, got -1"),
-        ("--w", "nan", "w_inf: expected a finite number, got nan"),
-        ("--w", "inf", "w_inf: expected a finite number, got inf"),
-        ("--w", "-inf", "w_inf: expected a finite number, got -inf"),
-        ("--xlim", "0", "limit on x[2]: expected a positive number, got 0"),
-        ("--xlim", "-5", "limit on x[2]: expected a positive number, got -5"),
-        ("--xlim", "nan", "limit on x[2]: expected a finite number, got nan"),
-        ("--xlim", "inf", "limit on x[2]: expected a finite number, got inf"),
+        ("--w", "-1", "Invalid value for '--w': expected a nonnegative number, got -1"),
+        ("--w", "nan", "Invalid value for '--w': expected a finite number, got nan"),
+        ("--w", "inf", "Invalid value for '--w': expected a finite number, got inf"),
+        ("--w", "-inf", "Invalid value for '--w': expected a finite number, got -inf"),
+        ("--xlim", "0", "Invalid value for '--xlim': limits must be positive finite numbers, got '0'"),
+        ("--xlim", "-5", "Invalid value for '--xlim': limits must be positive finite numbers, got '-5'"),
+        ("--xlim", "nan", "Invalid value for '--xlim': limits must be positive finite numbers, got 'nan'"),
+        ("--xlim", "inf", "Invalid value for '--xlim': limits must be positive finite numbers, got 'inf'"),
+        ("--xlim", "10,20", "Invalid value for '--xlim': expected one limit, got 2"),
     ],
 )
 @pytest.mark.parametrize("as_json", [False, True], ids=["table", "json"])
@@ -137,8 +138,10 @@ def test_unstabilisable_loop_table_says_why(cli, make_case, tmp_path):
     spec = make_case(tmp_path, state_dict=zero_policy())
     result = cli("certify", spec)
     assert result.exit_code == 1
-    assert result.stdout == ""
-    assert "no stabilising K" in result.stderr and "inconclusive" in result.stderr
+    assert result.stderr == ""
+    assert "no stabilising K" in result.stdout and "inconclusive" in result.stdout
+    header = result.stdout.splitlines()[1]
+    assert "last iterate" in header and "bound" not in header
 
 
 # ---------------------------------------------------------------------------- internal errors

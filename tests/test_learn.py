@@ -227,7 +227,9 @@ def test_cli_learn_writes_a_spec_equal_to_the_library_result(tmp_path, case, cli
     np.testing.assert_array_equal(np.array(doc["Delta_A"]), model.Delta_A)
     np.testing.assert_array_equal(load_spec(out).plant.A, model.A0)
     assert doc["policy_file"] == "case_policy.pt"
-    assert "rho(A0)" in result.stderr
+    assert "rho(A0)" not in result.stdout and result.stderr == ""  # --json: the document only
+    table = cli("learn", "--episodes", 20, "--bootstrap", 10, "--seed", 5, "--template", case, "-o", out)
+    assert "rho(A0)" in table.stdout and table.stderr == ""
     bisect = cli("bisect", out, "--xlim", 50, "--method", "alg1", "--json")
     assert bisect.exit_code == 0, bisect.output
     assert json.loads(bisect.stdout)["results"][0]["methods"]["alg1"]["w_star"] > 0

@@ -10,7 +10,7 @@ import pytest
 
 from nncert_cli.attack import attack
 from nncert_cli.certify import algorithm1
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError
 from nncert_cli.montecarlo import montecarlo
 from nncert_cli.plant import make_plant
 from nncert_cli.policy import make_policy
@@ -107,14 +107,14 @@ def test_nonlinear_plant_close_to_linear_at_small_levels(case):
 def test_errors():
     problem = one_state(0.5, 1.0)
     for kwargs, msg in (
-        (dict(dist="gauss"), "--dist"),
-        (dict(steps=0), "--steps"),
-        (dict(trajectories=0), "--traj"),
-        (dict(seed=-1), "--seed"),
+        (dict(dist="gauss"), "^dist: "),
+        (dict(steps=0), "^steps: "),
+        (dict(trajectories=0), "^trajectories: "),
+        (dict(seed=-1), "^seed: "),
     ):
-        with pytest.raises(SpecError, match=msg):
+        with pytest.raises(ArgumentError, match=msg):
             montecarlo(problem, ("x", 0), **kwargs)
-    with pytest.raises(SpecError, match="target"):
+    with pytest.raises(ArgumentError, match="^target: "):
         montecarlo(problem, ("u", 3))
 
 
@@ -136,7 +136,7 @@ def test_cli_montecarlo(cli, case):
     broken = cli("montecarlo", case, "--w", "60", "--steps", "50000", "--dist", "sign", "--json")
     assert broken.exit_code == 1 and json.loads(broken.stdout)["violations"] == ["x[2]"]
     table = cli("montecarlo", case, "--w", "5", "--steps", "20000")
-    assert table.exit_code == 0 and table.stdout == "" and "theta" in table.stderr
+    assert table.exit_code == 0 and table.stderr == "" and "theta" in table.stdout
     for extra, msg in (
         (("--steps", "0"), "--steps"),
         (("--dist", "gauss"), "--dist"),

@@ -9,7 +9,7 @@ import torch
 
 from nncert_cli import cartpole
 from nncert_cli.equilibrium import find_equilibrium
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError, SpecError
 from nncert_cli.plant import make_plant
 from nncert_cli.policy import Quantiser, make_policy
 from nncert_cli.problem import Limits, Problem
@@ -129,7 +129,7 @@ def test_torch_engine_matches_numpy(quantised):
 
 def test_nonlinear_cartpole(case):
     spec = load_spec(case)
-    with pytest.raises(SpecError, match="simulator"):
+    with pytest.raises(ArgumentError, match="simulator"):
         closed_loop(spec.problem, plant="nonlinear", simulator=None)
     loop = closed_loop(spec.problem, plant="nonlinear", simulator="cartpole")
     lin = closed_loop(spec.problem)
@@ -176,7 +176,7 @@ def test_model_error_realisation_and_true_plant():
 def test_bad_inputs():
     plant = make_plant([[0.5]], [[1.0]], B_w=[[1.0]])
     prob = problem_of(plant, linear_policy([[-0.1]]))
-    with pytest.raises(SpecError, match="--plant"):
+    with pytest.raises(ArgumentError, match="^plant: "):
         closed_loop(prob, plant="analog")
     with pytest.raises(SpecError, match="attack sequence"):
         simulate(closed_loop(prob), np.zeros((10, 2)))

@@ -1,41 +1,54 @@
-"""`nncert attack`: a designed persistent attack, run through the real closed loop."""
+"""`nncert attack`: designed persistent attacks, run through the real closed loop, on every
+limited component (or the one --target names); the worst one decides."""
 
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import click
 import numpy as np
 from rich.table import Table
 
-from nncert_cli.attack import METHODS, T_DEFAULT, AttackResult, AttackSettings, attack, resolve_target
-from nncert_cli.cli.main import (
+from nncert_cli.attack import METHODS, T_DEFAULT, AttackResult, AttackSettings
+from nncert_cli.cli.app import (
     EXIT_FAIL,
     EXIT_OK,
-    emit_json,
-    main,
+    AliasedOption,
+    Stopwatch,
+    emit,
+    output_options,
     plant_option,
     resolve_spec,
     spec_argument,
-    stderr,
+    status,
+    stdout,
     target_option,
+    w_option,
 )
-from nncert_cli.cli.render import fmt
+from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
 from nncert_cli.errors import NNCertError
 from nncert_cli.plot import pyplot, save_figure
-from nncert_cli.report import limits_dict, schema, units
+from nncert_cli.report import attack_dict, schema, sweep_dict
 from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import Spec
+from nncert_cli.sweep import attack_targets, default_targets
+from nncert_cli.target import label, resolve_target
 
 
-@main.command(name="attack")
+@click.command(name="attack")
 @spec_argument
+@w_option
 @click.option(
-    "--w", "w", type=float, default=None, help="Attack level w_inf, in the spec's units (overrides attack.w_inf)."
+    "--horizon",
+    "horizon",
+    cls=AliasedOption,
+    hidden_aliases=("--T",),
+    type=click.IntRange(min=1),
+    default=T_DEFAULT,
+    show_default=True,
+    help="Horizon T: the sequence is w[0..T].",
 )
-@click.option("--T", "T", type=int, default=T_DEFAULT, show_default=True, help="Horizon: the sequence is w[0..T].")
 @click.option(
     "--method",
     type=click.Choice(METHODS),
@@ -48,100 +61,91 @@ from nncert_cli.spec import Spec
 @plant_option
 @click.option(
     "--pgd-steps",
-    type=int,
+    type=click.IntRange(min=0),
     default=AttackSettings.pgd_steps,
     show_default=True,
     help="Gradient steps of pgd (and of best's final stage).",
 )
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
+@output_options
 @click.option(
     "--plot",
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
-    help="Write the attack and the target over time (PNG/PDF/SVG).",
+    help="Write the worst attack and its target over time (PNG/PDF/SVG).",
 )
 @click.option(
     "--save-sequence",
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,
-    help="Write the sequence w[t] in spec units: .npy, or CSV (t, w[0], ...) otherwise.",
+    help="Write the worst attack's sequence w[t] in spec units: .npy, or CSV (t, w[0], ...) otherwise.",
 )
-def attack_cmd(spec, w, T, method, target, plant, pgd_steps, as_json, plot, save_sequence):
-    """Attack SPEC (default: the shipped cart-pole) at one level and report the target's peak.
+def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output, plot, save_sequence):
+    """Attack SPEC (default: the shipped cart-pole) at one level and report each target's peak.
 
-    Exit code 1 when the attack breaks a limit, 0 when it does not, 2 on bad input.
+    Exit code 1 when an attack breaks a limit, 0 when none does, 2 on bad input.
     """
     spec = resolve_spec(spec, w)
-    if T < 1:
-        raise NNCertError(f"--T: expected a positive integer, got {T}")
-    if pgd_steps < 0:
-        raise NNCertError(f"--pgd-steps: expected a nonnegative integer, got {pgd_steps}")
-    tgt = resolve_target(spec, target)
+    targets = [resolve_target(spec, target)] if target is not None else default_targets(spec.problem, spec.watch)
     loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
-    started = time.perf_counter()
-    result = attack(spec.problem, tgt, method, T=T, loop=loop, settings=AttackSettings(pgd_steps=pgd_steps))
-    elapsed = time.perf_counter() - started
-    doc = {"schema": schema("attack"), "spec": spec.name, **attack_dict(result, spec)}
+    clock = Stopwatch()
+    with status(f"{method} attack", total=len(targets)) as bar:
+
+        def progress(tgt, k, count):
+            bar.update(f"{method} attack on {label(tgt, spec.state_names)}", advance=1 if k else 0)
+
+        sweep = attack_targets(
+            spec.problem,
+            targets,
+            method,
+            T=horizon,
+            loop=loop,
+            settings=AttackSettings(pgd_steps=pgd_steps),
+            progress=progress,
+        )
+    doc = {"schema": schema("attack"), "spec": spec.name, **sweep_dict(sweep, spec, attack_dict)}
+    worst = sweep.worst_result
     if save_sequence is not None:
-        write_sequence(save_sequence, result.w / spec.scale)
+        write_sequence(save_sequence, worst.w / spec.scale)
     if plot is not None:
-        attack_plot(result, spec, plot)
-    if as_json:
-        emit_json(doc)
-    else:
-        stderr.print(attack_table(doc))
-        stderr.print(attack_summary(doc))
-    stderr.print(f"[dim]{method} attack, T = {T}, in {elapsed:.2f} s[/]")
-    sys.exit(EXIT_FAIL if result.violates else EXIT_OK)
+        attack_plot(worst, spec, plot)
 
+    def render():
+        stdout.print(attack_table(doc))
+        stdout.print(attack_summary(doc))
+        stdout.print(f"[dim]{method} attack, T = {horizon}, {len(targets)} target(s) in {clock.seconds:.2f} s[/]")
 
-def target_label(spec: Spec, target: tuple[str, int]) -> str:
-    signal, index = target
-    if signal == "x" and index < len(spec.state_names):
-        return spec.state_names[index]
-    return f"{signal}[{index}]"
-
-
-def attack_dict(result: AttackResult, spec: Spec) -> dict:
-    """The attack in spec units (u in policy units)."""
-    signal, index = result.target
-    unit = spec.unit_of(signal)
-    limit = limits_dict(spec)[signal][index]
-    return {
-        "method": result.method,
-        "plant": result.plant,
-        "w_inf": result.w_inf / spec.scale,
-        "T": result.T,
-        "target": {
-            "signal": signal,
-            "index": index,
-            "name": target_label(spec, result.target),
-            "limit": limit,
-            "equilibrium": result.equilibrium_value / unit,
-        },
-        "max_deviation": result.max_deviation / unit,
-        "max_from_equilibrium": result.max_from_equilibrium / unit,
-        "t_max": result.t_max,
-        "violates": result.violates,
-        "violations": list(result.violations),
-        "peaks": {s: np.asarray(result.peaks[s]) / spec.unit_of(s) for s in ("x", "y", "u")},
-        "limits": limits_dict(spec),
-        "candidates": [{"name": n, "max_deviation": v / unit} for n, v in result.candidates],
-        "K": result.K,
-        "units": units(spec),
-    }
+    emit(doc, as_json=as_json, output=output, render=render)
+    sys.exit(EXIT_FAIL if sweep.violates else EXIT_OK)
 
 
 def attack_table(doc: dict) -> Table:
-    """Key/value summary; for `best` (and pgd) one row per attack tried."""
-    tgt = doc["target"]
+    """One row per target (the strongest attack on it); for one target, one row per attack tried."""
     table = Table(title=f"nncert attack [{doc['method']}] {doc['spec']}", title_justify="left")
-    table.add_column("attack")
-    table.add_column(f"max |{tgt['name']}|", justify="right")
-    for cand in [c for c in doc["candidates"] if c["name"] != doc["method"]]:
-        table.add_row(cand["name"], fmt(cand["max_deviation"]))
-    style = "bold red" if doc["violates"] else "bold green"
-    table.add_row(f"[bold]{doc['method']}[/]", f"[{style}]{fmt(doc['max_deviation'])}[/]")
+    if len(doc["targets"]) == 1:
+        tgt = doc["target"]
+        table.add_column("attack")
+        table.add_column(f"max |{tgt['name']}|", justify="right")
+        table.add_column("limit", justify="right")
+        for cand in [c for c in doc["candidates"] if c["name"] != doc["method"]]:
+            table.add_row(cand["name"], fmt_against(cand["max_deviation"], tgt["limit"]), "")
+        style = "bold red" if doc["violates"] else "bold green"
+        peak = fmt_against(doc["max_deviation"], tgt["limit"])
+        table.add_row(f"[bold]{doc['method']}[/]", f"[{style}]{peak}[/]", fmt_limit(tgt["limit"]))
+        return table
+    for col in ("target", "max |.|", "limit", "peak / limit", "at step", "breaks"):
+        table.add_column(col, justify="left" if col in ("target", "breaks") else "right")
+    for entry in doc["targets"]:
+        tgt = entry["target"]
+        style = "bold red" if entry["violates"] else ""
+        name = f"[bold]{tgt['name']}[/]" if tgt["name"] == doc["worst"] else tgt["name"]
+        table.add_row(
+            name,
+            fmt_against(entry["max_deviation"], tgt["limit"]),
+            fmt_limit(tgt["limit"]),
+            fmt_against(entry["peak_to_limit"], 1.0),
+            str(entry["t_max"]),
+            f"[{style}]{', '.join(entry['violations']) or '-'}[/]" if style else "-",
+        )
     return table
 
 
@@ -149,10 +153,11 @@ def attack_summary(doc: dict) -> str:
     tgt = doc["target"]
     style = "bold red" if doc["violates"] else "bold green"
     verdict = "limit broken: " + ", ".join(doc["violations"]) if doc["violates"] else "no limit broken"
+    worst = f"worst of {len(doc['targets'])} targets: " if len(doc["targets"]) > 1 else ""
     return (
-        f"w_inf {fmt(doc['w_inf'])} ({doc['units']['name']}), T {doc['T']}, {doc['plant']} plant; "
-        f"peak of |{tgt['name']}| {fmt(doc['max_deviation'])} at step {doc['t_max']}, limit {fmt(tgt['limit'])}, "
-        f"equilibrium {fmt(tgt['equilibrium'])}: [{style}]{verdict}[/]"
+        f"w_inf {fmt(doc['w_inf'])} ({doc['units']['name']}), T {doc['T']}, {doc['plant']} plant; {worst}"
+        f"peak of |{tgt['name']}| {fmt_against(doc['max_deviation'], tgt['limit'])} at step {doc['t_max']}, "
+        f"limit {fmt_limit(tgt['limit'])}, equilibrium {fmt(tgt['equilibrium'])}: [{style}]{verdict}[/]"
     )
 
 
@@ -183,7 +188,7 @@ def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:
     if np.isfinite(limit):
         for sgn in (1, -1):
             ax_z.axhline(sgn * limit, color="k", ls="--", lw=0.8)
-    ax_z.set_ylabel(f"{target_label(spec, result.target)} ({spec.unit if signal != 'u' else 'policy units'})")
+    ax_z.set_ylabel(f"{label(result.target, spec.state_names)} ({spec.unit if signal != 'u' else 'policy units'})")
     ax_z.set_xlabel("step t")
     for ax in (ax_w, ax_z):
         ax.grid(alpha=0.3)

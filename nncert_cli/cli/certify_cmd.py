@@ -3,22 +3,32 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import click
 
 from nncert_cli.certify import prepare
-from nncert_cli.cli.main import EXIT_FAIL, EXIT_OK, emit_json, main, resolve_spec, spec_argument, stderr
+from nncert_cli.cli.app import (
+    EXIT_FAIL,
+    EXIT_OK,
+    LimitsType,
+    emit,
+    output_options,
+    resolve_spec,
+    spec_argument,
+    stdout,
+    w_option,
+)
 from nncert_cli.cli.render import certificate_summary, certificate_table
 from nncert_cli.methods import METHODS
 from nncert_cli.report import certificate_dict, schema
 
 
-@main.command()
+@click.command(name="certify")
 @spec_argument
-@click.option(
-    "--w", "w", type=float, default=None, help="Attack level w_inf, in the spec's units (overrides attack.w_inf)."
-)
-@click.option("--xlim", type=float, default=None, help="Limit on the watched component, in the spec's units.")
+@w_option
+@click.option("--xlim", type=LimitsType(single=True), default=None,
+              help="Limit on the watched component, in the spec's units.")
 @click.option(
     "--method",
     type=click.Choice(list(METHODS)),
@@ -26,8 +36,19 @@ from nncert_cli.report import certificate_dict, schema
     show_default=True,
     help="alg1: Algorithm 1 (box); support: support-function set; lemma1: Lipschitz baseline.",
 )
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
-def certify(spec, w, xlim, method, as_json):
+@output_options
+@click.option(
+    "--plot",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Write the certified set projected on two states, with attack trajectories (PNG/PDF/SVG).",
+)
+@click.option(
+    "--plot-states",
+    default=None,
+    help="The two states of --plot, e.g. theta,theta_dot or 2,3 (default: the watched state and the next).",
+)
+def command(spec, w, xlim, method, as_json, output, plot, plot_states):
     """Certify SPEC (default: the shipped cart-pole) at one attack level.
 
     Exit code 0 when certified, 1 when not certified or inconclusive, 2 on bad input.
@@ -36,12 +57,16 @@ def certify(spec, w, xlim, method, as_json):
     if xlim is not None:
         spec = spec.with_limit(xlim)
     cert = METHODS[method](spec.problem, prepare(spec.problem))
-    # A Lemma 1 "certificate" from a sampled gain is not a proof: it never exits 0.
-    proved = cert.certified
     doc = {"schema": schema("certify"), "spec": spec.name, **certificate_dict(cert, spec)}
-    if as_json:
-        emit_json(doc)
-    else:
-        stderr.print(certificate_table(doc, spec))
-        stderr.print(certificate_summary(doc, spec))
-    sys.exit(EXIT_OK if proved else EXIT_FAIL)
+    if plot is not None:
+        from nncert_cli.cli.set_plot import certified_set_plot
+
+        certified_set_plot(cert, spec, plot, plot_states)
+
+    def render():
+        stdout.print(certificate_table(doc, spec))
+        stdout.print(certificate_summary(doc, spec))
+
+    emit(doc, as_json=as_json, output=output, render=render)
+    # A Lemma 1 "certificate" from a sampled gain is not a proof: it never exits 0.
+    sys.exit(EXIT_OK if cert.certified else EXIT_FAIL)

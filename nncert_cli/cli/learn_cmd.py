@@ -9,7 +9,7 @@ import numpy as np
 from click.core import ParameterSource
 from rich.table import Table
 
-from nncert_cli.cli.main import emit_json, main, stderr
+from nncert_cli.cli.app import AliasedOption, emit, stdout
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.learn import (
@@ -27,12 +27,14 @@ from nncert_cli.learn import (
 from nncert_cli.report import schema
 
 SIMULATION_OPTIONS = ("episodes", "steps", "control", "control_scale", "x0_range")
+SHOWN = {"steps": "horizon"}  # parameter -> its option, where they differ
 
 
-@main.command()
+@click.command(name="learn")
 @click.option("--episodes", "-N", type=int, default=EPISODES, show_default=True,
               help="Episodes of the built-in nonlinear cart-pole.")
-@click.option("--steps", "-T", type=int, default=STEPS, show_default=True, help="Steps per episode.")
+@click.option("--horizon", "steps", cls=AliasedOption, hidden_aliases=("--steps", "-T"), type=int, default=STEPS,
+              show_default=True, help="Steps per episode (the horizon of each simulated trajectory).")
 @click.option("--control", type=click.Choice(CONTROLS), default="uniform", show_default=True,
               help="Distribution of the random force.")
 @click.option("--control-scale", type=float, default=CONTROL_SCALE, show_default=True,
@@ -49,16 +51,16 @@ SIMULATION_OPTIONS = ("episodes", "steps", "control", "control_scale", "x0_range
               help="Spec to take the limits, attack, policy and units from (default: the shipped cart-pole).")
 @click.option("--output", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="The learned spec to write (YAML).")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document (a summary) on stdout, nothing else.")
 @click.pass_context
-def learn(ctx, episodes, steps, control, control_scale, x0_range, seed, bootstrap, data, template, output, as_json):
+def command(ctx, episodes, steps, control, control_scale, x0_range, seed, bootstrap, data, template, output, as_json):
     """Learn (A0, B0) and Gamma = [Delta_A Delta_B] from data and write a spec (Figure 5a).
 
     The spec certifies the policy against x+ = A0 x + B0 u + d, |d| <= Gamma |[x; u]|, with
     every other command (`nncert bisect OUT.yaml`). Exit code 0, or 2 on bad input.
     """
     if data is not None:
-        given = [f"--{name.replace('_', '-')}" for name in SIMULATION_OPTIONS
+        given = [f"--{SHOWN.get(name, name).replace('_', '-')}" for name in SIMULATION_OPTIONS
                  if ctx.get_parameter_source(name) is not ParameterSource.DEFAULT]
         if given:
             raise NNCertError(f"{given[0]} is for the simulator: with --data the file fixes the episodes")
@@ -79,9 +81,8 @@ def learn(ctx, episodes, steps, control, control_scale, x0_range, seed, bootstra
         "Delta_A": model.Delta_A,
         "Delta_B": model.Delta_B,
     }
-    if as_json:
-        emit_json(summary)
-    stderr.print(learn_table(summary))
+    # -o is the learned spec here (this command's result), so the summary has no file of its own.
+    emit(summary, as_json=as_json, output=None, render=lambda: stdout.print(learn_table(summary)))
 
 
 def learn_table(doc: dict) -> Table:

@@ -1,44 +1,45 @@
-"""`nncert montecarlo`: i.i.d. random attacks over many steps, many trajectories in parallel."""
+"""`nncert montecarlo`: i.i.d. random attacks over many steps, many trajectories in parallel, on
+every limited component (or the one --target names); the worst one decides."""
 
 from __future__ import annotations
 
 import sys
-import time
 
 import click
-import numpy as np
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from nncert_cli.attack import resolve_target
-from nncert_cli.cli.attack_cmd import target_label
-from nncert_cli.cli.main import (
+from nncert_cli.cli.app import (
     EXIT_FAIL,
     EXIT_OK,
-    emit_json,
-    main,
+    Stopwatch,
+    emit,
+    output_options,
     plant_option,
     resolve_spec,
     spec_argument,
-    stderr,
+    status,
+    stdout,
     target_option,
+    w_option,
 )
-from nncert_cli.cli.render import fmt
-from nncert_cli.errors import NNCertError
-from nncert_cli.montecarlo import DISTS, STEPS_DEFAULT, TRAJECTORIES_DEFAULT, MonteCarloResult, montecarlo
-from nncert_cli.report import limits_dict, schema, units
+from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
+from nncert_cli.montecarlo import DISTS, STEPS_DEFAULT, TRAJECTORIES_DEFAULT
+from nncert_cli.report import montecarlo_dict, schema, sweep_dict
 from nncert_cli.simulate import closed_loop
-from nncert_cli.spec import Spec
+from nncert_cli.sweep import default_targets, montecarlo_targets
+from nncert_cli.target import label, resolve_target
 
-PROGRESS_MIN_STEPS = 200_000  # below this a run takes a fraction of a second: no bar
 
-
-@main.command(name="montecarlo")
+@click.command(name="montecarlo")
 @spec_argument
+@w_option
 @click.option(
-    "--w", "w", type=float, default=None, help="Attack level w_inf, in the spec's units (overrides attack.w_inf)."
+    "--steps",
+    type=click.IntRange(min=1),
+    default=STEPS_DEFAULT,
+    show_default=True,
+    help="Total steps, over all trajectories.",
 )
-@click.option("--steps", type=int, default=STEPS_DEFAULT, show_default=True, help="Total steps, over all trajectories.")
 @click.option(
     "--dist",
     type=click.Choice(DISTS),
@@ -46,100 +47,79 @@ PROGRESS_MIN_STEPS = 200_000  # below this a run takes a fraction of a second: n
     show_default=True,
     help="uniform in [-w, w], or random signs (+-w).",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the numpy generator.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the numpy generator.")
 @click.option(
     "--trajectories",
-    type=int,
+    type=click.IntRange(min=1),
     default=TRAJECTORIES_DEFAULT,
     show_default=True,
     help="At most this many trajectories side by side (each runs at least 1000 steps when --steps allows).",
 )
 @target_option("watch")
 @plant_option
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
-def montecarlo_cmd(spec, w, steps, dist, seed, trajectories, target, plant, as_json):
-    """Random attacks on SPEC (default: the shipped cart-pole): mean, std and max of the target.
+@output_options
+def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, output):
+    """Random attacks on SPEC (default: the shipped cart-pole): mean, std and max of each target.
 
     Exit code 1 when some step breaks a limit, 0 when none does, 2 on bad input.
     """
     spec = resolve_spec(spec, w)
-    for name, value, low in (("--steps", steps, 1), ("--trajectories", trajectories, 1), ("--seed", seed, 0)):
-        if value < low:
-            raise NNCertError(f"{name}: expected an integer >= {low}, got {value}")
-    tgt = resolve_target(spec, target)
+    targets = [resolve_target(spec, target)] if target is not None else default_targets(spec.problem, spec.watch)
     loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
-    started = time.perf_counter()
-    columns = (
-        TextColumn("montecarlo"),
-        BarColumn(),
-        TextColumn("{task.completed:,}/{task.total:,} steps"),
-        TimeRemainingColumn(),
-    )
-    show = stderr.is_terminal and steps >= PROGRESS_MIN_STEPS
-    with Progress(*columns, console=stderr, transient=True, disable=not show) as bar:
-        task = bar.add_task("montecarlo", total=steps)
-        result = montecarlo(
+    clock = Stopwatch()
+    with status("montecarlo", total=steps * len(targets)) as bar:
+        done = {"before": 0, "now": 0}
+
+        def on_target(tgt, k, count):
+            done["before"] = k * steps
+            bar.update(f"montecarlo on {label(tgt, spec.state_names)}")
+
+        def on_steps(n, total):
+            bar.update(advance=done["before"] + n - done["now"])
+            done["now"] = done["before"] + n
+
+        sweep = montecarlo_targets(
             spec.problem,
-            tgt,
+            targets,
             loop=loop,
             steps=steps,
             dist=dist,
             seed=seed,
             trajectories=trajectories,
-            progress=lambda done, total: bar.update(task, completed=done),
+            progress=on_target,
+            step_progress=on_steps,
         )
-    elapsed = time.perf_counter() - started
-    doc = {"schema": schema("montecarlo"), "spec": spec.name, **montecarlo_dict(result, spec)}
-    if as_json:
-        emit_json(doc)
-    else:
-        stderr.print(montecarlo_table(doc))
-        stderr.print(montecarlo_summary(doc))
-    stderr.print(
-        f"[dim]{result.steps:,} steps ({result.trajectories} trajectories x {result.horizon}) in {elapsed:.2f} s[/]"
-    )
-    sys.exit(EXIT_FAIL if result.violates else EXIT_OK)
+    doc = {"schema": schema("montecarlo"), "spec": spec.name, **sweep_dict(sweep, spec, montecarlo_dict)}
+    worst = sweep.worst_result
 
+    def render():
+        stdout.print(montecarlo_table(doc))
+        stdout.print(montecarlo_summary(doc))
+        stdout.print(
+            f"[dim]{worst.steps:,} steps ({worst.trajectories} trajectories x {worst.horizon}) "
+            f"x {len(targets)} target(s) in {clock.seconds:.2f} s[/]"
+        )
 
-def montecarlo_dict(result: MonteCarloResult, spec: Spec) -> dict:
-    """The run in spec units (u in policy units); no timings, so the same seed gives the same JSON."""
-    signal, index = result.target
-    unit = spec.unit_of(signal)
-    return {
-        "dist": result.dist,
-        "plant": result.plant,
-        "w_inf": result.w_inf / spec.scale,
-        "seed": result.seed,
-        "steps": result.steps,
-        "trajectories": result.trajectories,
-        "horizon": result.horizon,
-        "target": {
-            "signal": signal,
-            "index": index,
-            "name": target_label(spec, result.target),
-            "limit": limits_dict(spec)[signal][index],
-            "equilibrium": result.equilibrium_value / unit,
-        },
-        "mean": result.mean / unit,
-        "std": result.std / unit,
-        "max_abs": result.max_abs / unit,
-        "t_max": result.t_max,
-        "violates": result.violates,
-        "violations": list(result.violations),
-        "peaks": {s: np.asarray(result.peaks[s]) / spec.unit_of(s) for s in ("x", "y", "u")},
-        "limits": limits_dict(spec),
-        "units": units(spec),
-    }
+    emit(doc, as_json=as_json, output=output, render=render)
+    sys.exit(EXIT_FAIL if sweep.violates else EXIT_OK)
 
 
 def montecarlo_table(doc: dict) -> Table:
-    tgt = doc["target"]
     table = Table(title=f"nncert montecarlo [{doc['dist']}] {doc['spec']}", title_justify="left")
     for col in ("signal", "mean", "std", "max |.|", "limit", "steps"):
         table.add_column(col, justify="right")
-    table.add_row(
-        tgt["name"], fmt(doc["mean"]), fmt(doc["std"]), fmt(doc["max_abs"]), fmt(tgt["limit"]), f"{doc['steps']:,}"
-    )
+    for entry in doc["targets"]:
+        tgt = entry["target"]
+        name = f"[bold]{tgt['name']}[/]" if len(doc["targets"]) > 1 and tgt["name"] == doc["worst"] else tgt["name"]
+        peak = fmt_against(entry["max_abs"], tgt["limit"])
+        table.add_row(
+            name,
+            fmt(entry["mean"]),
+            fmt(entry["std"]),
+            f"[bold red]{peak}[/]" if entry["violates"] else peak,
+            fmt_limit(tgt["limit"]),
+            f"{doc['steps']:,}",
+        )
     return table
 
 
@@ -151,5 +131,5 @@ def montecarlo_summary(doc: dict) -> str:
     )
     return (
         f"w_inf {fmt(doc['w_inf'])} ({doc['units']['name']}), {doc['dist']}, {doc['plant']} plant, seed "
-        f"{doc['seed']}, equilibrium {fmt(doc['target']['equilibrium'])}: {verdict}"
+        f"{doc['seed']}, equilibrium of {doc['target']['name']} {fmt(doc['target']['equilibrium'])}: {verdict}"
     )

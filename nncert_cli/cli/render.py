@@ -1,4 +1,8 @@
-"""Rich tables for people (always on stderr; stdout is kept for results)."""
+"""Numbers and tables for people (on stdout; with --json the document replaces them).
+
+A number compared with a limit is printed with the digits that decide the comparison: a peak of
+49.998 against a limit of 50 reads '49.998', never '50' (which would read as touching it).
+"""
 
 from __future__ import annotations
 
@@ -8,22 +12,50 @@ from rich.table import Table
 from nncert_cli.spec import Spec
 
 STATUS_STYLE = {"certified": "bold green", "not_certified": "bold red", "inconclusive": "bold yellow"}
+DIGITS = 4  # significant digits of a number that decides nothing
 
 
-def fmt(value) -> str:
+def fmt(value, digits: int = DIGITS) -> str:
     if value is None:
         return "-"
     v = float(value)
     if not np.isfinite(v):
+        return "inf" if v == np.inf else "-"
+    return f"{v:.{digits}g}"
+
+
+def fmt_limit(value) -> str:
+    """A limit as the user wrote it (the shortest text that reads back as the same float);
+    '-' where there is none (inf or None)."""
+    if value is None or not np.isfinite(float(value)):
         return "-"
-    return f"{v:.4g}"
+    text = repr(float(value))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def fmt_against(value, limit) -> str:
+    """`value` with as many significant digits as it takes for the printed value to compare
+    with the limit as the numbers do (<, = or >), at least DIGITS, at most 17; the limit is
+    printed exactly (fmt_limit)."""
+    if value is None or limit is None:
+        return fmt(value)
+    v, lim = float(value), float(limit)
+    if not (np.isfinite(v) and np.isfinite(lim)):
+        return fmt(v)
+    for digits in range(DIGITS, 18):
+        text = fmt(v, digits)
+        if np.sign(float(text) - lim) == np.sign(v - lim):
+            return text
+    return fmt(v, 17)
 
 
 def certificate_table(doc: dict, spec: Spec) -> Table:
-    """The certify table: each bound against its limit, and the equilibrium."""
+    """The certify table: each bound against its limit, and the equilibrium. Where nothing was
+    certified the numbers are the last iterate's, and the column says so: they bound nothing."""
+    proved = doc["status"] == "certified"
     table = Table()
     table.add_column("signal")
-    table.add_column("bound", justify="right")
+    table.add_column("bound" if proved else "last iterate", justify="right")
     table.add_column("limit", justify="right")
     table.add_column("equilibrium", justify="right")
     eq_x = doc["equilibrium"]["x"]
@@ -31,9 +63,11 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
         for i, (b, lim) in enumerate(zip(doc["bounds"][signal], doc["limits"][signal])):
             name = spec.state_names[i] if signal == "x" else f"{signal}[{i}]"
             star = fmt(eq_x[i]) if signal == "x" else (fmt(doc["equilibrium"]["u"][i]) if signal == "u" else "")
-            over = lim is not None and b is not None and np.isfinite(lim) and b > lim
-            style = "red" if over else ("green" if lim is not None and np.isfinite(lim) else "")
-            table.add_row(name, f"[{style}]{fmt(b)}[/]" if style else fmt(b), fmt(lim), star)
+            limited = lim is not None and np.isfinite(lim)
+            over = limited and b is not None and b > lim
+            style = "red" if over else ("green" if limited and proved else "")
+            text = fmt_against(b, lim) if limited else fmt(b)
+            table.add_row(name, f"[{style}]{text}[/]" if style else text, fmt_limit(lim), star)
     return table
 
 
@@ -41,11 +75,14 @@ def certificate_summary(doc: dict, spec: Spec) -> str:
     """The lines printed under the certify table: verdict, iteration, linear part, units."""
     status = doc["status"]
     K = np.array2string(np.asarray(doc["K"], dtype=float), precision=4) if doc["K"] is not None else "-"
-    return (
-        f"{spec.name}, method {doc['method']}, w_inf = {fmt(doc['w_inf'])} ({spec.unit})\n"
-        f"status [{STATUS_STYLE.get(status, '')}]{status}[/] ({doc['reason']}), {doc['iterations']} iteration(s)\n"
-        f"K = {K}, rho(A + B K C) = {fmt(doc['rho'])}\n"
-        f"units: x, y, w in {spec.unit}; u in the policy's output units"
-        + ("" if any(v is not None for s in ("x", "y", "u") for v in doc["limits"][s])
-           else "\nno limits in the spec: this certifies the bounds above, nothing more")
-    )
+    lines = [
+        f"{spec.name}, method {doc['method']}, w_inf = {fmt(doc['w_inf'])} ({spec.unit})",
+        f"status [{STATUS_STYLE.get(status, '')}]{status}[/] ({doc['reason']}), {doc['iterations']} iteration(s)",
+        f"K = {K}, rho(A + B K C) = {fmt(doc['rho'])}",
+        f"units: x, y, w in {spec.unit}; u in the policy's output units",
+    ]
+    if status != "certified":
+        lines.append("no bound holds: the numbers are the last iterate's, not a certificate")
+    if not any(v is not None for s in ("x", "y", "u") for v in doc["limits"][s]):
+        lines.append("no limits in the spec: this certifies the bounds above, nothing more")
+    return "\n".join(lines)

@@ -1,0 +1,96 @@
+"""Overflow on valid input (issue 11): a stable plant with entries of 1e200, and a policy with
+weights of 1e200. Each is `inconclusive` with a reason (or exit 2 where nothing can be built on
+it, as the sign attack on an infinite K), never exit 3, and never a numpy warning."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import relu_policy, write_case
+
+from nncert_cli.attack import attack
+from nncert_cli.errors import NumericError
+from nncert_cli.methods import METHODS
+from nncert_cli.spec import load_spec
+from nncert_cli.transfer import TailBoundError, loop_response, spectral_radius
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def huge_plant_case(tmp_path: Path) -> Path:
+    """x0 <- 1e200 x1 <- 1e200 x2: triangular, so stable (rho 0.5), but A^2 holds 1e400."""
+    A = 0.5 * np.eye(4)
+    A[0, 1] = A[1, 2] = 1e200
+    return write_case(tmp_path / "plant", spec={"plant": {"A": A.tolist(), "B": [0.0, 0.0, 0.0, 1.0]}},
+                      K=np.zeros((1, 4)))
+
+
+def huge_policy_case(tmp_path: Path) -> Path:
+    """Both layers scaled by 1e200: the network's Jacobian (and so K_d) is 1e400 = inf."""
+    state = relu_policy()
+    state["0.weight"] *= 1e200
+    state["2.weight"] *= 1e200
+    return write_case(tmp_path / "policy", state_dict=state)
+
+
+def test_overflowing_powers_raise_the_tail_bound_error_not_linalg(tmp_path):
+    plant = load_spec(huge_plant_case(tmp_path)).plant
+    assert spectral_radius(plant.A) == pytest.approx(0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(TailBoundError, match="overflow float64"):
+            loop_response(plant, np.zeros((1, 4)))
+
+
+def test_spectral_radius_of_an_overflowed_matrix_is_inf():
+    assert spectral_radius(np.array([[np.inf, 0.0], [0.0, 0.5]])) == np.inf
+    assert spectral_radius(np.array([[np.nan]])) == np.inf
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+@pytest.mark.parametrize("which", ["plant", "policy"])
+def test_library_gives_inconclusive_with_a_reason_and_no_warning(which, method, tmp_path):
+    spec = load_spec((huge_plant_case if which == "plant" else huge_policy_case)(tmp_path))
+    from nncert_cli.certify import prepare
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy RuntimeWarning fails the test
+        cert = METHODS[method](spec.problem, prepare(spec.problem))
+    assert cert.status == "inconclusive" and not cert.certified
+    assert "overflow" in cert.reason, cert.reason
+
+
+def test_sign_attack_on_an_infinite_k_is_an_input_error(tmp_path):
+    spec = load_spec(huge_policy_case(tmp_path))
+    with pytest.raises(NumericError, match="overflows float64"):
+        attack(spec.problem, spec.watch, "sign")
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+@pytest.mark.parametrize("which", ["plant", "policy"])
+def test_cli_certify_json_is_inconclusive_with_nothing_on_stderr(which, method, tmp_path):
+    case = (huge_plant_case if which == "plant" else huge_policy_case)(tmp_path)
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run(
+        [sys.executable, "-W", "error::RuntimeWarning", "-m", "nncert_cli", "certify", str(case), "--json",
+         "--method", method],
+        capture_output=True, text=True, env=env, timeout=120,
+    )
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr == ""
+    doc = json.loads(proc.stdout)
+    assert doc["status"] == "inconclusive" and "overflow" in doc["reason"]
+
+
+def test_cli_attack_on_an_infinite_k_exits_2_in_one_line(cli, tmp_path):
+    result = cli("attack", huge_policy_case(tmp_path), "--json")
+    assert result.exit_code == 2 and result.stdout == ""
+    message = result.stderr.strip()
+    assert "\n" not in message and message.startswith("Error: ") and "float64" in message

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from nncert_cli.errors import ArgumentError, SpecError, require_file
+from nncert_cli.errors import ArgumentError, PolicyError, SpecError, require_file
 from nncert_cli.plant import Plant, as_matrix, make_plant
 from nncert_cli.policy import Policy, Quantiser, make_policy
 from nncert_cli.policy_io import read_layers
@@ -43,6 +43,7 @@ _TOP = {
 _PLANT = {"state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw"}
 _POLICY = {"file", "input", "output", "K_d"}
 SIMULATORS = ("cartpole",)
+IN_MEMORY = Path("<in-memory policy>")  # Spec.policy_file of a policy given as arrays, not a file
 
 
 @dataclass(frozen=True)
@@ -151,9 +152,12 @@ def read_spec_yaml(path: str | Path):
     return raw
 
 
-def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
-    """Build a Spec from parsed YAML; the policy file is resolved against base_dir."""
-    _mapping("spec", raw, _TOP, required={"plant", "policy"})
+def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, layers: list | None = None) -> Spec:
+    """Build a Spec from parsed YAML; the policy file is resolved against base_dir.
+
+    layers: the network's affine layers [(W, b), ...] in memory, instead of `policy.file` (which
+    is then optional, and not read); the spec's policy input/output maps still apply."""
+    _mapping("spec", raw, _TOP, required={"plant"} if layers is not None else {"plant", "policy"})
     version = raw.get("nncert", SCHEMA)
     if isinstance(version, bool) or version != SCHEMA:
         raise SpecError(f"nncert: unsupported spec format version {version!r} (this nncert reads {SCHEMA})")
@@ -175,9 +179,13 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
     w_inf = _nonneg("attack.w_inf", attack.get("w_inf", 0.0)) * scale
     watch = _watch(raw.get("watch"), limits, state_names, plant)
 
-    policy_raw = _mapping("policy", raw["policy"], _POLICY, required={"file"})
-    policy_file = Path(base_dir) / _string("policy.file", policy_raw["file"])
-    policy = _policy(policy_raw, policy_file, plant)
+    if layers is None:
+        policy_raw = _mapping("policy", raw["policy"], _POLICY, required={"file"})
+        policy_file = Path(base_dir) / _string("policy.file", policy_raw["file"])
+    else:
+        policy_raw = _mapping("policy", raw.get("policy", {}), _POLICY)
+        policy_file = IN_MEMORY
+    policy = _policy(policy_raw, policy_file, plant, layers)
     K_d = None
     if "K_d" in policy_raw:
         K_d = as_matrix("policy.K_d", policy_raw["K_d"])
@@ -219,8 +227,14 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
     )
 
 
-def _policy(raw: dict, policy_file: Path, plant: Plant) -> Policy:
-    layers = read_layers(policy_file, n_in=plant.p, n_out=plant.m)
+def _policy(raw: dict, policy_file: Path, plant: Plant, layers: list | None = None) -> Policy:
+    if layers is None:
+        layers = read_layers(policy_file, n_in=plant.p, n_out=plant.m)
+    elif layers[0][0].shape[1] != plant.p or layers[-1][0].shape[0] != plant.m:
+        raise PolicyError(
+            f"policy: the network maps {layers[0][0].shape[1]} inputs to {layers[-1][0].shape[0]} outputs, "
+            f"the spec's y has {plant.p} and u has {plant.m}"
+        )
     inp = _mapping("policy.input", raw.get("input", {}), {"offset", "scale"})
     out = _mapping("policy.output", raw.get("output", {}), {"scale", "clip", "quantise"})
     offset = _vector("policy.input.offset", inp["offset"], plant.p) if "offset" in inp else None

@@ -159,15 +159,18 @@ class Status:
     def __init__(self, progress: Progress | None, task):
         self._progress, self._task = progress, task
 
-    def update(self, description: str | None = None, *, advance: float = 0.0, total: float | None = None) -> None:
+    def update(
+        self,
+        description: str | None = None,
+        *,
+        advance: float = 0.0,
+        total: float | None = None,
+        completed: float | None = None,
+    ) -> None:
         if self._progress is None:
             return
-        kwargs = {"advance": advance}
-        if description is not None:
-            kwargs["description"] = description
-        if total is not None:
-            kwargs["total"] = total
-        self._progress.update(self._task, **kwargs)
+        fields = {"description": description, "total": total, "completed": completed}
+        self._progress.update(self._task, advance=advance, **{k: v for k, v in fields.items() if v is not None})
 
 
 @contextmanager

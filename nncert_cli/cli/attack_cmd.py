@@ -10,6 +10,7 @@ import click
 import numpy as np
 from rich.table import Table
 
+from nncert_cli import api
 from nncert_cli.attack import METHODS, T_DEFAULT, AttackResult, AttackSettings
 from nncert_cli.cli.app import (
     EXIT_FAIL,
@@ -29,11 +30,8 @@ from nncert_cli.cli.app import (
 from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
 from nncert_cli.errors import NNCertError
 from nncert_cli.plot import pyplot, save_figure
-from nncert_cli.report import attack_dict, schema, sweep_dict
-from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import Spec
-from nncert_cli.sweep import attack_targets, default_targets
-from nncert_cli.target import label, resolve_target
+from nncert_cli.target import label
 
 
 @click.command(name="attack")
@@ -85,24 +83,17 @@ def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output,
     Exit code 1 when an attack breaks a limit, 0 when none does, 2 on bad input.
     """
     spec = resolve_spec(spec, w)
-    targets = [resolve_target(spec, target)] if target is not None else default_targets(spec.problem, spec.watch)
-    loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
     clock = Stopwatch()
-    with status(f"{method} attack", total=len(targets)) as bar:
+    with status(f"{method} attack") as bar:
 
         def progress(tgt, k, count):
-            bar.update(f"{method} attack on {label(tgt, spec.state_names)}", advance=1 if k else 0)
+            bar.update(f"{method} attack on {label(tgt, spec.state_names)} ({k + 1}/{count})")
 
-        sweep = attack_targets(
-            spec.problem,
-            targets,
-            method,
-            T=horizon,
-            loop=loop,
-            settings=AttackSettings(pgd_steps=pgd_steps),
-            progress=progress,
+        result = api.attack(
+            spec, method=method, target=target, horizon=horizon, plant=plant, pgd_steps=pgd_steps, progress=progress
         )
-    doc = {"schema": schema("attack"), "spec": spec.name, **sweep_dict(sweep, spec, attack_dict)}
+    doc, sweep = result.to_dict(), result.sweep
+    targets = sweep.targets
     worst = sweep.worst_result
     if save_sequence is not None:
         write_sequence(save_sequence, worst.w / spec.scale)

@@ -7,11 +7,11 @@ from pathlib import Path
 import click
 from rich.table import Table
 
+from nncert_cli import api
 from nncert_cli.cli.app import LimitsType, Stopwatch, emit, output_options, resolve_spec, spec_argument, status, stdout
 from nncert_cli.cli.render import fmt
-from nncert_cli.levels import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS, level_sweep
+from nncert_cli.levels import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
 from nncert_cli.methods import parse_methods
-from nncert_cli.report import schema, units
 
 
 class MethodsType(click.ParamType):
@@ -79,15 +79,9 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
             level = "" if w is None else f" at w = {fmt(w)}"
             bar.update(f"{name}, limit {fmt(x_lim)}{level}")
 
-        results = level_sweep(spec, xlim, names, rel_tol=tol, tune=tune_k, mc_steps=mc_steps, progress=progress)
-    doc = {
-        "schema": schema("bisect"),
-        "spec": spec.name,
-        "watch": spec.watch_label(),
-        "units": units(spec),
-        "rel_tol": tol,
-        "results": results,
-    }
+        doc = api.bisect(
+            spec, xlim, methods=names, tol=tol, tune_k=tune_k, mc_steps=mc_steps, progress=progress
+        ).to_dict()
     if plot is not None:
         bisect_plot(doc, names, spec, plot)
 

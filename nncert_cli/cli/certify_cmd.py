@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from nncert_cli.certify import prepare
+from nncert_cli import api
 from nncert_cli.cli.app import (
     EXIT_FAIL,
     EXIT_OK,
@@ -21,7 +21,6 @@ from nncert_cli.cli.app import (
 )
 from nncert_cli.cli.render import certificate_summary, certificate_table
 from nncert_cli.methods import METHODS
-from nncert_cli.report import certificate_dict, schema
 
 
 @click.command(name="certify")
@@ -53,15 +52,12 @@ def command(spec, w, xlim, method, as_json, output, plot, plot_states):
 
     Exit code 0 when certified, 1 when not certified or inconclusive, 2 on bad input.
     """
-    spec = resolve_spec(spec, w)
-    if xlim is not None:
-        spec = spec.with_limit(xlim)
-    cert = METHODS[method](spec.problem, prepare(spec.problem))
-    doc = {"schema": schema("certify"), "spec": spec.name, **certificate_dict(cert, spec)}
+    result = api.certify(resolve_spec(spec, w), method=method, xlim=xlim)
+    spec, doc = result.spec, result.to_dict()
     if plot is not None:
         from nncert_cli.cli.set_plot import certified_set_plot
 
-        certified_set_plot(cert, spec, plot, plot_states)
+        certified_set_plot(result.certificate, spec, plot, plot_states)
 
     def render():
         stdout.print(certificate_table(doc, spec))
@@ -69,4 +65,4 @@ def command(spec, w, xlim, method, as_json, output, plot, plot_states):
 
     emit(doc, as_json=as_json, output=output, render=render)
     # A Lemma 1 "certificate" from a sampled gain is not a proof: it never exits 0.
-    sys.exit(EXIT_OK if cert.certified else EXIT_FAIL)
+    sys.exit(EXIT_OK if result.certified else EXIT_FAIL)

@@ -8,6 +8,7 @@ import sys
 import click
 from rich.table import Table
 
+from nncert_cli import api
 from nncert_cli.cli.app import (
     EXIT_FAIL,
     EXIT_OK,
@@ -24,10 +25,7 @@ from nncert_cli.cli.app import (
 )
 from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
 from nncert_cli.montecarlo import DISTS, STEPS_DEFAULT, TRAJECTORIES_DEFAULT
-from nncert_cli.report import montecarlo_dict, schema, sweep_dict
-from nncert_cli.simulate import closed_loop
-from nncert_cli.sweep import default_targets, montecarlo_targets
-from nncert_cli.target import label, resolve_target
+from nncert_cli.target import label
 
 
 @click.command(name="montecarlo")
@@ -64,33 +62,28 @@ def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, ou
     Exit code 1 when some step breaks a limit, 0 when none does, 2 on bad input.
     """
     spec = resolve_spec(spec, w)
-    targets = [resolve_target(spec, target)] if target is not None else default_targets(spec.problem, spec.watch)
-    loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
     clock = Stopwatch()
-    with status("montecarlo", total=steps * len(targets)) as bar:
-        done = {"before": 0, "now": 0}
+    with status("montecarlo", total=steps) as bar:
 
         def on_target(tgt, k, count):
-            done["before"] = k * steps
-            bar.update(f"montecarlo on {label(tgt, spec.state_names)}")
+            bar.update(f"montecarlo on {label(tgt, spec.state_names)} ({k + 1}/{count})", total=steps, completed=0)
 
         def on_steps(n, total):
-            bar.update(advance=done["before"] + n - done["now"])
-            done["now"] = done["before"] + n
+            bar.update(completed=n)
 
-        sweep = montecarlo_targets(
-            spec.problem,
-            targets,
-            loop=loop,
+        result = api.montecarlo(
+            spec,
             steps=steps,
             dist=dist,
             seed=seed,
             trajectories=trajectories,
+            target=target,
+            plant=plant,
             progress=on_target,
             step_progress=on_steps,
         )
-    doc = {"schema": schema("montecarlo"), "spec": spec.name, **sweep_dict(sweep, spec, montecarlo_dict)}
-    worst = sweep.worst_result
+    doc = result.to_dict()
+    targets, worst = result.sweep.targets, result.sweep.worst_result
 
     def render():
         stdout.print(montecarlo_table(doc))
@@ -101,7 +94,7 @@ def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, ou
         )
 
     emit(doc, as_json=as_json, output=output, render=render)
-    sys.exit(EXIT_FAIL if sweep.violates else EXIT_OK)
+    sys.exit(EXIT_FAIL if result.violates else EXIT_OK)
 
 
 def montecarlo_table(doc: dict) -> Table:

@@ -1,0 +1,336 @@
+"""The front door (`import nncert`): every command as one call, in the spec's units.
+
+    import nncert
+    cert = nncert.certify("specs/cartpole.yaml", w=1.0)          # or a Spec, or a dict
+    cert.status, cert.bounds["x"]                                 # spec units, as the CLI prints
+    cert.to_dict() == json.loads(`nncert certify ... --json`)     # the same document
+
+Each function takes the spec as a path, a loaded Spec or a dict (parsed YAML; a policy file in
+it is resolved against the working directory), and optionally the policy in memory: a torch
+`nn.Sequential` of Linear and ReLU layers, or a list of weight pairs [(W, b), ...] with a ReLU
+between consecutive pairs. The spec's policy input/output maps (scale, clip, quantise) apply to
+it as they would to the file. The CLI calls these same functions, so `.to_dict()` is, field
+for field, what `--json` prints.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nncert_cli.attack import T_DEFAULT, AttackSettings
+from nncert_cli.certify import prepare
+from nncert_cli.errors import ArgumentError, PolicyError
+from nncert_cli.levels import LevelProgress, level_sweep
+from nncert_cli.methods import METHODS
+from nncert_cli.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
+from nncert_cli.problem import Certificate
+from nncert_cli.report import attack_dict, certificate_dict, clean, montecarlo_dict, schema, sweep_dict, units
+from nncert_cli.simulate import closed_loop
+from nncert_cli.spec import Spec, default_spec_path, read_spec_yaml, spec_from_dict
+from nncert_cli.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
+from nncert_cli.target import Target, resolve_target
+
+SpecLike = str | Path | Spec | Mapping | None
+Layers = list[tuple[np.ndarray, np.ndarray]]
+
+
+def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: float | None = None) -> Spec:
+    """A checked Spec from a path, a Spec or a dict (None: the shipped cart-pole); `policy` in
+    memory replaces the spec's policy file; w and xlim (spec units) override the YAML."""
+    if spec is None:
+        spec = default_spec_path()
+    if isinstance(spec, Spec) and policy is not None:
+        if spec.path is None:
+            raise ArgumentError("policy", "a Spec built from a dict cannot take another policy: pass the dict")
+        spec = spec.path
+    if isinstance(spec, Spec):
+        loaded = spec
+    elif isinstance(spec, (str, Path, Mapping)):
+        is_file = isinstance(spec, (str, Path))
+        raw = read_spec_yaml(spec) if is_file else dict(spec)
+        loaded = spec_from_dict(
+            raw,
+            base_dir=Path(spec).parent if is_file else Path.cwd(),
+            path=Path(spec) if is_file else None,
+            layers=policy_layers(policy) if policy is not None else None,
+        )
+    else:
+        raise ArgumentError("spec", f"expected a path, a Spec or a dict, got {type(spec).__name__}")
+    if w is not None:
+        loaded = loaded.with_w(w)
+    if xlim is not None:
+        loaded = loaded.with_limit(xlim)
+    return loaded
+
+
+def policy_layers(policy) -> Layers:
+    """[(W, b), ...] (float64 copies) of an nn.Sequential of Linear/ReLU layers or of a list of
+    (W, b) pairs, a ReLU between consecutive pairs. PolicyError names what does not fit."""
+    try:
+        import torch.nn as nn
+    except ImportError:  # pragma: no cover - torch is a core dependency
+        nn = None
+    if nn is not None and isinstance(policy, nn.Module):
+        return _module_layers(policy, nn)
+    if isinstance(policy, (str, bytes)) or not isinstance(policy, Sequence) or not policy:
+        raise PolicyError(
+            f"policy: expected an nn.Sequential or a non-empty list of (W, b) pairs, got {type(policy).__name__}"
+        )
+    layers = []
+    for k, pair in enumerate(policy):
+        if not (isinstance(pair, (tuple, list)) and len(pair) == 2):
+            raise PolicyError(f"policy[{k}]: expected a pair (W, b)")
+        W, b = (_array(f"policy[{k}].{n}", v) for n, v in zip(("W", "b"), pair))
+        layers.append((W, b))
+    return _checked(layers, "policy")
+
+
+def _module_layers(module, nn) -> Layers:
+    children = list(module.children()) if isinstance(module, nn.Sequential) else [module]
+    layers, expect_linear = [], True
+    for k, child in enumerate(children):
+        if isinstance(child, nn.Linear) and expect_linear:
+            bias = child.bias if child.bias is not None else None
+            W = _array(f"policy[{k}].weight", child.weight)
+            b = _array(f"policy[{k}].bias", bias) if bias is not None else np.zeros(W.shape[0])
+            layers.append((W, b))
+            expect_linear = False
+        elif isinstance(child, nn.ReLU) and not expect_linear:
+            expect_linear = True
+        else:
+            want = "Linear" if expect_linear else "ReLU"
+            raise PolicyError(
+                f"policy[{k}]: expected {want}, got {type(child).__name__} "
+                "(nncert reads nn.Sequential(Linear, ReLU, ..., Linear))"
+            )
+    if not layers or expect_linear:
+        raise PolicyError("policy: expected nn.Sequential(Linear, ReLU, ..., Linear), ending with a Linear layer")
+    return _checked(layers, "policy")
+
+
+def _array(field: str, value) -> np.ndarray:
+    if hasattr(value, "detach"):
+        value = value.detach().to("cpu").double().numpy()
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PolicyError(f"{field}: expected an array of numbers") from None
+    if not np.all(np.isfinite(arr)):
+        raise PolicyError(f"{field}: has NaN or infinite entries")
+    return arr
+
+
+def _checked(layers: Layers, field: str) -> Layers:
+    for k, (W, b) in enumerate(layers):
+        if W.ndim != 2:
+            raise PolicyError(f"{field}[{k}]: W has shape {W.shape}, expected a 2-D weight (outputs x inputs)")
+        if b.shape != (W.shape[0],):
+            raise PolicyError(f"{field}[{k}]: b has shape {b.shape}, expected ({W.shape[0]},) to match W")
+        if k and W.shape[1] != layers[k - 1][0].shape[0]:
+            raise PolicyError(
+                f"{field}[{k}]: takes {W.shape[1]} inputs but layer {k - 1} gives {layers[k - 1][0].shape[0]}"
+            )
+    return layers
+
+
+# ------------------------------------------------------------------------------------ results
+@dataclass(frozen=True)
+class CertifyResult:
+    """One certificate; attributes in spec units (u in policy units), `certificate` physical."""
+
+    spec: Spec
+    certificate: Certificate
+
+    def to_dict(self) -> dict:
+        doc = certificate_dict(self.certificate, self.spec)
+        return clean({"schema": schema("certify"), "spec": self.spec.name, **doc})
+
+    @property
+    def status(self) -> str:
+        return self.to_dict()["status"]
+
+    @property
+    def reason(self) -> str:
+        return self.to_dict()["reason"]
+
+    @property
+    def certified(self) -> bool:
+        """A proof: 'certified' by a sound method (a sampled-gain Lemma 1 never is)."""
+        return self.certificate.certified
+
+    @property
+    def bounds(self) -> dict[str, np.ndarray]:
+        """|x|, |y|, |u| <= these for all time when certified; the last iterate otherwise."""
+        return {k: np.asarray(v, dtype=np.float64) for k, v in self.to_dict()["bounds"].items()}
+
+    @property
+    def w_inf(self) -> float:
+        return self.certificate.w_inf / self.spec.scale
+
+
+@dataclass(frozen=True)
+class BisectResult:
+    """Per limit: each certifier's largest certified level, each attack's smallest breaking one."""
+
+    spec: Spec
+    rel_tol: float
+    results: list[dict]
+
+    def to_dict(self) -> dict:
+        return clean(
+            {
+                "schema": schema("bisect"),
+                "spec": self.spec.name,
+                "watch": self.spec.watch_label(),
+                "units": units(self.spec),
+                "rel_tol": self.rel_tol,
+                "results": self.results,
+            }
+        )
+
+    def w_star(self, method: str) -> list[float | None]:
+        """The method's level per limit (w* of a certifier, w_break of an attack), spec units."""
+        key = "w_star" if method in METHODS else "w_break"
+        return [r["methods"][method][key] for r in self.to_dict()["results"]]
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """Attacks or Monte Carlo runs, one per target; the top level describes the worst target."""
+
+    spec: Spec
+    sweep: Sweep
+    kind: str  # 'attack' or 'montecarlo'
+
+    def to_dict(self) -> dict:
+        one = attack_dict if self.kind == "attack" else montecarlo_dict
+        return clean({"schema": schema(self.kind), "spec": self.spec.name, **sweep_dict(self.sweep, self.spec, one)})
+
+    @property
+    def violates(self) -> bool:
+        return self.sweep.violates
+
+    @property
+    def violations(self) -> tuple[str, ...]:
+        return self.sweep.violations
+
+    @property
+    def worst(self) -> str:
+        return self.to_dict()["worst"]
+
+    @property
+    def peak(self) -> float:
+        """The worst target's max |z| over the run, spec units."""
+        doc = self.to_dict()
+        return doc["max_deviation"] if self.kind == "attack" else doc["max_abs"]
+
+
+# ---------------------------------------------------------------------------------- commands
+def certify(
+    spec: SpecLike = None, *, w: float | None = None, method: str = "alg1", xlim: float | None = None, policy=None
+) -> CertifyResult:
+    """`nncert certify`: one certificate at attack level w (spec units; default the spec's)."""
+    if method not in METHODS:
+        raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
+    loaded = load(spec, policy=policy, w=w, xlim=xlim)
+    return CertifyResult(loaded, METHODS[method](loaded.problem, prepare(loaded.problem)))
+
+
+def bisect(
+    spec: SpecLike = None,
+    xlim: float | Sequence[float] | str | None = None,
+    *,
+    methods: Sequence[str] | str = ("alg1", "lemma1"),
+    tol: float = 1e-3,
+    tune_k: bool = False,
+    mc_steps: int = 200_000,
+    policy=None,
+    progress: LevelProgress | None = None,
+) -> BisectResult:
+    """`nncert bisect`: for each limit (spec units; '10:100:10' too; default the spec's own),
+    the largest level each certifier certifies and the smallest each attack breaks."""
+    from nncert_cli.bisect import parse_levels
+
+    loaded = load(spec, policy=policy)
+    if xlim is None:
+        signal, index = loaded.watch
+        limits = [float(getattr(loaded.problem.limits, signal)[index]) / loaded.unit_of(signal)]
+    elif isinstance(xlim, str):
+        try:
+            limits = parse_levels(xlim)
+        except ValueError as exc:
+            raise ArgumentError("x_lim", str(exc)) from None
+    else:
+        limits = [float(v) for v in np.atleast_1d(np.asarray(xlim, dtype=np.float64))]
+    names = [m.strip() for m in methods.split(",")] if isinstance(methods, str) else list(methods)
+    names = list(dict.fromkeys(n for n in names if n))
+    results = level_sweep(loaded, limits, names, rel_tol=tol, tune=tune_k, mc_steps=mc_steps, progress=progress)
+    return BisectResult(loaded, tol, results)
+
+
+def _targets(loaded: Spec, target) -> list[Target]:
+    if target is None:
+        return default_targets(loaded.problem, loaded.watch)
+    return [resolve_target(loaded, target)]
+
+
+def attack(
+    spec: SpecLike = None,
+    *,
+    w: float | None = None,
+    method: str = "sign",
+    target: str | int | Target | None = None,
+    horizon: int = T_DEFAULT,
+    plant: str = "linear",
+    pgd_steps: int = AttackSettings.pgd_steps,
+    policy=None,
+    progress: TargetProgress | None = None,
+) -> SweepResult:
+    """`nncert attack`: the attack on each limited component (or on `target`), at level w."""
+    loaded = load(spec, policy=policy, w=w)
+    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
+    sweep = attack_targets(
+        loaded.problem,
+        _targets(loaded, target),
+        method,
+        T=horizon,
+        loop=loop,
+        settings=AttackSettings(pgd_steps=pgd_steps),
+        progress=progress,
+    )
+    return SweepResult(loaded, sweep, "attack")
+
+
+def montecarlo(
+    spec: SpecLike = None,
+    *,
+    w: float | None = None,
+    steps: int = STEPS_DEFAULT,
+    dist: str = "uniform",
+    seed: int = 0,
+    trajectories: int = TRAJECTORIES_DEFAULT,
+    target: str | int | Target | None = None,
+    plant: str = "linear",
+    policy=None,
+    progress: TargetProgress | None = None,
+    step_progress: Callable[[int, int], None] | None = None,
+) -> SweepResult:
+    """`nncert montecarlo`: i.i.d. random attacks, statistics of each limited component."""
+    loaded = load(spec, policy=policy, w=w)
+    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
+    sweep = montecarlo_targets(
+        loaded.problem,
+        _targets(loaded, target),
+        loop=loop,
+        steps=steps,
+        dist=dist,
+        seed=seed,
+        trajectories=trajectories,
+        progress=progress,
+        step_progress=step_progress,
+    )
+    return SweepResult(loaded, sweep, "montecarlo")

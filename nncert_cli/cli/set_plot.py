@@ -1,0 +1,98 @@
+"""`certify --plot`: the certified set projected on two states, with attack trajectories in it.
+
+The certificate bounds the deviation from the equilibrium, |x - x*| <= xi_bar, for all time; the
+reported bound is |x| <= x_bar = |x*| + xi_bar (rounded outward), so x* +- (x_bar - |x*|) is a
+box that contains the invariant set, and is what is drawn. Inside it: the trajectories of the
+sign attack on each limited component (and its mirror image), simulated from x*; a certified
+box is never left by any of them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nncert_cli.attack import attack
+from nncert_cli.errors import ArgumentError
+from nncert_cli.plot import pyplot, save_figure
+from nncert_cli.problem import Certificate
+from nncert_cli.simulate import closed_loop, simulate
+from nncert_cli.spec import Spec
+from nncert_cli.sweep import default_targets
+from nncert_cli.target import label, parse_target, signal_sizes
+
+ATTACK_HORIZON = 2500
+
+
+def plot_states(spec: Spec, text: str | None) -> tuple[int, int]:
+    """Two distinct state indices from 'theta,theta_dot' or '2,3'; default: the watched state and
+    the next one."""
+    n = spec.plant.n
+    if n < 2:
+        raise ArgumentError("plot_states", f"the plant has {n} state: a projection needs two")
+    if text is None:
+        i = spec.watch[1] if spec.watch[0] == "x" else 0
+        return i, (i + 1) % n
+    parts = [p.strip() for p in str(text).split(",")]
+    if len(parts) != 2:
+        raise ArgumentError("plot_states", f"expected two states separated by a comma, got {text!r}")
+    found = [
+        parse_target(p, sizes=signal_sizes(spec.plant), names=spec.state_names, default_signal="x",
+                     argument="plot_states")
+        for p in parts
+    ]
+    if any(signal != "x" for signal, _ in found):
+        raise ArgumentError("plot_states", f"expected two states (x), got {text!r}")
+    (_, i), (_, j) = found
+    if i == j:
+        raise ArgumentError("plot_states", f"expected two different states, got {text!r}")
+    return i, j
+
+
+def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | None = None) -> None:
+    i, j = plot_states(spec, states)
+    plt = pyplot()
+    scale = spec.scale
+    x_star = cert.equilibrium.x_star / scale
+    x_bar = np.asarray(cert.x_bar, dtype=np.float64) / scale
+    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    proved = cert.certified
+    if np.all(np.isfinite(x_bar[[i, j]])):
+        half = np.maximum(x_bar - np.abs(x_star), 0.0)
+        corner = (x_star[i] - half[i], x_star[j] - half[j])
+        ax.add_patch(
+            plt.Rectangle(
+                corner,
+                2 * half[i],
+                2 * half[j],
+                fill=proved,
+                alpha=0.15 if proved else 1.0,
+                ls="-" if proved else "--",
+                ec="tab:blue",
+                fc="tab:blue",
+                label="certified set (box around x*)" if proved else "last iterate (no bound holds)",
+            )
+        )
+    for k, axline in ((i, ax.axvline), (j, ax.axhline)):
+        limit = float(spec.problem.limits.x[k]) / scale
+        if np.isfinite(limit):
+            for sgn in (1, -1):
+                axline(sgn * limit, color="tab:red", ls=":", lw=1.0)
+    problem = spec.problem
+    loop = closed_loop(problem)
+    for target in default_targets(problem, spec.watch):
+        w = attack(problem, target, "sign", T=ATTACK_HORIZON, loop=loop).w
+        for sgn, style in ((1.0, "-"), (-1.0, "--")):
+            x = simulate(loop, sgn * w).x[0] / scale
+            name = f"sign attack on {label(target, spec.state_names)}" + ("" if sgn > 0 else " (mirrored)")
+            ax.plot(x[:, i], x[:, j], style, lw=0.6, label=name)
+    ax.plot([x_star[i]], [x_star[j]], "k+", ms=10, label="equilibrium x*")
+    ax.set_xlabel(f"{spec.state_names[i]} ({spec.unit})")
+    ax.set_ylabel(f"{spec.state_names[j]} ({spec.unit})")
+    verdict = "certified" if proved else "not certified: no bound holds"
+    ax.set_title(f"{spec.name}: {cert.method} at w_inf = {cert.w_inf / scale:g} ({verdict})")
+    ax.autoscale_view()
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    save_figure(fig, path)

@@ -169,7 +169,7 @@ class CertifyResult:
 
     @property
     def w_inf(self) -> float:
-        return self.certificate.w_inf / self.spec.scale
+        return self.certificate.w_inf / self.spec.level_unit
 
 
 @dataclass(frozen=True)
@@ -258,7 +258,7 @@ def bisect(
     loaded = load(spec, policy=policy)
     if xlim is None:
         signal, index = loaded.watch
-        limits = [float(getattr(loaded.problem.limits, signal)[index]) / loaded.unit_of(signal)]
+        limits = [float(getattr(loaded.problem.limits, signal)[index]) / loaded.unit_of(signal, index)]
     elif isinstance(xlim, str):
         try:
             limits = parse_levels(xlim)

@@ -133,7 +133,7 @@ def method_entry(found, spec: Spec) -> dict:
     cert = found.certificate
     if cert is not None:
         signal, index = spec.watch
-        entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal)
+        entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal, index)
         entry["iterations"] = cert.iterations
         for key in ("gamma_kind", "sound", "gamma_pi"):
             if key in cert.extras:

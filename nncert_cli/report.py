@@ -10,6 +10,7 @@ from collections.abc import Callable
 import numpy as np
 
 from nncert_cli.attack import AttackResult
+from nncert_cli.initial import active
 from nncert_cli.montecarlo import MonteCarloResult
 from nncert_cli.problem import NOT_CERTIFIED, Certificate
 from nncert_cli.spec import Spec
@@ -46,12 +47,47 @@ def dumps(doc: dict) -> str:
 
 
 def units(spec: Spec) -> dict:
-    return {"scale": spec.scale, "name": spec.unit, "applies_to": ["w", "x", "y"]}
+    doc = {"scale": spec.scale, "name": spec.unit, "applies_to": ["w", "x", "y"]}
+    if not spec.uniform_units:  # one unit per component: these are the ones every number uses
+        doc = {"per_component": {s: spec.unit_names(s) for s in ("x", "y", "w", "u")}}
+    return doc
 
 
 def limits_dict(spec: Spec) -> dict:
     lim = spec.problem.limits
-    return {s: np.asarray(getattr(lim, s)) / spec.unit_of(s) for s in ("x", "y", "u")}
+    return {s: np.asarray(getattr(lim, s)) / spec.scales(s) for s in ("x", "y", "u")}
+
+
+def spec_sections(spec: Spec, x_star) -> dict:
+    """What a spec adds beyond the paper's setting, for the JSON of certify (absent when unused):
+    the discrete matrices of a continuous-time plant, the initial set, per-component units and
+    the sensor-noise channels beside the attack level."""
+    doc = {}
+    if spec.continuous is not None:
+        plant = spec.plant
+        doc["plant"] = {
+            "continuous": True,
+            "dt": spec.continuous["dt"],
+            "discretisation": "zero-order hold (python-control c2d)",
+            "A": plant.A,
+            "B": plant.B,
+            "B_w": plant.B_w,
+            "B_d": plant.B_d,
+        }
+    if active(spec.problem.initial):
+        lower, upper = spec.problem.initial.bounds(np.asarray(x_star))
+        doc["initial"] = {"lower": spec.to_units("x", lower), "upper": spec.to_units("x", upper)}
+    if not spec.uniform_units:
+        doc["units"] = units(spec)
+    if spec.noise_channels:
+        w_bar = spec.problem.w_bar
+        doc["noise"] = {
+            "channels": list(spec.noise_channels),
+            "bounds": [w_bar[j] / spec.scales("w")[j] for j in spec.noise_channels],
+            "attack_level": spec.w_inf,
+            "attacked_channels": [j for j in range(spec.plant.q) if j not in spec.noise_channels],
+        }
+    return doc
 
 
 def certificate_dict(cert: Certificate, spec: Spec) -> dict:
@@ -59,7 +95,9 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
 
     A claim that is not a proof (Lemma 1 with a sampled gain) is reported as not certified,
     with the claim beside it, so that status and exit code always agree."""
-    bounds = {"x": cert.x_bar / spec.scale, "y": cert.y_bar / spec.scale, "u": cert.u_bar}
+    bounds = {"x": spec.to_units("x", cert.x_bar), "y": spec.to_units("y", cert.y_bar), "u": cert.u_bar}
+    if not spec.uniform_units:
+        bounds["u"] = spec.to_units("u", cert.u_bar)
     status, reason = cert.status, named_reason(cert.reason, spec)
     if cert.claims and not cert.sound:
         status, reason = NOT_CERTIFIED, f"{reason}, but with a sampled (lower-bound) gain: not a proof"
@@ -70,7 +108,7 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
         "status": status,
         "reason": reason,
         "sound": cert.sound,
-        "w_inf": cert.w_inf / spec.scale,
+        "w_inf": cert.w_inf / spec.level_unit,
         "iterations": cert.iterations,
         "bounds": bounds,
         "limits": limits_dict(spec),
@@ -86,10 +124,10 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
         "u0_bar": cert.u0_bar,
         "horizon": cert.horizon,
         "equilibrium": {
-            "x": eq.x_star / spec.scale,
+            "x": spec.to_units("x", eq.x_star),
             "u": eq.u_star,
             "converged": eq.converged,
-            "residual": float(np.abs(eq.residual).max()) / spec.scale if eq.residual.size else 0.0,
+            "residual": float(np.abs(spec.to_units("x", eq.residual)).max()) if eq.residual.size else 0.0,
         },
     }
     extras = dict(cert.extras)
@@ -98,6 +136,7 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
     if cert.claims and not cert.sound:
         extras["claim"] = cert.status
     doc.update(extras)
+    doc.update(spec_sections(spec, eq.x_star))
     return doc
 
 
@@ -117,7 +156,7 @@ def target_dict(spec: Spec, target: tuple[str, int], equilibrium_value: float) -
         "index": index,
         "name": label(target, spec.state_names),
         "limit": limits_dict(spec)[signal][index],
-        "equilibrium": equilibrium_value / spec.unit_of(signal),
+        "equilibrium": equilibrium_value / spec.unit_of(signal, index),
     }
 
 
@@ -130,11 +169,11 @@ def peak_to_limit(spec: Spec, target: tuple[str, int], peak: float) -> float | N
 
 def attack_dict(result: AttackResult, spec: Spec) -> dict:
     """One attack in spec units (u in policy units)."""
-    unit = spec.unit_of(result.target[0])
-    return {
+    unit = spec.unit_of(*result.target)
+    doc = {
         "method": result.method,
         "plant": result.plant,
-        "w_inf": result.w_inf / spec.scale,
+        "w_inf": result.w_inf / spec.level_unit,
         "T": result.T,
         "target": target_dict(spec, result.target, result.equilibrium_value),
         "max_deviation": result.max_deviation / unit,
@@ -143,21 +182,24 @@ def attack_dict(result: AttackResult, spec: Spec) -> dict:
         "t_max": result.t_max,
         "violates": result.violates,
         "violations": list(result.violations),
-        "peaks": {s: np.asarray(result.peaks[s]) / spec.unit_of(s) for s in ("x", "y", "u")},
+        "peaks": {s: spec.to_units(s, result.peaks[s]) for s in ("x", "y", "u")},
         "limits": limits_dict(spec),
         "candidates": [{"name": n, "max_deviation": v / unit} for n, v in result.candidates],
         "K": result.K,
         "units": units(spec),
     }
+    if active(spec.problem.initial) and result.x0 is not None:  # the start the attack chose
+        doc["start"] = spec.to_units("x", result.x0)
+    return doc
 
 
 def montecarlo_dict(result: MonteCarloResult, spec: Spec) -> dict:
     """One run in spec units (u in policy units); no timings, so the same seed gives the same JSON."""
-    unit = spec.unit_of(result.target[0])
+    unit = spec.unit_of(*result.target)
     return {
         "dist": result.dist,
         "plant": result.plant,
-        "w_inf": result.w_inf / spec.scale,
+        "w_inf": result.w_inf / spec.level_unit,
         "seed": result.seed,
         "steps": result.steps,
         "trajectories": result.trajectories,
@@ -170,7 +212,7 @@ def montecarlo_dict(result: MonteCarloResult, spec: Spec) -> dict:
         "t_max": result.t_max,
         "violates": result.violates,
         "violations": list(result.violations),
-        "peaks": {s: np.asarray(result.peaks[s]) / spec.unit_of(s) for s in ("x", "y", "u")},
+        "peaks": {s: spec.to_units(s, result.peaks[s]) for s in ("x", "y", "u")},
         "limits": limits_dict(spec),
         "units": units(spec),
     }

@@ -156,10 +156,10 @@ def test_horizon_has_its_old_spelling_hidden(cli, case):
     assert "--horizon" in help_text and "--T" not in help_text
 
 
-def test_learn_horizon_has_its_old_spellings_hidden(cli, case, tmp_path):
+def test_learn_horizon_has_its_old_spellings_hidden(cli, tmp_path):
     runs = [
-        strict_json(cli("learn", "--episodes", 5, opt, 12, "--bootstrap", 3, "--template", case,
-                        "-o", tmp_path / f"{i}.yaml", "--json").stdout)
+        strict_json(cli("learn", "--episodes", 5, opt, 12, "--bootstrap", 3, "-o", tmp_path / f"{i}.yaml",
+                        "--json").stdout)
         for i, opt in enumerate(("--horizon", "--steps", "-T"))
     ]
     assert all(r["steps"] == 12 for r in runs)

@@ -96,7 +96,7 @@ def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output,
     targets = sweep.targets
     worst = sweep.worst_result
     if save_sequence is not None:
-        write_sequence(save_sequence, worst.w / spec.scale)
+        write_sequence(save_sequence, spec.to_units("w", worst.w))
     if plot is not None:
         attack_plot(worst, spec, plot)
 
@@ -168,18 +168,18 @@ def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:
     """Two panels over time: the attack sequence and the target, with its limit."""
     plt = pyplot()
     signal, index = result.target
-    unit = spec.unit_of(signal)
+    unit = spec.unit_of(signal, index)
     z = result.trajectory.signal(signal)[0, :, index] / unit
     limit = float(getattr(spec.problem.limits, signal)[index]) / unit
     fig, (ax_w, ax_z) = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True)
-    ax_w.plot(np.arange(result.w.shape[0]), result.w / spec.scale, lw=0.6)
-    ax_w.set_ylabel(f"w ({spec.unit})")
-    ax_w.set_title(f"{spec.name}: {result.method} attack at w_inf = {result.w_inf / spec.scale:g}")
+    ax_w.plot(np.arange(result.w.shape[0]), spec.to_units("w", result.w), lw=0.6)
+    ax_w.set_ylabel(f"w ({', '.join(dict.fromkeys(spec.unit_names('w')))})")
+    ax_w.set_title(f"{spec.name}: {result.method} attack at w_inf = {result.w_inf / spec.level_unit:g}")
     ax_z.plot(np.arange(z.size), z, lw=0.8, color="tab:red")
     if np.isfinite(limit):
         for sgn in (1, -1):
             ax_z.axhline(sgn * limit, color="k", ls="--", lw=0.8)
-    ax_z.set_ylabel(f"{label(result.target, spec.state_names)} ({spec.unit if signal != 'u' else 'policy units'})")
+    ax_z.set_ylabel(f"{label(result.target, spec.state_names)} ({spec.unit_names(signal)[index]})")
     ax_z.set_xlabel("step t")
     for ax in (ax_w, ax_z):
         ax.grid(alpha=0.3)

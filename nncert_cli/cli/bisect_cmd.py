@@ -88,7 +88,8 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
     def render():
         stdout.print(bisect_table(doc, names))
         stdout.print(
-            f"units: {spec.unit}; relative tolerance {tol:g}\n"
+            f"units: {spec.unit if spec.uniform_units else f'limit in {spec.watch_unit}, level in {spec.level_name}'}; "
+            f"relative tolerance {tol:g}\n"
             f"[dim]{len(xlim)} limit(s) x {len(names)} method(s) in {clock.seconds:.2f} s[/]"
         )
 
@@ -106,8 +107,8 @@ def bisect_plot(doc: dict, names: list[str], spec, path: Path) -> None:
     level_plot(
         curves,
         path,
-        xlabel=f"limit on {spec.watch_label()} ({spec.unit})",
-        ylabel=f"attack level w_inf ({spec.unit})",
+        xlabel=f"limit on {spec.watch_label()} ({spec.watch_unit})",
+        ylabel=f"attack level w_inf ({spec.level_name})",
         title=f"{spec.name}: certified (solid) and broken (dashed) attack levels"
         if any(n in BREAKING_METHODS for n in names)
         else f"{spec.name}: certified attack levels",

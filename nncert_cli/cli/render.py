@@ -62,6 +62,8 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
     for signal in ("x", "y", "u"):
         for i, (b, lim) in enumerate(zip(doc["bounds"][signal], doc["limits"][signal])):
             name = spec.state_names[i] if signal == "x" else f"{signal}[{i}]"
+            if not spec.uniform_units:
+                name = f"{name} ({spec.unit_names(signal)[i]})"
             star = fmt(eq_x[i]) if signal == "x" else (fmt(doc["equilibrium"]["u"][i]) if signal == "u" else "")
             limited = lim is not None and np.isfinite(lim)
             over = limited and b is not None and b > lim
@@ -76,11 +78,17 @@ def certificate_summary(doc: dict, spec: Spec) -> str:
     status = doc["status"]
     K = np.array2string(np.asarray(doc["K"], dtype=float), precision=4) if doc["K"] is not None else "-"
     lines = [
-        f"{spec.name}, method {doc['method']}, w_inf = {fmt(doc['w_inf'])} ({spec.unit})",
+        f"{spec.name}, method {doc['method']}, w_inf = {fmt(doc['w_inf'])} ({spec.level_name})",
         f"status [{STATUS_STYLE.get(status, '')}]{status}[/] ({doc['reason']}), {doc['iterations']} iteration(s)",
         f"K = {K}, rho(A + B K C) = {fmt(doc['rho'])}",
-        f"units: x, y, w in {spec.unit}; u in the policy's output units",
+        f"units: x, y, w in {spec.unit}; u in the policy's output units"
+        if spec.uniform_units
+        else "units: per component, as in the table",
     ]
+    if spec.noise_channels:
+        lines.append(
+            f"sensor noise on w{list(spec.noise_channels)} fixed at its bound; w_inf scales the other channels"
+        )
     if status != "certified":
         lines.append("no bound holds: the numbers are the last iterate's, not a certificate")
     if not any(v is not None for s in ("x", "y", "u") for v in doc["limits"][s]):

@@ -53,9 +53,8 @@ def plot_states(spec: Spec, text: str | None) -> tuple[int, int]:
 def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | None = None) -> None:
     i, j = plot_states(spec, states)
     plt = pyplot()
-    scale = spec.scale
-    x_star = cert.equilibrium.x_star / scale
-    x_bar = np.asarray(cert.x_bar, dtype=np.float64) / scale
+    x_star = spec.to_units("x", cert.equilibrium.x_star)
+    x_bar = spec.to_units("x", np.asarray(cert.x_bar, dtype=np.float64))
     fig, ax = plt.subplots(figsize=(6.4, 5.0))
     proved = cert.certified
     if np.all(np.isfinite(x_bar[[i, j]])):
@@ -75,7 +74,7 @@ def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | 
             )
         )
     for k, axline in ((i, ax.axvline), (j, ax.axhline)):
-        limit = float(spec.problem.limits.x[k]) / scale
+        limit = float(spec.problem.limits.x[k]) / spec.unit_of("x", k)
         if np.isfinite(limit):
             for sgn in (1, -1):
                 axline(sgn * limit, color="tab:red", ls=":", lw=1.0)
@@ -84,14 +83,14 @@ def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | 
     for target in default_targets(problem, spec.watch):
         w = attack(problem, target, "sign", T=ATTACK_HORIZON, loop=loop).w
         for sgn, style in ((1.0, "-"), (-1.0, "--")):
-            x = simulate(loop, sgn * w).x[0] / scale
+            x = spec.to_units("x", simulate(loop, sgn * w).x[0])
             name = f"sign attack on {label(target, spec.state_names)}" + ("" if sgn > 0 else " (mirrored)")
             ax.plot(x[:, i], x[:, j], style, lw=0.6, label=name)
     ax.plot([x_star[i]], [x_star[j]], "k+", ms=10, label="equilibrium x*")
-    ax.set_xlabel(f"{spec.state_names[i]} ({spec.unit})")
-    ax.set_ylabel(f"{spec.state_names[j]} ({spec.unit})")
+    ax.set_xlabel(f"{spec.state_names[i]} ({spec.unit_names('x')[i]})")
+    ax.set_ylabel(f"{spec.state_names[j]} ({spec.unit_names('x')[j]})")
     verdict = "certified" if proved else "not certified: no bound holds"
-    ax.set_title(f"{spec.name}: {cert.method} at w_inf = {cert.w_inf / scale:g} ({verdict})")
+    ax.set_title(f"{spec.name}: {cert.method} at w_inf = {cert.w_inf / spec.level_unit:g} ({verdict})")
     ax.autoscale_view()
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")

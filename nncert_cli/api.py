@@ -289,8 +289,10 @@ def attack(
     pgd_steps: int = AttackSettings.pgd_steps,
     policy=None,
     progress: TargetProgress | None = None,
+    stage: Callable[[str], None] | None = None,
 ) -> SweepResult:
-    """`nncert attack`: the attack on each limited component (or on `target`), at level w."""
+    """`nncert attack`: the attack on each limited component (or on `target`), at level w.
+    progress(target, k, count) before each target; stage(name) before each batch of simulations."""
     loaded = load(spec, policy=policy, w=w)
     loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
     sweep = attack_targets(
@@ -301,6 +303,7 @@ def attack(
         loop=loop,
         settings=AttackSettings(pgd_steps=pgd_steps),
         progress=progress,
+        stage=stage,
     )
     return SweepResult(loaded, sweep, "attack")
 

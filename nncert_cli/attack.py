@@ -104,11 +104,13 @@ def attack(
     loop: ClosedLoop | None = None,
     K: Matrix | None = None,
     settings: AttackSettings = AttackSettings(),
+    progress: Callable[[str], None] | None = None,
 ) -> AttackResult:
     """Attack `target` of the loop at level problem.w_inf (physical) with one of METHODS.
 
     problem: the design model (the sign attack is built on its linear plant) and the limits;
-    loop: what is simulated (default: the problem's linear plant from its equilibrium).
+    loop: what is simulated (default: the problem's linear plant from its equilibrium);
+    progress(stage): called before each batch of simulations ('sign', 'square', 'adjoint', 'pgd').
     """
     if method not in METHODS:
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
@@ -133,6 +135,7 @@ def attack(
         centre = setup.equilibrium.x_star + c
         box = (centre, r)
     run = _Runner(problem, loop, target, K, int(T), settings, box)
+    run.progress = progress
     if box is None:
         pattern = sign_pattern(problem.plant, K, target, int(T))
     else:
@@ -381,6 +384,7 @@ class _Runner:
         self.box = box
         self.x0_sign: Vector | None = None  # the sign attack's worst start (set with the box)
         self.log: list[tuple[str, float]] = []
+        self.progress: Callable[[str], None] | None = None
         signal, index = target
         self.z_star = rest_value(loop, signal, index)
         grad = "adjoint" if settings.gradient == "auto" else settings.gradient
@@ -392,6 +396,8 @@ class _Runner:
         """Simulate and score the named sequences; x0 (N, n) their starts (default: the sign
         attack's worst start with an initial set, else loop.x0)."""
         names = list(named)
+        if self.progress is not None:
+            self.progress(names[0].split(":")[0])
         w = np.stack([np.asarray(v, dtype=np.float64).reshape(self.T + 1, -1) for v in named.values()])
         if x0 is None and self.x0_sign is not None:
             x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n))

@@ -82,13 +82,15 @@ def attack_targets(
     K: Matrix | None = None,
     settings: AttackSettings = AttackSettings(),
     progress: TargetProgress | None = None,
+    stage: Callable[[str], None] | None = None,
 ) -> Sweep:
-    """`attack(problem, target, method, ...)` on each target; the worst one marked."""
+    """`attack(problem, target, method, ...)` on each target; the worst one marked. progress is
+    called before each target, stage (attack's progress) before each batch of simulations."""
     results = []
     for k, target in enumerate(targets):
         if progress is not None:
             progress(target, k, len(targets))
-        results.append(attack(problem, target, method, T=T, loop=loop, K=K, settings=settings))
+        results.append(attack(problem, target, method, T=T, loop=loop, K=K, settings=settings, progress=stage))
     return Sweep(tuple(targets), tuple(results), worst_index(problem, results))
 
 

@@ -85,12 +85,27 @@ def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output,
     spec = resolve_spec(spec, w)
     clock = Stopwatch()
     with status(f"{method} attack") as bar:
+        where = {"target": "", "stage": "", "count": 0}
 
         def progress(tgt, k, count):
-            bar.update(f"{method} attack on {label(tgt, spec.state_names)} ({k + 1}/{count})")
+            where["target"] = f"{label(tgt, spec.state_names)}" + (f" ({k + 1}/{count})" if count > 1 else "")
+
+        def stage(name):
+            # One call per batch of simulations: pgd and the adjoint iteration call once a step.
+            where["count"] = where["count"] + 1 if name == where["stage"] else 1
+            where["stage"] = name
+            step = f" step {where['count']}" if name in ("pgd", "adjoint") else ""
+            bar.update(f"{method} attack on {where['target']}: {name}{step}")
 
         result = api.attack(
-            spec, method=method, target=target, horizon=horizon, plant=plant, pgd_steps=pgd_steps, progress=progress
+            spec,
+            method=method,
+            target=target,
+            horizon=horizon,
+            plant=plant,
+            pgd_steps=pgd_steps,
+            progress=progress,
+            stage=stage,
         )
     doc, sweep = result.to_dict(), result.sweep
     targets = sweep.targets

@@ -1,0 +1,76 @@
+"""Progress (issue 11): every long run reports what it does now (attack stages, each bisection
+evaluation) on stderr when that is a terminal, and nothing anywhere when it is not."""
+
+from __future__ import annotations
+
+import io
+from contextlib import contextmanager
+
+import pytest
+from rich.console import Console
+
+import nncert
+from nncert_cli.attack import AttackSettings, attack
+from nncert_cli.cli import app, attack_cmd, bisect_cmd
+from nncert_cli.spec import load_spec
+
+FAST = AttackSettings(pgd_steps=3, adjoint_steps=2, square_freqs=3, square_phases=2)
+
+
+def test_attack_reports_each_stage(case):
+    spec = load_spec(case).with_w(5.0)
+    stages = []
+    attack(spec.problem, spec.watch, "best", T=300, settings=FAST, progress=stages.append)
+    assert stages[:3] == ["sign", "square", "sign-"]
+    assert "pgd" in stages and stages.count("pgd") == 1 + FAST.pgd_steps  # the start, then one per step
+    stages.clear()
+    attack(spec.problem, spec.watch, "sign", T=300, progress=stages.append)
+    assert stages == ["sign"]
+
+
+def test_bisect_reports_every_evaluation(case):
+    seen = []
+    result = nncert.bisect(case, "40,50", methods=["alg1", "attack-sign"], tol=0.05,
+                           progress=lambda name, x_lim, w: seen.append((name, x_lim, w)))
+    doc = result.to_dict()
+    for entry in doc["results"]:
+        for name, found in entry["methods"].items():
+            calls = [s for s in seen if s[0] == name and s[1] == entry["x_lim"]]
+            assert len(calls) == found["evaluations"], (name, entry["x_lim"])
+    assert all(w is not None and w >= 0 for _, _, w in seen)
+
+
+@contextmanager
+def recording(log):
+    class Recorder:
+        def update(self, description=None, **kwargs):
+            if description is not None:
+                log.append(description)
+
+    yield Recorder()
+
+
+@pytest.mark.parametrize("module,args,expect", [
+    (attack_cmd, ["attack", "--w", "5", "--horizon", "300", "--method", "pgd", "--pgd-steps", "2"], "pgd step 2"),
+    (bisect_cmd, ["bisect", "--xlim", "50", "--method", "alg1", "--tol", "0.05"], "alg1, limit 50 at w = "),
+])
+def test_commands_describe_what_runs(module, args, expect, cli, case, monkeypatch):
+    log = []
+    monkeypatch.setattr(module, "status", lambda *a, **k: recording(log))
+    result = cli(args[0], case, *args[1:])
+    assert result.exit_code in (0, 1), result.output
+    assert any(expect in line for line in log), log
+
+
+def test_progress_is_drawn_on_a_terminal_and_kept_off_stdout(cli, case, monkeypatch):
+    screen = io.StringIO()
+    monkeypatch.setattr(app, "stderr", Console(file=screen, force_terminal=True, width=100))
+    result = cli("attack", case, "--w", "5", "--horizon", "300", "--method", "pgd", "--pgd-steps", "2", "--json")
+    assert result.exit_code == 0
+    assert "pgd attack on theta" in screen.getvalue()
+    assert result.stdout.lstrip().startswith("{") and "pgd attack on" not in result.stdout
+
+
+def test_no_progress_off_a_terminal(cli, case):
+    result = cli("attack", case, "--w", "5", "--horizon", "300", "--method", "pgd", "--pgd-steps", "2")
+    assert result.stderr == ""

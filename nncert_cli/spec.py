@@ -143,18 +143,16 @@ class Spec:
 
     def with_w(self, w_inf: float) -> Spec:
         """The same spec at attack level w_inf (spec units); noise bounds stay as they are."""
-        return replace(
-            self, problem=replace(self.problem, w_inf=_argument("w_inf", _nonneg, w_inf) * self.level_unit)
-        )
+        level = _argument("w_inf", _nonneg, w_inf)
+        return replace(self, problem=replace(self.problem, w_inf=_physical("w_inf", level, self.level_unit, True)))
 
     def with_limit(self, value: float, watch: tuple[str, int] | None = None) -> Spec:
         """The same spec with the limit on the watched component set to `value` (spec units)."""
         signal, index = watch or self.watch
         limits = self.problem.limits
         arr = getattr(limits, signal).copy()
-        arr[index] = _argument("x_lim", _positive, value, f" (the limit on {signal}[{index}])") * self.unit_of(
-            signal, index
-        )
+        level = _argument("x_lim", _positive, value, f" (the limit on {signal}[{index}])")
+        arr[index] = _physical("x_lim", level, self.unit_of(signal, index), True)
         return replace(self, problem=replace(self.problem, limits=replace(limits, **{signal: arr})))
 
     def watch_label(self) -> str:
@@ -284,7 +282,7 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, layers: lis
     w_level = _nonneg("attack.w_inf", attack.get("w_inf", 0.0))
     noise = _noise(attack.get("noise"), plant, scales["w"])
     w_ref, w_dir, w_fixed = _attack_channels(units, noise, scales["w"])
-    w_inf = w_level * (scale if w_ref is None else w_ref)
+    w_inf = _physical("attack.w_inf", w_level, scale if w_ref is None else w_ref)
     watch = _watch(raw.get("watch"), limits, state_names, plant)
     initial = _initial(raw.get("initial"), plant, state_names, scales["x"], limits)
 
@@ -580,7 +578,7 @@ def _limits(raw, plant: Plant, names: tuple[str, ...], scales: dict[str, Vector]
         for i, v in items:
             if np.isfinite(arr[i]):
                 raise SpecError(f"limits.{signal}: component {i} is given twice")
-            arr[i] = _positive(f"limits.{signal}[{i}]", v) * float(scales[signal][i])
+            arr[i] = _physical(f"limits.{signal}[{i}]", _positive(f"limits.{signal}[{i}]", v), float(scales[signal][i]))
         out[signal] = arr
     return Limits(**out)
 
@@ -642,6 +640,16 @@ def _number(field: str, value) -> float:
     if not math.isfinite(value):
         raise SpecError(f"{field}: expected a finite number, got {value}")
     return value
+
+
+def _physical(field: str, value: float, unit: float, argument: bool = False) -> float:
+    """value x unit, the physical value of a number given in spec units; one that overflows
+    float64 cannot be represented (a limit would silently become no limit at all)."""
+    physical = value * unit
+    if not math.isfinite(physical):
+        message = f"{value:g} spec units of {unit:g} overflow float64"
+        raise ArgumentError(field, message) if argument else SpecError(f"{field}: {message}")
+    return physical
 
 
 def _argument(argument: str, check, value, where: str = "") -> float:

@@ -94,3 +94,19 @@ def test_cli_attack_on_an_infinite_k_exits_2_in_one_line(cli, tmp_path):
     assert result.exit_code == 2 and result.stdout == ""
     message = result.stderr.strip()
     assert "\n" not in message and message.startswith("Error: ") and "float64" in message
+
+
+def test_a_level_or_limit_that_overflows_in_physical_units_is_refused(make_case, tmp_path, cli):
+    """1e300 units of 1e10 is 1e310: no float64; a limit would silently become no limit at all."""
+    from nncert_cli.errors import SpecError
+
+    big_unit = {"units": {"scale": 1e10, "name": "big"}}
+    with pytest.raises(SpecError, match="attack.w_inf: .* overflow float64"):
+        load_spec(make_case(tmp_path / "w", spec={**big_unit, "attack": {"w_inf": 1e300}}))
+    with pytest.raises(SpecError, match=r"limits.x\[2\]: .* overflow float64"):
+        load_spec(make_case(tmp_path / "l", spec={**big_unit, "limits": {"x": {"theta": 1e300}}}))
+    case = make_case(tmp_path / "ok", spec=big_unit)
+    for option in ("--w", "--xlim"):
+        result = cli("certify", case, option, "1e300", "--json")
+        assert result.exit_code == 2 and result.stdout == ""
+        assert f"Invalid value for '{option}': 1e+300 spec units of 1e+10 overflow float64" in result.stderr

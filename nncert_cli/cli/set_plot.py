@@ -9,6 +9,7 @@ box is never left by any of them.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -50,27 +51,56 @@ def plot_states(spec: Spec, text: str | None) -> tuple[int, int]:
     return i, j
 
 
-def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | None = None) -> None:
+@dataclass(frozen=True)
+class Projection:
+    """What the figure shows, in spec units: the box around x* on states (i, j) (None where the
+    bounds are not finite), whether it is a proof, and the attack trajectories (name, x (T+2, n))."""
+
+    states: tuple[int, int]
+    x_star: np.ndarray
+    box: tuple[np.ndarray, np.ndarray] | None  # (lower, upper), each (n,)
+    proved: bool
+    trajectories: list[tuple[str, np.ndarray]]
+
+
+def projection(cert: Certificate, spec: Spec, states: str | None = None, horizon: int = ATTACK_HORIZON) -> Projection:
     i, j = plot_states(spec, states)
-    plt = pyplot()
     x_star = spec.to_units("x", cert.equilibrium.x_star)
     x_bar = spec.to_units("x", np.asarray(cert.x_bar, dtype=np.float64))
-    fig, ax = plt.subplots(figsize=(6.4, 5.0))
-    proved = cert.certified
+    box = None
     if np.all(np.isfinite(x_bar[[i, j]])):
-        half = np.maximum(x_bar - np.abs(x_star), 0.0)
-        corner = (x_star[i] - half[i], x_star[j] - half[j])
+        half = np.maximum(x_bar - np.abs(x_star), 0.0)  # >= xi_bar: x_bar was rounded outward
+        box = (x_star - half, x_star + half)
+    problem = replace(spec.problem, w_inf=cert.w_inf)
+    loop = closed_loop(problem)
+    trajectories = []
+    for target in default_targets(problem, spec.watch):
+        result = attack(problem, target, "sign", T=horizon, loop=loop)
+        name = f"sign attack on {label(target, spec.state_names)}"
+        trajectories.append((name, spec.to_units("x", result.trajectory.x[0])))
+        mirrored = simulate(loop, -result.w, x0=result.x0).x[0]
+        trajectories.append((f"{name} (mirrored)", spec.to_units("x", mirrored)))
+    return Projection((i, j), x_star, box, cert.certified, trajectories)
+
+
+def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | None = None) -> None:
+    view = projection(cert, spec, states)
+    i, j = view.states
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    if view.box is not None:
+        lo, hi = view.box
         ax.add_patch(
             plt.Rectangle(
-                corner,
-                2 * half[i],
-                2 * half[j],
-                fill=proved,
-                alpha=0.15 if proved else 1.0,
-                ls="-" if proved else "--",
+                (lo[i], lo[j]),
+                hi[i] - lo[i],
+                hi[j] - lo[j],
+                fill=view.proved,
+                alpha=0.15 if view.proved else 1.0,
+                ls="-" if view.proved else "--",
                 ec="tab:blue",
                 fc="tab:blue",
-                label="certified set (box around x*)" if proved else "last iterate (no bound holds)",
+                label="certified set (box around x*)" if view.proved else "last iterate (no bound holds)",
             )
         )
     for k, axline in ((i, ax.axvline), (j, ax.axhline)):
@@ -78,18 +108,12 @@ def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | 
         if np.isfinite(limit):
             for sgn in (1, -1):
                 axline(sgn * limit, color="tab:red", ls=":", lw=1.0)
-    problem = spec.problem
-    loop = closed_loop(problem)
-    for target in default_targets(problem, spec.watch):
-        w = attack(problem, target, "sign", T=ATTACK_HORIZON, loop=loop).w
-        for sgn, style in ((1.0, "-"), (-1.0, "--")):
-            x = spec.to_units("x", simulate(loop, sgn * w).x[0])
-            name = f"sign attack on {label(target, spec.state_names)}" + ("" if sgn > 0 else " (mirrored)")
-            ax.plot(x[:, i], x[:, j], style, lw=0.6, label=name)
-    ax.plot([x_star[i]], [x_star[j]], "k+", ms=10, label="equilibrium x*")
+    for name, x in view.trajectories:
+        ax.plot(x[:, i], x[:, j], "--" if name.endswith("(mirrored)") else "-", lw=0.6, label=name)
+    ax.plot([view.x_star[i]], [view.x_star[j]], "k+", ms=10, label="equilibrium x*")
     ax.set_xlabel(f"{spec.state_names[i]} ({spec.unit_names('x')[i]})")
     ax.set_ylabel(f"{spec.state_names[j]} ({spec.unit_names('x')[j]})")
-    verdict = "certified" if proved else "not certified: no bound holds"
+    verdict = "certified" if view.proved else "not certified: no bound holds"
     ax.set_title(f"{spec.name}: {cert.method} at w_inf = {cert.w_inf / spec.level_unit:g} ({verdict})")
     ax.autoscale_view()
     ax.grid(alpha=0.3)

@@ -9,8 +9,8 @@ The front door of the library (the package `nncert_cli` holds the modules):
     runs = nncert.montecarlo("specs/cartpole.yaml", w=5.0, steps=100_000)
     cert.to_dict()                                                   # == `nncert certify --json`
 
-Every call takes a spec path, a Spec or a dict, and `policy=` an nn.Sequential of Linear/ReLU
-layers or a list of (W, b) pairs in memory. Errors are ValueErrors of the kinds below.
+Every call takes a spec path, a Spec or a dict, and `policy=` an nn.Sequential of Linear layers
+and activations or a list of (W, b) pairs in memory. Errors are ValueErrors of the kinds below.
 """
 
 from nncert_cli import __version__
@@ -23,7 +23,7 @@ from nncert_cli.api import (
     certify,
     load,
     montecarlo,
-    policy_layers,
+    policy_network,
 )
 from nncert_cli.errors import ArgumentError, DataError, NNCertError, NumericError, PolicyError, SpecError
 from nncert_cli.spec import Spec, default_spec_path, load_spec
@@ -47,5 +47,5 @@ __all__ = [
     "load",
     "load_spec",
     "montecarlo",
-    "policy_layers",
+    "policy_network",
 ]

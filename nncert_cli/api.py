@@ -7,9 +7,9 @@
 
 Each function takes the spec as a path, a loaded Spec or a dict (parsed YAML; a policy file in
 it is resolved against the working directory), and optionally the policy in memory: a torch
-`nn.Sequential` of Linear and ReLU layers, or a list of weight pairs [(W, b), ...] with a ReLU
-between consecutive pairs. The spec's policy input/output maps (scale, clip, quantise) apply to
-it as they would to the file. The CLI calls these same functions, so `.to_dict()` is, field
+`nn.Sequential` of Linear layers and activations, or a list of weight pairs [(W, b), ...]
+(`policy_network`). The spec's policy input/output maps (scale, clip, quantise) and
+`activation` apply to it as they would to a file. The CLI calls these same functions, so `.to_dict()` is, field
 for field, what `--json` prints.
 """
 
@@ -21,12 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
+from nncert_cli.activations import parse_activation
 from nncert_cli.attack import T_DEFAULT, AttackSettings
 from nncert_cli.certify import prepare
 from nncert_cli.errors import ArgumentError, PolicyError
 from nncert_cli.levels import LevelProgress, level_sweep
 from nncert_cli.methods import METHODS
 from nncert_cli.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
+from nncert_cli.policy_file import PolicyFile
 from nncert_cli.problem import Certificate
 from nncert_cli.report import attack_dict, certificate_dict, clean, montecarlo_dict, schema, sweep_dict, units
 from nncert_cli.simulate import closed_loop
@@ -56,7 +58,7 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
             raw,
             base_dir=Path(spec).parent if is_file else Path.cwd(),
             path=Path(spec) if is_file else None,
-            layers=policy_layers(policy) if policy is not None else None,
+            network=policy_network(policy) if policy is not None else None,
         )
     else:
         raise ArgumentError("spec", f"expected a path, a Spec or a dict, got {type(spec).__name__}")
@@ -67,49 +69,74 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
     return loaded
 
 
-def policy_layers(policy) -> Layers:
-    """[(W, b), ...] (float64 copies) of an nn.Sequential of Linear/ReLU layers or of a list of
-    (W, b) pairs, a ReLU between consecutive pairs. PolicyError names what does not fit."""
+def policy_network(policy) -> PolicyFile:
+    """The network of an in-memory policy, as a file reader would return it:
+      an nn.Sequential of Linear layers and activations (ReLU, Tanh, Sigmoid, LeakyReLU, Identity);
+      a list of (W, b) pairs, optionally with activation names between them,
+        [(W1, b1), "tanh", (W2, b2)]; without names the spec's `policy.activation` declares them.
+    PolicyError names what does not fit."""
     try:
         import torch.nn as nn
     except ImportError:  # pragma: no cover - torch is a core dependency
         nn = None
     if nn is not None and isinstance(policy, nn.Module):
-        return _module_layers(policy, nn)
+        return _module_network(policy, nn)
     if isinstance(policy, (str, bytes)) or not isinstance(policy, Sequence) or not policy:
         raise PolicyError(
             f"policy: expected an nn.Sequential or a non-empty list of (W, b) pairs, got {type(policy).__name__}"
         )
-    layers = []
-    for k, pair in enumerate(policy):
-        if not (isinstance(pair, (tuple, list)) and len(pair) == 2):
-            raise PolicyError(f"policy[{k}]: expected a pair (W, b)")
-        W, b = (_array(f"policy[{k}].{n}", v) for n, v in zip(("W", "b"), pair))
-        layers.append((W, b))
-    return _checked(layers, "policy")
+    layers, names = [], []
+    for k, item in enumerate(policy):
+        if isinstance(item, str):
+            if len(names) != len(layers) - 1 or not layers:
+                raise PolicyError(f"policy[{k}]: an activation name goes between two (W, b) pairs")
+            names.append(item)
+            continue
+        if not (isinstance(item, (tuple, list)) and len(item) == 2):
+            raise PolicyError(f"policy[{k}]: expected a pair (W, b) or an activation name")
+        if names and len(names) != len(layers):
+            raise PolicyError(f"policy[{k}]: expected an activation name before this layer")
+        layers.append(tuple(_array(f"policy[{k}].{n}", v) for n, v in zip(("W", "b"), item)))
+    if names and len(names) != len(layers) - 1:
+        raise PolicyError("policy: expected an activation name between every two (W, b) pairs")
+    activations = tuple(_activation(f"policy: {name!r}", name) for name in names) if names else None
+    return PolicyFile(tuple(_checked(layers, "policy")), activations, kind="list of weight arrays")
 
 
-def _module_layers(module, nn) -> Layers:
+_MODULE_ACTIVATIONS = {"ReLU": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Identity": "identity"}
+
+
+def _module_network(module, nn) -> PolicyFile:
     children = list(module.children()) if isinstance(module, nn.Sequential) else [module]
-    layers, expect_linear = [], True
+    layers, activations, expect_linear = [], [], True
     for k, child in enumerate(children):
+        kind = type(child).__name__
         if isinstance(child, nn.Linear) and expect_linear:
-            bias = child.bias if child.bias is not None else None
             W = _array(f"policy[{k}].weight", child.weight)
-            b = _array(f"policy[{k}].bias", bias) if bias is not None else np.zeros(W.shape[0])
+            b = _array(f"policy[{k}].bias", child.bias) if child.bias is not None else np.zeros(W.shape[0])
             layers.append((W, b))
             expect_linear = False
-        elif isinstance(child, nn.ReLU) and not expect_linear:
+        elif not expect_linear and (kind in _MODULE_ACTIVATIONS or isinstance(child, nn.LeakyReLU)):
+            leaky = isinstance(child, nn.LeakyReLU)
+            name = f"leaky_relu({child.negative_slope})" if leaky else _MODULE_ACTIVATIONS[kind]
+            activations.append(_activation(f"policy[{k}]", name))
             expect_linear = True
         else:
-            want = "Linear" if expect_linear else "ReLU"
+            want = "Linear" if expect_linear else "an activation (ReLU, Tanh, Sigmoid, LeakyReLU, Identity)"
             raise PolicyError(
-                f"policy[{k}]: expected {want}, got {type(child).__name__} "
-                "(nncert reads nn.Sequential(Linear, ReLU, ..., Linear))"
+                f"policy[{k}]: expected {want}, got {kind} "
+                "(nncert reads nn.Sequential(Linear, activation, ..., Linear))"
             )
     if not layers or expect_linear:
-        raise PolicyError("policy: expected nn.Sequential(Linear, ReLU, ..., Linear), ending with a Linear layer")
-    return _checked(layers, "policy")
+        raise PolicyError("policy: expected nn.Sequential(Linear, activation, ..., Linear), ending with a Linear layer")
+    return PolicyFile(tuple(_checked(layers, "policy")), tuple(activations), kind="torch module")
+
+
+def _activation(field: str, name: str):
+    try:
+        return parse_activation(name)
+    except ValueError as exc:
+        raise PolicyError(f"{field}: {exc}") from None
 
 
 def _array(field: str, value) -> np.ndarray:

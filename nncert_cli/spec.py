@@ -19,12 +19,14 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from nncert_cli.errors import ArgumentError, PolicyError, SpecError, require_file
+from nncert_cli.activations import Activation, parse_activation
+from nncert_cli.errors import ArgumentError, SpecError, require_file
 from nncert_cli.initial import InitialSet
 from nncert_cli.plant import Plant, as_matrix, make_plant
 from nncert_cli.plant_io import discretise, read_matrix
 from nncert_cli.policy import Policy, Quantiser, make_policy
-from nncert_cli.policy_io import read_layers
+from nncert_cli.policy_file import PolicyFile, check_chain
+from nncert_cli.policy_io import read_policy
 from nncert_cli.problem import Limits, Problem
 from nncert_cli.target import label, parse_target, signal_sizes
 from nncert_cli.types import Vector
@@ -49,7 +51,7 @@ _TOP = {
 }
 _MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
 _PLANT = {"state_names", "continuous", "dt", *_MATRICES}
-_POLICY = {"file", "input", "output", "K_d"}
+_POLICY = {"file", "activation", "input", "output", "K_d"}
 SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
 _SIMULATOR = re.compile(
     r"^(?:(?P<file>[^:]+\.py)|(?P<module>[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*))"
@@ -232,12 +234,13 @@ def read_spec_yaml(path: str | Path):
     return raw
 
 
-def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, layers: list | None = None) -> Spec:
+def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: PolicyFile | None = None) -> Spec:
     """Build a Spec from parsed YAML; the policy file (and matrix files) resolve against base_dir.
 
-    layers: the network's affine layers [(W, b), ...] in memory, instead of `policy.file` (which
-    is then optional, and not read); the spec's policy input/output maps still apply."""
-    _mapping("spec", raw, _TOP, required={"plant"} if layers is not None else {"plant", "policy"})
+    network: the policy in memory (its layers and, where known, activations) instead of
+    `policy.file` (which is then optional, and not read); the spec's policy input/output maps
+    and `activation` apply to it as to a file."""
+    _mapping("spec", raw, _TOP, required={"plant"} if network is not None else {"plant", "policy"})
     version = raw.get("nncert", SCHEMA)
     if isinstance(version, bool) or version != SCHEMA:
         raise SpecError(f"nncert: unsupported spec format version {version!r} (this nncert reads {SCHEMA})")
@@ -286,13 +289,13 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, layers: lis
     watch = _watch(raw.get("watch"), limits, state_names, plant)
     initial = _initial(raw.get("initial"), plant, state_names, scales["x"], limits)
 
-    if layers is None:
+    if network is None:
         policy_raw = _mapping("policy", raw["policy"], _POLICY, required={"file"})
         policy_file = Path(base_dir) / _string("policy.file", policy_raw["file"])
     else:
         policy_raw = _mapping("policy", raw.get("policy", {}), _POLICY)
         policy_file = IN_MEMORY
-    policy = _policy(policy_raw, policy_file, plant, layers)
+    policy = _policy(policy_raw, policy_file, plant, network)
     K_d = None
     if "K_d" in policy_raw:
         K_d = as_matrix("policy.K_d", policy_raw["K_d"])
@@ -508,14 +511,13 @@ def _simulator(raw, base_dir: Path) -> str | None:
     )
 
 
-def _policy(raw: dict, policy_file: Path, plant: Plant, layers: list | None = None) -> Policy:
-    if layers is None:
-        layers = read_layers(policy_file, n_in=plant.p, n_out=plant.m)
-    elif layers[0][0].shape[1] != plant.p or layers[-1][0].shape[0] != plant.m:
-        raise PolicyError(
-            f"policy: the network maps {layers[0][0].shape[1]} inputs to {layers[-1][0].shape[0]} outputs, "
-            f"the spec's y has {plant.p} and u has {plant.m}"
-        )
+def _policy(raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | None = None) -> Policy:
+    if network is None:
+        read = read_policy(policy_file, n_in=plant.p, n_out=plant.m)
+    else:  # in memory (the front door): the same checks as a file's
+        check_chain(network.layers, policy_file, plant.p, plant.m)
+        read = network
+    activations = _activations(raw.get("activation"), read, policy_file)
     inp = _mapping("policy.input", raw.get("input", {}), {"offset", "scale"})
     out = _mapping("policy.output", raw.get("output", {}), {"scale", "clip", "quantise"})
     offset = _vector("policy.input.offset", inp["offset"], plant.p) if "offset" in inp else None
@@ -530,10 +532,66 @@ def _policy(raw: dict, policy_file: Path, plant: Plant, layers: list | None = No
         if np.any(lo >= hi):
             raise SpecError("policy.output.clip: expected lo < hi")
         clip = (lo, hi)
+    if read.clip is not None:
+        clip = _with_file_clip(read, out_scale, clip, policy_file)
     quantiser = _quantiser(out["quantise"]) if "quantise" in out else None
     return make_policy(
-        layers, input_offset=offset, input_scale=in_scale, output_scale=out_scale, clip=clip, quantiser=quantiser
+        list(read.layers),
+        activation=activations,
+        input_offset=offset,
+        input_scale=in_scale,
+        output_scale=out_scale,
+        clip=clip,
+        quantiser=quantiser,
     )
+
+
+_ACTIVATION_HINT = "relu, tanh, sigmoid, leaky_relu(<slope>) or identity, or a list with one per hidden layer"
+
+
+def _activations(raw, read: PolicyFile, policy_file: Path) -> tuple[Activation, ...]:
+    """The hidden activations: recorded by the file, or declared by `policy.activation`.
+
+    A state dict records none, and nncert never assumes one: it must be declared. A declaration
+    for a file that records its own must agree with it.
+    """
+    n = read.n_hidden
+    declared = None
+    if raw is not None:
+        names = raw if isinstance(raw, list) else [raw] * n
+        if isinstance(raw, list) and len(raw) != n:
+            raise SpecError(f"policy.activation: the network has {n} hidden layers, the list gives {len(raw)}")
+        try:
+            declared = tuple(parse_activation(a) for a in names)
+        except ValueError as exc:
+            raise SpecError(f"policy.activation: {exc} (expected {_ACTIVATION_HINT})") from None
+    if read.activations is not None:
+        if declared is not None and declared != read.activations:
+            said = ", ".join(map(str, declared)) or "none"
+            has = ", ".join(map(str, read.activations))
+            raise SpecError(
+                f"policy.activation: the spec says {said}, but {policy_file.name} records {has} (remove the key to use the file's)"
+            )
+        return read.activations
+    if declared is None and n > 0:
+        raise SpecError(
+            f"policy.activation: {policy_file.name} is a {read.kind}, which does not record its activation "
+            f"functions: add `activation: relu` under `policy:` (or {_ACTIVATION_HINT.removeprefix('relu, ')})"
+        )
+    return declared or ()
+
+
+def _with_file_clip(read: PolicyFile, out_scale, clip, policy_file: Path):
+    """The file's own saturation (in network units) through the output scale, met with the spec's."""
+    s = np.ones(read.layers[-1][0].shape[0]) if out_scale is None else out_scale
+    lo, hi = np.minimum(s * read.clip[0], s * read.clip[1]), np.maximum(s * read.clip[0], s * read.clip[1])
+    if clip is not None:
+        lo, hi = np.maximum(lo, clip[0]), np.minimum(hi, clip[1])
+        if np.any(lo >= hi):
+            raise SpecError(
+                f"policy.output.clip: the range does not overlap the action range {policy_file.name} clips to"
+            )
+    return lo, hi
 
 
 def _quantiser(raw) -> Quantiser:

@@ -72,8 +72,10 @@ def test_in_memory_policy_as_arrays_or_module_equals_the_file(case):
     expect = nncert.certify(case, w=2.0).to_dict()
     layers = file_layers(case)
     raw = yaml.safe_load(case.read_text())
-    del raw["policy"]  # no file at all: the policy comes from memory
+    raw["policy"] = {"activation": "relu"}  # no file at all: the policy comes from memory
     assert nncert.certify(raw, w=2.0, policy=layers).to_dict()["bounds"] == expect["bounds"]
+    del raw["policy"]  # activation names between the pairs say it instead
+    assert nncert.certify(raw, w=2.0, policy=[layers[0], "relu", layers[1]]).to_dict()["bounds"] == expect["bounds"]
     module = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)).double()
     with torch.no_grad():
         for lin, (W, b) in zip((module[0], module[2]), layers):
@@ -82,6 +84,25 @@ def test_in_memory_policy_as_arrays_or_module_equals_the_file(case):
     assert nncert.certify(case, w=2.0, policy=module).to_dict()["bounds"] == expect["bounds"]
     assert nncert.attack(case, w=3.0, horizon=200, policy=layers).to_dict() == nncert.attack(
         case, w=3.0, horizon=200).to_dict()
+
+
+def test_module_activations_are_read_from_the_module(case):
+    """A Tanh network in memory is a Tanh network: not the same certificate as its ReLU twin."""
+    layers = file_layers(case)
+
+    def net(act):
+        module = torch.nn.Sequential(torch.nn.Linear(4, 8), act, torch.nn.Linear(8, 1)).double()
+        with torch.no_grad():
+            for lin, (W, b) in zip((module[0], module[2]), layers):
+                lin.weight.copy_(torch.from_numpy(W))
+                lin.bias.copy_(torch.from_numpy(b))
+        return module
+
+    relu = nncert.certify(case, w=1.0, policy=net(torch.nn.ReLU())).to_dict()
+    tanh = nncert.certify(case, w=1.0, policy=net(torch.nn.Tanh())).to_dict()
+    pairs = nncert.certify(case, w=1.0, policy=[layers[0], "tanh", layers[1]]).to_dict()
+    assert tanh["bounds"] == pairs["bounds"] and tanh["K"] == pairs["K"]
+    assert relu["K"] != tanh["K"]
 
 
 def test_a_different_in_memory_policy_changes_the_answer(case):
@@ -93,9 +114,11 @@ def test_a_different_in_memory_policy_changes_the_answer(case):
 @pytest.mark.parametrize(
     "policy,match",
     [
-        (torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1)), "expected ReLU, got Tanh"),
+        (torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.GELU(), torch.nn.Linear(8, 1)), "got GELU"),
         (torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU()), "ending with a Linear"),
-        ([(np.ones((8, 3)), np.zeros(8)), (np.ones((1, 8)), np.zeros(1))], "3 inputs to 1 outputs"),
+        ([(np.ones((8, 3)), np.zeros(8)), "relu", (np.ones((1, 8)), np.zeros(1))], "takes 3 inputs"),
+        ([(np.ones((8, 4)), np.zeros(8)), "swish", (np.ones((1, 8)), np.zeros(1))], "unknown activation"),
+        ([(np.ones((8, 4)), np.zeros(8)), (np.ones((1, 8)), np.zeros(1)), "relu"], "between two"),
         ([(np.ones((8, 4)), np.zeros(7))], "expected \\(8,\\)"),
         ([(np.full((1, 4), np.nan), np.zeros(1))], "NaN"),
         ("weights.pt", "expected an nn.Sequential"),

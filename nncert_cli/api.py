@@ -54,11 +54,15 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
     elif isinstance(spec, (str, Path, Mapping)):
         is_file = isinstance(spec, (str, Path))
         raw = read_spec_yaml(spec) if is_file else dict(spec)
+        network = policy_network(policy) if policy is not None else None
+        if network is not None and network.activations is not None and isinstance(raw.get("policy"), dict):
+            # The spec's `activation:` describes its file, which is not read: the module says its own.
+            raw = {**raw, "policy": {k: v for k, v in raw["policy"].items() if k != "activation"}}
         loaded = spec_from_dict(
             raw,
             base_dir=Path(spec).parent if is_file else Path.cwd(),
             path=Path(spec) if is_file else None,
-            network=policy_network(policy) if policy is not None else None,
+            network=network,
         )
     else:
         raise ArgumentError("spec", f"expected a path, a Spec or a dict, got {type(spec).__name__}")

@@ -1,7 +1,7 @@
-"""Structure (issue 16): no import cycle in the package (counting imports inside functions too:
-main.py once imported the commands inside `register()`, and they imported main back), and the
-numeric core never imports the CLI's tools. On the tree before the fix the finder reports
-['nncert_cli.cli.main', 'nncert_cli.cli.attack_cmd', 'nncert_cli.cli.main']."""
+"""Structure (issue 16): no import cycle in the package (counting the imports a module runs while
+it is imported: main.py once imported the commands inside `register()`, called at its end, and
+they imported main back), and the numeric core never imports the CLI's tools. On the tree before
+the fix the finder reports ['nncert_cli.cli.main', 'nncert_cli.cli.attack_cmd', 'nncert_cli.cli.main']."""
 
 from __future__ import annotations
 
@@ -12,20 +12,38 @@ PACKAGES = [Path(__file__).resolve().parents[1] / "nncert_cli", Path(__file__).r
 CLI_ONLY = ("click", "rich")
 
 
+def _imports(nodes) -> set[str]:
+    deps = set()
+    for node in nodes:
+        for sub in ast.walk(node):
+            if isinstance(sub, ast.ImportFrom) and sub.module and sub.level == 0:
+                deps.add(sub.module)
+                deps.update(f"{sub.module}.{a.name}" for a in sub.names)
+            elif isinstance(sub, ast.Import):
+                deps.update(a.name for a in sub.names)
+    return deps
+
+
 def module_imports() -> dict[str, set[str]]:
+    """What each module imports while it is being imported: its module-level imports, and the
+    imports inside any of its functions that it calls at module level (main.py's old
+    `register()`). An import inside a function called later is lazy and cannot make one."""
     graph = {}
     for root in PACKAGES:
         for path in root.rglob("*.py"):
             rel = path.relative_to(root.parent).with_suffix("")
             name = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
-            deps = set()
-            for node in ast.walk(ast.parse(path.read_text())):  # lazy imports too: a cycle all the same
-                if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                    deps.add(node.module)
-                    deps.update(f"{node.module}.{a.name}" for a in node.names)
-                elif isinstance(node, ast.Import):
-                    deps.update(a.name for a in node.names)
-            graph[name] = deps
+            body = ast.parse(path.read_text()).body
+            functions = {n.name: n for n in body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+            called = {
+                c.func.id
+                for n in body
+                if not isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
+                for c in ast.walk(n)
+                if isinstance(c, ast.Call) and isinstance(c.func, ast.Name) and c.func.id in functions
+            }
+            top = [n for n in body if not isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))]
+            graph[name] = _imports(top) | _imports(functions[f] for f in called)
     return {k: {d for d in v if d in graph and d != k} for k, v in graph.items()}
 
 

@@ -19,6 +19,7 @@ from nncert_cli.problem import Certificate
 from nncert_cli.report import named_reason
 from nncert_cli.spec import Spec
 from nncert_cli.support import support_certificate
+from nncert_cli.tight import tight_certificate
 
 CERTIFY_METHODS = tuple(METHODS)
 # Breaking methods: the smallest level an attack (or random search) finds that breaks the limit.
@@ -27,6 +28,7 @@ ALL_METHODS = CERTIFY_METHODS + tuple(BREAKING_METHODS)
 TUNABLE = {
     "alg1": lambda problem, setup, K: algorithm1(problem, K=K, setup=setup),
     "support": lambda problem, setup, K: support_certificate(problem, K=K, setup=setup),
+    "tight": lambda problem, setup, K: tight_certificate(problem, K=K, setup=setup),
 }
 
 # progress(method, x_lim, w): called before each evaluation (a certification or an attack at

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nncert_cli.certify import Setup, deviation_bounds, prepare, verdict
+from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
@@ -153,7 +153,7 @@ def tight_certificate(
         )
 
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
-        return result(INCONCLUSIVE, "no stabilising K", 0)
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
         loop = _Loop(problem, setup, K)
     except TailBoundError as exc:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from nncert_cli.attack import smallest_breaking_level
+from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.bisect import gap_summary, largest_certified
 from nncert_cli.certify import Setup, algorithm1, prepare
 from nncert_cli.errors import ArgumentError

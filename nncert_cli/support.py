@@ -33,7 +33,7 @@ def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse |
     """h_Y for the set of deviations e driven by inputs bounded by `bounds` ([w; u0; d; r]), plus
     the support of the initial set's free response {C A^t xi0} (a union over t) when given."""
     o = resp.out_slices["y"]
-    D, H, C = resp.D[o], resp.H[:, o], resp.C_all[o]
+    D, H, C = resp.D[o], resp.measurement_impulse, resp.C_all[o]
 
     def h(L: np.ndarray) -> np.ndarray:
         head = np.abs(L @ D) + np.abs(np.matmul(L, H)).sum(axis=0)

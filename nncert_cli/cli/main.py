@@ -13,7 +13,7 @@ import click
 import numpy as np
 
 from nncert_cli import __version__
-from nncert_cli.cli import attack_cmd, bisect_cmd, certify_cmd, learn_cmd, montecarlo_cmd
+from nncert_cli.cli import attack_cmd, batch_cmd, bisect_cmd, certify_cmd, learn_cmd, montecarlo_cmd
 from nncert_cli.cli.app import EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL, PARAMETER_OF
 from nncert_cli.errors import ArgumentError, NNCertError
 
@@ -70,5 +70,5 @@ def main() -> None:
     """Certify a ReLU control policy in a linear feedback loop under persistent l-inf attack."""
 
 
-for _module in (certify_cmd, bisect_cmd, attack_cmd, montecarlo_cmd, learn_cmd):
+for _module in (certify_cmd, bisect_cmd, attack_cmd, montecarlo_cmd, learn_cmd, batch_cmd):
     main.add_command(_module.command)

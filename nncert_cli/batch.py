@@ -206,7 +206,8 @@ def _certify(spec, entry: Entry) -> dict:
 
 
 def _attack(spec, entry: Entry) -> dict:
-    from nncert_cli.attack import T_DEFAULT, attack, resolve_target
+    from nncert_cli.attack import T_DEFAULT, attack
+    from nncert_cli.target import resolve_target
     from nncert_cli.report import clean
 
     method = entry.get("method") or "sign"

@@ -98,6 +98,12 @@ class LoopResponse:
         return H
 
     @cached_property
+    def H(self) -> np.ndarray:
+        """impulse(): all T terms (T, n_out, n_in), computed on first use and kept (the memory the
+        summed certificate avoids: only methods that need every term ask for it)."""
+        return self.impulse()
+
+    @cached_property
     def measurement_impulse(self) -> np.ndarray:
         """impulse('y'): (T, p, n_in), computed once (the support certificate's h_Y needs it)."""
         return self.impulse("y")

@@ -21,8 +21,10 @@ def test_attack_reports_each_stage(case):
     spec = load_spec(case).with_w(5.0)
     stages = []
     attack(spec.problem, spec.watch, "best", T=300, settings=FAST, progress=stages.append)
-    assert stages[:3] == ["sign", "square", "sign-"]
-    assert "pgd" in stages and stages.count("pgd") == 1 + FAST.pgd_steps  # the start, then one per step
+    # The sign attack, the designed batch (sign-, square waves), the adjoint steps, the pgd steps.
+    assert stages[:2] == ["sign", "sign-"]
+    assert 1 <= stages.count("adjoint") <= FAST.adjoint_steps
+    assert stages.count("pgd") == FAST.pgd_steps and stages[-1] == "pgd"
     stages.clear()
     attack(spec.problem, spec.watch, "sign", T=300, progress=stages.append)
     assert stages == ["sign"]

@@ -34,6 +34,10 @@ from nncert_cli.spec import Spec
 from nncert_cli.target import label
 
 
+# attack.py's progress names its batches by their first candidate.
+STAGES = {"sign": "sign attack", "sign-": "both signs and square waves", "adjoint": "adjoint iteration"}
+
+
 @click.command(name="attack")
 @spec_argument
 @w_option
@@ -95,7 +99,7 @@ def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output,
             where["count"] = where["count"] + 1 if name == where["stage"] else 1
             where["stage"] = name
             step = f" step {where['count']}" if name in ("pgd", "adjoint") else ""
-            bar.update(f"{method} attack on {where['target']}: {name}{step}")
+            bar.update(f"{method} attack on {where['target']}: {STAGES.get(name, name)}{step}")
 
         result = api.attack(
             spec,

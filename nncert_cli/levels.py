@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.bisect import gap_summary, largest_certified
+from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.certify import Setup, algorithm1, prepare
 from nncert_cli.errors import ArgumentError
 from nncert_cli.ksearch import tune_k

@@ -33,7 +33,6 @@ from nncert_cli.plot import pyplot, save_figure
 from nncert_cli.spec import Spec
 from nncert_cli.target import label
 
-
 # attack.py's progress names its batches by their first candidate.
 STAGES = {"sign": "sign attack", "sign-": "both signs and square waves", "adjoint": "adjoint iteration"}
 

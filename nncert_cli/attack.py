@@ -23,8 +23,8 @@ in a module of their own; this one runs them and reports the strongest.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,15 +42,12 @@ from nncert_cli.attack_candidates import (
 )
 from nncert_cli.attack_optimisers import adjoint_iteration, pgd
 from nncert_cli.certify import prepare
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError, NumericError
 from nncert_cli.loop_gradient import GRADIENTS, LoopGradient, loop_gradient
 from nncert_cli.plant import Plant
 from nncert_cli.problem import Problem
-from nncert_cli.simulate import SIGNALS, ClosedLoop, Trajectory, broken_limits, closed_loop, rest_value
+from nncert_cli.simulate import ClosedLoop, Trajectory, broken_limits, closed_loop, rest_value
 from nncert_cli.types import Matrix, Vector
-
-if TYPE_CHECKING:
-    from nncert_cli.spec import Spec
 
 __all__ = [
     "METHODS",
@@ -58,7 +55,6 @@ __all__ = [
     "AttackResult",
     "AttackSettings",
     "attack",
-    "resolve_target",
     "resonance",
     "sign_pattern",
     "square_waves",
@@ -122,23 +118,27 @@ def attack(
     loop: ClosedLoop | None = None,
     K: Matrix | None = None,
     settings: AttackSettings = AttackSettings(),
+    progress: Callable[[str], None] | None = None,
 ) -> AttackResult:
     """Attack `target` of the loop at level problem.w_inf (physical) with one of METHODS.
 
     problem: the design model (the sign attack is built on its linear plant) and the limits;
-    loop: what is simulated (default: the problem's linear plant from its equilibrium).
+    loop: what is simulated (default: the problem's linear plant from its equilibrium);
+    progress(stage): called before each batch of simulations ('sign', 'square', 'adjoint', 'pgd').
     """
     if method not in METHODS:
-        raise SpecError(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
+        raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     if settings.gradient not in GRADIENTS:
-        raise SpecError(f"gradient: expected one of {', '.join(GRADIENTS)}, got {settings.gradient!r}")
+        raise ArgumentError("gradient", f"expected one of {', '.join(GRADIENTS)}, got {settings.gradient!r}")
     _check_target(problem.plant, target)
     if not isinstance(T, (int, np.integer)) or isinstance(T, bool) or T < 1:
-        raise SpecError(f"--T: expected a positive integer, got {T!r}")
+        raise ArgumentError("T", f"expected a positive integer, got {T!r}")
     setup = prepare(problem)
     K = setup.K_d if K is None else np.asarray(K, dtype=np.float64)
     if K.shape != (problem.plant.m, problem.plant.p):
-        raise SpecError(f"K: expected {problem.plant.m}x{problem.plant.p}, got {'x'.join(map(str, K.shape))}")
+        raise ArgumentError("K", f"expected {problem.plant.m}x{problem.plant.p}, got {'x'.join(map(str, K.shape))}")
+    if not np.all(np.isfinite(K)):  # the sign attack is built on K: nothing to build on
+        raise NumericError("K: the policy's Jacobian at the equilibrium overflows float64 (give policy.K_d)")
     if (
         settings.pgd_steps < 0
         or settings.adjoint_steps < 0
@@ -146,8 +146,8 @@ def attack(
         or settings.restarts < 1
         or settings.best_patience < 0
     ):
-        raise SpecError(
-            "attack settings: pgd_steps, adjoint_steps and best_patience must be >= 0, pgd_step > 0, restarts >= 1"
+        raise ArgumentError(
+            "settings", "pgd_steps, adjoint_steps and best_patience must be >= 0, pgd_step > 0, restarts >= 1"
         )
     if loop is None:
         loop = closed_loop(problem, x0=setup.equilibrium.x_star)
@@ -156,6 +156,7 @@ def attack(
         c, r = setup.x0_dev
         box = (setup.equilibrium.x_star + c, r)
     run = _Attack(problem, loop, target, K, int(T), settings, box)
+    run.progress = progress
     if box is None:
         pattern = sign_pattern(problem.plant, K, target, int(T))
     else:
@@ -173,32 +174,6 @@ def attack(
     else:
         best = run.strongest(sign, pattern)
     return run.result(method, best)
-
-
-def resolve_target(spec: Spec, target: str | int | None) -> Target:
-    """None -> the spec's watch; an int -> that component of the watched signal; 'x[2]', 'u[0]'
-    or a state name (e.g. 'theta')."""
-    signal, index = spec.watch
-    sizes = {"x": spec.plant.n, "y": spec.plant.p, "u": spec.plant.m}
-    if target is None:
-        return signal, index
-    text = str(target).strip()
-    if text.isdigit():
-        found = (signal, int(text))
-    elif text in spec.state_names:
-        found = ("x", spec.state_names.index(text))
-    elif len(text) >= 4 and text[0] in SIGNALS and text[1] == "[" and text[-1] == "]" and text[2:-1].isdigit():
-        found = (text[0], int(text[2:-1]))
-    else:
-        raise SpecError(
-            f"--target: expected an index, x[i], y[i], u[i] or a state name "
-            f"({', '.join(spec.state_names)}), got {text!r}"
-        )
-    if found[1] >= sizes[found[0]]:
-        raise SpecError(
-            f"--target: {found[0]}[{found[1]}] is out of range ({found[0]} has {sizes[found[0]]} components)"
-        )
-    return found
 
 
 class _Attack:
@@ -221,6 +196,7 @@ class _Attack:
         self.box = box
         self.x0_sign: Vector | None = None  # the sign attack's worst start (set with the box)
         self.log: list[tuple[str, float]] = []
+        self.progress: Callable[[str], None] | None = None
         self.z_star = rest_value(loop, *target)
         method = "adjoint" if settings.gradient == "auto" else settings.gradient
 
@@ -232,6 +208,8 @@ class _Attack:
     def evaluate(self, names: list[str], w: np.ndarray, x0: np.ndarray | None = None) -> Scored:
         """Simulate and score; x0 (N, n) the starts (default: the sign attack's worst start with
         an initial set, else loop.x0)."""
+        if self.progress is not None:
+            self.progress(names[0].split(":")[0])
         if x0 is None and self.x0_sign is not None:
             x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n))
         return evaluate(self.loop, self.target, names, w, x0)
@@ -318,8 +296,8 @@ def _check_target(plant: Plant, target: Target) -> None:
     try:
         signal, index = target
     except (TypeError, ValueError):
-        raise SpecError(f"target: expected (signal, index), got {target!r}") from None
+        raise ArgumentError("target", f"expected (signal, index), got {target!r}") from None
     if signal not in sizes or not isinstance(index, (int, np.integer)) or not 0 <= index < sizes[signal]:
-        raise SpecError(
-            f"target: expected x[0..{plant.n - 1}], y[0..{plant.p - 1}] or u[0..{plant.m - 1}], got {target!r}"
+        raise ArgumentError(
+            "target", f"expected x[0..{plant.n - 1}], y[0..{plant.p - 1}] or u[0..{plant.m - 1}], got {target!r}"
         )

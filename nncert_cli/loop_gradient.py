@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError
 from nncert_cli.policy import Policy
 from nncert_cli.simulate import ClosedLoop, Trajectory, simulate_torch
 
@@ -48,7 +48,7 @@ def loop_gradient(
     `traj` of `loop` under w (N, T, q) from traj.x[:, 0]. t_star (N,) indexes x[0..T] for a state
     target, y / u [0..T-1] otherwise."""
     if method not in GRADIENTS:
-        raise SpecError(f"gradient: expected one of {', '.join(GRADIENTS)}, got {method!r}")
+        raise ArgumentError("gradient", f"expected one of {', '.join(GRADIENTS)}, got {method!r}")
     t_star = np.asarray(t_star, dtype=np.int64)
     sign = np.asarray(sign, dtype=np.float64)
     if method == "torch":

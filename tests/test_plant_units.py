@@ -53,7 +53,7 @@ def test_per_state_units_certify_like_the_single_scale(tmp_path, make_case, cli)
     # The cart position is in metres now, not in 0.014 degrees.
     assert doc["bounds"]["x"][0] == pytest.approx(old_doc["bounds"]["x"][0] * ANGLE_UNIT, rel=1e-12)
     assert doc["units"]["per_component"]["x"] == PER_STATE["x"]
-    table = cli("certify", new).stderr
+    table = cli("certify", new).stdout  # the table is the result: stdout
     assert "eta (m)" in table and "theta (0.014 deg)" in table
 
 

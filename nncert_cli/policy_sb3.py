@@ -49,7 +49,7 @@ _CLASSES = {
 # policy_kwargs entries that leave the deterministic actor as described above.
 _HARMLESS_KWARGS = {
     "net_arch", "activation_fn", "log_std_init", "ortho_init", "n_critics", "share_features_extractor",
-    "optimizer_class", "optimizer_kwargs", "normalize_images", "full_std", "use_expln", "squash_output",
+    "optimizer_class", "optimizer_kwargs", "normalize_images", "full_std", "use_expln", "squash_output", "use_sde",
 }  # fmt: skip
 _BOX = re.compile(r"^<class '(gymnasium|gym)\.spaces\.box\.Box'>$")
 
@@ -99,7 +99,7 @@ def read_sb3(path: Path, zf: zipfile.ZipFile, load_state) -> PolicyFile:
 
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
         raise PolicyError(f"{path}: the SB3 {algo} action space is unbounded, but its policy rescales to it")
-    if data.get("use_sde") is True:
+    if data.get("use_sde") is True or kwargs.get("use_sde") == "True":
         raise PolicyError(f"{path}: the SB3 {algo} policy uses gSDE (its mean is clipped): not supported")
     if algo == "SAC":
         hidden = part("actor.latent_pi.")

@@ -15,6 +15,7 @@ import json
 import os
 import pickle
 import random
+import struct
 import subprocess
 import sys
 import zipfile
@@ -23,9 +24,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import pytest
 import torch
 from conftest import DELETE, relu_policy, write_case
+from policy_builders import onnx_bytes, safetensors_bytes, state_dict
+
+from nncert_cli.activations import Activation
 
 HOSTILE_DIR = Path(__file__).parent / "hostile"
 RELU = "<class 'torch.nn.modules.activation.ReLU'>"
@@ -70,6 +75,17 @@ def policy_case(id: str, write: Callable[[Path], None], *expect: str) -> None:
         policy = tmp / "case_policy.pt"
         policy.unlink()
         write(policy)
+        return [str(spec)]
+
+    CASES.append(Case(id, build, expect))
+
+
+def file_case(id: str, name: str, write: Callable[[Path], None], *expect: str) -> None:
+    """The valid spec pointing at policy file `name` (any suffix), holding what `write` puts there."""
+
+    def build(tmp: Path) -> list[str]:
+        spec = write_case(tmp, spec={"policy": {"file": name}})
+        write(tmp / name)
         return [str(spec)]
 
     CASES.append(Case(id, build, expect))
@@ -365,7 +381,152 @@ state_dict_case("list of tensors", [torch.zeros(8, 4), torch.zeros(8)], "expecte
 state_dict_case("a string", "0.weight", "expected a state dict", "got str")
 state_dict_case("integer keys", {0: torch.zeros(8, 4)}, "expected a state dict", "keys must be strings")
 state_dict_case("a whole nn.Module", torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
-                "refused to load: the file asks to import torch.nn.modules.container.Sequential")
+                "refused to load: the file asks to import torch.nn.modules.container.Sequential",
+                "save model.state_dict() instead")
+
+
+def _torchscript(path: Path) -> None:
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.jit is deprecated, and still what users have
+        module = torch.jit.script(torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)))
+        torch.jit.save(module, path)
+
+
+policy_case("TorchScript module", _torchscript, "a TorchScript module (torch.jit.save)", "save model.state_dict()")
+state_dict_case("named layers that do not chain",
+                OrderedDict([("fc1.weight", torch.zeros(8, 4)), ("fc1.bias", torch.zeros(8)),
+                             ("out.weight", torch.zeros(1, 6)), ("out.bias", torch.zeros(1))]),
+                "in the order saved, do not chain from 4 inputs to 1 outputs", "fc1.weight (8, 4)", "out.weight (1, 6)")
+
+# safetensors files: the header is checked before any data is read.
+_ST_GOOD = safetensors_bytes(state_dict([(np.zeros((8, 4)), np.zeros(8)), (np.zeros((1, 8)), np.zeros(1))]))
+_ST_SIZE = struct.unpack("<Q", _ST_GOOD[:8])[0]
+_ST_HEADER = json.loads(_ST_GOOD[8 : 8 + _ST_SIZE])
+
+
+def _st_with(header: dict | bytes, *, length: int | None = None) -> Callable[[Path], None]:
+    text = header if isinstance(header, bytes) else json.dumps(header).encode()
+    raw = struct.pack("<Q", len(text) if length is None else length) + text + _ST_GOOD[8 + _ST_SIZE :]
+    return lambda path: path.write_bytes(raw)
+
+
+def _st_entry(**change) -> dict:
+    return {**_ST_HEADER, "0.weight": {**_ST_HEADER["0.weight"], **change}}
+
+
+file_case("safetensors shorter than its header length", "p.safetensors", lambda p: p.write_bytes(b"\x05\x00"),
+          "not a safetensors file")
+file_case("safetensors header length beyond the file", "p.safetensors", _st_with(_ST_HEADER, length=2**62),
+          "malformed safetensors header (it claims")
+file_case("safetensors header not JSON", "p.safetensors", _st_with(b"{not json at all"),
+          "malformed safetensors header (not JSON)")
+file_case("safetensors header a list", "p.safetensors", _st_with(b"[1, 2, 3]"), "not a JSON object")
+file_case("safetensors header not UTF-8", "p.safetensors", _st_with(b'{"\xff\xfe": 1}'), "not JSON")
+file_case("safetensors entry without offsets", "p.safetensors",
+          _st_with({**_ST_HEADER, "0.weight": {"dtype": "F64", "shape": [8, 4]}}), "malformed safetensors header entry")
+file_case("safetensors offsets outside the file", "p.safetensors", _st_with(_st_entry(data_offsets=[0, 2**40])),
+          "outside the file's")
+file_case("safetensors shape overflowing", "p.safetensors", _st_with(_st_entry(shape=[2**62, 2**62])), "claims")
+file_case("safetensors negative shape", "p.safetensors", _st_with(_st_entry(shape=[-8, 4])), "malformed shape")
+file_case("safetensors integer tensor", "p.safetensors", _st_with(_st_entry(dtype="I64")),
+          "has dtype I64, expected F64, F32 or F16")
+file_case("safetensors bool tensor", "p.safetensors", _st_with(_st_entry(dtype="BOOL")), "has dtype BOOL")
+file_case("safetensors with no tensors", "p.safetensors", lambda p: p.write_bytes(struct.pack("<Q", 2) + b"{}"),
+          "holds no tensors")
+file_case("safetensors data not covered by the header", "p.safetensors", _st_with({"__metadata__": {}}),
+          "malformed safetensors file")
+
+
+@case("safetensors without policy.activation", "p.safetensors is a torch state dict, which does not record",
+      "add `activation: relu`")
+def _st_without_activation(tmp: Path) -> list[str]:
+    spec = write_case(tmp, spec={"policy": {"file": "p.safetensors", "activation": DELETE}})
+    (tmp / "p.safetensors").write_bytes(_ST_GOOD)
+    return [str(spec)]
+
+
+# ONNX models: only the operators of a Linear / activation chain; sizes checked before data.
+_ONNX_LAYERS = [(np.zeros((8, 4)), np.zeros(8)), (np.zeros((1, 8)), np.zeros(1))]
+_RELU = (Activation("relu"),)
+
+
+def _onnx(**kw) -> Callable[[Path], None]:
+    return lambda path: path.write_bytes(onnx_bytes(_ONNX_LAYERS, _RELU, **kw))
+
+
+def _onnx_edit(edit: Callable) -> Callable[[Path], None]:
+    def write(path: Path) -> None:
+        import onnx
+
+        model = onnx.load_model_from_string(onnx_bytes(_ONNX_LAYERS, _RELU))
+        edit(model)
+        path.write_bytes(model.SerializeToString())
+
+    return write
+
+
+def _oversized(model) -> None:
+    w = model.graph.initializer[0]
+    del w.dims[:]
+    w.dims.extend([2**20, 2**20])  # claims 2^40 elements, holds 32
+
+
+def _short_tensor(model) -> None:
+    w = model.graph.initializer[0]
+    w.raw_data = w.raw_data[:16]
+
+
+def _external(model) -> None:
+    from onnx import TensorProto
+
+    w = model.graph.initializer[0]
+    w.data_location = TensorProto.EXTERNAL
+    entry = w.external_data.add()
+    entry.key, entry.value = "location", "/etc/passwd"
+
+
+def _int_weights(model) -> None:
+    from onnx import numpy_helper
+
+    model.graph.initializer[0].CopyFrom(numpy_helper.from_array(np.zeros((8, 4), dtype=np.int64), "W0"))
+
+
+def _custom_domain(model) -> None:
+    model.graph.node[1].domain = "com.example"
+
+
+def _branch(model) -> None:
+    from onnx import helper
+
+    model.graph.node.insert(2, helper.make_node("Relu", ["z0"], ["side"]))
+
+
+for _op in ("Softmax", "Elu", "Clip", "Dropout", "BatchNormalization", "Conv", "Mul"):
+    file_case(f"ONNX with {_op}", "p.onnx", _onnx(extra_nodes=[(_op, {})]), f"ONNX operator {_op} is not supported")
+file_case("ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20), "not a readable ONNX model")
+file_case("ONNX oversized tensor", "p.onnx", _onnx_edit(_oversized), "claims 1099511627776 elements")
+file_case("ONNX tensor shorter than its shape", "p.onnx", _onnx_edit(_short_tensor), "holds 16 values or bytes")
+file_case("ONNX external data", "p.onnx", _onnx_edit(_external), "stored in an external file")
+file_case("ONNX integer weights", "p.onnx", _onnx_edit(_int_weights), "has type INT64")
+file_case("ONNX custom-domain operator", "p.onnx", _onnx_edit(_custom_domain), "ONNX operator com.example.Relu")
+file_case("ONNX branching graph", "p.onnx", _onnx_edit(_branch), "not a single chain")
+file_case("ONNX Gemm with transA", "p.onnx",
+          _onnx_edit(lambda m: m.graph.node[0].attribute.append(__import__("onnx").helper.make_attribute("transA", 1))),
+          "transA = 1")
+def _leaky_alpha(model) -> None:
+    from onnx import helper
+
+    node = model.graph.node[1]
+    node.op_type = "LeakyRelu"
+    node.attribute.append(helper.make_attribute("alpha", 1.5))
+
+
+file_case("ONNX LeakyRelu slope above 1", "p.onnx", _onnx_edit(_leaky_alpha), "slope must lie in [0, 1]")
+file_case("ONNX wrong input size", "p.onnx",
+          lambda p: p.write_bytes(onnx_bytes([(np.zeros((8, 3)), np.zeros(8)), (np.zeros((1, 8)), np.zeros(1))], _RELU)),
+          "the first layer takes 3 inputs")
 
 # SB3-like checkpoints, built by hand.
 spec_case("state dict without policy.activation", {"policy": {"activation": DELETE}},

@@ -4,13 +4,17 @@ Usage (from the repository root):
 
     python examples/cartpole/train_ppo.py                       # full run from config.yaml
     python examples/cartpole/train_ppo.py --timesteps 5000 --out-dir /tmp/cp_smoke
+    python examples/cartpole/train_ppo.py --activation Tanh --timesteps 400000 \
+        --prefix cartpole_tanh --out-dir examples/cartpole     # the Tanh case (SB3's default)
 
-Outputs (in --out-dir, default nncert_cli/data):
-  cartpole_policy.pt  plain float64 state dict of
-                      Sequential(Linear(4,16), ReLU, Linear(16,16), ReLU, Linear(16,1)),
+Outputs (in --out-dir, default nncert_cli/data; names start with --prefix, default cartpole):
+  <prefix>_policy.pt  plain float64 state dict of
+                      Sequential(Linear(4,16), act, Linear(16,16), act, Linear(16,1)),
+                      act the activation (ReLU unless --activation says otherwise),
                       mapping state / obs_scale to the action in [-1, 1] units
                       (force = clip(force_scale * action, -force_scale, force_scale)).
-  cartpole_ppo.zip    the SB3 model (without rollout buffer), if it is under 1 MB.
+  <prefix>_ppo.zip    the SB3 model (without rollout buffer), if it is under 1 MB; its
+                      metadata records the activation, so nncert reads it without being told.
 """
 
 from __future__ import annotations
@@ -115,14 +119,14 @@ class ProgressLog(BaseCallback):
             )
 
 
-def actor_sequential(model: PPO) -> torch.nn.Sequential:
+def actor_sequential(model: PPO, activation: type[torch.nn.Module]) -> torch.nn.Sequential:
     """The deterministic actor (policy_net then action_net) as a float64 Sequential."""
     pn = model.policy.mlp_extractor.policy_net
     lins = [m for m in pn if isinstance(m, torch.nn.Linear)] + [model.policy.action_net]
     acts = [m for m in pn if not isinstance(m, torch.nn.Linear)]
-    assert len(lins) == 3 and all(isinstance(m, torch.nn.ReLU) for m in acts) and len(acts) == 2
+    assert len(lins) == 3 and all(type(m) is activation for m in acts) and len(acts) == 2
     net = torch.nn.Sequential(
-        torch.nn.Linear(4, 16), torch.nn.ReLU(), torch.nn.Linear(16, 16), torch.nn.ReLU(), torch.nn.Linear(16, 1)
+        torch.nn.Linear(4, 16), activation(), torch.nn.Linear(16, 16), activation(), torch.nn.Linear(16, 1)
     ).double()
     with torch.no_grad():
         for dst, src in zip((net[0], net[2], net[4]), lins):
@@ -137,6 +141,9 @@ def main(argv=None) -> int:
     ap.add_argument("--timesteps", type=int, default=None, help="override total_timesteps")
     ap.add_argument("--seed", type=int, default=None, help="override seed")
     ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--activation", choices=["ReLU", "Tanh"], default=None,
+                    help="hidden activation (default: the config's; Tanh is SB3's own default)")
+    ap.add_argument("--prefix", default="cartpole", help="output file names start with this")
     ap.add_argument("--config-out", type=Path, default=None, help="write the effective config here")
     args = ap.parse_args(argv)
 
@@ -145,6 +152,8 @@ def main(argv=None) -> int:
         cfg["total_timesteps"] = int(args.timesteps)
     if args.seed is not None:
         cfg["seed"] = int(args.seed)
+    if args.activation is not None:
+        cfg["ppo"]["policy_kwargs"]["activation_fn"] = args.activation
     seed = int(cfg["seed"])
     total = int(cfg["total_timesteps"])
 
@@ -165,7 +174,7 @@ def main(argv=None) -> int:
     print(f"training done: {model.num_timesteps} steps in {wall:.1f}s ({model.num_timesteps / wall:.0f} steps/s)")
 
     # Export the deterministic actor and check it against SB3's own deterministic predict.
-    net = actor_sequential(model)
+    net = actor_sequential(model, pk["activation_fn"])
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=(256, 4)).astype(np.float32)
     sb3_act, _ = model.predict(obs, deterministic=True)
@@ -179,11 +188,11 @@ def main(argv=None) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     state_dict = {k: v.detach().clone() for k, v in net.state_dict().items()}
     assert list(state_dict) == ["0.weight", "0.bias", "2.weight", "2.bias", "4.weight", "4.bias"]
-    pt_path = args.out_dir / "cartpole_policy.pt"
+    pt_path = args.out_dir / f"{args.prefix}_policy.pt"
     torch.save(state_dict, pt_path)
     print(f"saved {pt_path}")
 
-    zip_path = args.out_dir / "cartpole_ppo.zip"
+    zip_path = args.out_dir / f"{args.prefix}_ppo.zip"
     model.save(zip_path, exclude=["rollout_buffer", "ep_info_buffer", "ep_success_buffer"])
     size = os.path.getsize(zip_path)
     if size >= 1_000_000:

@@ -1,0 +1,89 @@
+"""stable-baselines3 checkpoints: nncert reads each algorithm's deterministic actor as the same
+function SB3's own predict(obs, deterministic=True) computes.
+
+The fixtures (tests/fixtures/sb3/*.zip, written by make_fixtures.py) are brief Pendulum-v1 runs
+(3 observations, actions in [-2, 2]). The comparison with SB3 needs stable-baselines3 and is
+skipped without it; the structure checks below it do not.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from nncert_cli.activations import Activation
+from nncert_cli.policy import make_policy
+from nncert_cli.policy_io import read_policy
+from nncert_cli.spec import load_spec
+
+FIXTURES = Path(__file__).parent / "fixtures" / "sb3"
+RELU, TANH = Activation("relu"), Activation("tanh")
+# name: (SB3 class, hidden activations as recorded, whether a final tanh squashes the output)
+ZIPS = {
+    "ppo_tanh": ("PPO", (TANH, TANH), False),
+    "ppo_relu": ("PPO", (RELU, RELU), False),
+    "a2c_tanh": ("A2C", (TANH, TANH), False),
+    "sac": ("SAC", (RELU, RELU, TANH), True),
+    "td3": ("TD3", (RELU, RELU, TANH), True),
+    "ddpg_tanh": ("DDPG", (TANH, TANH, TANH), True),
+}
+
+
+def nncert_policy(name: str):
+    read = read_policy(FIXTURES / f"{name}.zip", n_in=3, n_out=1)
+    return read, make_policy(list(read.layers), activation=list(read.activations), clip=read.clip)
+
+
+def observations(n: int = 500, far: float = 1.0) -> np.ndarray:
+    """Pendulum-like observations (cos, sin, angular velocity), times `far`."""
+    rng = np.random.default_rng(0)
+    return (rng.uniform(-1, 1, size=(n, 3)) * np.array([1.0, 1.0, 8.0]) * far).astype(np.float32)
+
+
+@pytest.mark.parametrize("name", list(ZIPS))
+def test_reading_equals_sb3_predict(name):
+    sb3 = pytest.importorskip("stable_baselines3")
+    algo = getattr(sb3, ZIPS[name][0])
+    model = algo.load(FIXTURES / f"{name}.zip", device="cpu")
+    _, policy = nncert_policy(name)
+    # SB3 computes in float32 from the same weights, nncert in float64: on the observation range
+    # the two agree to 1e-6. Far outside it (where the tanh squashing saturates) float32's
+    # rounding grows with the inputs, so the tolerance scales with them.
+    for far, atol in ((1.0, 1e-6), (40.0, 40e-6)):
+        obs = observations(far=far)
+        expected, _ = model.predict(obs, deterministic=True)
+        np.testing.assert_allclose(policy(obs.astype(np.float64)), expected, rtol=0, atol=atol)
+
+
+@pytest.mark.parametrize("name", list(ZIPS))
+def test_zip_metadata_gives_the_activations_and_the_action_map(name):
+    _, acts, squashed = ZIPS[name]
+    read, _ = nncert_policy(name)
+    assert read.activations == acts
+    if squashed:
+        # low + (high - low) (tanh(.) + 1) / 2 with the action space [-2, 2]: W = 2, b = 0.
+        W, b = read.layers[-1]
+        assert read.clip is None and np.array_equal(W, [[2.0]]) and np.array_equal(b, [0.0])
+    else:
+        assert np.array_equal(read.clip[0], [-2.0]) and np.array_equal(read.clip[1], [2.0])
+
+
+def test_spec_with_an_sb3_zip_needs_no_activation_and_keeps_the_action_clip(tmp_path):
+    doc = {
+        "plant": {"A": [[0.9, 0.1, 0.0], [0.0, 0.8, 0.1], [0.0, 0.0, 0.7]], "B": [0.0, 0.0, 0.1]},
+        "policy": {"file": str(FIXTURES / "ppo_tanh.zip"), "output": {"scale": 3.0, "clip": [-5.0, 4.0]}},
+    }
+    path = tmp_path / "spec.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    spec = load_spec(path)
+    assert spec.policy.activations == (TANH, TANH)
+    # predict clips to [-2, 2]; the output scale 3 maps it to [-6, 6]; the spec's clip meets it.
+    lo, hi = spec.policy.clip_range
+    assert np.array_equal(lo, [-5.0]) and np.array_equal(hi, [4.0])
+    _, policy = nncert_policy("ppo_tanh")
+    y = observations().astype(np.float64)
+    # The output scale is folded into the last layer: one rounding more than scaling afterwards.
+    np.testing.assert_allclose(spec.policy(y), np.clip(3.0 * policy(y), -5.0, 4.0), rtol=1e-14, atol=1e-15)

@@ -5,9 +5,9 @@
 
 Each hidden layer has its own activation sigma_k (nncert_cli/activations.py: relu, tanh, sigmoid,
 leaky_relu, identity). Saturation is written as two more ReLU layers, clip(v) = lo + relu(v - lo)
-- relu(v - hi), so the bound propagation treats it exactly (docs/method.md). Quantisation is not continuous: bounds widen by
-its rounding error, and Lipschitz methods refuse it. `offset` is zero for a loaded policy; the
-equilibrium shift (docs/method.md, "The loop") sets it to -pi(y*).
+- relu(v - hi), so the bound propagation treats it exactly (docs/method.md). Quantisation is not
+continuous: bounds widen by its rounding error, and Lipschitz methods refuse it. `offset` is zero
+for a loaded policy; the equilibrium shift (docs/method.md, "The loop") sets it to -pi(y*).
 """
 
 from __future__ import annotations

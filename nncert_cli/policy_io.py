@@ -191,7 +191,9 @@ def sequential_layers(state: dict[str, np.ndarray], path: Path) -> list[Layer]:
     modules = _modules(state, path)
     for name in modules:
         if _SEQ.match(name) is None:
-            raise PolicyError(f"{path}: unexpected tensor {name + '.weight'!r} (expected '<index>.weight' of Linear layers)")
+            raise PolicyError(
+                f"{path}: unexpected tensor {name + '.weight'!r} (expected '<index>.weight' of Linear layers)"
+            )
     return _sequential(modules, path)
 
 

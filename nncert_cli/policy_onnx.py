@@ -47,7 +47,9 @@ def read_onnx(path: Path) -> PolicyFile:
         import onnx
         from onnx import numpy_helper
     except ImportError:
-        raise PolicyError(f"{path}: reading .onnx policies needs the onnx package: pip install 'nncert[onnx]'") from None
+        raise PolicyError(
+            f"{path}: reading .onnx policies needs the onnx package: pip install 'nncert[onnx]'"
+        ) from None
     size = path.stat().st_size
     if size > MAX_BYTES:
         raise PolicyError(f"{path}: the ONNX file is {size} bytes, more than a policy network needs ({MAX_BYTES})")
@@ -124,7 +126,9 @@ def _array(path: Path, tensor, numpy_helper) -> np.ndarray:
         )  # FLOAT16 values are stored one per int32
         have, need = len(field), count
     if have != need:
-        raise PolicyError(f"{path}: ONNX tensor {name!r:.60} holds {have} values or bytes, its shape {dims} needs {need}")
+        raise PolicyError(
+            f"{path}: ONNX tensor {name!r:.60} holds {have} values or bytes, its shape {dims} needs {need}"
+        )
     try:
         values = numpy_helper.to_array(tensor).astype(np.float64)
     except Exception as exc:
@@ -162,7 +166,9 @@ class _Chain:
         if self.pending is not None:  # two affine layers in a row: identity activation between
             self._close(Activation("identity"))
         if self.width is not None and W.shape[1] != self.width:
-            raise PolicyError(f"{self.path}: an ONNX layer takes {W.shape[1]} inputs but the one before gives {self.width}")
+            raise PolicyError(
+                f"{self.path}: an ONNX layer takes {W.shape[1]} inputs but the one before gives {self.width}"
+            )
         self.pending = (W, b)
         self.width = W.shape[0]
 

@@ -156,7 +156,9 @@ def _policy_kwargs(path: Path, data: dict) -> dict[str, str]:
     readable = {k: v for k, v in kwargs.items() if k not in (":type:", ":serialized:")}
     unknown = sorted(k for k in readable if k not in _HARMLESS_KWARGS)
     if unknown:
-        raise PolicyError(f"{path}: the SB3 policy_kwargs has {unknown[0]!r}, which nncert does not read (not supported)")
+        raise PolicyError(
+            f"{path}: the SB3 policy_kwargs has {unknown[0]!r}, which nncert does not read (not supported)"
+        )
     return {k: str(v) for k, v in readable.items()}
 
 

@@ -558,7 +558,8 @@ def _activations(raw, read: PolicyFile, policy_file: Path) -> tuple[Activation, 
             said = ", ".join(map(str, declared)) or "none"
             has = ", ".join(map(str, read.activations))
             raise SpecError(
-                f"policy.activation: the spec says {said}, but {policy_file.name} records {has} (remove the key to use the file's)"
+                f"policy.activation: the spec says {said}, but {policy_file.name} records {has} "
+                "(remove the key to use the file's)"
             )
         return read.activations
     if declared is None and n > 0:

@@ -32,7 +32,6 @@ def safetensors_bytes(tensors: dict) -> bytes:
 
 def onnx_bytes(layers, acts, *, matmul: bool = False, dtype=np.float64, extra_nodes=(), leaky_alpha=None) -> bytes:
     """An ONNX model: input y (N, p) -> Gemm(transB) [-> activation] -> ... -> output u."""
-    import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     elem = TensorProto.DOUBLE if dtype == np.float64 else TensorProto.FLOAT
@@ -41,10 +40,19 @@ def onnx_bytes(layers, acts, *, matmul: bool = False, dtype=np.float64, extra_no
     for k, (W, b) in enumerate(layers):
         Wn, bn = f"W{k}", f"b{k}"
         if matmul:
-            inits += [numpy_helper.from_array(np.asarray(W.T, dtype=dtype), Wn), numpy_helper.from_array(np.asarray(b, dtype=dtype), bn)]
-            nodes += [helper.make_node("MatMul", [cur, Wn], [f"m{k}"]), helper.make_node("Add", [f"m{k}", bn], [f"z{k}"])]
+            inits += [
+                numpy_helper.from_array(np.asarray(W.T, dtype=dtype), Wn),
+                numpy_helper.from_array(np.asarray(b, dtype=dtype), bn),
+            ]
+            nodes += [
+                helper.make_node("MatMul", [cur, Wn], [f"m{k}"]),
+                helper.make_node("Add", [f"m{k}", bn], [f"z{k}"]),
+            ]
         else:
-            inits += [numpy_helper.from_array(np.asarray(W, dtype=dtype), Wn), numpy_helper.from_array(np.asarray(b, dtype=dtype), bn)]
+            inits += [
+                numpy_helper.from_array(np.asarray(W, dtype=dtype), Wn),
+                numpy_helper.from_array(np.asarray(b, dtype=dtype), bn),
+            ]
             nodes.append(helper.make_node("Gemm", [cur, Wn, bn], [f"z{k}"], transB=1))
         cur = f"z{k}"
         if k < len(acts):
@@ -80,5 +88,7 @@ def tanh_layers(seed: int = 0, carry: float = 50.0):
     b1 = np.concatenate([[0.0], 0.1 * rng.normal(size=31)])
     W2 = np.hstack([[[carry]], 1e-3 * rng.normal(size=(1, 31))])
     b2 = np.zeros(1)
-    return [(np.float32(W1).astype(np.float64), np.float32(b1).astype(np.float64)),
-            (np.float32(W2).astype(np.float64), np.float32(b2).astype(np.float64))]
+    return [
+        (np.float32(W1).astype(np.float64), np.float32(b1).astype(np.float64)),
+        (np.float32(W2).astype(np.float64), np.float32(b2).astype(np.float64)),
+    ]

@@ -505,7 +505,8 @@ def _branch(model) -> None:
 
 for _op in ("Softmax", "Elu", "Clip", "Dropout", "BatchNormalization", "Conv", "Mul"):
     file_case(f"ONNX with {_op}", "p.onnx", _onnx(extra_nodes=[(_op, {})]), f"ONNX operator {_op} is not supported")
-file_case("ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20), "not a readable ONNX model")
+file_case("ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20),
+          "not a readable ONNX model")
 file_case("ONNX oversized tensor", "p.onnx", _onnx_edit(_oversized), "claims 1099511627776 elements")
 file_case("ONNX tensor shorter than its shape", "p.onnx", _onnx_edit(_short_tensor), "holds 16 values or bytes")
 file_case("ONNX external data", "p.onnx", _onnx_edit(_external), "stored in an external file")
@@ -525,7 +526,8 @@ def _leaky_alpha(model) -> None:
 
 file_case("ONNX LeakyRelu slope above 1", "p.onnx", _onnx_edit(_leaky_alpha), "slope must lie in [0, 1]")
 file_case("ONNX wrong input size", "p.onnx",
-          lambda p: p.write_bytes(onnx_bytes([(np.zeros((8, 3)), np.zeros(8)), (np.zeros((1, 8)), np.zeros(1))], _RELU)),
+          lambda p: p.write_bytes(onnx_bytes([(np.zeros((8, 3)), np.zeros(8)), (np.zeros((1, 8)), np.zeros(1))],
+                                             _RELU)),
           "the first layer takes 3 inputs")
 
 # SB3-like checkpoints, built by hand.
@@ -533,7 +535,8 @@ spec_case("state dict without policy.activation", {"policy": {"activation": DELE
           "policy.activation: case_policy.pt is a torch state dict, which does not record its activation",
           "add `activation: relu` under `policy:`")
 spec_case("unknown activation", {"policy": {"activation": "gelu"}}, "policy.activation: unknown activation 'gelu'")
-spec_case("leaky_relu without its slope", {"policy": {"activation": "leaky_relu"}}, "leaky_relu needs its negative slope")
+spec_case("leaky_relu without its slope", {"policy": {"activation": "leaky_relu"}},
+          "leaky_relu needs its negative slope")
 spec_case("leaky_relu slope above 1", {"policy": {"activation": "leaky_relu(1.5)"}}, "slope must lie in [0, 1]")
 spec_case("activation list too long", {"policy": {"activation": ["relu", "tanh"]}},
           "the network has 1 hidden layers, the list gives 2")

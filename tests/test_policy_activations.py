@@ -22,7 +22,13 @@ from nncert_cli.spec import load_spec
 from nncert_cli.support import support_certificate
 
 SMOOTH = [Activation("tanh"), Activation("sigmoid")]
-ALL = [*SMOOTH, Activation("relu"), Activation("leaky_relu", 0.1), Activation("leaky_relu", 0.01), Activation("identity")]
+ALL = [
+    *SMOOTH,
+    Activation("relu"),
+    Activation("leaky_relu", 0.1),
+    Activation("leaky_relu", 0.01),
+    Activation("identity"),
+]
 
 
 def exact(act: Activation, z: float) -> float:
@@ -48,7 +54,9 @@ def _smooth_exact(name: str, z: float):
 
 def intervals(rng, n=400):
     """Intervals [l, u] of every kind: convex side, concave side, straddling, tiny, wide, huge."""
-    centers = np.concatenate([rng.normal(size=n // 2) * 3, rng.normal(size=n // 4) * 0.01, rng.normal(size=n // 4) * 30])
+    centers = np.concatenate(
+        [rng.normal(size=n // 2) * 3, rng.normal(size=n // 4) * 0.01, rng.normal(size=n // 4) * 30]
+    )
     radii = np.abs(rng.normal(size=n)) * np.where(rng.random(n) < 0.2, 1e-10, 2.0)
     return centers - radii, centers + radii
 
@@ -122,11 +130,19 @@ def test_parse_activation_names():
 
 def random_net(rng, acts, p=3, m=2, width=7):
     sizes = [p] + [width] * len(acts) + [m]
-    layers = [(rng.normal(size=(sizes[i + 1], sizes[i])) * 1.5, rng.normal(size=sizes[i + 1])) for i in range(len(sizes) - 1)]
+    layers = [
+        (rng.normal(size=(sizes[i + 1], sizes[i])) * 1.5, rng.normal(size=sizes[i + 1])) for i in range(len(sizes) - 1)
+    ]
     return layers
 
 
-MIXES = [["tanh"], ["sigmoid", "sigmoid"], ["leaky_relu(0.1)", "tanh"], ["tanh", "relu", "sigmoid"], ["identity", "tanh"]]
+MIXES = [
+    ["tanh"],
+    ["sigmoid", "sigmoid"],
+    ["leaky_relu(0.1)", "tanh"],
+    ["tanh", "relu", "sigmoid"],
+    ["identity", "tanh"],
+]
 
 
 @pytest.mark.parametrize("names", MIXES, ids=lambda n: "-".join(n))
@@ -239,3 +255,43 @@ def test_tanh_state_dict_with_activation_is_the_torch_network_and_certifies_soun
         for name in ("sign", "pgd", "best"):
             res = attack(problem, ("x", 2), name, T=400)
             assert np.all(res.peaks["x"] <= cert.x_bar) and np.all(res.peaks["u"] <= cert.u_bar), (method, name)
+
+
+def test_gradient_attacks_and_equilibrium_use_the_true_smooth_network(tmp_path):
+    # The adjoint gradient (numpy, Policy.jacobian) and autograd (torch_forward) are two
+    # computations of the same loop gradient: pgd driven by either reaches the same peak, to
+    # rounding. The equilibrium Newton step, with the Tanh Jacobian, converges quadratically.
+    from nncert_cli.attack import AttackSettings
+    from nncert_cli.certify import prepare
+
+    layers = [(np.array(W), np.array(b)) for W, b in zip(*_sigmoid_parts())]
+    spec = load_spec(write_case(tmp_path, spec={"policy": {"activation": "sigmoid"}}, state_dict=_torch_sd(layers)))
+    problem = spec.with_w(3.0).problem
+    eq = prepare(problem).equilibrium
+    assert eq.converged and np.abs(eq.residual).max() < 1e-12
+    settings = {g: AttackSettings(pgd_steps=4, gradient=g) for g in ("adjoint", "torch")}
+    peaks = [attack(problem, ("x", 2), "pgd", T=150, settings=s).max_deviation for s in settings.values()]
+    assert peaks[0] == pytest.approx(peaks[1], rel=1e-9)
+    sign = attack(problem, ("x", 2), "sign", T=150).max_deviation
+    assert peaks[0] >= sign
+
+
+def _sigmoid_parts():
+    """A sigmoid-hidden network whose bias makes pi(0) != 0 (so x* != 0 and Newton has work)."""
+    K = cartpole_gain()
+    rng = np.random.default_rng(4)
+    W1 = np.vstack([4 * K / 50.0, rng.normal(size=(7, 4))])
+    b1 = np.concatenate([[0.3], 0.1 * rng.normal(size=7)])
+    W2 = np.hstack([[[50.0]], 1e-3 * rng.normal(size=(1, 7))])
+    b2 = np.array([-50.0 * 0.5])
+    return (W1, W2), (b1, b2)
+
+
+def _torch_sd(layers):
+    from collections import OrderedDict
+
+    return OrderedDict(
+        (f"{2 * k}.{kind}", torch.tensor(v))
+        for k, (W, b) in enumerate(layers)
+        for kind, v in (("weight", W), ("bias", b))
+    )

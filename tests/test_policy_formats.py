@@ -36,14 +36,23 @@ def every_format(tmp_path, layers, acts=TANH) -> dict[str, tuple[str, dict]]:
     act = acts[0].name
     return {
         "sequential": (_write(tmp_path, "seq.pt", state_dict(layers)), {"activation": act}),
-        "custom names": (_write(tmp_path, "named.pt", state_dict(layers, names, prefix="policy.")), {"activation": act}),
-        "safetensors": (_write(tmp_path, "seq.safetensors", safetensors_bytes(state_dict(layers))), {"activation": act}),
+        "custom names": (
+            _write(tmp_path, "named.pt", state_dict(layers, names, prefix="policy.")),
+            {"activation": act},
+        ),
+        "safetensors": (
+            _write(tmp_path, "seq.safetensors", safetensors_bytes(state_dict(layers))),
+            {"activation": act},
+        ),
         "safetensors named": (
             _write(tmp_path, "named.safetensors", safetensors_bytes(state_dict(layers, names, prefix="net."))),
             {"activation": act},
         ),
         "onnx gemm": (_write(tmp_path, "gemm.onnx", onnx_bytes(layers, acts)), {}),
-        "onnx float32 matmul": (_write(tmp_path, "mm.onnx", onnx_bytes(layers, acts, matmul=True, dtype=np.float32)), {}),
+        "onnx float32 matmul": (
+            _write(tmp_path, "mm.onnx", onnx_bytes(layers, acts, matmul=True, dtype=np.float32)),
+            {},
+        ),
     }
 
 
@@ -52,8 +61,11 @@ def test_same_network_in_every_format_gives_identical_certify_json(tmp_path, cli
     layers = tanh_layers()
     outputs = {}
     for label, (file, policy) in every_format(tmp_path, layers).items():
-        spec = write_case(tmp_path, spec={"policy": {"file": file, **policy, "activation": policy.get("activation")}},
-                          name=f"case_{label.replace(' ', '_')}")
+        spec = write_case(
+            tmp_path,
+            spec={"policy": {"file": file, **policy, "activation": policy.get("activation")}},
+            name=f"case_{label.replace(' ', '_')}",
+        )
         if "activation" not in policy:  # ONNX records its activations: the spec need not say
             spec.write_text(spec.read_text().replace("  activation: null\n", ""))
         result = cli("certify", spec, "--json", "--method", method)
@@ -75,8 +87,11 @@ def test_formats_read_the_same_layers_and_activations(tmp_path):
 
 def test_onnx_records_each_activation_and_leaky_slope(tmp_path):
     rng = np.random.default_rng(0)
-    layers = [(rng.normal(size=(5, 4)), rng.normal(size=5)), (rng.normal(size=(3, 5)), rng.normal(size=3)),
-              (rng.normal(size=(1, 3)), rng.normal(size=1))]
+    layers = [
+        (rng.normal(size=(5, 4)), rng.normal(size=5)),
+        (rng.normal(size=(3, 5)), rng.normal(size=3)),
+        (rng.normal(size=(1, 3)), rng.normal(size=1)),
+    ]
     acts = (Activation("leaky_relu", 0.2), Activation("sigmoid"))
     (tmp_path / "p.onnx").write_bytes(onnx_bytes(layers, acts))
     # ONNX stores float attributes as float32: the slope read is float32(0.2), what runtimes use.
@@ -115,8 +130,14 @@ def test_named_layers_under_a_wrapper_apply_in_registration_order(tmp_path):
 
 
 def test_named_layers_that_do_not_chain_list_keys_and_shapes(tmp_path):
-    state = OrderedDict([("enc.weight", torch.zeros(8, 4)), ("enc.bias", torch.zeros(8)),
-                         ("head.weight", torch.zeros(1, 6)), ("head.bias", torch.zeros(1))])
+    state = OrderedDict(
+        [
+            ("enc.weight", torch.zeros(8, 4)),
+            ("enc.bias", torch.zeros(8)),
+            ("head.weight", torch.zeros(1, 6)),
+            ("head.bias", torch.zeros(1)),
+        ]
+    )
     torch.save(state, tmp_path / "p.pt")
     with pytest.raises(PolicyError) as err:
         read_policy(tmp_path / "p.pt", n_in=4, n_out=1)
@@ -126,14 +147,26 @@ def test_named_layers_that_do_not_chain_list_keys_and_shapes(tmp_path):
 
 def test_safetensors_order_from_shapes_or_refused_when_ambiguous(tmp_path):
     rng = np.random.default_rng(2)
-    unique = OrderedDict([("z_first.weight", rng.normal(size=(6, 4))), ("z_first.bias", rng.normal(size=6)),
-                          ("a_last.weight", rng.normal(size=(1, 6))), ("a_last.bias", rng.normal(size=1))])
+    unique = OrderedDict(
+        [
+            ("z_first.weight", rng.normal(size=(6, 4))),
+            ("z_first.bias", rng.normal(size=6)),
+            ("a_last.weight", rng.normal(size=(1, 6))),
+            ("a_last.bias", rng.normal(size=1)),
+        ]
+    )
     (tmp_path / "u.safetensors").write_bytes(safetensors_bytes(unique))
     read = read_policy(tmp_path / "u.safetensors", n_in=4, n_out=1)
     assert np.array_equal(read.layers[0][0], unique["z_first.weight"])
     square = OrderedDict(unique)
-    square.update({"mid_a.weight": rng.normal(size=(6, 6)), "mid_a.bias": rng.normal(size=6),
-                   "mid_b.weight": rng.normal(size=(6, 6)), "mid_b.bias": rng.normal(size=6)})
+    square.update(
+        {
+            "mid_a.weight": rng.normal(size=(6, 6)),
+            "mid_a.bias": rng.normal(size=6),
+            "mid_b.weight": rng.normal(size=(6, 6)),
+            "mid_b.bias": rng.normal(size=6),
+        }
+    )
     (tmp_path / "a.safetensors").write_bytes(safetensors_bytes(square))
     with pytest.raises(PolicyError, match="does not record the order of its layers"):
         read_policy(tmp_path / "a.safetensors", n_in=4, n_out=1)

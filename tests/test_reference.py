@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
+from nncert_cli.activations import RELU
 from nncert_cli.bounds import crown, ibp
 from nncert_cli.certify import algorithm1
 from nncert_cli.lipschitz import lemma1
 from nncert_cli.plant import make_plant
-from nncert_cli.activations import RELU
 from nncert_cli.policy import Network, make_policy
 from nncert_cli.problem import Limits, Problem
 

@@ -1,6 +1,6 @@
 """Checks on the exported cart-pole policy (nncert_cli/data/cartpole_policy.pt).
 
-    python examples/cartpole/check_policy.py [--policy PATH] [--config PATH]
+    python examples/cartpole/check_policy.py [--policy PATH] [--config PATH] [--activation Tanh]
 
 (a) closed loop u = clip(force_scale * net(x / obs_scale), -force_scale, force_scale) on the
     NONLINEAR model from random initial states in [-0.05, 0.05]^4 for many steps;
@@ -29,10 +29,14 @@ from nncert_cli import cartpole  # noqa: E402
 HERE = Path(__file__).resolve().parent
 
 
-def load_net(path: Path) -> torch.nn.Sequential:
+ACTIVATIONS = {"ReLU": torch.nn.ReLU, "Tanh": torch.nn.Tanh}
+
+
+def load_net(path: Path, activation: str = "ReLU") -> torch.nn.Sequential:
     sd = torch.load(path, map_location="cpu", weights_only=True)
+    act = ACTIVATIONS[activation]
     net = torch.nn.Sequential(
-        torch.nn.Linear(4, 16), torch.nn.ReLU(), torch.nn.Linear(16, 16), torch.nn.ReLU(), torch.nn.Linear(16, 1)
+        torch.nn.Linear(4, 16), act(), torch.nn.Linear(16, 16), act(), torch.nn.Linear(16, 1)
     ).double()
     net.load_state_dict(sd)
     return net.eval()
@@ -45,6 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n-init", type=int, default=100)
     ap.add_argument("--steps", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=12345)
+    ap.add_argument("--activation", choices=sorted(ACTIVATIONS), default="ReLU", help="the hidden activation")
     args = ap.parse_args(argv)
 
     cfg = yaml.safe_load(args.config.read_text())["env"]
@@ -53,7 +58,7 @@ def main(argv=None) -> int:
     a_lo, a_hi = (float(v) for v in cfg["action_clip"])
     eta_lim = float(cfg["eta_limit"])
     th_lim = float(cfg["theta_limit_deg"]) * np.pi / 180.0
-    net = load_net(args.policy)
+    net = load_net(args.policy, args.activation)
     np.set_printoptions(precision=6, suppress=False, linewidth=120)
 
     def action(x: np.ndarray) -> np.ndarray:  # unclipped action units, x (..., 4)
@@ -123,13 +128,16 @@ def main(argv=None) -> int:
     assert a_lo < float(a.detach()) < a_hi
     (g,) = torch.autograd.grad(a, xt)
     K0 = fs * g.numpy()[None, :]
-    # Analytic cross-check: fs * W3 D2 W2 D1 W1 diag(1/scale)
+    # Analytic cross-check: fs * W3 D2 W2 D1 W1 diag(1/scale), D the activation's derivative
     W1, b1 = net[0].weight.detach().numpy(), net[0].bias.detach().numpy()
     W2, b2 = net[2].weight.detach().numpy(), net[2].bias.detach().numpy()
     W3 = net[4].weight.detach().numpy()
+    tanh = args.activation == "Tanh"
+    sigma = np.tanh if tanh else (lambda z: np.maximum(z, 0.0))
+    dsigma = (lambda z: 1.0 - np.tanh(z) ** 2) if tanh else (lambda z: (z > 0).astype(float))
     z1 = W1 @ (x_star / scale) + b1
-    z2 = W2 @ np.maximum(z1, 0) + b2
-    K_an = fs * W3 @ np.diag(z2 > 0) @ W2 @ np.diag(z1 > 0) @ W1 @ np.diag(1 / scale)
+    z2 = W2 @ sigma(z1) + b2
+    K_an = fs * W3 @ np.diag(dsigma(z2)) @ W2 @ np.diag(dsigma(z1)) @ W1 @ np.diag(1 / scale)
     assert np.allclose(K0, K_an, rtol=1e-10, atol=1e-12)
     margin = min(np.min(np.abs(z1)), np.min(np.abs(z2)))
     A, B = cartpole.linearised()
@@ -137,10 +145,13 @@ def main(argv=None) -> int:
     eig = np.linalg.eigvals(Acl)
     rho = float(np.max(np.abs(eig)))
     print(f"(c) K0 = {K0[0]}  (N per unit of [eta, eta_dot, theta, theta_dot])")
-    print(
-        f"    active ReLUs: layer1 {int((z1 > 0).sum())}/16, layer2 {int((z2 > 0).sum())}/16;"
-        f" min |pre-activation| at x* = {margin:.3e}"
-    )
+    if tanh:
+        print(f"    max |pre-activation| at x* = {max(np.abs(z1).max(), np.abs(z2).max()):.3e}")
+    else:
+        print(
+            f"    active ReLUs: layer1 {int((z1 > 0).sum())}/16, layer2 {int((z2 > 0).sum())}/16;"
+            f" min |pre-activation| at x* = {margin:.3e}"
+        )
     print(f"    eig(A + B K0) = {eig}")
     print(f"    |eig| = {np.abs(eig)}")
     print(f"    rho(A + B K0) = {rho:.6f}  ->  {'OK' if rho < 1 else 'FAIL'}")

@@ -101,18 +101,21 @@ def ibp(net: Network, center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarra
 
 def preactivation_bounds(net: Network, center: np.ndarray, radius: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """CROWN bounds (l, u) on the pre-activation of every hidden layer over boxes, each (B, n_k)."""
-    return _preactivation_bounds(_network(net), BoxSet(center, radius))
+    return _preactivation_bounds(_network(net), BoxSet(center, radius))[0]
 
 
-def _preactivation_bounds(net: Network, inputs) -> list[tuple[np.ndarray, np.ndarray]]:
+def _preactivation_bounds(net: Network, inputs):
+    """(bounds, relaxations): the pre-activation bounds of every hidden layer, and the
+    relaxations of all but the last (what the backward passes have used so far)."""
     W1, b1 = net.layers[0]
     lam = np.broadcast_to(W1, (inputs.batch, *W1.shape))
     z, rad = inputs.center_term(lam) + b1, inputs.radius_term(lam)
     bounds = [(z - rad, z + rad)]
+    relax: list = []  # each layer's relaxation, computed once from its bounds and reused
     for k in range(1, len(net.layers) - 1):
-        lb = _backward(net, k + 1, bounds, inputs)
+        lb = _backward(net, k + 1, bounds, inputs, relax)
         bounds.append((lb.lower, lb.upper))
-    return bounds
+    return bounds, relax
 
 
 def crown(policy_or_net: Policy | Network, center: np.ndarray, radius: np.ndarray) -> LinearBounds:
@@ -128,8 +131,8 @@ def crown_over(policy_or_net: Policy | Network, inputs: BoxSet | SupportSet) -> 
     """CROWN over any input set with a support function (a batch of boxes, or a SupportSet)."""
     policy = policy_or_net if isinstance(policy_or_net, Policy) else None
     net = policy.network if policy is not None else _network(policy_or_net)
-    bounds = _preactivation_bounds(net, inputs)
-    lb = _backward(net, len(net.layers), bounds, inputs)
+    bounds, relax = _preactivation_bounds(net, inputs)
+    lb = _backward(net, len(net.layers), bounds, inputs, relax)
     if policy is None:
         return lb
     off = 0.0 if policy.offset is None else policy.offset
@@ -157,10 +160,16 @@ def crown_over(policy_or_net: Policy | Network, inputs: BoxSet | SupportSet) -> 
     return LinearBounds(lb.K_L, b_L, lb.K_U, b_U, lower, upper)
 
 
-def _backward(net: Network, depth: int, bounds, inputs) -> LinearBounds:
+def _backward(net: Network, depth: int, bounds, inputs, relax: list) -> LinearBounds:
     """Back-substitute layer `depth` - 1 of `net` (its output before any activation) through the
-    activation relaxations of the layers below it to the input."""
+    activation relaxations of the layers below it to the input.
+
+    relax: the relaxations of layers 0, 1, ... computed so far; extended here as needed.
+    """
     layers = net.layers[:depth]
+    while len(relax) < depth - 1:
+        k = len(relax)
+        relax.append(net.activations[k].relaxation(*bounds[k]))
     W_last, b_last = layers[-1]
     batch = inputs.batch
     lam_U = np.broadcast_to(W_last, (batch, *W_last.shape)).copy()
@@ -169,7 +178,7 @@ def _backward(net: Network, depth: int, bounds, inputs) -> LinearBounds:
     const_L = const_U.copy()
     for k in range(len(layers) - 2, -1, -1):
         # a_L z + c_L <= sigma_k(z) <= a_U z + c_U over the pre-activation bounds of layer k.
-        slope_lo, icpt_lo, slope_up, icpt_up = net.activations[k].relaxation(*bounds[k])
+        slope_lo, icpt_lo, slope_up, icpt_up = relax[k]
         # Upper bound: positive coefficients take the upper relaxation, negative the lower one.
         pos, neg = np.maximum(lam_U, 0.0), np.minimum(lam_U, 0.0)
         const_U = const_U + np.einsum("bij,bj->bi", pos, icpt_up)

@@ -87,3 +87,29 @@ def test_spec_with_an_sb3_zip_needs_no_activation_and_keeps_the_action_clip(tmp_
     y = observations().astype(np.float64)
     # The output scale is folded into the last layer: one rounding more than scaling afterwards.
     np.testing.assert_allclose(spec.policy(y), np.clip(3.0 * policy(y), -5.0, 4.0), rtol=1e-14, atol=1e-15)
+
+
+def test_shipped_tanh_cartpole_case():
+    # specs/cartpole-tanh.yaml: SB3's default activation, read from the zip's own metadata, is
+    # the network the state dict export holds, and the case certifies at the spec's level.
+    from nncert_cli.certify import algorithm1
+
+    root = Path(__file__).resolve().parents[1]
+    spec = load_spec(root / "specs" / "cartpole-tanh.yaml")
+    assert spec.policy.activations == (TANH, TANH)
+    exported = read_policy(root / "nncert_cli" / "data" / "cartpole_tanh_policy.pt", n_in=4, n_out=1)
+    zipped = read_policy(root / "nncert_cli" / "data" / "cartpole_tanh_ppo.zip", n_in=4, n_out=1)
+    for (Wz, bz), (We, be) in zip(zipped.layers, exported.layers):
+        assert np.array_equal(Wz, We) and np.array_equal(bz, be)  # float32 weights, both exact
+    assert algorithm1(spec.problem).status == "certified"
+
+
+def test_shipped_tanh_zip_equals_sb3_predict():
+    sb3 = pytest.importorskip("stable_baselines3")
+    root = Path(__file__).resolve().parents[1]
+    model = sb3.PPO.load(root / "nncert_cli" / "data" / "cartpole_tanh_ppo.zip", device="cpu")
+    read = read_policy(root / "nncert_cli" / "data" / "cartpole_tanh_ppo.zip", n_in=4, n_out=1)
+    policy = make_policy(list(read.layers), activation=list(read.activations), clip=read.clip)
+    obs = np.random.default_rng(1).normal(size=(500, 4)).astype(np.float32)
+    expected, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_allclose(policy(obs.astype(np.float64)), expected, rtol=0, atol=1e-6)

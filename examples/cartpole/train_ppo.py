@@ -5,7 +5,7 @@ Usage (from the repository root):
     python examples/cartpole/train_ppo.py                       # full run from config.yaml
     python examples/cartpole/train_ppo.py --timesteps 5000 --out-dir /tmp/cp_smoke
     python examples/cartpole/train_ppo.py --activation Tanh --timesteps 400000 \
-        --prefix cartpole_tanh --out-dir examples/cartpole     # the Tanh case (SB3's default)
+        --prefix cartpole_tanh        # the shipped Tanh case (SB3's default activation), ~5 CPU min
 
 Outputs (in --out-dir, default nncert_cli/data; names start with --prefix, default cartpole):
   <prefix>_policy.pt  plain float64 state dict of

@@ -221,9 +221,9 @@ class Activation:
             a_U, c_U = np.where(straddle, aU, a_U), np.where(straddle, cU, c_U)
             a_L, c_L = np.where(straddle, aL, a_L), np.where(straddle, cL, c_L)
 
-        # Float widening of each line (module doc), then: a line can never beat the interval
-        # bound, and on a degenerate interval (l = u, or lines gone non-finite) the constant
-        # interval bound is used instead: it is always sound.
+        # Float widening of each line (module doc). On a degenerate interval (l = u up to
+        # rounding, where a chord's slope is noise) or where a line is not finite, the constant
+        # interval bound replaces it: it is always sound.
         reach = np.abs(lo) + np.abs(hi)
         c_L = c_L - LINE_SLACK * (np.abs(c_L) + (np.abs(a_L) + 1.0) * reach + 1.0)
         c_U = c_U + LINE_SLACK * (np.abs(c_U) + (np.abs(a_U) + 1.0) * reach + 1.0)

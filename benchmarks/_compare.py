@@ -96,3 +96,8 @@ def _table(columns: list[str], table: dict[str, tuple[list, str]]) -> None:
             r = new / old if old not in (None, 0) and new is not None else float("nan")
             cells += f"  {r:10.6f}"
         print(f"{what:{width}s}  {cells}  {note}")
+    if ratio:  # the strength check: the weakest new peak against the old one, to the last digit
+        peaks = [v for v, note in table.values() if note == "peak" and None not in v and v[0] > 0]
+        if peaks:
+            worst = min(new / old for old, new in peaks)
+            print(f"peaks: min new/old = {worst:.17g} over {len(peaks)} rows (>= 1: never weaker)")

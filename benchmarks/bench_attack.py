@@ -59,6 +59,12 @@ def measure() -> list[tuple[str, float, str]]:
             sec, res = median_s(lambda: attack(case.problem, case.watch, method, loop=loop), repeat)
             rows.append((f"{method} cart-pole w={level:g}: seconds", sec, "s"))
             rows.append((f"{method} cart-pole w={level:g}: peak", res.max_deviation / spec.scale, "peak"))
+    quantised = Path(default_spec_path()).resolve().parents[2] / "specs" / "cartpole-quantised.yaml"
+    if quantised.exists():  # the shipped quantised policy: a noisy objective, where pgd matters
+        q = load_spec(quantised)
+        sec, res = median_s(lambda: attack(q.problem, q.watch, "best"), 1)
+        rows.append(("best cart-pole-quantised w=1: seconds", sec, "s"))
+        rows.append(("best cart-pole-quantised w=1: peak", res.max_deviation / q.scale, "peak"))
     if "--quick" not in sys.argv:
         random_loop = _random_loop()
         total = 0.0

@@ -38,7 +38,26 @@ def measure() -> list[tuple[str, float, str]]:
     out = subprocess.run([py, "-c", code], env=env_for(None), capture_output=True, text=True, cwd=NEUTRAL_CWD)
     heavy = [ln for ln in out.stdout.splitlines() if ln.startswith("MODULES")][-1].split()[1:]
     rows.append(("heavy modules loaded by --help (count)", float(len(heavy)), " ".join(heavy) or "none"))
+    rows.append(("read a spec YAML with two 100 x 100 matrices", _yaml_read(repeat), "s"))
     return rows
+
+
+def _yaml_read(repeat: int) -> float:
+    import tempfile
+
+    import numpy as np
+
+    from nncert_cli.spec import read_spec_yaml
+
+    rng = np.random.default_rng(0)
+    A, B = rng.normal(size=(100, 100)), rng.normal(size=(100, 100))
+    text = "plant:\n  A:\n" + "".join(f"    - [{', '.join(map(repr, r))}]\n" for r in A.tolist())
+    text += "  C:\n" + "".join(f"    - [{', '.join(map(repr, r))}]\n" for r in B.tolist())
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
+        f.write(text)
+    raw = read_spec_yaml(f.name)
+    assert np.array_equal(np.array(raw["plant"]["A"]), A)  # read back exactly
+    return median_s(lambda: read_spec_yaml(f.name), repeat)[0]
 
 
 if __name__ == "__main__":

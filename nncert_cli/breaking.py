@@ -13,7 +13,7 @@ import numpy as np
 
 from nncert_cli.attack import METHODS, T_DEFAULT, AttackResult, AttackSettings, Target, attack
 from nncert_cli.bisect import find_edge
-from nncert_cli.errors import SpecError
+from nncert_cli.errors import ArgumentError
 from nncert_cli.montecarlo import STEPS_DEFAULT, MonteCarloResult, montecarlo
 from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import Spec
@@ -59,15 +59,15 @@ def smallest_breaking_level(
     spec's limit on the target); target default the spec's watch. Only the target's limit counts.
     """
     if method not in (*METHODS, "montecarlo"):
-        raise SpecError(f"--method: expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
+        raise ArgumentError("method", f"expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
     target = spec.watch if target is None else target
     signal, index = target
     unit = spec.unit_of(signal, index)
     lim = float(getattr(spec.problem.limits, signal)[index]) / unit if x_lim is None else float(x_lim)
     if not (np.isfinite(lim) and lim > 0):
-        raise SpecError(f"x_lim: expected a positive finite limit on {signal}[{index}], got {lim:g}")
+        raise ArgumentError("x_lim", f"expected a positive finite limit on {signal}[{index}], got {lim:g}")
     if not (0 < rel_tol < 1):
-        raise SpecError(f"rel_tol: expected a number in (0, 1), got {rel_tol:g}")
+        raise ArgumentError("rel_tol", f"expected a number in (0, 1), got {rel_tol:g}")
     loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
 
     def holds(w: float) -> tuple[bool, AttackResult | MonteCarloResult]:

@@ -44,7 +44,12 @@ def outward(v: np.ndarray) -> np.ndarray:
 
 
 def spectral_radius(M: Matrix) -> float:
-    return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
+    """max |eigenvalue|; inf for a matrix that overflowed float64 (no stability can be shown)."""
+    if not M.size:
+        return 0.0
+    if not np.all(np.isfinite(M)):
+        return float("inf")
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
 
 
 def closed_loop_matrix(plant: Plant, K: Matrix) -> Matrix:
@@ -154,7 +159,10 @@ def _key(plant: Plant, K: Matrix) -> bytes:
     )
 
 
+@np.errstate(over="ignore", invalid="ignore")  # overflow is detected below and named
 def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
+    """Raises TailBoundError when no sound tail bound can be had, including when the powers of
+    A_cl overflow float64 (a stable loop with huge entries): then no sum can be bounded."""
     n, m = plant.n, plant.m
     A_cl = closed_loop_matrix(plant, K)
     B_all = np.hstack([plant.B @ K @ plant.D_w + plant.B_w, plant.B, plant.B_d, np.eye(n)])
@@ -185,6 +193,8 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     S_rest = np.zeros((n_rest, n_in))  # sum_{s<T} |C_rest A^s B_all|
     T = 0
     while True:
+        if not (np.all(np.isfinite(A_T)) and np.all(np.isfinite(S_A)) and np.all(np.isfinite(S_rest))):
+            raise TailBoundError(f"the powers of A_cl overflow float64 before T = {max(T, 1)}")
         if T >= T_MIN:
             P = np.abs(A_T)
             if spectral_radius(P) < 1.0:

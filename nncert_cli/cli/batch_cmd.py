@@ -7,12 +7,12 @@ from pathlib import Path
 
 import click
 
-from nncert_cli.cli.main import EXIT_FAIL, EXIT_INPUT, EXIT_OK, main, stderr
+from nncert_cli.cli.app import EXIT_FAIL, EXIT_INPUT, EXIT_OK, stderr, stdout
 
 OK_STATUS = {"certified", "holds"}
 
 
-@main.command()
+@click.command(name="batch")
 @click.argument("paths", nargs=-1, required=True)
 @click.option(
     "--spec",
@@ -52,11 +52,12 @@ OK_STATUS = {"certified", "holds"}
     help="Append every result to this JSON-lines file; a rerun skips the entries already in it.",
 )
 @click.option("--json", "as_json", is_flag=True, help="One JSON line per result on stdout.")
-def batch(paths, base, command, method, w, workers, scheduler, results, as_json):
+def command(paths, base, command, method, w, workers, scheduler, results, as_json):
     """Certify (or attack) many specs or policies: PATHS are specs, policy files (with --spec),
     folders, glob patterns or manifests ({batch: [{spec:, policy:, command:, method:, w:}]}).
 
-    One JSON line per result on stdout with --json, a summary table on stderr. Exit code 0 when
+    One line per result and a summary table on stdout; with --json, one JSON line per result on
+    stdout and the summary table on stderr. Exit code 0 when
     every entry is certified (attack: holds), 1 when some is not, 2 when some entry's input is bad.
     """
     from nncert_cli.batch import collect, json_line, run_batch, summary
@@ -69,10 +70,10 @@ def batch(paths, base, command, method, w, workers, scheduler, results, as_json)
         else:
             what = Path(answer.get("policy") or answer["spec"]).name
             tail = f"({answer.get('reason', '')})" if answer.get("reason") else ""
-            stderr.print(f"{what}: {answer.get('status')} {tail}".rstrip())
+            stdout.print(f"{what}: {answer.get('status')} {tail}".rstrip())
 
     answers = run_batch(entries, workers=workers, scheduler=scheduler, results=results, on_result=show)
-    stderr.print(_summary_table(answers, summary(answers), workers, scheduler))
+    (stderr if as_json else stdout).print(_summary_table(answers, summary(answers), workers, scheduler))
     statuses = {a.get("status") for a in answers}
     if "error" in statuses:
         sys.exit(EXIT_INPUT)

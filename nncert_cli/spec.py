@@ -21,14 +21,15 @@ import numpy as np
 import yaml
 
 from nncert_cli.activations import Activation, parse_activation
-from nncert_cli.errors import SpecError, require_file
+from nncert_cli.errors import ArgumentError, SpecError, require_file
 from nncert_cli.initial import InitialSet
 from nncert_cli.plant import Plant, as_matrix, make_plant
 from nncert_cli.plant_io import discretise, read_matrix
 from nncert_cli.policy import Policy, Quantiser, make_policy
-from nncert_cli.policy_file import PolicyFile
+from nncert_cli.policy_file import PolicyFile, check_chain
 from nncert_cli.policy_io import read_policy
 from nncert_cli.problem import Limits, Problem
+from nncert_cli.target import label, parse_target, signal_sizes
 from nncert_cli.types import Vector
 from nncert_cli.units import Unit, parse_unit
 
@@ -52,12 +53,12 @@ _TOP = {
 _MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
 _PLANT = {"state_names", "continuous", "dt", *_MATRICES}
 _POLICY = {"file", "activation", "input", "output", "K_d"}
-_WATCH = re.compile(r"^(?P<signal>[xyu])\[(?P<index>\d+)\]$")
 SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
 _SIMULATOR = re.compile(
     r"^(?:(?P<file>[^:]+\.py)|(?P<module>[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*))"
     r":(?P<function>[A-Za-z_][A-Za-z0-9_]*)$"
 )
+IN_MEMORY = Path("<in-memory policy>")  # Spec.policy_file of a policy given as arrays, not a file
 
 
 @dataclass(frozen=True)
@@ -145,21 +146,20 @@ class Spec:
 
     def with_w(self, w_inf: float) -> Spec:
         """The same spec at attack level w_inf (spec units); noise bounds stay as they are."""
-        return replace(self, problem=replace(self.problem, w_inf=_nonneg("w_inf", w_inf) * self.level_unit))
+        level = _argument("w_inf", _nonneg, w_inf)
+        return replace(self, problem=replace(self.problem, w_inf=_physical("w_inf", level, self.level_unit, True)))
 
     def with_limit(self, value: float, watch: tuple[str, int] | None = None) -> Spec:
         """The same spec with the limit on the watched component set to `value` (spec units)."""
         signal, index = watch or self.watch
         limits = self.problem.limits
         arr = getattr(limits, signal).copy()
-        arr[index] = _positive(f"limit on {signal}[{index}]", value) * self.unit_of(signal, index)
+        level = _argument("x_lim", _positive, value, f" (the limit on {signal}[{index}])")
+        arr[index] = _physical("x_lim", level, self.unit_of(signal, index), True)
         return replace(self, problem=replace(self.problem, limits=replace(limits, **{signal: arr})))
 
     def watch_label(self) -> str:
-        signal, index = self.watch
-        if signal == "x" and index < len(self.state_names):
-            return self.state_names[index]
-        return f"{signal}[{index}]"
+        return label(self.watch, self.state_names)
 
 
 def default_spec_path() -> Path:
@@ -235,9 +235,13 @@ def read_spec_yaml(path: str | Path):
     return raw
 
 
-def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
-    """Build a Spec from parsed YAML; the policy file (and matrix files) resolve against base_dir."""
-    _mapping("spec", raw, _TOP, required={"plant", "policy"})
+def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: PolicyFile | None = None) -> Spec:
+    """Build a Spec from parsed YAML; the policy file (and matrix files) resolve against base_dir.
+
+    network: the policy in memory (its layers and, where known, activations) instead of
+    `policy.file` (which is then optional, and not read); the spec's policy input/output maps
+    and `activation` apply to it as to a file."""
+    _mapping("spec", raw, _TOP, required={"plant"} if network is not None else {"plant", "policy"})
     version = raw.get("nncert", SCHEMA)
     if isinstance(version, bool) or version != SCHEMA:
         raise SpecError(f"nncert: unsupported spec format version {version!r} (this nncert reads {SCHEMA})")
@@ -282,13 +286,17 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None) -> Spec:
     w_level = _nonneg("attack.w_inf", attack.get("w_inf", 0.0))
     noise = _noise(attack.get("noise"), plant, scales["w"])
     w_ref, w_dir, w_fixed = _attack_channels(units, noise, scales["w"])
-    w_inf = w_level * (scale if w_ref is None else w_ref)
+    w_inf = _physical("attack.w_inf", w_level, scale if w_ref is None else w_ref)
     watch = _watch(raw.get("watch"), limits, state_names, plant)
     initial = _initial(raw.get("initial"), plant, state_names, scales["x"], limits)
 
-    policy_raw = _mapping("policy", raw["policy"], _POLICY, required={"file"})
-    policy_file = Path(base_dir) / _string("policy.file", policy_raw["file"])
-    policy = _policy(policy_raw, policy_file, plant)
+    if network is None:
+        policy_raw = _mapping("policy", raw["policy"], _POLICY, required={"file"})
+        policy_file = Path(base_dir) / _string("policy.file", policy_raw["file"])
+    else:
+        policy_raw = _mapping("policy", raw.get("policy", {}), _POLICY)
+        policy_file = IN_MEMORY
+    policy = _policy(policy_raw, policy_file, plant, network)
     K_d = None
     if "K_d" in policy_raw:
         K_d = as_matrix("policy.K_d", policy_raw["K_d"])
@@ -504,8 +512,12 @@ def _simulator(raw, base_dir: Path) -> str | None:
     )
 
 
-def _policy(raw: dict, policy_file: Path, plant: Plant) -> Policy:
-    read = read_policy(policy_file, n_in=plant.p, n_out=plant.m)
+def _policy(raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | None = None) -> Policy:
+    if network is None:
+        read = read_policy(policy_file, n_in=plant.p, n_out=plant.m)
+    else:  # in memory (the front door): the same checks as a file's
+        check_chain(network.layers, policy_file, plant.p, plant.m)
+        read = network
     activations = _activations(raw.get("activation"), read, policy_file)
     inp = _mapping("policy.input", raw.get("input", {}), {"offset", "scale"})
     out = _mapping("policy.output", raw.get("output", {}), {"scale", "clip", "quantise"})
@@ -559,7 +571,8 @@ def _activations(raw, read: PolicyFile, policy_file: Path) -> tuple[Activation, 
             said = ", ".join(map(str, declared)) or "none"
             has = ", ".join(map(str, read.activations))
             raise SpecError(
-                f"policy.activation: the spec says {said}, but {policy_file.name} records {has} (remove the key to use the file's)"
+                f"policy.activation: the spec says {said}, but {policy_file.name} records {has} "
+                "(remove the key to use the file's)"
             )
         return read.activations
     if declared is None and n > 0:
@@ -625,29 +638,24 @@ def _limits(raw, plant: Plant, names: tuple[str, ...], scales: dict[str, Vector]
         for i, v in items:
             if np.isfinite(arr[i]):
                 raise SpecError(f"limits.{signal}: component {i} is given twice")
-            arr[i] = _positive(f"limits.{signal}[{i}]", v) * float(scales[signal][i])
+            arr[i] = _physical(f"limits.{signal}[{i}]", _positive(f"limits.{signal}[{i}]", v), float(scales[signal][i]))
         out[signal] = arr
     return Limits(**out)
 
 
 def _watch(raw, limits: Limits, names: tuple[str, ...], plant: Plant) -> tuple[str, int]:
-    sizes = {"x": plant.n, "y": plant.p, "u": plant.m}
     if raw is None:
         for signal in SIGNALS:
             finite = np.nonzero(np.isfinite(getattr(limits, signal)))[0]
             if finite.size:
                 return signal, int(finite[0])
         return "x", 0
-    if isinstance(raw, str):
-        match = _WATCH.match(raw)
-        if match:
-            signal, index = match["signal"], int(match["index"])
-            if index >= sizes[signal]:
-                raise SpecError(f"watch: {raw} is out of range ({signal} has {sizes[signal]} components)")
-            return signal, index
-        if raw in names:
-            return "x", names.index(raw)
-    raise SpecError(f"watch: expected a state name ({', '.join(names)}) or x[i], y[i], u[i], got {raw!r}")
+    if not isinstance(raw, str):
+        raise SpecError(f"watch: expected a state name ({', '.join(names)}) or x[i], y[i], u[i], got {raw!r}")
+    try:
+        return parse_target(raw, sizes=signal_sizes(plant), names=names, argument="watch")
+    except ArgumentError as exc:
+        raise SpecError(str(exc)) from None
 
 
 def _state_names(raw, n: int) -> tuple[str, ...]:
@@ -692,6 +700,25 @@ def _number(field: str, value) -> float:
     if not math.isfinite(value):
         raise SpecError(f"{field}: expected a finite number, got {value}")
     return value
+
+
+def _physical(field: str, value: float, unit: float, argument: bool = False) -> float:
+    """value x unit, the physical value of a number given in spec units; one that overflows
+    float64 cannot be represented (a limit would silently become no limit at all)."""
+    physical = value * unit
+    if not math.isfinite(physical):
+        message = f"{value:g} spec units of {unit:g} overflow float64"
+        raise ArgumentError(field, message) if argument else SpecError(f"{field}: {message}")
+    return physical
+
+
+def _argument(argument: str, check, value, where: str = "") -> float:
+    """A value passed as an argument (not read from the file), checked by `check`: its error is
+    an ArgumentError naming the argument (the CLI shows its option instead)."""
+    try:
+        return check(argument, value)
+    except SpecError as exc:
+        raise ArgumentError(argument, str(exc).removeprefix(f"{argument}: ") + where) from None
 
 
 def _positive(field: str, value) -> float:

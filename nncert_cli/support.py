@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.bounds import SupportSet, crown_over
-from nncert_cli.certify import Setup, deviation_bounds, prepare, verdict
+from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.initial import FreeResponse, free_response
 from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem
 from nncert_cli.transfer import (
@@ -33,7 +33,7 @@ def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse |
     """h_Y for the set of deviations e driven by inputs bounded by `bounds` ([w; u0; d; r]), plus
     the support of the initial set's free response {C A^t xi0} (a union over t) when given."""
     o = resp.out_slices["y"]
-    D, H, C = resp.D[o], resp.H[:, o], resp.C_all[o]
+    D, H, C = resp.D[o], resp.measurement_impulse, resp.C_all[o]
 
     def h(L: np.ndarray) -> np.ndarray:
         head = np.abs(L @ D) + np.abs(np.matmul(L, H)).sum(axis=0)
@@ -58,7 +58,7 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         )
 
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
-        return result(INCONCLUSIVE, "no stabilising K", 0)
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
         resp = loop_response(plant, K)
         free = None if setup.x0_dev is None else free_response(resp.A_cl, resp.C_all, *setup.x0_dev)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nncert_cli.certify import Setup, deviation_bounds, prepare, verdict
+from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.initial import free_response
 from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
@@ -46,7 +46,7 @@ class _Loop:
         self.free = None if setup.x0_dev is None else free_response(self.resp.A_cl, self.resp.C_all, *setup.x0_dev)
         self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K, free=self.free)
         eq = setup.equilibrium
-        self.w_bar = problem.w_bar
+        self.w_bar = problem.w_bar  # per channel: the attack level and any fixed noise bound
         self.r_abs = np.abs(eq.residual)
         self.a_star = np.abs(eq.a_star)
 
@@ -157,7 +157,7 @@ def tight_certificate(
         )
 
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
-        return result(INCONCLUSIVE, "no stabilising K", 0)
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
         loop = _Loop(problem, setup, K)
     except TailBoundError as exc:

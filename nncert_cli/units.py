@@ -64,7 +64,10 @@ def parse_unit(field: str, value) -> Unit:
     if isinstance(value, bool):
         raise SpecError(f"{field}: expected a unit such as 'm', 'deg' or '0.014 deg', got {value!r}")
     if isinstance(value, (int, float)):
-        scale = float(value)
+        try:
+            scale = float(value)
+        except OverflowError:  # an integer beyond float64
+            scale = math.inf
         if not (math.isfinite(scale) and scale > 0):
             raise SpecError(f"{field}: a unit given as a number must be positive and finite, got {value!r}")
         return Unit(scale, f"x {scale:g}")

@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from nncert_cli.errors import NNCertError, SpecError
+from nncert_cli.errors import ArgumentError, NNCertError, SpecError
 
 POLICY_SUFFIXES = (".pt", ".zip", ".safetensors", ".npz", ".onnx")
 SPEC_SUFFIXES = (".yaml", ".yml")
@@ -55,10 +55,10 @@ def collect(
     """The entries named by `paths` (see the module doc), in order, each with `command` and the
     default options (method, w, T, target) unless a manifest entry sets its own."""
     if command not in COMMANDS:
-        raise SpecError(f"--command: expected one of {', '.join(COMMANDS)}, got {command!r}")
+        raise ArgumentError("command", f"expected one of {', '.join(COMMANDS)}, got {command!r}")
     base_path = None if base is None else str(Path(base).resolve())
     if base_path is not None and not Path(base_path).is_file():
-        raise SpecError(f"--spec: no spec file {base}")
+        raise ArgumentError("base", f"no spec file {base}")
     defaults = {"command": command, **{k: v for k, v in options.items() if v is not None}}
     entries: list[Entry] = []
     for raw in paths:
@@ -88,7 +88,7 @@ def _entries_of(path: Path, base: str | None, defaults: dict) -> list[Entry]:
     suffix = path.suffix.lower()
     if suffix in POLICY_SUFFIXES:
         if base is None:
-            raise SpecError(f"{path}: a policy file needs the spec of its loop (add --spec BASE.yaml)")
+            raise SpecError(f"{path}: a policy file needs the spec of its loop (give the base spec)")
         return [{**defaults, "spec": base, "policy": str(path.resolve())}]
     if suffix == ".json" or suffix in SPEC_SUFFIXES:
         doc = _read_manifest(path) if suffix == ".json" else _maybe_manifest(path)
@@ -207,8 +207,8 @@ def _certify(spec, entry: Entry) -> dict:
 
 def _attack(spec, entry: Entry) -> dict:
     from nncert_cli.attack import T_DEFAULT, attack
-    from nncert_cli.target import resolve_target
     from nncert_cli.report import clean
+    from nncert_cli.target import resolve_target
 
     method = entry.get("method") or "sign"
     target = resolve_target(spec, entry.get("target"))
@@ -335,14 +335,14 @@ def _run_dask(todo: list[Entry], scheduler, record: Callable[[dict], None]) -> N
         from distributed import Client
         from distributed import as_completed as dask_completed
     except ImportError:
-        raise SpecError("--scheduler: needs the distributed package (pip install 'nncert[cluster]')") from None
+        raise ArgumentError("scheduler", "needs the distributed package (pip install 'nncert[cluster]')") from None
     client = scheduler if isinstance(scheduler, Client) else None
     own = client is None
     if own:
         try:
             client = Client(scheduler, timeout="10s")
         except (OSError, TimeoutError) as exc:
-            raise SpecError(f"--scheduler: cannot reach {scheduler} ({type(exc).__name__})") from None
+            raise ArgumentError("scheduler", f"cannot reach {scheduler} ({type(exc).__name__})") from None
     try:
         # pure=False: the same entry twice in two runs is computed again, not taken from a cache.
         futures = client.map(run_entry, todo, pure=False)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nncert_cli.errors import NNCertError
+from nncert_cli.errors import ArgumentError
 
 COLORS = {
     "alg1": "tab:blue",
@@ -26,7 +26,7 @@ def pyplot():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise NNCertError("--plot needs matplotlib: pip install 'nncert[plot]'") from None
+        raise ArgumentError("plot", "a figure needs matplotlib: pip install 'nncert[plot]'") from None
     return plt
 
 
@@ -38,7 +38,7 @@ def save_figure(fig, path: Path) -> None:
         fig.tight_layout()
         fig.savefig(path, dpi=130)
     except (OSError, ValueError) as exc:
-        raise NNCertError(f"--plot: cannot write {path} ({getattr(exc, 'strerror', None) or exc})") from None
+        raise ArgumentError("plot", f"cannot write {path} ({getattr(exc, 'strerror', None) or exc})") from None
     finally:
         plt.close(fig)
 

@@ -64,7 +64,9 @@ def test_table_on_stdout_json_alone_and_the_same_document_in_the_output_file(com
 def test_unwritable_output_file_is_an_input_error(cli, case, tmp_path):
     result = cli("certify", case, "--json", "-o", tmp_path / "missing" / "x.json")
     assert result.exit_code == 2 and "Traceback" not in result.stderr
-    assert result.stderr.startswith("Error: --output: cannot write")
+    assert result.stderr.startswith("Error: Invalid value for '--output': cannot write")
+    plot = cli("bisect", case, "--xlim", "50", "--method", "alg1", "--plot", tmp_path / "missing" / "f.png")
+    assert plot.exit_code == 2 and plot.stderr.startswith("Error: Invalid value for '--plot': cannot write")
 
 
 def test_redirected_bisect_leaves_its_table_in_the_file(case, tmp_path):

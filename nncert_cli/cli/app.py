@@ -149,7 +149,7 @@ def write_text(path: Path, text: str, option: str) -> None:
     try:
         Path(path).write_text(text, encoding="utf-8")
     except OSError as exc:
-        raise NNCertError(f"{option}: cannot write {path} ({exc.strerror or exc})") from None
+        raise NNCertError(f"Invalid value for '{option}': cannot write {path} ({exc.strerror or exc})") from None
 
 
 class Status:

@@ -179,7 +179,7 @@ def write_sequence(path: Path, w: np.ndarray) -> None:
             data = np.column_stack([np.arange(w.shape[0]), w])
             np.savetxt(path, data, delimiter=",", header=header, comments="", fmt=["%d"] + ["%.17g"] * w.shape[1])
     except OSError as exc:
-        raise NNCertError(f"--save-sequence: cannot write {path} ({exc.strerror or exc})") from None
+        raise NNCertError(f"Invalid value for '--save-sequence': cannot write {path} ({exc.strerror or exc})") from None
 
 
 def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:

@@ -9,7 +9,7 @@ from rich.table import Table
 
 from nncert_cli import api
 from nncert_cli.cli.app import LimitsType, Stopwatch, emit, output_options, resolve_spec, spec_argument, status, stdout
-from nncert_cli.cli.render import fmt
+from nncert_cli.cli.render import fmt, fmt_against
 from nncert_cli.levels import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
 from nncert_cli.methods import parse_methods
 
@@ -125,7 +125,7 @@ def bisect_table(doc: dict, names: list[str]) -> Table:
         table.add_column("gap", justify="right")
     for r in doc["results"]:
         cells = [fmt(r["methods"][n]["w_break" if n in BREAKING_METHODS else "w_star"]) for n in names]
-        if "gap_ratio" in r:
-            cells.append(fmt(r["gap_ratio"]))
+        if "gap_ratio" in r:  # below 1 would mean an unsound certificate: the digits that say so
+            cells.append(fmt_against(r["gap_ratio"], 1.0))
         table.add_row(fmt(r["x_lim"]), *cells)
     return table

@@ -30,6 +30,11 @@ def strict_json(text: str) -> dict:
     return json.loads(text, parse_constant=refuse)
 
 
+def without_timing(text: str) -> str:
+    """The table and summary without the run's timing line ('... in 0.17 s'), which varies."""
+    return "\n".join(line for line in text.splitlines() if not line.rstrip().endswith(" s"))
+
+
 def nncert(*args, cwd=None) -> subprocess.CompletedProcess:
     """The real entry point in a fresh process (stdout and stderr are pipes, not a terminal)."""
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -55,9 +60,7 @@ def test_table_on_stdout_json_alone_and_the_same_document_in_the_output_file(com
     # -o without --json: the table on stdout and the document in the file.
     out2 = tmp_path / f"{command}-2.json"
     both = cli(command, case, *FAST[command], "--output", out2)
-    assert both.stdout == table.stdout.replace(
-        *(["in ", "in "] if command != "certify" else ["", ""])
-    ) or both.stdout.splitlines()[:3] == table.stdout.splitlines()[:3]
+    assert without_timing(both.stdout) == without_timing(table.stdout)
     assert strict_json(out2.read_text()) == doc
 
 

@@ -184,3 +184,9 @@ def test_option_errors_name_the_option_typed(cli, case):
         assert result.exit_code == 2, (args, result.output)
         assert expect in result.stderr, (args, result.stderr)
         assert "\n" not in result.stderr.strip()
+
+
+def test_bracketed_text_is_printed_not_taken_for_markup(cli, case):
+    """rich reads '[sign]' as a style tag: the titles must escape it."""
+    assert "nncert attack [sign]" in cli("attack", case, "--w", "2", "--horizon", "100").stdout
+    assert "nncert montecarlo [uniform]" in cli("montecarlo", case, "--w", "2", "--steps", "2000").stdout

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 import numpy as np
+from rich.markup import escape
 from rich.table import Table
 
 from nncert_cli import api
@@ -129,7 +130,7 @@ def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output,
 
 def attack_table(doc: dict) -> Table:
     """One row per target (the strongest attack on it); for one target, one row per attack tried."""
-    table = Table(title=f"nncert attack [{doc['method']}] {doc['spec']}", title_justify="left")
+    table = Table(title=escape(f"nncert attack [{doc['method']}] {doc['spec']}"), title_justify="left")
     if len(doc["targets"]) == 1:
         tgt = doc["target"]
         table.add_column("attack")

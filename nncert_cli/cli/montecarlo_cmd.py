@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 
 import click
+from rich.markup import escape
 from rich.table import Table
 
 from nncert_cli import api
@@ -98,7 +99,7 @@ def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, ou
 
 
 def montecarlo_table(doc: dict) -> Table:
-    table = Table(title=f"nncert montecarlo [{doc['dist']}] {doc['spec']}", title_justify="left")
+    table = Table(title=escape(f"nncert montecarlo [{doc['dist']}] {doc['spec']}"), title_justify="left")
     for col in ("signal", "mean", "std", "max |.|", "limit", "steps"):
         table.add_column(col, justify="right")
     for entry in doc["targets"]:

@@ -9,14 +9,14 @@ Each function takes the spec as a path, a loaded Spec or a dict (parsed YAML; a 
 it is resolved against the working directory), and optionally the policy in memory: a torch
 `nn.Sequential` of Linear layers and activations, or a list of weight pairs [(W, b), ...]
 (`policy_network`). The spec's policy input/output maps (scale, clip, quantise) and
-`activation` apply to it as they would to a file. The CLI calls these same functions, so `.to_dict()` is, field
-for field, what `--json` prints.
+`activation` apply to it as they would to a file. The CLI calls these same functions, so
+`.to_dict()` is, field for field, what `--json` prints.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -45,19 +45,22 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
     memory replaces the spec's policy file; w and xlim (spec units) override the YAML."""
     if spec is None:
         spec = default_spec_path()
+    given = None  # a Spec whose policy is replaced: re-read from its file, keeping its level and limits
     if isinstance(spec, Spec) and policy is not None:
         if spec.path is None:
             raise ArgumentError("policy", "a Spec built from a dict cannot take another policy: pass the dict")
-        spec = spec.path
+        given, spec = spec, spec.path
     if isinstance(spec, Spec):
         loaded = spec
     elif isinstance(spec, (str, Path, Mapping)):
         is_file = isinstance(spec, (str, Path))
         raw = read_spec_yaml(spec) if is_file else dict(spec)
         network = policy_network(policy) if policy is not None else None
-        if network is not None and network.activations is not None and isinstance(raw.get("policy"), dict):
+        if network is not None and network.activations is not None and isinstance(raw, dict):
             # The spec's `activation:` describes its file, which is not read: the module says its own.
-            raw = {**raw, "policy": {k: v for k, v in raw["policy"].items() if k != "activation"}}
+            section = raw.get("policy")
+            if isinstance(section, dict):
+                raw = {**raw, "policy": {k: v for k, v in section.items() if k != "activation"}}
         loaded = spec_from_dict(
             raw,
             base_dir=Path(spec).parent if is_file else Path.cwd(),
@@ -66,6 +69,9 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
         )
     else:
         raise ArgumentError("spec", f"expected a path, a Spec or a dict, got {type(spec).__name__}")
+    if given is not None:
+        kept = replace(loaded.problem, w_inf=given.problem.w_inf, limits=given.problem.limits)
+        loaded = replace(loaded, problem=kept)
     if w is not None:
         loaded = loaded.with_w(w)
     if xlim is not None:

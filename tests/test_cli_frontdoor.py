@@ -138,3 +138,18 @@ def test_library_errors_are_value_errors(case):
         nncert.certify(case, w=-1.0)
     with pytest.raises(nncert.SpecError):
         nncert.certify({"plant": {"A": [[1.0]]}})
+
+
+def test_a_spec_with_another_policy_keeps_its_level_and_limits(case):
+    spec = load_spec(case).with_w(2.0).with_limit(40.0)
+    layers = file_layers(case)
+    doc = nncert.certify(spec, policy=[layers[0], "relu", layers[1]]).to_dict()
+    assert doc["w_inf"] == pytest.approx(2.0) and doc["watch"]["limit"] == pytest.approx(40.0)
+    assert doc["bounds"] == nncert.certify(spec).to_dict()["bounds"]
+
+
+def test_a_spec_that_is_not_a_mapping_is_a_spec_error(tmp_path):
+    bad = tmp_path / "list.yaml"
+    bad.write_text("- 1\n- 2\n")
+    with pytest.raises(nncert.SpecError):
+        nncert.certify(bad, policy=torch.nn.Sequential(torch.nn.Linear(4, 1)))

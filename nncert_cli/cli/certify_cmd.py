@@ -16,6 +16,7 @@ from nncert_cli.cli.app import (
     output_options,
     resolve_spec,
     spec_argument,
+    status,
     stdout,
     w_option,
 )
@@ -52,7 +53,8 @@ def command(spec, w, xlim, method, as_json, output, plot, plot_states):
 
     Exit code 0 when certified, 1 when not certified or inconclusive, 2 on bad input.
     """
-    result = api.certify(resolve_spec(spec, w), method=method, xlim=xlim)
+    with status(f"{method} certificate"):  # a spinner and the time taken, on a terminal only
+        result = api.certify(resolve_spec(spec, w), method=method, xlim=xlim)
     spec, doc = result.spec, result.to_dict()
     if plot is not None:
         from nncert_cli.cli.set_plot import certified_set_plot

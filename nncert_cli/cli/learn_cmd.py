@@ -9,7 +9,7 @@ import numpy as np
 from click.core import ParameterSource
 from rich.table import Table
 
-from nncert_cli.cli.app import AliasedOption, emit, stdout
+from nncert_cli.cli.app import AliasedOption, emit, status, stdout
 from nncert_cli.cli.render import fmt
 from nncert_cli.errors import NNCertError
 from nncert_cli.learn import (
@@ -73,7 +73,8 @@ def command(ctx, episodes, steps, control, control_scale, x0_range, seed, bootst
         traj = simulator_episodes(source, episodes, steps, control=control, control_scale=control_scale,
                                   x0_range=None if x0_range is None else _ranges(x0_range, source.plant.n),
                                   seed=seed)
-    model = learn_model(traj, bootstrap=bootstrap, seed=seed)
+    with status(f"learn: least squares and {bootstrap} bootstrap resamples"):
+        model = learn_model(traj, bootstrap=bootstrap, seed=seed)
     doc = write_learned_spec(model, output, template)
     summary = {
         "schema": schema("learn"),

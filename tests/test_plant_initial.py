@@ -19,7 +19,6 @@ from hypothesis import strategies as st
 from nncert_cli.attack import attack
 from nncert_cli.certify import algorithm1
 from nncert_cli.initial import InitialSet, free_response
-from nncert_cli.lipschitz import lemma1
 from nncert_cli.montecarlo import montecarlo
 from nncert_cli.report import certificate_dict, dumps
 from nncert_cli.simulate import closed_loop, simulate
@@ -127,8 +126,14 @@ def test_an_absolute_box_is_its_centre_plus_radius(tmp_path, make_case):
     assert b.x_bar == pytest.approx(a.x_bar, rel=1e-9, abs=1e-15)  # the same set, two spellings
 
 
-def test_lemma1_answers_inconclusive_with_a_set(boxed):
-    cert = lemma1(boxed.problem)
+@pytest.mark.parametrize("method", ["lemma1", "lemma1-sampled", "tight"])
+def test_methods_without_the_set_answer_inconclusive(boxed, method):
+    from nncert_cli.certify import prepare
+    from nncert_cli.methods import METHODS
+
+    if method not in METHODS:
+        pytest.skip(f"{method} is not registered")
+    cert = METHODS[method](boxed.problem, prepare(boxed.problem))
     assert cert.status == "inconclusive" and "initial set" in cert.reason
 
 
@@ -215,3 +220,20 @@ def test_bad_initial_sets_exit_2_with_one_line(tmp_path, make_case, cli, initial
     assert result.exit_code == 2
     line = result.stderr.strip()
     assert "\n" not in line and message in line, line
+
+
+def test_shipped_cartpole_with_a_set_is_never_attacked_past_its_bound():
+    """The paper's cart-pole policy (PPO, saturated), starting up to 10 units of angle and 20 of
+    angular rate off its equilibrium: the strongest attack from the worst start stays inside."""
+    from nncert_cli.spec import default_spec_path, read_spec_yaml, spec_from_dict
+
+    path = default_spec_path()
+    raw = read_spec_yaml(path)
+    raw["initial"] = {"box": {"theta": 10, "theta_dot": 20}}
+    spec = spec_from_dict(raw, base_dir=path.parent, path=path).with_w(1.0)
+    best = attack(spec.problem, spec.watch, "best", T=1000)
+    assert best.max_deviation > 10.0 * spec.scale  # the start alone is 10 units off
+    for fn in (algorithm1, support_certificate):
+        cert = fn(spec.problem)
+        assert cert.certified
+        assert best.max_deviation <= cert.x_bar[2]

@@ -30,6 +30,11 @@ def strict_json(text: str) -> dict:
     return json.loads(text, parse_constant=refuse)
 
 
+def without_timing(text: str) -> str:
+    """The table and summary without the run's timing line ('... in 0.17 s'), which varies."""
+    return "\n".join(line for line in text.splitlines() if not line.rstrip().endswith(" s"))
+
+
 def nncert(*args, cwd=None) -> subprocess.CompletedProcess:
     """The real entry point in a fresh process (stdout and stderr are pipes, not a terminal)."""
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -55,16 +60,16 @@ def test_table_on_stdout_json_alone_and_the_same_document_in_the_output_file(com
     # -o without --json: the table on stdout and the document in the file.
     out2 = tmp_path / f"{command}-2.json"
     both = cli(command, case, *FAST[command], "--output", out2)
-    assert both.stdout == table.stdout.replace(
-        *(["in ", "in "] if command != "certify" else ["", ""])
-    ) or both.stdout.splitlines()[:3] == table.stdout.splitlines()[:3]
+    assert without_timing(both.stdout) == without_timing(table.stdout)
     assert strict_json(out2.read_text()) == doc
 
 
 def test_unwritable_output_file_is_an_input_error(cli, case, tmp_path):
     result = cli("certify", case, "--json", "-o", tmp_path / "missing" / "x.json")
     assert result.exit_code == 2 and "Traceback" not in result.stderr
-    assert result.stderr.startswith("Error: --output: cannot write")
+    assert result.stderr.startswith("Error: Invalid value for '--output': cannot write")
+    plot = cli("bisect", case, "--xlim", "50", "--method", "alg1", "--plot", tmp_path / "missing" / "f.png")
+    assert plot.exit_code == 2 and plot.stderr.startswith("Error: Invalid value for '--plot': cannot write")
 
 
 def test_redirected_bisect_leaves_its_table_in_the_file(case, tmp_path):
@@ -179,3 +184,9 @@ def test_option_errors_name_the_option_typed(cli, case):
         assert result.exit_code == 2, (args, result.output)
         assert expect in result.stderr, (args, result.stderr)
         assert "\n" not in result.stderr.strip()
+
+
+def test_bracketed_text_is_printed_not_taken_for_markup(cli, case):
+    """rich reads '[sign]' as a style tag: the titles must escape it."""
+    assert "nncert attack [sign]" in cli("attack", case, "--w", "2", "--horizon", "100").stdout
+    assert "nncert montecarlo [uniform]" in cli("montecarlo", case, "--w", "2", "--steps", "2000").stdout

@@ -7,6 +7,7 @@ of the bracket the search followed, to rel_tol.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,12 +52,14 @@ def smallest_breaking_level(
     mc_steps: int = STEPS_DEFAULT,
     mc_dist: str = "uniform",
     seed: int = 0,
+    progress: Callable[[float], None] | None = None,
 ) -> BreakingLevel:
     """Bisect w (spec units) on "the attack's max |z| exceeds x_lim".
 
     method: one of attack.METHODS, or 'montecarlo' (i.i.d. attacks, mc_steps steps, mc_dist,
     seed: the same random pattern scaled at every level). x_lim in spec units (default: the
     spec's limit on the target); target default the spec's watch. Only the target's limit counts.
+    progress(w): called before each evaluation, with its level in spec units.
     """
     if method not in (*METHODS, "montecarlo"):
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
@@ -71,6 +74,8 @@ def smallest_breaking_level(
     loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
 
     def holds(w: float) -> tuple[bool, AttackResult | MonteCarloResult]:
+        if progress is not None:
+            progress(w)
         problem = spec.with_w(w).problem
         if method == "montecarlo":
             res = montecarlo(problem, target, loop=loop, steps=mc_steps, dist=mc_dist, seed=seed)

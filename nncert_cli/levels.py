@@ -103,28 +103,14 @@ def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelP
     return entry
 
 
-class _Reporting:
-    """A Spec stand-in for smallest_breaking_level that reports each level it tries: the search
-    calls spec.with_w(w) once per evaluation."""
-
-    def __init__(self, spec: Spec, on_level: Callable[[float], None]):
-        self._spec, self._on_level = spec, on_level
-
-    def __getattr__(self, name):
-        return getattr(self._spec, name)
-
-    def with_w(self, w: float) -> Spec:
-        self._on_level(w)
-        return self._spec.with_w(w)
-
-
 def _breaking_entry(name: str, spec: Spec, x_lim: float, tol: float, mc_steps: int, report: LevelProgress) -> dict:
     """The smallest level found to break the limit on the watched component."""
     method = BREAKING_METHODS[name]
     # Monte Carlo maxima are noisy in w: a percent is as fine as its bisection can honestly go.
     rel_tol = max(tol, 1e-2) if method == "montecarlo" else tol
-    watched = _Reporting(spec, lambda w: report(name, x_lim, w))
-    found = smallest_breaking_level(watched, x_lim, method=method, rel_tol=rel_tol, mc_steps=mc_steps)
+    found = smallest_breaking_level(
+        spec, x_lim, method=method, rel_tol=rel_tol, mc_steps=mc_steps, progress=lambda w: report(name, x_lim, w)
+    )
     return {"w_break": found.w_break, "w_hold": found.w_hold, "evaluations": found.evaluations, "attack": method}
 
 

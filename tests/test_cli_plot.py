@@ -55,3 +55,5 @@ def test_cli_writes_the_figure_and_refuses_bad_states(cli, case, tmp_path):
     bad = cli("certify", case, "--plot", tmp_path / "x.png", "--plot-states", "theta")
     assert bad.exit_code == 2 and "Invalid value for '--plot-states'" in bad.stderr
     assert not (tmp_path / "x.png").exists()
+    alone = cli("certify", case, "--plot-states", "theta,theta_dot")
+    assert alone.exit_code == 2 and "--plot-states" in alone.stderr and "--plot FILE" in alone.stderr

@@ -21,6 +21,7 @@ from nncert_cli.cli.app import (
     w_option,
 )
 from nncert_cli.cli.render import certificate_summary, certificate_table
+from nncert_cli.errors import NNCertError
 from nncert_cli.methods import METHODS
 
 
@@ -53,6 +54,8 @@ def command(spec, w, xlim, method, as_json, output, plot, plot_states):
 
     Exit code 0 when certified, 1 when not certified or inconclusive, 2 on bad input.
     """
+    if plot_states is not None and plot is None:
+        raise NNCertError("--plot-states: chooses the states of --plot FILE, which is missing")
     with status(f"{method} certificate"):  # a spinner and the time taken, on a terminal only
         result = api.certify(resolve_spec(spec, w), method=method, xlim=xlim)
     spec, doc = result.spec, result.to_dict()

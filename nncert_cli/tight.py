@@ -82,12 +82,14 @@ class _Loop:
 
     def ratio(self, xi_bar: Vector, Y: ReachableSet, u0_bar: Vector) -> float:
         """How close the bounds come to the limits (max of bound / limit; > 1 is a violation),
-        with |u| <= |u*| + h_Y(K) + u0_bar; a small multiple of the state bounds' sum of the state bounds when nothing is limited."""
+        with |u| <= |u*| + h_Y(K) + u0_bar; a small multiple of the state bounds' sum when
+        nothing is limited."""
         eq, lim = self.setup.equilibrium, self.problem.limits
         x_bar = np.abs(eq.x_star) + xi_bar
         y_bar = np.abs(eq.y_star) + Y.box
         u_bar = np.abs(eq.u_star) + Y.row_support + u0_bar
-        parts = [b[np.isfinite(l)] / l[np.isfinite(l)] for b, l in ((x_bar, lim.x), (y_bar, lim.y), (u_bar, lim.u))]
+        pairs = ((x_bar, lim.x), (y_bar, lim.y), (u_bar, lim.u))
+        parts = [bound[np.isfinite(cap)] / cap[np.isfinite(cap)] for bound, cap in pairs]
         parts = np.concatenate(parts)
         return float(parts.max()) if parts.size else float(xi_bar.sum()) * 1e-6
 

@@ -184,22 +184,36 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     powers[0] = np.eye(n)
     for j in range(1, BLOCK):
         powers[j] = powers[j - 1] @ A_cl
-    C_powers = (C_rest @ powers).reshape(BLOCK * n_rest, n)  # C_rest A^j, stacked
+    # Rows of C_rest that pick one state (y = x for full-state measurement: 1.0 once, zeros
+    # elsewhere) have the sums of that state's row of S_A: only the other rows are multiplied.
+    picks = [
+        (r, int(np.flatnonzero(row)[0]))
+        for r, row in enumerate(C_rest)
+        if np.count_nonzero(row) == 1 and row.max() == 1.0
+    ]
+    picked = {r for r, _ in picks}
+    general = np.array([r for r in range(n_rest) if r not in picked], dtype=np.int64)
+    n_gen = general.size
+    C_powers = (C_rest[general] @ powers).reshape(BLOCK * n_gen, n)  # C_rest A^j, stacked
     powers_flat = powers.reshape(BLOCK * n, n)
     A_block = powers[-1] @ A_cl  # A^BLOCK
     X = B_all.copy()  # A^T B_all
     A_T = np.eye(n)  # A^T
     S_A = np.zeros((n, n_in))  # sum_{s<T} |A^s B_all|
-    S_rest = np.zeros((n_rest, n_in))  # sum_{s<T} |C_rest A^s B_all|
+    S_gen = np.zeros((n_gen, n_in))  # sum_{s<T} |C_rest A^s B_all|, the multiplied rows
     T = 0
     while True:
-        if not (np.all(np.isfinite(A_T)) and np.all(np.isfinite(S_A)) and np.all(np.isfinite(S_rest))):
+        if not (np.all(np.isfinite(A_T)) and np.all(np.isfinite(S_A)) and np.all(np.isfinite(S_gen))):
             raise TailBoundError(f"the powers of A_cl overflow float64 before T = {max(T, 1)}")
         if T >= T_MIN:
             P = np.abs(A_T)
             if spectral_radius(P) < 1.0:
                 tail_factor = P @ np.linalg.solve(np.eye(n) - P, S_A)
                 if np.all(tail_factor >= 0) and np.all(np.isfinite(tail_factor)):
+                    S_rest = np.empty((n_rest, n_in))
+                    S_rest[general] = S_gen
+                    for r, i in picks:
+                        S_rest[r] = S_A[i]
                     head = np.abs(D) + np.vstack([S_A, S_rest])
                     tail = np.abs(C_all) @ tail_factor
                     if tail.sum() <= TAIL_RTOL * max(head.sum(), np.finfo(float).tiny) or 2 * T > T_MAX:
@@ -220,8 +234,8 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
         target = max(2 * T, T_MIN)
         while T < target:  # one block: A^(T+j) B_all for j < BLOCK, two matrix products
             S_A += np.abs(powers_flat @ X).reshape(BLOCK, n, n_in).sum(axis=0)
-            if n_rest:
-                S_rest += np.abs(C_powers @ X).reshape(BLOCK, n_rest, n_in).sum(axis=0)
+            if n_gen:
+                S_gen += np.abs(C_powers @ X).reshape(BLOCK, n_gen, n_in).sum(axis=0)
             X = A_block @ X
             A_T = A_block @ A_T
             T += BLOCK

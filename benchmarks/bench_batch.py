@@ -34,8 +34,10 @@ def write_policies(folder: Path, count: int, rel: float) -> None:
     base = {k: v.numpy().astype(np.float64) for k, v in sd.items()}
     for i in range(count):
         rng = np.random.default_rng(i)
-        save_file({k: v * (1.0 + rel * rng.standard_normal(v.shape)) for k, v in base.items()},
-                  str(folder / f"policy_{i:03d}.safetensors"))
+        save_file(
+            {k: v * (1.0 + rel * rng.standard_normal(v.shape)) for k, v in base.items()},
+            str(folder / f"policy_{i:03d}.safetensors"),
+        )
 
 
 def main() -> None:
@@ -56,7 +58,10 @@ def main() -> None:
         with LocalCluster(n_workers=cw, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
             with Client(cluster) as client:
                 t = time.perf_counter()
-                runs[f"Dask LocalCluster ({cw} processes)"] = (run_batch(entries, scheduler=client), time.perf_counter() - t)
+                runs[f"Dask LocalCluster ({cw} processes)"] = (
+                    run_batch(entries, scheduler=client),
+                    time.perf_counter() - t,
+                )
 
     def comparable(answers):
         return [(a["key"], a["status"], a.get("bounds")) for a in answers]

@@ -31,7 +31,9 @@ def measure() -> list[tuple[str, float, str]]:
     for p, width, depth in CASES:
         rng = np.random.default_rng(0)
         sizes = [p] + [width] * depth + [1]
-        layers = [(rng.normal(size=(b, a)) / np.sqrt(a), rng.normal(size=b) * 0.1) for a, b in zip(sizes[:-1], sizes[1:])]
+        layers = [
+            (rng.normal(size=(b, a)) / np.sqrt(a), rng.normal(size=b) * 0.1) for a, b in zip(sizes[:-1], sizes[1:])
+        ]
         policy = make_policy(layers)
         net = getattr(policy, "network", None) or policy.relaxable_layers
         c, r = np.zeros((1, p)), np.full((1, p), 0.1)

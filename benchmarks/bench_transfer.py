@@ -71,15 +71,19 @@ fn = algorithm1 if method == "alg1" else support_certificate
 times = []
 for _ in range(repeat):
     t = time.perf_counter(); cert = fn(problem); times.append(time.perf_counter() - t)
-print("RESULT", json.dumps({"s": statistics.median(times), "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-      "status": cert.status, "x_bar_max": float(np.nanmax(cert.x_bar)), "T": int(getattr(cert, "horizon", 0) or 0)}))
+rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print("RESULT", json.dumps({"s": statistics.median(times), "rss_mb": rss_mb, "status": cert.status,
+      "x_bar_max": float(np.nanmax(cert.x_bar)), "T": int(getattr(cert, "horizon", 0) or 0)}))
 """
 
 
 def _run(name: str, method: str, n: int, repeat: int) -> dict:
     out = subprocess.run(
         [sys.executable, "-c", CASE, name, method, str(n), str(repeat)],
-        capture_output=True, text=True, env=dict(os.environ), cwd=NEUTRAL_CWD,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ),
+        cwd=NEUTRAL_CWD,
     )
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
     if not line:

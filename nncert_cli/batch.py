@@ -207,8 +207,8 @@ def _certify(spec, entry: Entry) -> dict:
 
 def _attack(spec, entry: Entry) -> dict:
     from nncert_cli.attack import T_DEFAULT, attack
-    from nncert_cli.target import resolve_target
     from nncert_cli.report import clean
+    from nncert_cli.target import resolve_target
 
     method = entry.get("method") or "sign"
     target = resolve_target(spec, entry.get("target"))

@@ -22,13 +22,15 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
+from nncert_cli.initial import free_response
 from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
-SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the estimate; grows when the tile budget runs out
-SLACK_MAX = 0.1
+SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the current value; doubles when the tile budget runs out
+SLACK_MAX = 0.05
+WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconclusive`
 FIT_ROUNDS = 4
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
 
@@ -40,7 +42,9 @@ class _Loop:
         plant = problem.plant
         self.problem, self.setup, self.K = problem, setup, K
         self.resp = loop_response(plant, K)
-        self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K)
+        # The start anywhere in the initial set: its free response joins every bound.
+        self.free = None if setup.x0_dev is None else free_response(self.resp.A_cl, self.resp.C_all, *setup.x0_dev)
+        self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K, free=self.free)
         eq = setup.equilibrium
         self.w_bar = problem.w_bar  # per channel: the attack level and any fixed noise bound
         self.r_abs = np.abs(eq.residual)
@@ -53,7 +57,7 @@ class _Loop:
         return self.Y.set_bounds(np.concatenate([self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs]))
 
     def bounds(self, u0_bar: Vector, a_ref: Vector):
-        return deviation_bounds(self.resp, self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs)
+        return deviation_bounds(self.resp, self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs, self.free)
 
     def estimate(self, iterations: int = 200, rtol: float = 1e-6) -> tuple[Vector, Vector, bool]:
         """The fixed point of u0_bar -> max |u0| at points of Y(u0_bar) (and a_ref -> a_bar):
@@ -132,7 +136,6 @@ def tight_certificate(
     plant = problem.plant
     setup = setup or prepare(problem)
     eq = setup.equilibrium
-    fit = fit and setup.x0_dev is None  # no K to fit for a question answered below
     if K is None:
         K = setup.K_d
         if fit and spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
@@ -153,8 +156,6 @@ def tight_certificate(
             **fields,
         )
 
-    if setup.x0_dev is not None:  # its reachable set has no initial-set term: no proof
-        return result(INCONCLUSIVE, "tight takes no initial set (use alg1 or support)", 0)
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
         return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
@@ -179,7 +180,7 @@ def tight_certificate(
         if done is not None:
             return result(*done, 0, **last)
         return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
-    slack, history, jumps, jumped = SLACK, [], True, False
+    slack, history, jumps, jumped, widened = SLACK, [], True, False, 0
     last = {}
     for k in range(1, problem.max_iter + 1):
         budget = min(max_tiles, total_tiles - tiles)
@@ -212,17 +213,20 @@ def tight_certificate(
             continue
         if done is not None:
             return result(*done, k, **last)
-        if rb.exhausted and np.all(rb.lower <= u_c) and np.all(a_bar <= a_c):
-            # Undecided: the tiles could not settle the candidate. Give the proof more room.
-            slack *= 4.0
-            if slack > SLACK_MAX:
+        if rb.exhausted and np.all(rb.lower <= u_c):
+            # Undecided: the tiles could not settle the candidate within the budget. Their bound
+            # is still sound, so take it as the next candidate (looser, and easier to prove).
+            widened += 1
+            if widened > WIDEN_MAX:
                 return result(
                     INCONCLUSIVE,
-                    f"tile budget ({budget} tiles) ran out: the residual bound stayed "
-                    f"{_excess(rb.upper, u_c)} above the assumed u0_bar",
+                    f"tile budget ({budget} tiles per bound) ran out {WIDEN_MAX} times: the residual "
+                    f"bound stayed {_excess(rb.upper, u_c)} above the assumed u0_bar",
                     k,
                     **last,
                 )
+            u, a = np.maximum(u, rb.upper), np.maximum(a, a_bar)
+            slack = min(2.0 * slack, SLACK_MAX)
             continue
         history.append(np.concatenate([rb.upper, a_bar]))
         z = _extrapolate(history) if jumps else history[-1]

@@ -80,10 +80,13 @@ def boxed(tmp_path, make_case):
     return load_spec(make_case(tmp_path, spec={"initial": {"box": {"theta": 8, "theta_dot": 8, "eta": 40}}}))
 
 
-@pytest.mark.parametrize("method", ["alg1", "support"])
+@pytest.mark.parametrize("method", ["alg1", "support", "tight"])
 def test_attacks_from_the_set_never_exceed_the_certified_bound(boxed, method):
+    from nncert_cli.tight import tight_certificate
+
     spec = boxed.with_w(1.0)
-    cert = (algorithm1 if method == "alg1" else support_certificate)(spec.problem)
+    fn = {"alg1": algorithm1, "support": support_certificate, "tight": tight_certificate}[method]
+    cert = fn(spec.problem)
     assert cert.certified
     watch = spec.watch
     bound = cert.x_bar[watch[1]]
@@ -116,6 +119,20 @@ def test_the_set_costs_what_its_free_response_adds(tmp_path, make_case):
     assert a1.max_deviation <= c1.x_bar[2]
 
 
+def test_tight_takes_the_initial_set(boxed):
+    # tight adds the start's free response like support does: never below support's own
+    # initial-set term, and at least the bound without the set.
+    from dataclasses import replace
+
+    from nncert_cli.tight import tight_certificate
+
+    with_set = tight_certificate(boxed.problem)
+    without = tight_certificate(replace(boxed.problem, initial=None))
+    assert with_set.status == "certified"
+    assert np.all(with_set.x_bar >= without.x_bar)
+    assert with_set.x_bar[2] > without.x_bar[2]
+
+
 def test_an_absolute_box_is_its_centre_plus_radius(tmp_path, make_case):
     rel = load_spec(make_case(tmp_path / "a", spec={"initial": {"box": [0, 0, 5, 0]}}))
     x_star = algorithm1(rel.problem).equilibrium.x_star / rel.scale  # 0 for this policy
@@ -126,7 +143,7 @@ def test_an_absolute_box_is_its_centre_plus_radius(tmp_path, make_case):
     assert b.x_bar == pytest.approx(a.x_bar, rel=1e-9, abs=1e-15)  # the same set, two spellings
 
 
-@pytest.mark.parametrize("method", ["lemma1", "lemma1-sampled", "tight"])
+@pytest.mark.parametrize("method", ["lemma1", "lemma1-sampled"])
 def test_methods_without_the_set_answer_inconclusive(boxed, method):
     from nncert_cli.certify import prepare
     from nncert_cli.methods import METHODS

@@ -47,6 +47,7 @@ from nncert_cli.loop_gradient import GRADIENTS, LoopGradient, loop_gradient
 from nncert_cli.plant import Plant
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import ClosedLoop, Trajectory, broken_limits, closed_loop, rest_value
+from nncert_cli.target import signal_sizes
 from nncert_cli.types import Matrix, Vector
 
 __all__ = [
@@ -292,7 +293,7 @@ class _Attack:
 
 
 def _check_target(plant: Plant, target: Target) -> None:
-    sizes = {"x": plant.n, "y": plant.p, "u": plant.m}
+    sizes = signal_sizes(plant)
     try:
         signal, index = target
     except (TypeError, ValueError):

@@ -25,6 +25,7 @@ from nncert_cli.errors import ArgumentError
 from nncert_cli.initial import active
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import SIGNALS, ClosedLoop, broken_limits, closed_loop, policy_forward, rest_value
+from nncert_cli.target import signal_sizes
 from nncert_cli.types import Vector
 
 DISTS = ("uniform", "sign")
@@ -83,7 +84,7 @@ def montecarlo(
         raise ArgumentError("seed", f"expected a nonnegative integer, got {seed!r}")
     plant = problem.plant
     signal, index = target
-    sizes = {"x": plant.n, "y": plant.p, "u": plant.m}
+    sizes = signal_sizes(plant)
     if signal not in sizes or not 0 <= index < sizes[signal]:
         raise ArgumentError("target", f"{signal}[{index}] is not a component of the plant")
     if loop is None:

@@ -149,7 +149,7 @@ class Policy:
 
     def __post_init__(self):
         Network(self.layers, self.activations)  # validates one activation per hidden layer
-        self.clip_range  # noqa: B018 -- validates the saturation against the quantiser's levels
+        _ = self.clip_range  # raises PolicyError when the saturation misses the quantiser's levels
 
     @property
     def n_in(self) -> int:

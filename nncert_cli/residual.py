@@ -28,7 +28,7 @@ from nncert_cli.bounds import SupportSet, crown, crown_over
 from nncert_cli.initial import FreeResponse
 from nncert_cli.policy import Policy
 from nncert_cli.support import measurement_support
-from nncert_cli.transfer import LoopResponse, outward
+from nncert_cli.transfer import ERR_SELF, LoopResponse, gamma, outward
 from nncert_cli.types import Matrix, Vector
 
 MAX_TILES = 20_000  # tiles bounded per call (the budget that an `inconclusive` names)
@@ -80,7 +80,14 @@ class ReachableSet:
         # sup_t |L C A^t xi0| over the initial set: a constant of the set, added to every h_Y(L).
         self._free_h = np.zeros(L.shape[0]) if free is None else free.support(L, o)
         # h_Y(L) = G(L) @ bounds: the exact support function of measurement_support (with tail).
-        self._G = np.abs(L @ D) + np.abs(LH).sum(axis=0) + np.abs(L @ C) @ resp.tail_factor
+        # Float error bounded as in support.measurement_support: H's own error, the products with
+        # L (gamma_p |L| |M|), the sum of T nonnegative terms (gamma_T).
+        absL = np.abs(L)
+        g_p, g_T = gamma(max(C.shape[0], 1)), gamma(H.shape[0] + 1)
+        head = np.abs(L @ D) + np.abs(LH).sum(axis=0)
+        err = absL @ resp.measurement_impulse_err + g_p * (absL @ (np.abs(D) + np.abs(H).sum(axis=0))) + g_T * head
+        LC = np.abs(L @ C) + g_p * (absL @ np.abs(C))
+        self._G = (head + err) * ERR_SELF + LC @ resp.tail_factor
         # e*(L) = M(L) @ bounds: inputs at their bounds with the signs of L Phi[t] (horizon T).
         k = directions.shape[0]
         s_D, s_H = np.sign(directions @ D), np.sign(LH[:, self.p :])

@@ -22,6 +22,8 @@ from nncert_cli.transfer import (
     LoopResponse,
     TailBoundError,
     closed_loop_matrix,
+    ERR_SELF,
+    gamma,
     loop_response,
     outward,
     spectral_radius,
@@ -34,10 +36,18 @@ def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse |
     the support of the initial set's free response {C A^t xi0} (a union over t) when given."""
     o = resp.out_slices["y"]
     D, H, C = resp.D[o], resp.measurement_impulse, resp.C_all[o]
+    # Float error, bounded (transfer.py's docstring): H's own error (H_err), the products with L
+    # (gamma_p |L| |M|) and the sum of T nonnegative terms (gamma_T).
+    H_err, H_abs = resp.measurement_impulse_err, np.abs(H).sum(axis=0)
+    g_p, g_T = gamma(max(C.shape[0], 1)), gamma(H.shape[0] + 1)
+    absD, absC = np.abs(D), np.abs(C)
 
     def h(L: np.ndarray) -> np.ndarray:
+        absL = np.abs(L)
         head = np.abs(L @ D) + np.abs(np.matmul(L, H)).sum(axis=0)
-        forced = outward((head + np.abs(L @ C) @ resp.tail_factor) @ bounds)
+        err = absL @ H_err + g_p * (absL @ (absD + H_abs)) + g_T * head
+        LC = np.abs(L @ C) + g_p * (absL @ absC)
+        forced = outward(((head + err) * ERR_SELF + LC @ resp.tail_factor) @ bounds)
         return forced if free is None else outward(forced + free.support(L, o))
 
     return h

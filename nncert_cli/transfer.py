@@ -17,6 +17,33 @@ per block with the stored powers A^0..A^(BLOCK-1)), and only the running sums |A
 and doubling T continues the sums instead of recomputing them. The checks happen at the same
 T = 64, 128, ... with the same tail bound. Responses are cached per (plant, K) (a few entries):
 the iterations and a bisection ask for the same K again and again.
+
+Float error is bounded, not hoped small. For a non-normal A_cl the rounding errors of the
+powers grow far beyond any fixed relative margin, so a rigorous elementwise forward-error bound
+is carried beside the streamed sums (standard analysis, u = 2^-53, gamma_k = k u / (1 - k u),
+|fl(M N) - M N| <= gamma_k |M| |N| for inner dimension k):
+  * the inputs A_cl = fl(A + B K C), B_all, C_all, D are rounded: dA, dB, dC, dD bound that
+    error elementwise, so the certificate speaks of the exact real matrices of the loop;
+  * the stored powers P^_j ~ A^j carry F_j >= |P^_j - A^j|:
+        F_j = F_(j-1) |A^| + gamma_n |P^_(j-1)| |A^| + (|P^_(j-1)| + F_(j-1)) dA,
+    likewise A_block = fl(P^_(BLOCK-1) A^) (F_block) and the running A^T (E_T);
+  * X^ ~ A^T B_all carries E_X (E_X = dB at T = 0); a block's terms fl(P^_j X^) err in total by
+    at most gamma_n Psum |X^| + Fsum |X^| + (Psum + Fsum) E_X =: e (Psum = sum_j |P^_j|,
+    Fsum = sum_j F_j), the rows of C_all by at most |C| 3 e (two products), and
+    | |a| - |b| | <= |a - b| carries e to the sums of absolute values; after X^ <- fl(A_block X^),
+    E_X <- gamma_n |A_block| |X^| + F_block |X^| + (|A_block| + F_block) E_X;
+  * adding up N nonnegative terms errs by at most gamma_N of the sum (N = T/BLOCK + BLOCK here);
+  * the rows of C_all whose matrix was rounded (C_a + D_au K C) add dC sum_t |A^t B_all|;
+  * the tail uses P_up = |A^_T| + E_T >= |A^T| and S_up >= sum_{s<T} |A^s B_all| exactly; the
+    linear solve is not trusted: Z = (I - P_up)^-1 P_up S_up is solved, inflated, and accepted only
+    if (I - P_up) Z >= P_up S_up and (I - P_up) z > 0 for a z > 0 are checked with a margin for
+    the check's own rounding. z > 0 with P_up z < z proves rho(P_up) < 1 (Collatz-Wielandt), so
+    (I - P_up)^-1 = sum_k P_up^k >= 0 and Z >= (I - P_up)^-1 P_up S_up.
+The bound arithmetic is itself in float, but every term is nonnegative, so a final factor
+(1 + 2^-40) on each bound (and 2 gamma where a product of bounds is rounded) covers its own
+rounding. On a well-conditioned loop the added error is ~1e-13 relative, far below ROUND_REL.
+`impulse()` carries the same bound for its step-by-step powers (`impulse_error`), so the
+methods that sum H[t] themselves (support.py, residual.py) add it too.
 """
 
 from __future__ import annotations
@@ -36,6 +63,18 @@ T_MIN, T_MAX = 64, 1 << 17
 # Relative outward rounding of every bound nncert reports or compares:
 # float64 error in sums of up to T_MAX terms stays orders of magnitude below it.
 ROUND_REL = 1e-9
+
+
+U = 2.0**-53  # unit roundoff of float64
+ERR_SELF = 1.0 + 2.0**-40  # covers the rounding of the (nonnegative) error-bound arithmetic
+
+
+def gamma(k: int) -> float:
+    """gamma_k = k u / (1 - k u): |fl(M N) - M N| <= gamma_k |M| |N| for inner dimension k."""
+    ku = k * U
+    if ku >= 0.5:
+        return float("inf")
+    return 2.0 * ku / (1.0 - ku)  # twice gamma_k: covers the rounding of the bound's own product
 
 
 def outward(v: np.ndarray) -> np.ndarray:
@@ -75,6 +114,12 @@ class LoopResponse:
     abs_sum: Matrix  # |D| + sum_t |C_all A^t B_all| + |C_all| tail_factor, rounded outward
     out_slices: dict[str, slice]
     in_slices: dict[str, slice]
+    # Elementwise bounds of the rounding of the inputs (exact loop matrix = computed +- these).
+    dA: Matrix | None = None
+    dB: Matrix | None = None
+    dC: Matrix | None = None
+    power_norms: np.ndarray | None = None  # (T,): >= ||A_cl^t||_inf of the exact loop matrix, t < T
+    reach: Matrix | None = None  # 1.0 where some power of A_cl can be nonzero (errors live there)
 
     def block(self, out: str, inp: str) -> Matrix:
         """abs(Phi_{out,inp}): the sound elementwise bound of sum_t |Phi[t]|."""
@@ -88,14 +133,50 @@ class LoopResponse:
     def impulse(self, out: str | None = None, steps: int | None = None) -> np.ndarray:
         """H[t] = C_out A_cl^t B_all for t < steps (default: the T terms summed) -> (steps, n_out, n_in):
         Phi[t+1] of the outputs `out` (default all), computed on demand (memory steps n_out n_in)."""
-        C = self.C_all if out is None else self.C_all[self.out_slices[out]]
+        return self._impulse(out, steps, with_error=False)[0]
+
+    def impulse_error(self, out: str | None = None, steps: int | None = None) -> tuple[np.ndarray, Matrix]:
+        """(H, err): impulse() and an elementwise bound err >= sum_t |H[t] - H_exact[t]| (H_exact of
+        the exact loop matrices, see the module docstring), for methods that sum H themselves."""
+        return self._impulse(out, steps, with_error=True)
+
+    @np.errstate(over="ignore", invalid="ignore")
+    def _impulse(self, out: str | None, steps: int | None, with_error: bool) -> tuple[np.ndarray, Matrix]:
+        sel = slice(None) if out is None else self.out_slices[out]
+        C = self.C_all[sel]
         steps = self.T if steps is None else int(steps)
-        H = np.empty((steps, C.shape[0], self.B_all.shape[1]))
+        n, n_in = self.B_all.shape
+        H = np.empty((steps, C.shape[0], n_in))
         X = self.B_all.copy()
+        if not with_error:
+            for t in range(steps):
+                H[t] = C @ X
+                X = self.A_cl @ X
+            return H, np.zeros((C.shape[0], n_in))
+        # X^_(t+1) = fl(A^ X^_t) errs locally by l_t <= gamma_n |A^||X^_t| + dA |X^_t|; unrolled,
+        # max|X^_t - A^t B_all|[:, c] <= b(t) max|dB[:, c]| + sum_{i<t} b(t-1-i) max|l_i[:, c]|,
+        # b(t) >= ||A^t||_inf (power_norms), so the sum over t < steps has the closed form below.
+        dA = np.zeros((n, n)) if self.dA is None else self.dA
+        dB = np.zeros((n, n_in)) if self.dB is None else self.dB
+        R = np.ones((n, n)) if self.reach is None else self.reach
+        b = _power_norms(self, steps)
+        absA, absC, g = np.abs(self.A_cl), np.abs(C), gamma(max(n, 1))
+        sum_absX = np.zeros((n, n_in))
+        l_max = np.empty((steps, n_in))
         for t in range(steps):
             H[t] = C @ X
+            absX = np.abs(X)
+            sum_absX += absX
+            l_max[t] = (g * (absA @ absX) + dA @ absX).max(axis=0, initial=0.0)
             X = self.A_cl @ X
-        return H
+        B_cum = np.concatenate([[0.0], np.cumsum(b)])  # B_cum[m] = sum_{s<m} b(s)
+        weights = B_cum[np.maximum(steps - 1 - np.arange(steps), 0)]  # l_i counts in t = i+1..steps-1
+        sum_E = dB.max(axis=0, initial=0.0) * B_cum[steps] + weights @ l_max
+        MX = ((R @ ((np.abs(self.B_all) + dB) > 0)) > 0).astype(np.float64)
+        err = absC @ (g * sum_absX + MX * sum_E)
+        if self.dC is not None:  # the rounded rows of C_all: dC sum_t |A^t B_all|
+            err = err + self.dC[sel] @ (np.abs(self.abs_sum[:n]))
+        return H, err * ERR_SELF
 
     @cached_property
     def H(self) -> np.ndarray:
@@ -104,9 +185,23 @@ class LoopResponse:
         return self.impulse()
 
     @cached_property
+    def H_err(self) -> Matrix:
+        """Bound of sum_t |H[t] - H_exact[t]| for H (all outputs); see impulse_error."""
+        return self.impulse_error()[1]
+
+    @cached_property
+    def _measurement(self) -> tuple[np.ndarray, Matrix]:
+        return self.impulse_error("y")
+
+    @cached_property
     def measurement_impulse(self) -> np.ndarray:
         """impulse('y'): (T, p, n_in), computed once (the support certificate's h_Y needs it)."""
-        return self.impulse("y")
+        return self._measurement[0]
+
+    @cached_property
+    def measurement_impulse_err(self) -> Matrix:
+        """Bound of sum_t |H_y[t] - exact| for measurement_impulse (see impulse_error)."""
+        return self._measurement[1]
 
 
 def closed_loop_ss(plant: Plant, K: Matrix, dt: float | bool = True):
@@ -162,7 +257,8 @@ def _key(plant: Plant, K: Matrix) -> bytes:
 @np.errstate(over="ignore", invalid="ignore")  # overflow is detected below and named
 def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     """Raises TailBoundError when no sound tail bound can be had, including when the powers of
-    A_cl overflow float64 (a stable loop with huge entries): then no sum can be bounded."""
+    A_cl overflow float64 (a stable loop with huge entries): then no sum can be bounded.
+    Every float error is bounded and added (see the module docstring)."""
     n, m = plant.n, plant.m
     A_cl = closed_loop_matrix(plant, K)
     B_all = np.hstack([plant.B @ K @ plant.D_w + plant.B_w, plant.B, plant.B_d, np.eye(n)])
@@ -177,13 +273,55 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     D[out_slices["a"], in_slices["w"]] = plant.D_au @ K @ plant.D_w + plant.D_aw
     D[out_slices["a"], in_slices["u0"]] = plant.D_au
 
+    # Rounding of the inputs: X + M1 M2 M3 with inner sizes m, p errs by gamma_(m+p+1) (|X| + |M1||M2||M3|).
+    g_in = gamma(m + plant.p + 1)
+    absK = np.abs(K)
+    dA = g_in * (np.abs(plant.A) + np.abs(plant.B) @ absK @ np.abs(plant.C))
+    dB = np.zeros_like(B_all)
+    dB[:, in_slices["w"]] = g_in * (np.abs(plant.B) @ absK @ np.abs(plant.D_w) + np.abs(plant.B_w))
+    dC = np.zeros_like(C_all)
+    dC[n + plant.p :] = g_in * (np.abs(plant.C_a) + np.abs(plant.D_au) @ absK @ np.abs(plant.C))
+    dD = np.zeros_like(D)
+    dD[out_slices["a"], in_slices["w"]] = g_in * (
+        np.abs(plant.D_au) @ absK @ np.abs(plant.D_w) + np.abs(plant.D_aw)
+    )
+    g = gamma(max(n, 1))
+    absA = np.abs(A_cl)
+    absA_up = absA + dA  # >= |A| of the exact loop matrix
+
     # The x rows of C_all are the identity: their sums are S_A itself; only [C; C_a_cl] is applied.
     C_rest = C_all[n:]
     n_in, n_rest = B_all.shape[1], C_rest.shape[0]
+    # R: where any power of the (exact or computed) A_cl can be nonzero; every error lives there.
+    R = _reach(absA_up)
     powers = np.empty((BLOCK, n, n))  # A^j, j < BLOCK
     powers[0] = np.eye(n)
-    for j in range(1, BLOCK):
-        powers[j] = powers[j - 1] @ A_cl
+    # f[j] >= max entry of |powers[j] - A^j|, by the unrolled recursion
+    # powers[j] - A^j = sum_{i<=j} L_i A^(j-i), |L_i| <= gamma_n |P^_(i-1)| |A^| + |P^_(i-1)| dA:
+    # each entry <= sum_i rowsum(|L_i|) max|A^(j-i)|. (The recursion F_j = F_(j-1) |A^| + ... grows
+    # like rho(|A|)^j, hopeless for a non-normal A_cl; this one follows the true transient.)
+    lam = np.zeros(BLOCK + 1)
+    f = np.zeros(BLOCK + 1)
+    pmax = np.zeros(BLOCK + 1)
+    pmax[0] = 1.0 if n else 0.0
+    a_row = np.zeros(BLOCK + 1)  # >= ||A^j||_inf (row sums)
+    a_row[0] = 1.0 if n else 0.0
+    for j in range(1, BLOCK + 1):
+        prev = powers[j - 1]
+        absP = np.abs(prev)
+        cur = prev @ A_cl
+        if j < BLOCK:
+            powers[j] = cur
+        else:
+            A_block = cur  # A^BLOCK
+        lam[j] = _rowsum_max(g * (absP @ absA) + absP @ dA)
+        f[j] = float(np.dot(lam[1 : j + 1], (pmax + f)[j - 1 :: -1][:j])) * ERR_SELF
+        pmax[j] = np.abs(cur).max(initial=0.0)
+        a_row[j] = (_rowsum_max(np.abs(cur)) + n * f[j]) * ERR_SELF
+    P_sum = np.abs(powers).sum(axis=0)  # sum_j |powers[j]|
+    F_sum = float(f[:BLOCK].sum()) * R  # >= sum_j |powers[j] - A^j|
+    F_block = f[BLOCK] * R  # >= |A_block - A^BLOCK|
+    PF_sum = P_sum + F_sum
     # Rows of C_rest that pick one state (y = x for full-state measurement: 1.0 once, zeros
     # elsewhere) have the sums of that state's row of S_A: only the other rows are multiplied.
     picks = [
@@ -196,20 +334,36 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     n_gen = general.size
     C_powers = (C_rest[general] @ powers).reshape(BLOCK * n_gen, n)  # C_rest A^j, stacked
     powers_flat = powers.reshape(BLOCK * n, n)
-    A_block = powers[-1] @ A_cl  # A^BLOCK
+    absAb = np.abs(A_block)
     X = B_all.copy()  # A^T B_all
+    # Where X's error can be nonzero (R times the pattern of B_all and its rounding).
+    MX = ((R @ ((np.abs(B_all) + dB) > 0)) > 0).astype(np.float64)
     A_T = np.eye(n)  # A^T
+    # Block level, unrolled the same way: with aT[q] >= ||A^(q BLOCK)||_inf,
+    #   err(A_T after k blocks) <= sum_{i<k} aT[k-1-i] max|lT_i|,  lT_i the product's own error;
+    #   err(X after k blocks)[:, c] <= aT[k] max|dB[:, c]| + sum_{i<k} aT[k-1-i] max|lX_i[:, c]|.
+    aT = [1.0 if n else 0.0]
+    lT: list[float] = []
+    lX: list[np.ndarray] = []
+    dB_max = dB.max(axis=0, initial=0.0)
+    e_T = 0.0
+    e_X = dB_max.copy()
     S_A = np.zeros((n, n_in))  # sum_{s<T} |A^s B_all|
     S_gen = np.zeros((n_gen, n_in))  # sum_{s<T} |C_rest A^s B_all|, the multiplied rows
+    Err = np.zeros((n, n_in))  # >= sum_{s<T} |fl(A^s B_all) - A^s B_all exact| (the x rows)
+    absC_rest = np.abs(C_rest)
     T = 0
     while True:
-        if not (np.all(np.isfinite(A_T)) and np.all(np.isfinite(S_A)) and np.all(np.isfinite(S_gen))):
+        finite = all(np.all(np.isfinite(M)) for M in (A_T, S_A, S_gen, Err, e_X)) and np.isfinite(e_T)
+        if not finite:
             raise TailBoundError(f"the powers of A_cl overflow float64 before T = {max(T, 1)}")
         if T >= T_MIN:
-            P = np.abs(A_T)
-            if spectral_radius(P) < 1.0:
-                tail_factor = P @ np.linalg.solve(np.eye(n) - P, S_A)
-                if np.all(tail_factor >= 0) and np.all(np.isfinite(tail_factor)):
+            g_sum = gamma(T // BLOCK + BLOCK)  # adding up nonnegative terms
+            S_up = (S_A + g_sum * S_A + Err) * ERR_SELF  # >= sum_{s<T} |A^s B_all| exact
+            P_up = (np.abs(A_T) + e_T * R) * ERR_SELF  # >= |A^T| exact
+            if spectral_radius(P_up) < 1.0:
+                tail_factor = _tail_factor(P_up, S_up)
+                if tail_factor is not None:
                     S_rest = np.empty((n_rest, n_in))
                     S_rest[general] = S_gen
                     for r, i in picks:
@@ -217,6 +371,17 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
                     head = np.abs(D) + np.vstack([S_A, S_rest])
                     tail = np.abs(C_all) @ tail_factor
                     if tail.sum() <= TAIL_RTOL * max(head.sum(), np.finfo(float).tiny) or 2 * T > T_MAX:
+                        # The error of the head: the x rows' Err, the others' |C| 3 Err (two products),
+                        # the sums' rounding, the rounded inputs (dC, dD), the tail's |C| rounding.
+                        err_rest = 3.0 * (absC_rest @ Err)
+                        for r, i in picks:  # a picked row is the state's sum itself: the same error
+                            err_rest[r] = Err[i]
+                        err_head = np.vstack([Err, err_rest]) + g_sum * np.vstack([S_A, S_rest])
+                        err_in = dD + dC @ (S_up + tail_factor) + gamma(n) * tail
+                        total = (head + tail + (err_head + err_in) * ERR_SELF) * ERR_SELF
+                        if not np.all(np.isfinite(total)):
+                            raise TailBoundError(f"the error bound of the sums overflows float64 at T = {T}")
+                        q = np.asarray(aT[: T // BLOCK])
                         return LoopResponse(
                             K=K,
                             A_cl=A_cl,
@@ -225,20 +390,97 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
                             D=D,
                             T=T,
                             tail_factor=tail_factor,
-                            abs_sum=outward(head + tail),
+                            abs_sum=outward(total),
                             out_slices=out_slices,
                             in_slices=in_slices,
+                            dA=dA,
+                            dB=dB,
+                            dC=dC,
+                            power_norms=np.outer(q, a_row[:BLOCK]).ravel() * ERR_SELF,
+                            reach=R,
                         )
             if 2 * T > T_MAX:
                 raise TailBoundError(f"rho(|A_cl^T|) >= 1 up to T = {T}")
         target = max(2 * T, T_MIN)
         while T < target:  # one block: A^(T+j) B_all for j < BLOCK, two matrix products
+            absX = np.abs(X)
             S_A += np.abs(powers_flat @ X).reshape(BLOCK, n, n_in).sum(axis=0)
             if n_gen:
                 S_gen += np.abs(C_powers @ X).reshape(BLOCK, n_gen, n_in).sum(axis=0)
+            E_X = MX * e_X  # >= |X - A^T B_all exact|
+            Err += (g * (P_sum @ absX) + F_sum @ absX + PF_sum @ E_X) * ERR_SELF
+            absAT = np.abs(A_T)
+            lX.append(((g * (absAb @ absX) + F_block @ absX)).max(axis=0, initial=0.0) * ERR_SELF)
+            lT.append(float((g * (absAb @ absAT) + F_block @ absAT).max(initial=0.0)) * ERR_SELF)
             X = A_block @ X
             A_T = A_block @ A_T
             T += BLOCK
+            k = len(lT)
+            back = np.asarray(aT[::-1])  # aT[k-1-i] for i = 0..k-1
+            e_T = float(np.dot(back, lT)) * ERR_SELF
+            aT.append((_rowsum_max(np.abs(A_T)) + n * e_T) * ERR_SELF)
+            e_X = (aT[k] * dB_max + back @ np.asarray(lX)) * ERR_SELF
+
+
+def _power_norms(resp: LoopResponse, steps: int) -> np.ndarray:
+    """b(t) >= ||A_cl^t||_inf for t < steps: the stored bounds, extended by submultiplicativity."""
+    n = resp.A_cl.shape[0]
+    b = list(np.ones(1) if resp.power_norms is None else resp.power_norms)
+    if resp.power_norms is None:  # no stored bounds: ||A^t|| <= (||A^|| + ||dA||)^t
+        a1 = _rowsum_max(np.abs(resp.A_cl) + (0 if resp.dA is None else resp.dA)) * ERR_SELF
+        b = [a1**t for t in range(max(steps, 1))]
+    L = len(b)
+    while len(b) < steps:
+        t = len(b)
+        b.append(b[L - 1] * b[t - L + 1] * ERR_SELF)
+    return np.asarray(b[:steps]) if n else np.zeros(steps)
+
+
+def _rowsum_max(M: Matrix) -> float:
+    """||M||_inf of a nonnegative matrix (0 for an empty one)."""
+    return float(M.sum(axis=1).max(initial=0.0)) if M.size else 0.0
+
+
+def _reach(M: Matrix) -> Matrix:
+    """1.0 where some power M^k, k >= 0, of the nonnegative M can be nonzero, else 0.0."""
+    n = M.shape[0]
+    R = ((M > 0) | np.eye(n, dtype=bool)).astype(np.float64)
+    for _ in range(max(int(np.ceil(np.log2(max(n, 2)))), 1)):
+        R = ((R @ R) > 0).astype(np.float64)
+    return R
+
+
+def _tail_factor(P: Matrix, S: Matrix) -> Matrix | None:
+    """Z >= (I - P)^-1 P S for P >= 0, S >= 0, checked rather than trusted; None if no check passed.
+
+    Z solves (I - P) Z = P S in float and is inflated; it is accepted only if (I - P) Z >= P S
+    holds with a margin for the check's own rounding, together with a z > 0 with (I - P) z > 0:
+    then rho(P) < 1 (Collatz-Wielandt), (I - P)^-1 >= 0, and Z - (I - P)^-1 P S
+    = (I - P)^-1 ((I - P) Z - P S) >= 0."""
+    n = P.shape[0]
+    if n == 0:
+        return np.zeros_like(S)
+    g = gamma(n + 2)
+    rhs = (P @ S) * (1.0 + gamma(n)) * ERR_SELF  # >= P S exact (nonnegative terms)
+    ones = np.ones((n, 1))
+    I_P = np.eye(n) - P
+    try:
+        Z0 = np.linalg.solve(I_P, np.hstack([rhs, ones]))
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(Z0)):
+        return None
+    z1 = Z0[:, -1:]
+    scale = np.hstack([rhs.max(axis=0, initial=0.0), [1.0]])  # per column: size of its right side
+    for delta in (1e-12, 1e-9, 1e-6):
+        Z = np.maximum(Z0 * (1.0 + delta) + delta * np.abs(z1) * scale, 0.0)
+        R = np.hstack([rhs, ones])
+        absZ = np.abs(Z)
+        resid = Z - P @ Z - R  # computed (I - P) Z - R
+        margin = g * (absZ + P @ absZ + R) * 2.0  # >= the rounding of resid (and of itself)
+        if np.all(Z[:, -1] > 0) and np.all(resid >= margin):
+            return Z[:, :-1]
+    return None
 
 
 def _slices(names, sizes) -> dict[str, slice]:

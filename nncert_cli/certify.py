@@ -114,7 +114,7 @@ class ResponseCache:
             if len(self._free) > 64:
                 self._free.clear()
             resp = self(K)
-            self._free[key] = free_response(resp.A_cl, resp.C_all, *setup.x0_dev)
+            self._free[key] = free_response(resp.A_cl, resp.C_all, *setup.x0_dev, dA=resp.dA, dC=resp.dC)
         return self._free[key]
 
 

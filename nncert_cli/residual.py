@@ -28,7 +28,7 @@ from nncert_cli.bounds import SupportSet, crown, crown_over
 from nncert_cli.initial import FreeResponse
 from nncert_cli.policy import Policy
 from nncert_cli.support import measurement_support
-from nncert_cli.transfer import ERR_SELF, LoopResponse, gamma, outward
+from nncert_cli.transfer import ADD_UP, ERR_SELF, LoopResponse, gamma, outward
 from nncert_cli.types import Matrix, Vector
 
 MAX_TILES = 20_000  # tiles bounded per call (the budget that an `inconclusive` names)
@@ -87,7 +87,7 @@ class ReachableSet:
         head = np.abs(L @ D) + np.abs(LH).sum(axis=0)
         err = absL @ resp.measurement_impulse_err + g_p * (absL @ (np.abs(D) + np.abs(H).sum(axis=0))) + g_T * head
         LC = np.abs(L @ C) + g_p * (absL @ np.abs(C))
-        self._G = (head + err) * ERR_SELF + LC @ resp.tail_factor
+        self._G = (head + err * ERR_SELF) * ADD_UP + LC @ resp.tail_factor
         # e*(L) = M(L) @ bounds: inputs at their bounds with the signs of L Phi[t] (horizon T).
         k = directions.shape[0]
         s_D, s_H = np.sign(directions @ D), np.sign(LH[:, self.p :])

@@ -22,6 +22,7 @@ from nncert_cli.transfer import (
     LoopResponse,
     TailBoundError,
     closed_loop_matrix,
+    ADD_UP,
     ERR_SELF,
     gamma,
     loop_response,
@@ -47,7 +48,7 @@ def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse |
         head = np.abs(L @ D) + np.abs(np.matmul(L, H)).sum(axis=0)
         err = absL @ H_err + g_p * (absL @ (absD + H_abs)) + g_T * head
         LC = np.abs(L @ C) + g_p * (absL @ absC)
-        forced = outward(((head + err) * ERR_SELF + LC @ resp.tail_factor) @ bounds)
+        forced = outward(((head + err * ERR_SELF) * ADD_UP + LC @ resp.tail_factor) @ bounds)
         return forced if free is None else outward(forced + free.support(L, o))
 
     return h
@@ -71,7 +72,7 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
         resp = loop_response(plant, K)
-        free = None if setup.x0_dev is None else free_response(resp.A_cl, resp.C_all, *setup.x0_dev)
+        free = None if setup.x0_dev is None else free_response(resp.A_cl, resp.C_all, *setup.x0_dev, dA=resp.dA, dC=resp.dC)
     except TailBoundError as exc:
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
 

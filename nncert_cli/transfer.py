@@ -40,8 +40,8 @@ is carried beside the streamed sums (standard analysis, u = 2^-53, gamma_k = k u
     the check's own rounding. z > 0 with P_up z < z proves rho(P_up) < 1 (Collatz-Wielandt), so
     (I - P_up)^-1 = sum_k P_up^k >= 0 and Z >= (I - P_up)^-1 P_up S_up.
 The bound arithmetic is itself in float, but every term is nonnegative, so a final factor
-(1 + 2^-40) on each bound (and 2 gamma where a product of bounds is rounded) covers its own
-rounding. On a well-conditioned loop the added error is ~1e-13 relative, far below ROUND_REL.
+(1 + 2^-40) on each error bound (and 2 gamma where a product of bounds is rounded) covers its own
+rounding, and (1 + 4u) the few additions of a sum and its error bound. On a well-conditioned loop the added error is ~1e-13 relative, far below ROUND_REL.
 `impulse()` carries the same bound for its step-by-step powers (`impulse_error`), so the
 methods that sum H[t] themselves (support.py, residual.py) add it too.
 """
@@ -67,6 +67,7 @@ ROUND_REL = 1e-9
 
 U = 2.0**-53  # unit roundoff of float64
 ERR_SELF = 1.0 + 2.0**-40  # covers the rounding of the (nonnegative) error-bound arithmetic
+ADD_UP = 1.0 + 4.0 * U  # covers the rounding of adding a few nonnegative terms (a bound + its error)
 
 
 def gamma(k: int) -> float:
@@ -359,8 +360,8 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
             raise TailBoundError(f"the powers of A_cl overflow float64 before T = {max(T, 1)}")
         if T >= T_MIN:
             g_sum = gamma(T // BLOCK + BLOCK)  # adding up nonnegative terms
-            S_up = (S_A + g_sum * S_A + Err) * ERR_SELF  # >= sum_{s<T} |A^s B_all| exact
-            P_up = (np.abs(A_T) + e_T * R) * ERR_SELF  # >= |A^T| exact
+            S_up = (S_A + g_sum * S_A + Err * ERR_SELF) * ADD_UP  # >= sum_{s<T} |A^s B_all| exact
+            P_up = (np.abs(A_T) + e_T * ERR_SELF * R) * ADD_UP  # >= |A^T| exact
             if spectral_radius(P_up) < 1.0:
                 tail_factor = _tail_factor(P_up, S_up)
                 if tail_factor is not None:
@@ -378,7 +379,7 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
                             err_rest[r] = Err[i]
                         err_head = np.vstack([Err, err_rest]) + g_sum * np.vstack([S_A, S_rest])
                         err_in = dD + dC @ (S_up + tail_factor) + gamma(n) * tail
-                        total = (head + tail + (err_head + err_in) * ERR_SELF) * ERR_SELF
+                        total = (head + tail + (err_head + err_in) * ERR_SELF) * ADD_UP
                         if not np.all(np.isfinite(total)):
                             raise TailBoundError(f"the error bound of the sums overflows float64 at T = {T}")
                         q = np.asarray(aT[: T // BLOCK])

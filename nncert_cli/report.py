@@ -137,7 +137,9 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
     }
     extras = dict(cert.extras)
     if "y_inf" in extras:  # Lemma 1's measurement radius, like every y quantity, in spec units
-        extras["y_inf"] = extras["y_inf"] / spec.scale
+        # (with per-component units it is one radius over components of different units: left
+        # in plant coordinates)
+        extras["y_inf"] = extras["y_inf"] / spec.scale if spec.uniform_units else extras["y_inf"]
     if cert.claims and not cert.sound:
         extras["claim"] = cert.status
     doc.update(extras)

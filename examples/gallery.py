@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nncert_cli.attack import AttackSettings, attack, smallest_breaking_level
+from nncert_cli.attack import AttackSettings, attack
+from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.bisect import gap_summary, largest_certified
 from nncert_cli.certify import prepare
 from nncert_cli.initial import active

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 import numpy as np
+from rich.markup import escape
 from rich.table import Table
 
 from nncert_cli import api
@@ -129,7 +130,7 @@ def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output,
 
 def attack_table(doc: dict) -> Table:
     """One row per target (the strongest attack on it); for one target, one row per attack tried."""
-    table = Table(title=f"nncert attack [{doc['method']}] {doc['spec']}", title_justify="left")
+    table = Table(title=escape(f"nncert attack [{doc['method']}] {doc['spec']}"), title_justify="left")
     if len(doc["targets"]) == 1:
         tgt = doc["target"]
         table.add_column("attack")
@@ -179,7 +180,7 @@ def write_sequence(path: Path, w: np.ndarray) -> None:
             data = np.column_stack([np.arange(w.shape[0]), w])
             np.savetxt(path, data, delimiter=",", header=header, comments="", fmt=["%d"] + ["%.17g"] * w.shape[1])
     except OSError as exc:
-        raise NNCertError(f"--save-sequence: cannot write {path} ({exc.strerror or exc})") from None
+        raise NNCertError(f"Invalid value for '--save-sequence': cannot write {path} ({exc.strerror or exc})") from None
 
 
 def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:

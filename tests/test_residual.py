@@ -74,9 +74,13 @@ def test_tile_budget_exhaustion_is_inconclusive_and_says_so():
     plant = make_plant([[0.5, 0.1], [0.0, 0.6]], [[0.0], [0.1]], B_w=[[1.0], [0.5]], D_w=[[0.3], [0.0]])
     policy = make_policy(random_mlp(rng, 2, 1, 2, 32, scale=1.0))
     problem = Problem(plant, policy, Limits.none(plant), 0.5)
-    assert tight_certificate(problem).status == CERTIFIED
-    cert = tight_certificate(problem, max_tiles=4)
-    assert cert.status == INCONCLUSIVE and "tile budget (4 tiles) ran out" in cert.reason
+    full = tight_certificate(problem)
+    assert full.status == CERTIFIED
+    # A small budget per bound: the bound of the unrefined tiles is taken instead (sound, looser).
+    coarse = tight_certificate(problem, max_tiles=4)
+    assert coarse.status == CERTIFIED and np.all(coarse.u0_bar >= full.u0_bar)
+    cert = tight_certificate(problem, max_tiles=4, total_tiles=4)
+    assert cert.status == INCONCLUSIVE and cert.reason.startswith("tile budget (4 tiles in all) ran out")
 
 
 def test_no_stabilising_k_is_never_certified():
@@ -130,3 +134,24 @@ def test_fitted_k_beats_the_jacobian_on_a_clone_with_a_kink_near_zero():
     assert fitted.status == CERTIFIED and jac.status == NOT_CERTIFIED
     assert abs(fitted.K[0, 0] - 1.0) < 0.1
     assert fitted.u0_bar[0] < 0.5 * jac.u0_bar[0]
+
+
+def test_shipped_double_integrator_certificate_holds_against_attacks():
+    from pathlib import Path
+
+    from nncert_cli.attack import attack
+    from nncert_cli.spec import load_spec
+    from nncert_cli.support import support_certificate
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "specs" / "double-integrator.yaml")
+    problem = spec.with_limit(2.0).with_w(1.7).problem
+    setup = prepare(problem)
+    cert = tight_certificate(problem, setup=setup)
+    assert cert.status == CERTIFIED
+    assert support_certificate(problem, setup=setup).status == NOT_CERTIFIED  # the box-free CROWN bound is 4x loose
+    for how in ("sign", "best"):
+        for i in range(2):
+            res = attack(problem, ("x", i), how, T=400)
+            assert np.all(res.peaks["x"] <= cert.x_bar) and np.all(res.peaks["u"] <= cert.u_bar), (how, i)
+    # The bound is close to what the attack reaches: within the 7% the bisection table shows.
+    assert attack(problem, ("x", 0), "best", T=400).peaks["x"][0] >= 0.8 * cert.x_bar[0]

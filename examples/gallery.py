@@ -19,13 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from nncert_cli.attack import AttackSettings, attack
-from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.bisect import gap_summary, largest_certified
+from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.certify import prepare
 from nncert_cli.initial import active
 from nncert_cli.methods import METHODS
 from nncert_cli.plot import pyplot, save_figure
-from nncert_cli.simulate import closed_loop
 from nncert_cli.spec import Spec, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -35,8 +34,10 @@ GALLERY = (
     ("double-integrator*.yaml", "the double integrator of the closed-loop reachability literature"),
     ("quadrotor*.yaml", "the 6-state quadrotor of the same literature, 3 outputs"),
     ("acc.yaml", "LQR clone (32-32 ReLU), saturated at +-3 m/s^2; continuous-time, noise channel, initial set"),
-    ("lane-keeping.yaml", "LQR clone (24-24 ReLU); matrices from a .mat file, continuous-time, own simulator, "
-     "initial set"),
+    (
+        "lane-keeping.yaml",
+        "LQR clone (24-24 ReLU); matrices from a .mat file, continuous-time, own simulator, initial set",
+    ),
 )
 # The sound certifiers, in this order, with any further ones registered in nncert_cli.methods.
 CERTIFIERS = tuple(dict.fromkeys(("alg1", "support", "lemma1", *(n for n in METHODS if n != "lemma1-sampled"))))
@@ -132,7 +133,8 @@ def main() -> None:
         limit = float(getattr(spec.problem.limits, signal)[index]) / spec.unit_of(signal, index)
         m, s = row["methods"], row["seconds"]
         rows.append(
-            f"| [{spec.name}](#{spec.name}) | {spec.watch_label()} <= {limit:g} {spec.watch_unit} | {spec.level_name} | "
+            f"| [{spec.name}](#{spec.name}) | {spec.watch_label()} <= {limit:g} {spec.watch_unit} "
+            f"| {spec.level_name} | "
             + " | ".join("n/a" if "initial set" in m[n]["reason"] else fmt(m[n]["w_star"]) for n in CERTIFIERS)
             + " | "
             + " | ".join(fmt(m[n]["w_break"]) for n in ATTACKS)
@@ -149,8 +151,7 @@ def main() -> None:
         print(f"{spec.name}: done in {sum(s.values()):.1f} s", flush=True)
     header = (
         "| system | limit | level in | " + " | ".join(CERTIFIERS) + " | best attack breaks | sign attack breaks | "
-        f"gap_ratio | seconds ({' / '.join(CERTIFIERS)} / best / sign) |\n"
-        + "| --- " * (len(CERTIFIERS) + 7) + "|"
+        f"gap_ratio | seconds ({' / '.join(CERTIFIERS)} / best / sign) |\n" + "| --- " * (len(CERTIFIERS) + 7) + "|"
     )
     note = f"\n\nNot in this run (spec not found): {', '.join(missing)}." if missing else ""
     text = (
@@ -160,11 +161,17 @@ def main() -> None:
         "attack level each certifier proves, the smallest level the strongest attack (`best`) and the\n"
         "paper's sign attack break, and `gap_ratio` = smallest breaking / best certified level (1 settles\n"
         "the question). Levels are in each spec's attack unit; a level 0 means that not even w = 0\n"
-        "certifies, n/a that the method does not apply (lemma1 takes no initial set). Bisection to a relative tolerance of "
+        "certifies, n/a that the method does not apply (lemma1 takes no initial set). "
+        "Bisection to a relative tolerance of "
         f"{args.tol:g}; timings on one core ({platform.machine()}, one BLAS thread).\n\n"
         "Regenerate with `python examples/gallery.py` (about "
         f"{(time.perf_counter() - total) / 60:.0f} minutes).\n\n"
-        + header + "\n" + "\n".join(rows) + note + "\n\n## Systems\n\n" + "\n".join(sections)
+        + header
+        + "\n"
+        + "\n".join(rows)
+        + note
+        + "\n\n## Systems\n\n"
+        + "\n".join(sections)
     )
     if only is None:
         args.out.write_text(text, encoding="utf-8")

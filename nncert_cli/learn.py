@@ -49,7 +49,7 @@ CONTROLS = ("uniform", "gaussian")
 CONTROL_SCALE = 1.0  # random force in N: uniform in [-1, 1] N (gaussian: the standard deviation)
 X0_RANGE = (0.05, 0.05, 0.01, 0.01)  # initial state uniform in [-r, r] per state (m, m/s, rad, rad/s)
 
-StepFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+PlantStep = Callable[[np.ndarray, np.ndarray], np.ndarray]  # x+ = f(x, u), no attack input
 
 
 @dataclass(frozen=True)
@@ -118,7 +118,7 @@ class LearnedModel:
 
 
 def collect_episodes(
-    step: StepFn,
+    step: PlantStep,
     n: int,
     m: int,
     *,
@@ -158,8 +158,12 @@ def collect_episodes(
         states[:, t + 1] = step(states[:, t], inputs[:, t])
         if process_noise > 0:
             states[:, t + 1] += rng.normal(0.0, process_noise, (episodes, n))
-    info = {"control": control, "control_scale": float(control_scale),
-            "x0_range": [float(v) for v in x0_range], "seed": seed}
+    info = {
+        "control": control,
+        "control_scale": float(control_scale),
+        "x0_range": [float(v) for v in x0_range],
+        "seed": seed,
+    }
     if process_noise > 0:
         info["process_noise"] = float(process_noise)
     return validate_trajectories(states, inputs, source=source, info=info)
@@ -186,12 +190,22 @@ def cartpole_episodes(
     velocity enter the dynamics linearly (more excitation there costs no linearity and pins down
     the columns of A that multiply the cart's large excursions in the certified box).
     """
+
     def step(x, u):
         return cartpole.step(x, u[..., 0], params)
 
-    return collect_episodes(step, 4, 1, episodes=episodes, steps=steps, control=control,
-                            control_scale=control_scale, x0_range=x0_range, seed=seed,
-                            source="cartpole simulator")
+    return collect_episodes(
+        step,
+        4,
+        1,
+        episodes=episodes,
+        steps=steps,
+        control=control,
+        control_scale=control_scale,
+        x0_range=x0_range,
+        seed=seed,
+        source="cartpole simulator",
+    )
 
 
 def simulator_episodes(
@@ -214,16 +228,31 @@ def simulator_episodes(
             f"{spec.name}: the spec names no simulator: give --data FILE, or add `simulator:` to the template"
         )
     if spec.simulator == "cartpole":
-        return cartpole_episodes(episodes, steps, control=control, control_scale=control_scale,
-                                 x0_range=X0_RANGE if x0_range is None else x0_range, seed=seed)
+        return cartpole_episodes(
+            episodes,
+            steps,
+            control=control,
+            control_scale=control_scale,
+            x0_range=X0_RANGE if x0_range is None else x0_range,
+            seed=seed,
+        )
     n, m = spec.plant.n, spec.plant.m
     if x0_range is None:
         initial = spec.problem.initial
         x0_range = initial.radius if initial is not None else 0.0
     step = load_step(spec.simulator, n, m)
-    return collect_episodes(step, n, m, episodes=episodes, steps=steps, control=control,
-                            control_scale=control_scale, x0_range=x0_range, seed=seed,
-                            source=f"simulator {spec.simulator}")
+    return collect_episodes(
+        step,
+        n,
+        m,
+        episodes=episodes,
+        steps=steps,
+        control=control,
+        control_scale=control_scale,
+        x0_range=x0_range,
+        seed=seed,
+        source=f"simulator {spec.simulator}",
+    )
 
 
 def validate_trajectories(states, inputs, *, source: str = "data", info: dict | None = None) -> Trajectories:
@@ -240,8 +269,9 @@ def validate_trajectories(states, inputs, *, source: str = "data", info: dict | 
     if N < 1 or T1 < 2 or n < 1:
         raise DataError(f"{source}: states: expected at least 1 episode of 2 states, got shape {states.shape}")
     if inputs.shape[:2] != (N, T1 - 1) or inputs.shape[2] < 1:
-        raise DataError(f"{source}: inputs: expected shape ({N}, {T1 - 1}, m) to match states {states.shape}, "
-                        f"got {inputs.shape}")
+        raise DataError(
+            f"{source}: inputs: expected shape ({N}, {T1 - 1}, m) to match states {states.shape}, got {inputs.shape}"
+        )
     for name, arr in (("states", states), ("inputs", inputs)):
         bad = np.argwhere(~np.isfinite(arr))
         if bad.size:
@@ -276,8 +306,9 @@ def _read_npz(path: Path) -> Trajectories:
     except DataError:
         raise
     except ValueError:  # object arrays need pickle
-        raise DataError(f"{path.name}: holds object arrays, which cannot be read without unpickling "
-                        "(save plain float arrays)") from None
+        raise DataError(
+            f"{path.name}: holds object arrays, which cannot be read without unpickling (save plain float arrays)"
+        ) from None
     except Exception as exc:  # a truncated or non-zip file
         raise DataError(f"{path.name}: not a readable .npz archive ({type(exc).__name__})") from None
     return validate_trajectories(states, inputs, source=path.name)
@@ -297,8 +328,9 @@ def _read_csv(path: Path) -> Trajectories:
     us = _numbered(header, "u")
     expected = ["episode", "t"] + [f"x{i}" for i in range(len(xs))] + [f"u{i}" for i in range(len(us))]
     if header != expected or not xs or not us:
-        raise DataError(f"{path.name}: header: expected 'episode,t,x0,..,x{{n-1}},u0,..,u{{m-1}}', "
-                        f"got {','.join(header)!r}")
+        raise DataError(
+            f"{path.name}: header: expected 'episode,t,x0,..,x{{n-1}},u0,..,u{{m-1}}', got {','.join(header)!r}"
+        )
     n, m = len(xs), len(us)
     episodes: dict[int, list[tuple[int, list[str]]]] = {}
     for line, row in enumerate(rows[1:], start=2):
@@ -307,15 +339,18 @@ def _read_csv(path: Path) -> Trajectories:
         try:
             episode, t = int(row[0]), int(row[1])
         except ValueError:
-            raise DataError(f"{path.name}: line {line}: episode and t must be integers, got "
-                            f"{row[0]!r}, {row[1]!r}") from None
+            raise DataError(
+                f"{path.name}: line {line}: episode and t must be integers, got {row[0]!r}, {row[1]!r}"
+            ) from None
         episodes.setdefault(episode, []).append((t, row[2:], line))
     lengths = set()
     for episode, items in episodes.items():
         times = sorted(t for t, _, _ in items)
         if times != list(range(len(times))):
-            raise DataError(f"{path.name}: episode {episode}: t must run 0, 1, ..., T once each "
-                            f"(got {len(times)} rows, t from {times[0]} to {times[-1]})")
+            raise DataError(
+                f"{path.name}: episode {episode}: t must run 0, 1, ..., T once each "
+                f"(got {len(times)} rows, t from {times[0]} to {times[-1]})"
+            )
         lengths.add(len(times))
     if len(lengths) != 1:
         steps = ", ".join(str(v - 1) for v in sorted(lengths))
@@ -372,11 +407,12 @@ def learn_model(traj: Trajectories, *, bootstrap: int = BOOTSTRAP, seed: int | N
     resamples of the episodes (Appendix B), drawn with np.random.default_rng(seed)."""
     _check_count("bootstrap", bootstrap)
     n, m = traj.n, traj.m
-    rank = np.linalg.matrix_rank(
-        np.concatenate([traj.states[:, :-1], traj.inputs], axis=2).reshape(-1, n + m))
+    rank = np.linalg.matrix_rank(np.concatenate([traj.states[:, :-1], traj.inputs], axis=2).reshape(-1, n + m))
     if rank < n + m:
-        raise DataError(f"{traj.source}: the data do not excite every state and input: the regressors [x; u] "
-                        f"have rank {rank} < {n + m}, so (A, B) is not determined (more episodes or richer control)")
+        raise DataError(
+            f"{traj.source}: the data do not excite every state and input: the regressors [x; u] "
+            f"have rank {rank} < {n + m}, so (A, B) is not determined (more episodes or richer control)"
+        )
     A0, B0, residuals = least_squares(traj)
     rng = np.random.default_rng(seed)
     Delta_A, Delta_B = np.zeros_like(A0), np.zeros_like(B0)
@@ -385,9 +421,17 @@ def learn_model(traj: Trajectories, *, bootstrap: int = BOOTSTRAP, seed: int | N
         Delta_A = np.maximum(Delta_A, np.abs(A_j - A0))
         Delta_B = np.maximum(Delta_B, np.abs(B_j - B0))
     return LearnedModel(
-        A0=A0, B0=B0, Delta_A=Delta_A, Delta_B=Delta_B,
-        residual_rms=np.sqrt(np.mean(residuals**2, axis=0)), residual_max=np.abs(residuals).max(axis=0),
-        episodes=traj.episodes, steps=traj.steps, bootstrap=bootstrap, seed=seed, source=traj.source,
+        A0=A0,
+        B0=B0,
+        Delta_A=Delta_A,
+        Delta_B=Delta_B,
+        residual_rms=np.sqrt(np.mean(residuals**2, axis=0)),
+        residual_max=np.abs(residuals).max(axis=0),
+        episodes=traj.episodes,
+        steps=traj.steps,
+        bootstrap=bootstrap,
+        seed=seed,
+        source=traj.source,
         info=traj.info,
     )
 
@@ -400,8 +444,9 @@ _COPIED_PLANT = ("state_names", "C", "D_w", "B_w")
 _PLANT_ORDER = ("state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au")
 
 
-def learned_spec_dict(model: LearnedModel, out_dir: str | Path, template: str | Path | None = None,
-                      name: str | None = None) -> dict:
+def learned_spec_dict(
+    model: LearnedModel, out_dir: str | Path, template: str | Path | None = None, name: str | None = None
+) -> dict:
     """The spec (as parsed YAML) of the learned model, for a file written into out_dir.
 
     plant: A0, B0, B_d = I, C_a = [I; 0], D_au = [0; I]; uncertainty: Gamma = [Delta_A Delta_B];
@@ -413,8 +458,10 @@ def learned_spec_dict(model: LearnedModel, out_dir: str | Path, template: str | 
     checked = load_spec(template)  # a template must itself be a valid spec (policy included)
     raw = _template_dict(template)
     if (checked.plant.n, checked.plant.m) != (model.n, model.m):
-        raise DataError(f"the data have n = {model.n} states and m = {model.m} inputs, the template "
-                        f"{template.name} has n = {checked.plant.n}, m = {checked.plant.m}")
+        raise DataError(
+            f"the data have n = {model.n} states and m = {model.m} inputs, the template "
+            f"{template.name} has n = {checked.plant.n}, m = {checked.plant.m}"
+        )
     n, m = model.n, model.m
     plant = {k: raw["plant"][k] for k in _COPIED_PLANT if k in raw["plant"]}
     for k in ("C", "D_w", "B_w"):
@@ -422,13 +469,15 @@ def learned_spec_dict(model: LearnedModel, out_dir: str | Path, template: str | 
         # are written out as the numbers the template's certificate used.
         if k in plant and (isinstance(plant[k], dict) or (k == "B_w" and checked.continuous is not None)):
             plant[k] = _rows(getattr(checked.plant, k))
-    plant.update({
-        "A": _rows(model.A0),
-        "B": _rows(model.B0),
-        "B_d": _rows(np.eye(n)),
-        "C_a": _rows(np.vstack([np.eye(n), np.zeros((m, n))])),
-        "D_au": _rows(np.vstack([np.zeros((n, m)), np.eye(m)])),
-    })
+    plant.update(
+        {
+            "A": _rows(model.A0),
+            "B": _rows(model.B0),
+            "B_d": _rows(np.eye(n)),
+            "C_a": _rows(np.vstack([np.eye(n), np.zeros((m, n))])),
+            "D_au": _rows(np.vstack([np.zeros((n, m)), np.eye(m)])),
+        }
+    )
     plant = {k: plant[k] for k in _PLANT_ORDER if k in plant}
     policy = dict(raw["policy"])
     policy["file"] = policy_path_for(checked.policy_file, out_dir)
@@ -445,19 +494,35 @@ def learned_spec_dict(model: LearnedModel, out_dir: str | Path, template: str | 
         doc["simulator"] = f"{policy_path_for(Path(file), out_dir)}:{function}"
     doc["data"] = data_summary(model, template)
     # Order as in docs/spec.md, so the file reads like a hand-written spec.
-    order = ("nncert", "name", "units", "plant", "uncertainty", "limits", "attack", "initial", "watch",
-             "simulator", "policy", "certify", "data")
+    order = (
+        "nncert",
+        "name",
+        "units",
+        "plant",
+        "uncertainty",
+        "limits",
+        "attack",
+        "initial",
+        "watch",
+        "simulator",
+        "policy",
+        "certify",
+        "data",
+    )
     return {k: doc[k] for k in order if k in doc}
 
 
-def write_learned_spec(model: LearnedModel, path: str | Path, template: str | Path | None = None,
-                       name: str | None = None) -> dict:
+def write_learned_spec(
+    model: LearnedModel, path: str | Path, template: str | Path | None = None, name: str | None = None
+) -> dict:
     """Write the learned spec as YAML (loadable by every command); return its dict."""
     path = Path(path)
     doc = learned_spec_dict(model, path.parent, template, name)
-    header = (f"# Learned by `nncert learn` from {model.source}: N = {model.episodes} episodes of T = {model.steps}"
-              f" steps,\n# least squares for (A, B), {model.bootstrap} bootstrap resamples of the episodes for"
-              " Gamma = [Delta_A Delta_B]\n# (Appendix B of the paper): x+ = A x + B u + d, |d| <= Gamma |[x; u]|.\n")
+    header = (
+        f"# Learned by `nncert learn` from {model.source}: N = {model.episodes} episodes of T = {model.steps}"
+        f" steps,\n# least squares for (A, B), {model.bootstrap} bootstrap resamples of the episodes for"
+        " Gamma = [Delta_A Delta_B]\n# (Appendix B of the paper): x+ = A x + B u + d, |d| <= Gamma |[x; u]|.\n"
+    )
     text = header + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=1000)
     try:
         path.write_text(text, encoding="utf-8")
@@ -479,13 +544,15 @@ def data_summary(model: LearnedModel, template: Path | None = None) -> dict:
     doc.update({k: v for k, v in model.info.items() if k != "seed"})
     if "seed" in model.info and model.info["seed"] != model.seed:
         doc["data_seed"] = model.info["seed"]
-    doc.update({
-        "residual_rms": [float(v) for v in model.residual_rms],
-        "residual_max": [float(v) for v in model.residual_max],
-        "max_Delta_A": float(model.Delta_A.max()),
-        "max_Delta_B": float(model.Delta_B.max()),
-        "rho_A0": model.rho_A0,
-    })
+    doc.update(
+        {
+            "residual_rms": [float(v) for v in model.residual_rms],
+            "residual_max": [float(v) for v in model.residual_max],
+            "max_Delta_A": float(model.Delta_A.max()),
+            "max_Delta_B": float(model.Delta_B.max()),
+            "rho_A0": model.rho_A0,
+        }
+    )
     if template is not None:
         doc["template"] = str(template)
     return doc

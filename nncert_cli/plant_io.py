@@ -45,7 +45,9 @@ def read_matrix(field: str, value, base_dir: Path):
     path = Path(base_dir) / name
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
-        raise SpecError(f"{field}: {name}: unknown matrix file type {suffix or '(none)'!r} (expected .npz, .npy or .mat)")
+        raise SpecError(
+            f"{field}: {name}: unknown matrix file type {suffix or '(none)'!r} (expected .npz, .npy or .mat)"
+        )
     require_file(path, f"matrix file of {field}", SpecError)
     if suffix == ".npy":
         if key is not None:

@@ -151,7 +151,7 @@ def named_reason(reason: str, spec: Spec) -> str:
     """'x[2] bound exceeds its limit' -> 'x[2] (theta) bound exceeds its limit'."""
     match = re.match(r"^x\[(\d+)\]", reason)
     if match and int(match[1]) < len(spec.state_names) and spec.state_names[int(match[1])] != f"x{match[1]}":
-        return f"x[{match[1]}] ({spec.state_names[int(match[1])]}){reason[match.end():]}"
+        return f"x[{match[1]}] ({spec.state_names[int(match[1])]}){reason[match.end() :]}"
     return reason
 
 

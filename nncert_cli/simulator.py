@@ -30,7 +30,9 @@ BUILT_IN = ("cartpole",)
 StepXU = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def load_step(simulator: str, n: int, m: int, *, base_dir: Path | None = None, probe: np.ndarray | None = None) -> StepXU:
+def load_step(
+    simulator: str, n: int, m: int, *, base_dir: Path | None = None, probe: np.ndarray | None = None
+) -> StepXU:
     """x+ = f(x, u) for batches, checked on a probe state (default 0) with u = 0."""
     if simulator == "cartpole":
         if (n, m) != (4, 1):

@@ -616,7 +616,7 @@ def _quantiser(raw) -> Quantiser:
 
 def _limits(raw, plant: Plant, names: tuple[str, ...], scales: dict[str, Vector]) -> Limits:
     lim = _mapping("limits", raw, set(SIGNALS))
-    sizes = {"x": plant.n, "y": plant.p, "u": plant.m}
+    sizes = signal_sizes(plant)
     out = {}
     for signal in SIGNALS:
         arr = np.full(sizes[signal], np.inf)

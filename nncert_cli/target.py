@@ -48,9 +48,7 @@ def parse_target(
         )
     signal, index = found
     if index >= sizes[signal]:
-        raise ArgumentError(
-            argument, f"{signal}[{index}] is out of range ({signal} has {sizes[signal]} components)"
-        )
+        raise ArgumentError(argument, f"{signal}[{index}] is out of range ({signal} has {sizes[signal]} components)")
     return signal, index
 
 
@@ -85,9 +83,7 @@ def label(target: Target, names: Sequence[str] = ()) -> str:
 
 def limited_targets(limits) -> list[Target]:
     """Every component with a finite limit, in the order x, y, u (Limits of problem.py)."""
-    return [
-        (signal, int(i)) for signal in SIGNALS for i in np.nonzero(np.isfinite(getattr(limits, signal)))[0]
-    ]
+    return [(signal, int(i)) for signal in SIGNALS for i in np.nonzero(np.isfinite(getattr(limits, signal)))[0]]
 
 
 def resolve_target(spec, target=None) -> Target:
@@ -95,6 +91,4 @@ def resolve_target(spec, target=None) -> Target:
     watched signal; otherwise the grammar of the module doc."""
     if target is None:
         return spec.watch
-    return parse_target(
-        target, sizes=signal_sizes(spec.plant), names=spec.state_names, default_signal=spec.watch[0]
-    )
+    return parse_target(target, sizes=signal_sizes(spec.plant), names=spec.state_names, default_signal=spec.watch[0])

@@ -38,8 +38,9 @@ def cartpole_gain() -> np.ndarray:
     return -np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
 
 
-def relu_policy(K: np.ndarray | None = None, *, hidden: int = 8, seed: int = 0, spread: float = 1e-3,
-                offset: float = 10.0) -> OrderedDict:
+def relu_policy(
+    K: np.ndarray | None = None, *, hidden: int = 8, seed: int = 0, spread: float = 1e-3, offset: float = 10.0
+) -> OrderedDict:
     """State dict of Sequential(Linear(p, hidden), ReLU, Linear(hidden, m)) with Jacobian ~K at 0.
 
     K: m x p (default cartpole_gain()). The first m neurons carry K: relu(K y + offset) - offset

@@ -198,8 +198,13 @@ def test_certify_json_is_byte_identical_across_runs(cli, case, tmp_path):
     runs = []
     for hash_seed in ("0", "12345"):
         env = dict(os.environ, PYTHONHASHSEED=hash_seed)
-        proc = subprocess.run([sys.executable, "-c", _RUN_ALL, str(case), *methods], capture_output=True,
-                              env=env, cwd=tmp_path, timeout=120)
+        proc = subprocess.run(
+            [sys.executable, "-c", _RUN_ALL, str(case), *methods],
+            capture_output=True,
+            env=env,
+            cwd=tmp_path,
+            timeout=120,
+        )
         assert proc.returncode == 0, proc.stderr.decode()
         runs.append(proc.stdout)
     assert runs[0] == runs[1]
@@ -215,8 +220,15 @@ def test_certify_json_is_byte_identical_across_runs(cli, case, tmp_path):
 
 def test_installed_command_json_is_byte_identical(case, tmp_path):
     """`nncert certify --json` through the real entry point, twice."""
-    outs = [subprocess.run([sys.executable, "-m", "nncert_cli", "certify", str(case), "--json"], capture_output=True,
-                           cwd=tmp_path, timeout=120) for _ in range(2)]
+    outs = [
+        subprocess.run(
+            [sys.executable, "-m", "nncert_cli", "certify", str(case), "--json"],
+            capture_output=True,
+            cwd=tmp_path,
+            timeout=120,
+        )
+        for _ in range(2)
+    ]
     assert [p.returncode for p in outs] == [0, 0], outs[0].stderr.decode()
     assert outs[0].stdout == outs[1].stdout
     assert outs[0].stderr == b""

@@ -40,19 +40,27 @@ def test_certify_through_a_real_process_equals_the_library(case):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     code = f"import json, nncert; print(json.dumps(nncert.certify({str(case)!r}, w=2.0, method='support').to_dict()))"
     lib = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
-    cli = subprocess.run([sys.executable, "-m", "nncert_cli", "certify", str(case), "--w", "2", "--method", "support",
-                          "--json"], capture_output=True, text=True, env=env, timeout=120)
+    cli = subprocess.run(
+        [sys.executable, "-m", "nncert_cli", "certify", str(case), "--w", "2", "--method", "support", "--json"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert lib.returncode == 0, lib.stderr
     assert json.loads(lib.stdout) == json.loads(cli.stdout)
 
 
 def test_bisect_attack_montecarlo_to_dict_are_the_cli_json(cli, case):
     assert nncert.bisect(case, "40,50", methods="alg1", tol=0.05).to_dict() == cli_json(
-        cli, "bisect", case, "--xlim", "40,50", "--method", "alg1", "--tol", "0.05")
+        cli, "bisect", case, "--xlim", "40,50", "--method", "alg1", "--tol", "0.05"
+    )
     assert nncert.attack(case, w=3.0, horizon=300).to_dict() == cli_json(
-        cli, "attack", case, "--w", "3", "--horizon", "300")
+        cli, "attack", case, "--w", "3", "--horizon", "300"
+    )
     assert nncert.montecarlo(case, w=3.0, steps=3000, seed=2).to_dict() == cli_json(
-        cli, "montecarlo", case, "--w", "3", "--steps", "3000", "--seed", "2")
+        cli, "montecarlo", case, "--w", "3", "--steps", "3000", "--seed", "2"
+    )
 
 
 def test_spec_as_dict_and_as_spec_give_the_same_answer(case):
@@ -82,8 +90,10 @@ def test_in_memory_policy_as_arrays_or_module_equals_the_file(case):
             lin.weight.copy_(torch.from_numpy(W))
             lin.bias.copy_(torch.from_numpy(b))
     assert nncert.certify(case, w=2.0, policy=module).to_dict()["bounds"] == expect["bounds"]
-    assert nncert.attack(case, w=3.0, horizon=200, policy=layers).to_dict() == nncert.attack(
-        case, w=3.0, horizon=200).to_dict()
+    assert (
+        nncert.attack(case, w=3.0, horizon=200, policy=layers).to_dict()
+        == nncert.attack(case, w=3.0, horizon=200).to_dict()
+    )
 
 
 def test_module_activations_are_read_from_the_module(case):

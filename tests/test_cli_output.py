@@ -40,7 +40,12 @@ def nncert(*args, cwd=None) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     return subprocess.run(
         [sys.executable, "-m", "nncert_cli", *map(str, args)],
-        capture_output=True, text=True, cwd=cwd, env=env, timeout=300, check=False,
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=300,
+        check=False,
     )
 
 
@@ -77,8 +82,14 @@ def test_redirected_bisect_leaves_its_table_in_the_file(case, tmp_path):
     target = tmp_path / "res.txt"
     with target.open("w") as fh:
         env = dict(os.environ, PYTHONPATH=str(REPO))
-        proc = subprocess.run([sys.executable, "-m", "nncert_cli", "bisect", str(case), *FAST["bisect"]],
-                              stdout=fh, stderr=subprocess.PIPE, text=True, env=env, timeout=300)
+        proc = subprocess.run(
+            [sys.executable, "-m", "nncert_cli", "bisect", str(case), *FAST["bisect"]],
+            stdout=fh,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            timeout=300,
+        )
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""
     text = target.read_text()
@@ -163,8 +174,9 @@ def test_horizon_has_its_old_spelling_hidden(cli, case):
 
 def test_learn_horizon_has_its_old_spellings_hidden(cli, tmp_path):
     runs = [
-        strict_json(cli("learn", "--episodes", 5, opt, 12, "--bootstrap", 3, "-o", tmp_path / f"{i}.yaml",
-                        "--json").stdout)
+        strict_json(
+            cli("learn", "--episodes", 5, opt, 12, "--bootstrap", 3, "-o", tmp_path / f"{i}.yaml", "--json").stdout
+        )
         for i, opt in enumerate(("--horizon", "--steps", "-T"))
     ]
     assert all(r["steps"] == 12 for r in runs)

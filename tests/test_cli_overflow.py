@@ -28,8 +28,9 @@ def huge_plant_case(tmp_path: Path) -> Path:
     """x0 <- 1e200 x1 <- 1e200 x2: triangular, so stable (rho 0.5), but A^2 holds 1e400."""
     A = 0.5 * np.eye(4)
     A[0, 1] = A[1, 2] = 1e200
-    return write_case(tmp_path / "plant", spec={"plant": {"A": A.tolist(), "B": [0.0, 0.0, 0.0, 1.0]}},
-                      K=np.zeros((1, 4)))
+    return write_case(
+        tmp_path / "plant", spec={"plant": {"A": A.tolist(), "B": [0.0, 0.0, 0.0, 1.0]}}, K=np.zeros((1, 4))
+    )
 
 
 def huge_policy_case(tmp_path: Path) -> Path:
@@ -79,9 +80,22 @@ def test_cli_certify_json_is_inconclusive_with_nothing_on_stderr(which, method, 
     case = (huge_plant_case if which == "plant" else huge_policy_case)(tmp_path)
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.run(
-        [sys.executable, "-W", "error::RuntimeWarning", "-m", "nncert_cli", "certify", str(case), "--json",
-         "--method", method],
-        capture_output=True, text=True, env=env, timeout=120,
+        [
+            sys.executable,
+            "-W",
+            "error::RuntimeWarning",
+            "-m",
+            "nncert_cli",
+            "certify",
+            str(case),
+            "--json",
+            "--method",
+            method,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
     )
     assert proc.returncode == 1, proc.stderr
     assert proc.stderr == ""

@@ -32,8 +32,13 @@ def test_attack_reports_each_stage(case):
 
 def test_bisect_reports_every_evaluation(case):
     seen = []
-    result = nncert.bisect(case, "40,50", methods=["alg1", "attack-sign"], tol=0.05,
-                           progress=lambda name, x_lim, w: seen.append((name, x_lim, w)))
+    result = nncert.bisect(
+        case,
+        "40,50",
+        methods=["alg1", "attack-sign"],
+        tol=0.05,
+        progress=lambda name, x_lim, w: seen.append((name, x_lim, w)),
+    )
     doc = result.to_dict()
     for entry in doc["results"]:
         for name, found in entry["methods"].items():
@@ -52,10 +57,13 @@ def recording(log):
     yield Recorder()
 
 
-@pytest.mark.parametrize("module,args,expect", [
-    (attack_cmd, ["attack", "--w", "5", "--horizon", "300", "--method", "pgd", "--pgd-steps", "2"], "pgd step 2"),
-    (bisect_cmd, ["bisect", "--xlim", "50", "--method", "alg1", "--tol", "0.05"], "alg1, limit 50 at w = "),
-])
+@pytest.mark.parametrize(
+    "module,args,expect",
+    [
+        (attack_cmd, ["attack", "--w", "5", "--horizon", "300", "--method", "pgd", "--pgd-steps", "2"], "pgd step 2"),
+        (bisect_cmd, ["bisect", "--xlim", "50", "--method", "alg1", "--tol", "0.05"], "alg1, limit 50 at w = "),
+    ],
+)
 def test_commands_describe_what_runs(module, args, expect, cli, case, monkeypatch):
     log = []
     monkeypatch.setattr(module, "status", lambda *a, **k: recording(log))

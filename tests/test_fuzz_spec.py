@@ -27,13 +27,62 @@ from nncert_cli.spec import Spec, load_spec, spec_from_dict
 FUZZ = settings(max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 
 # Names the loader knows, at any level, so random mappings often reach deep checks.
-KEYS = sorted({
-    "nncert", "name", "units", "plant", "uncertainty", "limits", "attack", "watch", "policy", "certify",
-    "simulator", "data", "scale", "state_names", "A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw",
-    "Gamma", "file", "input", "output", "K_d", "offset", "clip", "quantise", "step", "levels", "rule", "x", "y",
-    "u", "w_inf", "max_iter", "eps", "equilibrium", "theta", "eta",
-    "initial", "box", "lower", "upper", "noise", "continuous", "dt", "key", "w",
-})
+KEYS = sorted(
+    {
+        "nncert",
+        "name",
+        "units",
+        "plant",
+        "uncertainty",
+        "limits",
+        "attack",
+        "watch",
+        "policy",
+        "certify",
+        "simulator",
+        "data",
+        "scale",
+        "state_names",
+        "A",
+        "B",
+        "B_w",
+        "B_d",
+        "C",
+        "D_w",
+        "C_a",
+        "D_au",
+        "D_aw",
+        "Gamma",
+        "file",
+        "input",
+        "output",
+        "K_d",
+        "offset",
+        "clip",
+        "quantise",
+        "step",
+        "levels",
+        "rule",
+        "x",
+        "y",
+        "u",
+        "w_inf",
+        "max_iter",
+        "eps",
+        "equilibrium",
+        "theta",
+        "eta",
+        "initial",
+        "box",
+        "lower",
+        "upper",
+        "noise",
+        "continuous",
+        "dt",
+        "key",
+        "w",
+    }
+)
 
 scalars = st.one_of(
     st.none(),
@@ -44,8 +93,28 @@ scalars = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.sampled_from([0.0, -0.0, 1e-300, 1e300, 2.5, -1.0]),
     st.text(max_size=12),
-    st.sampled_from(["case_policy.pt", "theta", "x[2]", "auto", "zero", "nearest", "cartpole", "deg", "0.014 deg", "m/s", "m.npy", "x.py:f", "1e-3", ".nan",
-                     "p" * 300, "a\x00b", "/", "."]),  # file names the OS refuses or that are directories
+    st.sampled_from(
+        [
+            "case_policy.pt",
+            "theta",
+            "x[2]",
+            "auto",
+            "zero",
+            "nearest",
+            "cartpole",
+            "deg",
+            "0.014 deg",
+            "m/s",
+            "m.npy",
+            "x.py:f",
+            "1e-3",
+            ".nan",
+            "p" * 300,
+            "a\x00b",
+            "/",
+            ".",
+        ]
+    ),  # file names the OS refuses or that are directories
 )
 keys = st.one_of(st.sampled_from(KEYS), st.text(max_size=6), st.integers(-2, 5), st.booleans(), st.none())
 structures = st.recursive(
@@ -133,9 +202,18 @@ def test_random_structure_loads_or_raises_nncert_error(raw, case_dir):
 
 
 @FUZZ
-@given(raw=st.fixed_dictionaries({"plant": structures, "policy": st.just({"file": "case_policy.pt"})},
-                                 optional={"limits": structures, "uncertainty": structures, "units": structures,
-                                           "attack": structures, "watch": structures}))
+@given(
+    raw=st.fixed_dictionaries(
+        {"plant": structures, "policy": st.just({"file": "case_policy.pt"})},
+        optional={
+            "limits": structures,
+            "uncertainty": structures,
+            "units": structures,
+            "attack": structures,
+            "watch": structures,
+        },
+    )
+)
 def test_random_plant_loads_or_raises_nncert_error(raw, case_dir):
     _load(raw, case_dir)
 
@@ -171,8 +249,12 @@ def test_mutated_spec_text_loads_or_raises_nncert_error(raw, case_dir):
 
 
 @FUZZ
-@given(text=st.one_of(st.text(max_size=200),
-                      st.builds(lambda base, cut: base[:cut], st.just(yaml.safe_dump(BASE)), st.integers(0, 900))))
+@given(
+    text=st.one_of(
+        st.text(max_size=200),
+        st.builds(lambda base, cut: base[:cut], st.just(yaml.safe_dump(BASE)), st.integers(0, 900)),
+    )
+)
 def test_random_text_loads_or_raises_nncert_error(text, case_dir):
     """Random text and truncations of the valid spec's YAML."""
     path = case_dir / "fuzz_text.yaml"
@@ -184,16 +266,37 @@ def test_random_text_loads_or_raises_nncert_error(text, case_dir):
 
 
 tensor_keys = st.one_of(
-    st.sampled_from(["0.weight", "0.bias", "1.weight", "2.weight", "2.bias", "4.weight", "4.bias",
-                     "net.0.weight", "1.running_mean", "log_std"]),
+    st.sampled_from(
+        [
+            "0.weight",
+            "0.bias",
+            "1.weight",
+            "2.weight",
+            "2.bias",
+            "4.weight",
+            "4.bias",
+            "net.0.weight",
+            "1.running_mean",
+            "log_std",
+        ]
+    ),
     st.text(max_size=8),
 )
 tensors = st.one_of(
-    st.builds(lambda shape, value: torch.full(tuple(shape), value, dtype=torch.float64),
-              st.lists(st.integers(0, 9), max_size=3), st.floats(-2.0, 2.0)),
-    st.sampled_from([torch.full((8, 4), float("nan")), torch.zeros(8, 4, dtype=torch.int64),
-                     torch.zeros(1, 8, dtype=torch.bool), torch.zeros(8, 4).to_sparse(),
-                     torch.zeros(8, 4, dtype=torch.complex64)]),
+    st.builds(
+        lambda shape, value: torch.full(tuple(shape), value, dtype=torch.float64),
+        st.lists(st.integers(0, 9), max_size=3),
+        st.floats(-2.0, 2.0),
+    ),
+    st.sampled_from(
+        [
+            torch.full((8, 4), float("nan")),
+            torch.zeros(8, 4, dtype=torch.int64),
+            torch.zeros(1, 8, dtype=torch.bool),
+            torch.zeros(8, 4).to_sparse(),
+            torch.zeros(8, 4, dtype=torch.complex64),
+        ]
+    ),
 )
 
 

@@ -141,7 +141,9 @@ def test_training_scripts_run(tmp_path, name):
 def test_gallery_script_writes_a_row_per_system():
     out = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "gallery.py"), "--only", "lane-keeping", "--tol", "0.1"],
-        capture_output=True, text=True, timeout=600,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()

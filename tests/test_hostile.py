@@ -160,13 +160,15 @@ def sb3_zip(
         if activation is not None:
             kwargs["activation_fn"] = activation
         space = action_space or {":type:": BOX, "_shape": "[1]", "low": "[-inf]", "high": "[inf]"}
-        data = json.dumps({
-            "policy_class": {":type:": "<class 'abc.ABCMeta'>", ":serialized:": sb3_global(policy_class)},
-            "policy_kwargs": kwargs,
-            "action_space": space,
-            "observation_space": {":type:": BOX, "_shape": "[4]", "low": "[-inf -inf -inf -inf]"},
-            "n_envs": 1,
-        }).encode()
+        data = json.dumps(
+            {
+                "policy_class": {":type:": "<class 'abc.ABCMeta'>", ":serialized:": sb3_global(policy_class)},
+                "policy_kwargs": kwargs,
+                "action_space": space,
+                "observation_space": {":type:": BOX, "_shape": "[4]", "low": "[-inf -inf -inf -inf]"},
+                "n_envs": 1,
+            }
+        ).encode()
 
     def write(path: Path) -> None:
         buf = io.BytesIO()
@@ -195,10 +197,16 @@ text_case("empty spec file", "", "the spec is empty")
 text_case("non-UTF-8 bytes", b"nncert: 1\nname: \xff\xfe\xfa caf\xe9\n", "cannot read the spec", "UnicodeDecodeError")
 text_case("NUL bytes", b"nncert: 1\x00\x00\nplant: {}\n", "malformed YAML: special characters are not allowed")
 text_case("deeply nested flow list", "plant: " + "[" * 5000 + "]" * 5000 + "\n", "nested too deeply")
-text_case("spec format version 2", "nncert: 2\nplant: {A: [[0.5]], B: [1]}\npolicy: {file: policy.pt}\n",
-          "nncert: unsupported spec format version 2")
-text_case("spec format version true", "nncert: true\nplant: {A: [[0.5]], B: [1]}\npolicy: {file: policy.pt}\n",
-          "nncert: unsupported spec format version True")
+text_case(
+    "spec format version 2",
+    "nncert: 2\nplant: {A: [[0.5]], B: [1]}\npolicy: {file: policy.pt}\n",
+    "nncert: unsupported spec format version 2",
+)
+text_case(
+    "spec format version true",
+    "nncert: true\nplant: {A: [[0.5]], B: [1]}\npolicy: {file: policy.pt}\n",
+    "nncert: unsupported spec format version True",
+)
 
 
 @case("spec file missing", "spec file not found", "nosuch.yaml")
@@ -235,8 +243,11 @@ spec_case("unknown key: certify", {"certify": {"iters": 3}}, "certify: unknown k
 spec_case("unknown key: policy", {"policy": {"path": "p.pt"}}, "policy: unknown key 'path'")
 spec_case("unknown key: policy.input", {"policy": {"input": {"shift": 0}}}, "policy.input: unknown key 'shift'")
 spec_case("unknown key: policy.output", {"policy": {"output": {"gain": 2}}}, "policy.output: unknown key 'gain'")
-spec_case("unknown key: policy.output.quantise", {"policy": {"output": {"quantise": {"step": 0.1, "round": "up"}}}},
-          "policy.output.quantise: unknown key 'round'")
+spec_case(
+    "unknown key: policy.output.quantise",
+    {"policy": {"output": {"quantise": {"step": 0.1, "round": "up"}}}},
+    "policy.output.quantise: unknown key 'round'",
+)
 
 # Wrong types.
 plant_case("string where matrix", {"A": "identity"}, "A: expected a matrix (a list of rows), got 'identity'")
@@ -266,42 +277,59 @@ spec_case("unknown simulator", {"simulator": "pendulum"}, "simulator: expected o
 # Wrong shapes.
 plant_case("A not square", {"A": [[1.0, 0.0, 0.0]] * 4}, "A: expected 4x4, got 4x3")
 plant_case("B wrong rows", {"B": [0.0, 0.1, 0.0]}, "B: expected 4x?, got 3x1")
-plant_case("B 4x2 for a 1-output policy", {"B": [[0.0, 0.0], [0.02, 0.0], [0.0, 0.0], [-0.03, 0.0]]},
-           "the last layer gives 1 outputs, the spec's control u has 2")
+plant_case(
+    "B 4x2 for a 1-output policy",
+    {"B": [[0.0, 0.0], [0.02, 0.0], [0.0, 0.0], [-0.03, 0.0]]},
+    "the last layer gives 1 outputs, the spec's control u has 2",
+)
 plant_case("C wrong columns", {"C": [[1.0, 0.0, 0.0]]}, "C: expected ?x4, got 1x3")
 plant_case("D_w wrong rows", {"D_w": [0.0, 0.0, 1.0]}, "D_w: expected 4x1, got 3x1")
 plant_case("B_w wrong rows", {"B_w": [[0.0]] * 5}, "B_w: expected 4x1, got 5x1")
 plant_case("C_a wrong columns", {"C_a": [[1.0, 0.0]]}, "C_a: expected 1x4, got 1x2")
-spec_case("Gamma wrong shape", {"plant": {"B_d": [[1.0]] * 4, "C_a": [[0.0, 0.0, 1.0, 0.0]]},
-                                "uncertainty": {"Gamma": [[0.1, 0.1], [0.1, 0.1]]}},
-          "Gamma: expected 1x1, got 2x2")
-spec_case("negative Gamma", {"plant": {"B_d": [[1.0]] * 4, "C_a": [[0.0, 0.0, 1.0, 0.0]]},
-                             "uncertainty": {"Gamma": [[-0.1]]}},
-          "Gamma: entries must be nonnegative")
+spec_case(
+    "Gamma wrong shape",
+    {"plant": {"B_d": [[1.0]] * 4, "C_a": [[0.0, 0.0, 1.0, 0.0]]}, "uncertainty": {"Gamma": [[0.1, 0.1], [0.1, 0.1]]}},
+    "Gamma: expected 1x1, got 2x2",
+)
+spec_case(
+    "negative Gamma",
+    {"plant": {"B_d": [[1.0]] * 4, "C_a": [[0.0, 0.0, 1.0, 0.0]]}, "uncertainty": {"Gamma": [[-0.1]]}},
+    "Gamma: entries must be nonnegative",
+)
 spec_case("K_d wrong shape", {"policy": {"K_d": [[1.0, 2.0]]}}, "policy.K_d: expected 1x4, got 1x2")
 spec_case("K_d as a column", {"policy": {"K_d": [1.0, 2.0, 3.0, 4.0]}}, "policy.K_d: expected 1x4, got 4x1")
 spec_case("limits.x list wrong length", {"limits": {"x": [None, 5]}}, "limits.x: expected 4 entries", "got 2")
-spec_case("input scale wrong length", {"policy": {"input": {"scale": [1.0, 2.0]}}},
-          "policy.input.scale: expected a number or a list of 4 numbers, got a list of 2")
+spec_case(
+    "input scale wrong length",
+    {"policy": {"input": {"scale": [1.0, 2.0]}}},
+    "policy.input.scale: expected a number or a list of 4 numbers, got a list of 2",
+)
 spec_case("output clip not a pair", {"policy": {"output": {"clip": [1.0]}}}, "policy.output.clip: expected [lo, hi]")
 spec_case("output clip reversed", {"policy": {"output": {"clip": [1.0, -1.0]}}}, "policy.output.clip: expected lo < hi")
-spec_case("measurement dim 2 vs policy input 4", {"plant": {"C": [[1, 0, 0, 0], [0, 0, 1, 0]], "D_w": [0, 1]},
-                                                  "watch": "x[2]"},
-          "the first layer takes 4 inputs, the spec's measurement y has 2")
+spec_case(
+    "measurement dim 2 vs policy input 4",
+    {"plant": {"C": [[1, 0, 0, 0], [0, 0, 1, 0]], "D_w": [0, 1]}, "watch": "x[2]"},
+    "the first layer takes 4 inputs, the spec's measurement y has 2",
+)
 
 # Huge, NaN and out-of-range entries.
-text_case("1e400 in A (inf)",
-          "nncert: 1\nplant: {A: [[1e400]], B: [1.0]}\npolicy: {file: policy.pt}\n",
-          "A: entries must be finite numbers (found inf at row 0, column 0)")
-text_case("-1.0e+400 in B (-inf)",
-          "nncert: 1\nplant: {A: [[0.5]], B: [-1.0e+400]}\npolicy: {file: policy.pt}\n",
-          "B: entries must be finite numbers (found -inf at row 0, column 0)")
-plant_case(".nan in A", {"A": [[float("nan")] * 4] * 4},
-           "A: entries must be finite numbers (found nan at row 0, column 0)")
-plant_case("400-digit integer in A", {"A": [[10**400, 0, 0, 0]] * 4}, "A[0][0]: expected a finite number",
-           "too large")
-spec_case("400-digit integer w_inf", {"attack": {"w_inf": 10**400}}, "attack.w_inf: expected a finite number",
-          "too large")
+text_case(
+    "1e400 in A (inf)",
+    "nncert: 1\nplant: {A: [[1e400]], B: [1.0]}\npolicy: {file: policy.pt}\n",
+    "A: entries must be finite numbers (found inf at row 0, column 0)",
+)
+text_case(
+    "-1.0e+400 in B (-inf)",
+    "nncert: 1\nplant: {A: [[0.5]], B: [-1.0e+400]}\npolicy: {file: policy.pt}\n",
+    "B: entries must be finite numbers (found -inf at row 0, column 0)",
+)
+plant_case(
+    ".nan in A", {"A": [[float("nan")] * 4] * 4}, "A: entries must be finite numbers (found nan at row 0, column 0)"
+)
+plant_case("400-digit integer in A", {"A": [[10**400, 0, 0, 0]] * 4}, "A[0][0]: expected a finite number", "too large")
+spec_case(
+    "400-digit integer w_inf", {"attack": {"w_inf": 10**400}}, "attack.w_inf: expected a finite number", "too large"
+)
 spec_case("inf w_inf", {"attack": {"w_inf": float("inf")}}, "attack.w_inf: expected a finite number, got inf")
 spec_case("nan w_inf", {"attack": {"w_inf": float("nan")}}, "attack.w_inf: expected a finite number, got nan")
 spec_case("negative w_inf", {"attack": {"w_inf": -1.0}}, "attack.w_inf: expected a nonnegative number, got -1")
@@ -312,15 +340,25 @@ spec_case("2-D matrix bomb", {"plant": {"A": [[0.0] * 2000] * 2000}}, "A: 2000x2
 
 # Control characters in names would split the one-line message.
 spec_case("newline in an unknown key", {"a\nb": 1}, "spec: unknown key 'a\\nb'")
-spec_case("newline in policy.file", {"policy": {"file": "a\nb.pt"}},
-          "policy.file: expected a file path, got 'a\\nb.pt' (control characters)")
-state_dict_case("newline in a tensor name", OrderedDict(relu_policy(), **{"bad\nname": torch.zeros(1)}),
-                "unexpected tensor 'bad\\nname'")
+spec_case(
+    "newline in policy.file",
+    {"policy": {"file": "a\nb.pt"}},
+    "policy.file: expected a file path, got 'a\\nb.pt' (control characters)",
+)
+state_dict_case(
+    "newline in a tensor name",
+    OrderedDict(relu_policy(), **{"bad\nname": torch.zeros(1)}),
+    "unexpected tensor 'bad\\nname'",
+)
 
 # Policy path problems.
 spec_case("missing policy file", {"policy": {"file": "nosuch.pt"}}, "policy file not found", "nosuch.pt")
-spec_case("policy path too long", {"policy": {"file": "p" * 5000 + ".pt"}}, "cannot access the policy file",
-          "File name too long")
+spec_case(
+    "policy path too long",
+    {"policy": {"file": "p" * 5000 + ".pt"}},
+    "cannot access the policy file",
+    "File name too long",
+)
 
 
 @case("policy is a directory", "policy file is not a regular file")
@@ -331,12 +369,13 @@ def _(tmp):
 
 # ------------------------------------------------------------------------------ policy files
 policy_case("empty policy file", lambda p: p.write_bytes(b""), "policy file is empty")
-policy_case("random bytes", lambda p: p.write_bytes(random.Random(0).randbytes(2048)),
-            "not a torch file")
-policy_case("text file", lambda p: p.write_text("0.weight: [[1, 2, 3, 4]]\n"),
-            "not a torch file")
-policy_case("pickle of unsupported content", lambda p: p.write_bytes(b"\x80\x02\xff\xff\xff"),
-            "refused to load: not a torch state dict of plain tensors")
+policy_case("random bytes", lambda p: p.write_bytes(random.Random(0).randbytes(2048)), "not a torch file")
+policy_case("text file", lambda p: p.write_text("0.weight: [[1, 2, 3, 4]]\n"), "not a torch file")
+policy_case(
+    "pickle of unsupported content",
+    lambda p: p.write_bytes(b"\x80\x02\xff\xff\xff"),
+    "refused to load: not a torch state dict of plain tensors",
+)
 
 
 def _truncated(path: Path) -> None:
@@ -350,39 +389,69 @@ state_dict_case("extra tensor", edited({"0.running_mean": torch.zeros(8)}), "une
 state_dict_case("extra named tensor", OrderedDict(relu_policy(), log_std=torch.zeros(1)), "unexpected tensor 'log_std'")
 state_dict_case("missing bias", edited({"2.bias": None}), "layer '2' has no bias tensor")
 state_dict_case("missing weight", edited({"0.weight": None}), "layer '0' has no weight tensor")
-state_dict_case("wrong inner shapes", edited({"2.weight": torch.zeros(1, 5)}),
-                "layer 1 takes 5 inputs but layer 0 gives 8")
-state_dict_case("bias wrong shape", edited({"0.bias": torch.zeros(7)}),
-                "'0.bias' has shape (7,), expected (8,)")
+state_dict_case(
+    "wrong inner shapes", edited({"2.weight": torch.zeros(1, 5)}), "layer 1 takes 5 inputs but layer 0 gives 8"
+)
+state_dict_case("bias wrong shape", edited({"0.bias": torch.zeros(7)}), "'0.bias' has shape (7,), expected (8,)")
 state_dict_case("1-D weight", edited({"2.weight": torch.zeros(8)}), "'2.weight' has shape (8,), expected a 2-D")
 state_dict_case("NaN weight", edited({"0.weight": torch.full((8, 4), float("nan"))}), "layer '0' has NaN or infinite")
-state_dict_case("BatchNorm layer", sequential(torch.nn.Linear(4, 8), torch.nn.BatchNorm1d(8), torch.nn.ReLU(),
-                                              torch.nn.Linear(8, 1)),
-                "unexpected tensor '1.running_mean'")
-state_dict_case("LayerNorm layer", sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.LayerNorm(8),
-                                              torch.nn.ReLU(), torch.nn.Linear(8, 1)),
-                "'2.weight' has shape (8,), expected a 2-D Linear weight")
-state_dict_case("layers 0 and 1 adjacent", sequential(torch.nn.Linear(4, 8), torch.nn.Linear(8, 1)),
-                "layers 0 and 1 are not separated by exactly one activation")
-state_dict_case("input dim mismatch", sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
-                "the first layer takes 3 inputs, the spec's measurement y has 4")
-state_dict_case("output dim mismatch", sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2)),
-                "the last layer gives 2 outputs, the spec's control u has 1")
-state_dict_case("two module prefixes", OrderedDict([("a.0.weight", torch.zeros(8, 4)), ("a.0.bias", torch.zeros(8)),
-                                                    ("b.2.weight", torch.zeros(1, 8)), ("b.2.bias", torch.zeros(1))]),
-                "tensors come from more than one module")
-state_dict_case("sparse weight", edited({"0.weight": torch.zeros(8, 4).to_sparse()}),
-                "'0.weight' is a sparse or quantised tensor")
-state_dict_case("complex weight", edited({"0.weight": torch.zeros(8, 4, dtype=torch.complex64)}),
-                "'0.weight' has dtype complex64", "expected real numbers")
+state_dict_case(
+    "BatchNorm layer",
+    sequential(torch.nn.Linear(4, 8), torch.nn.BatchNorm1d(8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
+    "unexpected tensor '1.running_mean'",
+)
+state_dict_case(
+    "LayerNorm layer",
+    sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.LayerNorm(8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
+    "'2.weight' has shape (8,), expected a 2-D Linear weight",
+)
+state_dict_case(
+    "layers 0 and 1 adjacent",
+    sequential(torch.nn.Linear(4, 8), torch.nn.Linear(8, 1)),
+    "layers 0 and 1 are not separated by exactly one activation",
+)
+state_dict_case(
+    "input dim mismatch",
+    sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
+    "the first layer takes 3 inputs, the spec's measurement y has 4",
+)
+state_dict_case(
+    "output dim mismatch",
+    sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2)),
+    "the last layer gives 2 outputs, the spec's control u has 1",
+)
+state_dict_case(
+    "two module prefixes",
+    OrderedDict(
+        [
+            ("a.0.weight", torch.zeros(8, 4)),
+            ("a.0.bias", torch.zeros(8)),
+            ("b.2.weight", torch.zeros(1, 8)),
+            ("b.2.bias", torch.zeros(1)),
+        ]
+    ),
+    "tensors come from more than one module",
+)
+state_dict_case(
+    "sparse weight", edited({"0.weight": torch.zeros(8, 4).to_sparse()}), "'0.weight' is a sparse or quantised tensor"
+)
+state_dict_case(
+    "complex weight",
+    edited({"0.weight": torch.zeros(8, 4, dtype=torch.complex64)}),
+    "'0.weight' has dtype complex64",
+    "expected real numbers",
+)
 state_dict_case("empty state dict", {}, "the state dict is empty")
 state_dict_case("dict of ints", {"0.weight": 1, "0.bias": 2}, "entry '0.weight' is a int, not a tensor")
 state_dict_case("list of tensors", [torch.zeros(8, 4), torch.zeros(8)], "expected a state dict", "got list")
 state_dict_case("a string", "0.weight", "expected a state dict", "got str")
 state_dict_case("integer keys", {0: torch.zeros(8, 4)}, "expected a state dict", "keys must be strings")
-state_dict_case("a whole nn.Module", torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
-                "refused to load: the file asks to import torch.nn.modules.container.Sequential",
-                "save model.state_dict() instead")
+state_dict_case(
+    "a whole nn.Module",
+    torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
+    "refused to load: the file asks to import torch.nn.modules.container.Sequential",
+    "save model.state_dict() instead",
+)
 
 
 def _torchscript(path: Path) -> None:
@@ -395,10 +464,20 @@ def _torchscript(path: Path) -> None:
 
 
 policy_case("TorchScript module", _torchscript, "a TorchScript module (torch.jit.save)", "save model.state_dict()")
-state_dict_case("named layers that do not chain",
-                OrderedDict([("fc1.weight", torch.zeros(8, 4)), ("fc1.bias", torch.zeros(8)),
-                             ("out.weight", torch.zeros(1, 6)), ("out.bias", torch.zeros(1))]),
-                "in the order saved, do not chain from 4 inputs to 1 outputs", "fc1.weight (8, 4)", "out.weight (1, 6)")
+state_dict_case(
+    "named layers that do not chain",
+    OrderedDict(
+        [
+            ("fc1.weight", torch.zeros(8, 4)),
+            ("fc1.bias", torch.zeros(8)),
+            ("out.weight", torch.zeros(1, 6)),
+            ("out.bias", torch.zeros(1)),
+        ]
+    ),
+    "in the order saved, do not chain from 4 inputs to 1 outputs",
+    "fc1.weight (8, 4)",
+    "out.weight (1, 6)",
+)
 
 # safetensors files: the header is checked before any data is read.
 _ST_GOOD = safetensors_bytes(state_dict([(np.zeros((8, 4)), np.zeros(8)), (np.zeros((1, 8)), np.zeros(1))]))
@@ -416,31 +495,66 @@ def _st_entry(**change) -> dict:
     return {**_ST_HEADER, "0.weight": {**_ST_HEADER["0.weight"], **change}}
 
 
-file_case("safetensors shorter than its header length", "p.safetensors", lambda p: p.write_bytes(b"\x05\x00"),
-          "not a safetensors file")
-file_case("safetensors header length beyond the file", "p.safetensors", _st_with(_ST_HEADER, length=2**62),
-          "malformed safetensors header (it claims")
-file_case("safetensors header not JSON", "p.safetensors", _st_with(b"{not json at all"),
-          "malformed safetensors header (not JSON)")
+file_case(
+    "safetensors shorter than its header length",
+    "p.safetensors",
+    lambda p: p.write_bytes(b"\x05\x00"),
+    "not a safetensors file",
+)
+file_case(
+    "safetensors header length beyond the file",
+    "p.safetensors",
+    _st_with(_ST_HEADER, length=2**62),
+    "malformed safetensors header (it claims",
+)
+file_case(
+    "safetensors header not JSON",
+    "p.safetensors",
+    _st_with(b"{not json at all"),
+    "malformed safetensors header (not JSON)",
+)
 file_case("safetensors header a list", "p.safetensors", _st_with(b"[1, 2, 3]"), "not a JSON object")
 file_case("safetensors header not UTF-8", "p.safetensors", _st_with(b'{"\xff\xfe": 1}'), "not JSON")
-file_case("safetensors entry without offsets", "p.safetensors",
-          _st_with({**_ST_HEADER, "0.weight": {"dtype": "F64", "shape": [8, 4]}}), "malformed safetensors header entry")
-file_case("safetensors offsets outside the file", "p.safetensors", _st_with(_st_entry(data_offsets=[0, 2**40])),
-          "outside the file's")
+file_case(
+    "safetensors entry without offsets",
+    "p.safetensors",
+    _st_with({**_ST_HEADER, "0.weight": {"dtype": "F64", "shape": [8, 4]}}),
+    "malformed safetensors header entry",
+)
+file_case(
+    "safetensors offsets outside the file",
+    "p.safetensors",
+    _st_with(_st_entry(data_offsets=[0, 2**40])),
+    "outside the file's",
+)
 file_case("safetensors shape overflowing", "p.safetensors", _st_with(_st_entry(shape=[2**62, 2**62])), "claims")
 file_case("safetensors negative shape", "p.safetensors", _st_with(_st_entry(shape=[-8, 4])), "malformed shape")
-file_case("safetensors integer tensor", "p.safetensors", _st_with(_st_entry(dtype="I64")),
-          "has dtype I64, expected F64, F32 or F16")
+file_case(
+    "safetensors integer tensor",
+    "p.safetensors",
+    _st_with(_st_entry(dtype="I64")),
+    "has dtype I64, expected F64, F32 or F16",
+)
 file_case("safetensors bool tensor", "p.safetensors", _st_with(_st_entry(dtype="BOOL")), "has dtype BOOL")
-file_case("safetensors with no tensors", "p.safetensors", lambda p: p.write_bytes(struct.pack("<Q", 2) + b"{}"),
-          "holds no tensors")
-file_case("safetensors data not covered by the header", "p.safetensors", _st_with({"__metadata__": {}}),
-          "malformed safetensors file")
+file_case(
+    "safetensors with no tensors",
+    "p.safetensors",
+    lambda p: p.write_bytes(struct.pack("<Q", 2) + b"{}"),
+    "holds no tensors",
+)
+file_case(
+    "safetensors data not covered by the header",
+    "p.safetensors",
+    _st_with({"__metadata__": {}}),
+    "malformed safetensors file",
+)
 
 
-@case("safetensors without policy.activation", "p.safetensors is a torch state dict, which does not record",
-      "add `activation: relu`")
+@case(
+    "safetensors without policy.activation",
+    "p.safetensors is a torch state dict, which does not record",
+    "add `activation: relu`",
+)
 def _st_without_activation(tmp: Path) -> list[str]:
     spec = write_case(tmp, spec={"policy": {"file": "p.safetensors", "activation": DELETE}})
     (tmp / "p.safetensors").write_bytes(_ST_GOOD)
@@ -505,17 +619,23 @@ def _branch(model) -> None:
 
 for _op in ("Softmax", "Elu", "Clip", "Dropout", "BatchNormalization", "Conv", "Mul"):
     file_case(f"ONNX with {_op}", "p.onnx", _onnx(extra_nodes=[(_op, {})]), f"ONNX operator {_op} is not supported")
-file_case("ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20),
-          "not a readable ONNX model")
+file_case(
+    "ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20), "not a readable ONNX model"
+)
 file_case("ONNX oversized tensor", "p.onnx", _onnx_edit(_oversized), "claims 1099511627776 elements")
 file_case("ONNX tensor shorter than its shape", "p.onnx", _onnx_edit(_short_tensor), "holds 16 values or bytes")
 file_case("ONNX external data", "p.onnx", _onnx_edit(_external), "stored in an external file")
 file_case("ONNX integer weights", "p.onnx", _onnx_edit(_int_weights), "has type INT64")
 file_case("ONNX custom-domain operator", "p.onnx", _onnx_edit(_custom_domain), "ONNX operator com.example.Relu")
 file_case("ONNX branching graph", "p.onnx", _onnx_edit(_branch), "not a single chain")
-file_case("ONNX Gemm with transA", "p.onnx",
-          _onnx_edit(lambda m: m.graph.node[0].attribute.append(__import__("onnx").helper.make_attribute("transA", 1))),
-          "transA = 1")
+file_case(
+    "ONNX Gemm with transA",
+    "p.onnx",
+    _onnx_edit(lambda m: m.graph.node[0].attribute.append(__import__("onnx").helper.make_attribute("transA", 1))),
+    "transA = 1",
+)
+
+
 def _leaky_alpha(model) -> None:
     from onnx import helper
 
@@ -525,51 +645,94 @@ def _leaky_alpha(model) -> None:
 
 
 file_case("ONNX LeakyRelu slope above 1", "p.onnx", _onnx_edit(_leaky_alpha), "slope must lie in [0, 1]")
-file_case("ONNX wrong input size", "p.onnx",
-          lambda p: p.write_bytes(onnx_bytes([(np.zeros((8, 3)), np.zeros(8)), (np.zeros((1, 8)), np.zeros(1))],
-                                             _RELU)),
-          "the first layer takes 3 inputs")
+file_case(
+    "ONNX wrong input size",
+    "p.onnx",
+    lambda p: p.write_bytes(onnx_bytes([(np.zeros((8, 3)), np.zeros(8)), (np.zeros((1, 8)), np.zeros(1))], _RELU)),
+    "the first layer takes 3 inputs",
+)
 
 # SB3-like checkpoints, built by hand.
-spec_case("state dict without policy.activation", {"policy": {"activation": DELETE}},
-          "policy.activation: case_policy.pt is a torch state dict, which does not record its activation",
-          "add `activation: relu` under `policy:`")
+spec_case(
+    "state dict without policy.activation",
+    {"policy": {"activation": DELETE}},
+    "policy.activation: case_policy.pt is a torch state dict, which does not record its activation",
+    "add `activation: relu` under `policy:`",
+)
 spec_case("unknown activation", {"policy": {"activation": "gelu"}}, "policy.activation: unknown activation 'gelu'")
-spec_case("leaky_relu without its slope", {"policy": {"activation": "leaky_relu"}},
-          "leaky_relu needs its negative slope")
+spec_case(
+    "leaky_relu without its slope", {"policy": {"activation": "leaky_relu"}}, "leaky_relu needs its negative slope"
+)
 spec_case("leaky_relu slope above 1", {"policy": {"activation": "leaky_relu(1.5)"}}, "slope must lie in [0, 1]")
-spec_case("activation list too long", {"policy": {"activation": ["relu", "tanh"]}},
-          "the network has 1 hidden layers, the list gives 2")
+spec_case(
+    "activation list too long",
+    {"policy": {"activation": ["relu", "tanh"]}},
+    "the network has 1 hidden layers, the list gives 2",
+)
 spec_case("activation not a name", {"policy": {"activation": 3}}, "policy.activation: expected an activation name")
 policy_case("SB3 zip without policy.pth", sb3_zip(with_policy=False), "SB3 checkpoint without policy.pth")
-policy_case("SB3 zip with Tanh, spec says relu", sb3_zip(activation=TANH),
-            "the spec says relu, but case_policy.pt records tanh")
+policy_case(
+    "SB3 zip with Tanh, spec says relu", sb3_zip(activation=TANH), "the spec says relu, but case_policy.pt records tanh"
+)
 policy_case("SB3 zip with the default (Tanh), spec says relu", sb3_zip(activation=None), "records tanh")
-policy_case("SB3 zip with ELU", sb3_zip(activation="<class 'torch.nn.modules.activation.ELU'>"),
-            "uses activation ELU", "nncert relaxes ReLU, Tanh")
-policy_case("SB3 zip of an unknown policy class", sb3_zip(policy_class="sb3_contrib.tqc.policies.TQCPolicy"),
-            "the SB3 policy class is sb3_contrib.tqc.policies.TQCPolicy")
-policy_case("SB3 zip of a CNN policy", sb3_zip(policy_class="stable_baselines3.common.policies.ActorCriticCnnPolicy"),
-            "policy class is stable_baselines3.common.policies.ActorCriticCnnPolicy")
-policy_case("SB3 zip with a Discrete action space",
-            sb3_zip(action_space={":type:": "<class 'gymnasium.spaces.discrete.Discrete'>", "n": "2"}),
-            "action space is gymnasium.spaces.discrete.Discrete", "continuous (Box)")
-policy_case("SB3 zip with an unreadable action bound",
-            sb3_zip(action_space={":type:": BOX, "_shape": "[1]", "low": "[-1. ...]", "high": "[1.]"}),
-            "SB3 action_space.low is not readable")
-policy_case("SB3 zip with an unknown policy_kwargs entry", sb3_zip(extra_kwargs={"features_extractor_class": "X"}),
-            "policy_kwargs has 'features_extractor_class'")
+policy_case(
+    "SB3 zip with ELU",
+    sb3_zip(activation="<class 'torch.nn.modules.activation.ELU'>"),
+    "uses activation ELU",
+    "nncert relaxes ReLU, Tanh",
+)
+policy_case(
+    "SB3 zip of an unknown policy class",
+    sb3_zip(policy_class="sb3_contrib.tqc.policies.TQCPolicy"),
+    "the SB3 policy class is sb3_contrib.tqc.policies.TQCPolicy",
+)
+policy_case(
+    "SB3 zip of a CNN policy",
+    sb3_zip(policy_class="stable_baselines3.common.policies.ActorCriticCnnPolicy"),
+    "policy class is stable_baselines3.common.policies.ActorCriticCnnPolicy",
+)
+policy_case(
+    "SB3 zip with a Discrete action space",
+    sb3_zip(action_space={":type:": "<class 'gymnasium.spaces.discrete.Discrete'>", "n": "2"}),
+    "action space is gymnasium.spaces.discrete.Discrete",
+    "continuous (Box)",
+)
+policy_case(
+    "SB3 zip with an unreadable action bound",
+    sb3_zip(action_space={":type:": BOX, "_shape": "[1]", "low": "[-1. ...]", "high": "[1.]"}),
+    "SB3 action_space.low is not readable",
+)
+policy_case(
+    "SB3 zip with an unknown policy_kwargs entry",
+    sb3_zip(extra_kwargs={"features_extractor_class": "X"}),
+    "policy_kwargs has 'features_extractor_class'",
+)
 policy_case("SB3 zip without policy_class", sb3_zip(data=b'{"policy_kwargs": {}}'), "without a readable policy_class")
 policy_case("SB3 zip with a squashing PPO", sb3_zip(extra_kwargs={"squash_output": "True"}), "squashes its output")
-policy_case("SB3 SAC zip without actor.mu", sb3_zip(policy_class="stable_baselines3.sac.policies.SACPolicy",
-                                                    action_space={":type:": BOX, "low": "[-2.]", "high": "[2.]"}),
-            "no 'actor.mu' tensors")
-policy_case("SB3 SAC zip with an unbounded action space",
-            sb3_zip(policy_class="stable_baselines3.sac.policies.SACPolicy"), "action space is unbounded")
+policy_case(
+    "SB3 SAC zip without actor.mu",
+    sb3_zip(
+        policy_class="stable_baselines3.sac.policies.SACPolicy",
+        action_space={":type:": BOX, "low": "[-2.]", "high": "[2.]"},
+    ),
+    "no 'actor.mu' tensors",
+)
+policy_case(
+    "SB3 SAC zip with an unbounded action space",
+    sb3_zip(policy_class="stable_baselines3.sac.policies.SACPolicy"),
+    "action space is unbounded",
+)
 policy_case("SB3 zip with broken data", sb3_zip(data=b"{not json"), "without a readable 'data' entry")
-policy_case("SB3 zip without action_net", sb3_zip(state={"mlp_extractor.policy_net.0.weight": torch.zeros(8, 4),
-                                                         "mlp_extractor.policy_net.0.bias": torch.zeros(8)}),
-            "no 'action_net' tensors")
+policy_case(
+    "SB3 zip without action_net",
+    sb3_zip(
+        state={
+            "mlp_extractor.policy_net.0.weight": torch.zeros(8, 4),
+            "mlp_extractor.policy_net.0.bias": torch.zeros(8),
+        }
+    ),
+    "no 'action_net' tensors",
+)
 
 
 def _corrupt_member(path: Path) -> None:
@@ -626,8 +789,11 @@ def _write_payload(kind: str, how: str) -> Callable[[Path], list[str]]:
     return build
 
 
-PAYLOADS = [(kind, how) for kind in ("os.system", "builtins.exec", "nested in a state dict")
-            for how in ("torch.save", "legacy torch.save", "raw pickle", "SB3 policy.pth")]
+PAYLOADS = [
+    (kind, how)
+    for kind in ("os.system", "builtins.exec", "nested in a state dict")
+    for how in ("torch.save", "legacy torch.save", "raw pickle", "SB3 policy.pth")
+]
 
 
 # ------------------------------------------------------------------------------------ checks
@@ -700,8 +866,13 @@ def test_payload_refused_by_the_installed_command(tmp_path):
     """The same refusal through a real `nncert` process (no click test runner in between)."""
     spec = write_case(tmp_path)
     torch.save(_payloads(tmp_path / "MARKER")["os.system"], tmp_path / "case_policy.pt")
-    proc = subprocess.run([sys.executable, "-m", "nncert_cli", "certify", str(spec), "--json"], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "nncert_cli", "certify", str(spec), "--json"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == ""
     assert "refused to load" in proc.stderr and "Traceback" not in proc.stderr
@@ -712,7 +883,8 @@ def test_yaml_python_tag_does_not_run(cli, tmp_path, monkeypatch):
     torch.save(relu_policy(), tmp_path / "policy.pt")
     marker = tmp_path / "MARKER"
     spec = tmp_path / "spec.yaml"
-    spec.write_text(f'nncert: 1\nplant: !!python/object/apply:os.system ["touch {marker}"]\n'
-                    "policy: {file: policy.pt}\n")
+    spec.write_text(
+        f'nncert: 1\nplant: !!python/object/apply:os.system ["touch {marker}"]\npolicy: {{file: policy.pt}}\n'
+    )
     _check_refused(cli, tmp_path, monkeypatch, [str(spec)], ("malformed YAML",), as_json=True)
     assert not marker.exists()

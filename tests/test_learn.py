@@ -30,8 +30,18 @@ B_TRUE = np.array([[0.0], [1.0]])
 
 
 def linear_data(episodes: int, seed: int, noise: float = 0.05) -> Trajectories:
-    return collect_episodes(lambda x, u: x @ A_TRUE.T + u @ B_TRUE.T, 2, 1, episodes=episodes, steps=30,
-                            control_scale=1.0, x0_range=1.0, seed=seed, process_noise=noise, source="linear")
+    return collect_episodes(
+        lambda x, u: x @ A_TRUE.T + u @ B_TRUE.T,
+        2,
+        1,
+        episodes=episodes,
+        steps=30,
+        control_scale=1.0,
+        x0_range=1.0,
+        seed=seed,
+        process_noise=noise,
+        source="linear",
+    )
 
 
 def test_noise_free_linear_data_give_the_system_and_no_uncertainty():
@@ -67,8 +77,12 @@ def test_bootstrap_gamma_covers_the_true_error_in_most_trials():
     covered = []
     for seed in range(20):
         model = learn_model(linear_data(20, seed=seed), seed=seed)
-        covered.append(bool(np.all(model.Delta_A >= np.abs(model.A0 - A_TRUE))
-                            and np.all(model.Delta_B >= np.abs(model.B0 - B_TRUE))))
+        covered.append(
+            bool(
+                np.all(model.Delta_A >= np.abs(model.A0 - A_TRUE))
+                and np.all(model.Delta_B >= np.abs(model.B0 - B_TRUE))
+            )
+        )
     # Empirical, not a guarantee (Section 5.2); measured 0.85-0.9 with these settings.
     assert np.mean(covered) >= 0.7
 
@@ -167,30 +181,44 @@ def _csv(tmp_path, text):
 GOOD_CSV_HEAD = "episode,t,x0,x1,u0\n"
 
 
-@pytest.mark.parametrize("make, match", [
-    (lambda p: _npz(p, states=np.zeros((2, 4, 2))), "missing array 'inputs'"),
-    (lambda p: _npz(p, states=np.zeros((2, 4)), inputs=np.zeros((2, 3, 1))), r"states: expected a 3-D array"),
-    (lambda p: _npz(p, states=np.zeros((2, 4, 2)), inputs=np.zeros((2, 4, 1))),
-     r"inputs: expected shape \(2, 3, m\)"),
-    (lambda p: _npz(p, states=np.full((2, 4, 2), np.nan), inputs=np.zeros((2, 3, 1))),
-     "states: non-finite value .* episode 0 at t = 0"),
-    (lambda p: _npz(p, states=np.zeros((2, 4, 2)), inputs=np.array([[[0.0]] * 3, [[0.0], [np.inf], [0.0]]])),
-     "inputs: non-finite value .* episode 1 at t = 1"),
-    (lambda p: _npz(p, states=np.array([["a"] * 2] * 2)[None], inputs=np.zeros((1, 1, 1))), "states: expected numbers"),
-    (lambda p: _csv(p, "ep,t,x0,u0\n0,0,1,2\n"), "header: expected 'episode,t,x0"),
-    (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,2,3\n0,1,1,2\n"), "line 3: expected 5 columns, got 4"),
-    (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,2,3\n0,2,1,2,\n"), "episode 0: t must run 0, 1, ..., T"),
-    (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,2,3\n0,1,1,2,\n1,0,1,2,3\n1,1,1,2,3\n1,2,1,2,\n"),
-     "episodes have different lengths"),
-    (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,two,3\n0,1,1,2,\n"), "line 2, column x1: expected a number"),
-    (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,nan,3\n0,1,1,2,\n"), "states: non-finite value"),
-    (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,2,3\n"), "at least two rows"),
-    (lambda p: _csv(p, ""), "the csv is empty"),
-    (lambda p: (p / "t.txt").write_text("x") and p / "t.txt", "unknown data format '.txt'"),
-    (lambda p: p / "absent.npz", "data file not found"),
-    (lambda p: (p / "bad.npz").write_bytes(b"not a zip") and p / "bad.npz", "not a readable .npz"),
-    (lambda p: _npz(p, states=np.array([None, 1.0], dtype=object), inputs=np.zeros(1)), "object arrays"),
-])
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda p: _npz(p, states=np.zeros((2, 4, 2))), "missing array 'inputs'"),
+        (lambda p: _npz(p, states=np.zeros((2, 4)), inputs=np.zeros((2, 3, 1))), r"states: expected a 3-D array"),
+        (
+            lambda p: _npz(p, states=np.zeros((2, 4, 2)), inputs=np.zeros((2, 4, 1))),
+            r"inputs: expected shape \(2, 3, m\)",
+        ),
+        (
+            lambda p: _npz(p, states=np.full((2, 4, 2), np.nan), inputs=np.zeros((2, 3, 1))),
+            "states: non-finite value .* episode 0 at t = 0",
+        ),
+        (
+            lambda p: _npz(p, states=np.zeros((2, 4, 2)), inputs=np.array([[[0.0]] * 3, [[0.0], [np.inf], [0.0]]])),
+            "inputs: non-finite value .* episode 1 at t = 1",
+        ),
+        (
+            lambda p: _npz(p, states=np.array([["a"] * 2] * 2)[None], inputs=np.zeros((1, 1, 1))),
+            "states: expected numbers",
+        ),
+        (lambda p: _csv(p, "ep,t,x0,u0\n0,0,1,2\n"), "header: expected 'episode,t,x0"),
+        (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,2,3\n0,1,1,2\n"), "line 3: expected 5 columns, got 4"),
+        (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,2,3\n0,2,1,2,\n"), "episode 0: t must run 0, 1, ..., T"),
+        (
+            lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,2,3\n0,1,1,2,\n1,0,1,2,3\n1,1,1,2,3\n1,2,1,2,\n"),
+            "episodes have different lengths",
+        ),
+        (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,two,3\n0,1,1,2,\n"), "line 2, column x1: expected a number"),
+        (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,nan,3\n0,1,1,2,\n"), "states: non-finite value"),
+        (lambda p: _csv(p, GOOD_CSV_HEAD + "0,0,1,2,3\n"), "at least two rows"),
+        (lambda p: _csv(p, ""), "the csv is empty"),
+        (lambda p: (p / "t.txt").write_text("x") and p / "t.txt", "unknown data format '.txt'"),
+        (lambda p: p / "absent.npz", "data file not found"),
+        (lambda p: (p / "bad.npz").write_bytes(b"not a zip") and p / "bad.npz", "not a readable .npz"),
+        (lambda p: _npz(p, states=np.array([None, 1.0], dtype=object), inputs=np.zeros(1)), "object arrays"),
+    ],
+)
 def test_bad_data_files_name_the_problem(tmp_path, make, match):
     with pytest.raises(DataError, match=match):
         read_trajectories(make(tmp_path))
@@ -202,13 +230,16 @@ def test_unexciting_data_are_refused():
         learn_model(traj)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"episodes": 0}, "episodes: expected a positive integer"),
-    ({"steps": 2.5}, "steps: expected a positive integer"),
-    ({"control": "cauchy"}, "control: expected one of uniform, gaussian"),
-    ({"control_scale": -1.0}, "control_scale: expected a nonnegative"),
-    ({"x0_range": [0.1, -1, 0, 0]}, "x0_range: expected nonnegative"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"episodes": 0}, "episodes: expected a positive integer"),
+        ({"steps": 2.5}, "steps: expected a positive integer"),
+        ({"control": "cauchy"}, "control: expected one of uniform, gaussian"),
+        ({"control_scale": -1.0}, "control_scale: expected a nonnegative"),
+        ({"x0_range": [0.1, -1, 0, 0]}, "x0_range: expected nonnegative"),
+    ],
+)
 def test_bad_simulation_options(kwargs, match):
     with pytest.raises(DataError, match=match):
         cartpole_episodes(**{"episodes": 2, **kwargs})
@@ -255,14 +286,17 @@ def test_cli_learn_without_data_needs_a_simulator(tmp_path, case, cli):
     assert "names no simulator" in result.stderr and "--data" in result.stderr
 
 
-@pytest.mark.parametrize("args, match", [
-    (["--data", "DATA", "--episodes", "5"], "--episodes is for the simulator"),
-    (["--data", "MISSING"], "data file not found"),
-    (["--episodes", "0"], "episodes: expected a positive integer"),
-    (["--bootstrap", "0"], "bootstrap: expected a positive integer"),
-    (["--x0-range", "1,2"], "--x0-range: expected one nonnegative number or 4"),
-    (["--template", "MISSING"], "spec file not found"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--data", "DATA", "--episodes", "5"], "--episodes is for the simulator"),
+        (["--data", "MISSING"], "data file not found"),
+        (["--episodes", "0"], "episodes: expected a positive integer"),
+        (["--bootstrap", "0"], "bootstrap: expected a positive integer"),
+        (["--x0-range", "1,2"], "--x0-range: expected one nonnegative number or 4"),
+        (["--template", "MISSING"], "spec file not found"),
+    ],
+)
 def test_cli_learn_bad_input_exits_2(tmp_path, make_case, cli, args, match):
     case = make_case(tmp_path, spec={"simulator": "cartpole"})
     data = tmp_path / "traj.npz"

@@ -34,8 +34,15 @@ def test_continuous_spec_certifies_exactly_like_its_c2d(tmp_path, make_case, cli
     dt = 0.02
     cont = make_case(
         tmp_path / "c",
-        spec={"plant": {"A": A.tolist(), "B": B.ravel().tolist(), "B_w": B_w.ravel().tolist(),
-                        "continuous": True, "dt": dt}},
+        spec={
+            "plant": {
+                "A": A.tolist(),
+                "B": B.ravel().tolist(),
+                "B_w": B_w.ravel().tolist(),
+                "continuous": True,
+                "dt": dt,
+            }
+        },
     )
     sysd = control.c2d(control.ss(A, np.hstack([B, B_w]), np.eye(4), np.zeros((4, 2))), dt, method="zoh")
     Ad, Bd = np.asarray(sysd.A), np.asarray(sysd.B)

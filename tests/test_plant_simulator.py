@@ -73,16 +73,18 @@ def test_cli_attack_and_montecarlo_run_the_user_simulator(user_case, cli):
 
 def test_learn_without_data_runs_the_spec_simulator(tmp_path, user_case, cli):
     out = tmp_path / "learned.yaml"
-    result = cli("learn", "--template", user_case, "--episodes", 30, "--bootstrap", 5, "--x0-range", "0.05",
-                 "-o", out, "--json")
+    result = cli(
+        "learn", "--template", user_case, "--episodes", 30, "--bootstrap", 5, "--x0-range", "0.05", "-o", out, "--json"
+    )
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
     assert doc["source"].startswith("simulator ") and doc["source"].endswith("model.py:step")
     traj = simulator_episodes(load_spec(user_case), 30, x0_range=0.05)
     np.testing.assert_array_equal(np.array(doc["A0"]), learn_model(traj, bootstrap=5).A0)
     # The episodes are the simulator's: each transition is one cart-pole step.
-    np.testing.assert_allclose(traj.states[:, 1:], cartpole_step(traj.states[:, :-1], traj.inputs[..., 0]),
-                               rtol=0, atol=0)
+    np.testing.assert_allclose(
+        traj.states[:, 1:], cartpole_step(traj.states[:, :-1], traj.inputs[..., 0]), rtol=0, atol=0
+    )
 
 
 def test_certify_never_imports_the_simulator(tmp_path, make_case, cli):

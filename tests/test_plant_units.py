@@ -58,8 +58,9 @@ def test_per_state_units_certify_like_the_single_scale(tmp_path, make_case, cli)
 
 
 def test_limits_are_in_each_components_unit(tmp_path, make_case):
-    spec = load_spec(make_case(tmp_path, spec={"units": {"x": {"theta": "deg", "eta": "cm"}},
-                                               "limits": {"x": {"eta": 30}}}))
+    spec = load_spec(
+        make_case(tmp_path, spec={"units": {"x": {"theta": "deg", "eta": "cm"}}, "limits": {"x": {"eta": 30}}})
+    )
     assert spec.problem.limits.x[2] == pytest.approx(50 * math.pi / 180, rel=1e-15)
     assert spec.problem.limits.x[0] == pytest.approx(0.30, rel=1e-15)
     # States not listed keep the single scale's unit (units.scale of the base case).

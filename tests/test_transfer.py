@@ -11,8 +11,15 @@ def example_plant():
     rng = np.random.default_rng(7)
     A = rng.normal(size=(3, 3))
     A *= 0.8 / np.abs(np.linalg.eigvals(A)).max()
-    return make_plant(A, rng.normal(size=(3, 1)), B_w=rng.normal(size=(3, 2)), D_w=rng.normal(size=(3, 2)),
-                      B_d=np.eye(3), C_a=np.eye(3), Gamma=0.01 * np.ones((3, 3)))
+    return make_plant(
+        A,
+        rng.normal(size=(3, 1)),
+        B_w=rng.normal(size=(3, 2)),
+        D_w=rng.normal(size=(3, 2)),
+        B_d=np.eye(3),
+        C_a=np.eye(3),
+        Gamma=0.01 * np.ones((3, 3)),
+    )
 
 
 def test_impulse_response_matches_python_control():

@@ -70,8 +70,10 @@ def main() -> None:
     with torch.no_grad():
         err = np.abs(net(torch.from_numpy(x / BOX)).numpy() - x @ K.T).max()
     torch.save({k: v.detach().clone() for k, v in net.state_dict().items()}, args.out)
-    print(f"K = {np.array2string(K, precision=4)}; max |pi(x) - K x| over the box {err:.4f} m/s^2; "
-          f"{args.steps} steps in {time.perf_counter() - started:.1f} s -> {args.out}")
+    print(
+        f"K = {np.array2string(K, precision=4)}; max |pi(x) - K x| over the box {err:.4f} m/s^2; "
+        f"{args.steps} steps in {time.perf_counter() - started:.1f} s -> {args.out}"
+    )
 
 
 if __name__ == "__main__":

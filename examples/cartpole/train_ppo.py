@@ -141,8 +141,12 @@ def main(argv=None) -> int:
     ap.add_argument("--timesteps", type=int, default=None, help="override total_timesteps")
     ap.add_argument("--seed", type=int, default=None, help="override seed")
     ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT)
-    ap.add_argument("--activation", choices=["ReLU", "Tanh"], default=None,
-                    help="hidden activation (default: the config's; Tanh is SB3's own default)")
+    ap.add_argument(
+        "--activation",
+        choices=["ReLU", "Tanh"],
+        default=None,
+        help="hidden activation (default: the config's; Tanh is SB3's own default)",
+    )
     ap.add_argument("--prefix", default="cartpole", help="output file names start with this")
     ap.add_argument("--config-out", type=Path, default=None, help="write the effective config here")
     args = ap.parse_args(argv)

@@ -44,9 +44,7 @@ def _derivative(x: np.ndarray, delta: np.ndarray) -> np.ndarray:
     alpha_r = -(v_y - LR * e_psi_dot) / V_X
     f_f = F_MAX * np.tanh(CF * alpha_f / F_MAX)
     f_r = F_MAX * np.tanh(CR * alpha_r / F_MAX)
-    return np.stack(
-        [e_y_dot, (2 * f_f + 2 * f_r) / M, e_psi_dot, (2 * LF * f_f - 2 * LR * f_r) / IZ], axis=1
-    )
+    return np.stack([e_y_dot, (2 * f_f + 2 * f_r) / M, e_psi_dot, (2 * LF * f_f - 2 * LR * f_r) / IZ], axis=1)
 
 
 def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:

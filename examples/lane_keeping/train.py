@@ -89,8 +89,10 @@ def main() -> None:
     with torch.no_grad():
         err = np.abs(net(torch.from_numpy(check / BOX)).numpy() - check @ K.T).max()
     torch.save({k: v.detach().clone() for k, v in net.state_dict().items()}, args.out_dir / "policy.pt")
-    print(f"K = {np.array2string(K, precision=4)}; last loss {loss:.2e}; max |pi(x) - K x| over the box "
-          f"{err:.4f} rad; {time.perf_counter() - started:.1f} s -> {args.out_dir}")
+    print(
+        f"K = {np.array2string(K, precision=4)}; last loss {loss:.2e}; max |pi(x) - K x| over the box "
+        f"{err:.4f} rad; {time.perf_counter() - started:.1f} s -> {args.out_dir}"
+    )
 
 
 if __name__ == "__main__":

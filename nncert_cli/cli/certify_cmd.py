@@ -28,8 +28,9 @@ from nncert_cli.methods import METHODS
 @click.command(name="certify")
 @spec_argument
 @w_option
-@click.option("--xlim", type=LimitsType(single=True), default=None,
-              help="Limit on the watched component, in the spec's units.")
+@click.option(
+    "--xlim", type=LimitsType(single=True), default=None, help="Limit on the watched component, in the spec's units."
+)
 @click.option(
     "--method",
     type=click.Choice(list(METHODS)),

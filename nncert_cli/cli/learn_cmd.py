@@ -32,28 +32,74 @@ SHOWN = {"steps": "horizon"}  # parameter -> its option, where they differ
 
 
 @click.command(name="learn")
-@click.option("--episodes", "-N", type=int, default=EPISODES, show_default=True,
-              help="Episodes of the template's simulator (`simulator:`, the shipped cart-pole by default).")
-@click.option("--horizon", "steps", cls=AliasedOption, hidden_aliases=("--steps", "-T"), type=int, default=STEPS,
-              show_default=True, help="Steps per episode (the horizon of each simulated trajectory).")
-@click.option("--control", type=click.Choice(CONTROLS), default="uniform", show_default=True,
-              help="Distribution of the random force.")
-@click.option("--control-scale", type=float, default=CONTROL_SCALE, show_default=True,
-              help="Random force in N: uniform in [-F, F], or the standard deviation (gaussian).")
-@click.option("--x0-range", default=None,
-              help="Initial states uniform in [-r, r]: one number or one per state (comma-separated); default "
-                   + ",".join(f"{v:g}" for v in np.broadcast_to(X0_RANGE, 4))
-                   + " for the cart-pole, else the template's initial box (0 without one).")
+@click.option(
+    "--episodes",
+    "-N",
+    type=int,
+    default=EPISODES,
+    show_default=True,
+    help="Episodes of the template's simulator (`simulator:`, the shipped cart-pole by default).",
+)
+@click.option(
+    "--horizon",
+    "steps",
+    cls=AliasedOption,
+    hidden_aliases=("--steps", "-T"),
+    type=int,
+    default=STEPS,
+    show_default=True,
+    help="Steps per episode (the horizon of each simulated trajectory).",
+)
+@click.option(
+    "--control",
+    type=click.Choice(CONTROLS),
+    default="uniform",
+    show_default=True,
+    help="Distribution of the random force.",
+)
+@click.option(
+    "--control-scale",
+    type=float,
+    default=CONTROL_SCALE,
+    show_default=True,
+    help="Random force in N: uniform in [-F, F], or the standard deviation (gaussian).",
+)
+@click.option(
+    "--x0-range",
+    default=None,
+    help="Initial states uniform in [-r, r]: one number or one per state (comma-separated); default "
+    + ",".join(f"{v:g}" for v in np.broadcast_to(X0_RANGE, 4))
+    + " for the cart-pole, else the template's initial box (0 without one).",
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the simulation and of the bootstrap.")
-@click.option("--bootstrap", "-B", type=int, default=BOOTSTRAP, show_default=True,
-              help="Bootstrap resamples of the episodes for Gamma.")
-@click.option("--data", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Your trajectories instead of the simulator: .npz with states (N, T+1, n) and inputs (N, T, m), "
-                   "or .csv with columns episode,t,x0..x{n-1},u0..u{m-1}.")
-@click.option("--template", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Spec to take the limits, attack, policy and units from (default: the shipped cart-pole).")
-@click.option("--output", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="The learned spec to write (YAML).")
+@click.option(
+    "--bootstrap",
+    "-B",
+    type=int,
+    default=BOOTSTRAP,
+    show_default=True,
+    help="Bootstrap resamples of the episodes for Gamma.",
+)
+@click.option(
+    "--data",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Your trajectories instead of the simulator: .npz with states (N, T+1, n) and inputs (N, T, m), "
+    "or .csv with columns episode,t,x0..x{n-1},u0..u{m-1}.",
+)
+@click.option(
+    "--template",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Spec to take the limits, attack, policy and units from (default: the shipped cart-pole).",
+)
+@click.option(
+    "--output",
+    "-o",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The learned spec to write (YAML).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document (a summary) on stdout, nothing else.")
 @click.pass_context
 def command(ctx, episodes, steps, control, control_scale, x0_range, seed, bootstrap, data, template, output, as_json):
@@ -63,16 +109,25 @@ def command(ctx, episodes, steps, control, control_scale, x0_range, seed, bootst
     every other command (`nncert bisect OUT.yaml`). Exit code 0, or 2 on bad input.
     """
     if data is not None:
-        given = [f"--{SHOWN.get(name, name).replace('_', '-')}" for name in SIMULATION_OPTIONS
-                 if ctx.get_parameter_source(name) is not ParameterSource.DEFAULT]
+        given = [
+            f"--{SHOWN.get(name, name).replace('_', '-')}"
+            for name in SIMULATION_OPTIONS
+            if ctx.get_parameter_source(name) is not ParameterSource.DEFAULT
+        ]
         if given:
             raise NNCertError(f"{given[0]} is for the simulator: with --data the file fixes the episodes")
         traj = read_trajectories(data)
     else:
         source = load_spec(template if template is not None else default_spec_path())
-        traj = simulator_episodes(source, episodes, steps, control=control, control_scale=control_scale,
-                                  x0_range=None if x0_range is None else _ranges(x0_range, source.plant.n),
-                                  seed=seed)
+        traj = simulator_episodes(
+            source,
+            episodes,
+            steps,
+            control=control,
+            control_scale=control_scale,
+            x0_range=None if x0_range is None else _ranges(x0_range, source.plant.n),
+            seed=seed,
+        )
     with status(f"learn: least squares and {bootstrap} bootstrap resamples"):
         model = learn_model(traj, bootstrap=bootstrap, seed=seed)
     doc = write_learned_spec(model, output, template)

@@ -49,9 +49,7 @@ class NNCertGroup(click.Group):
         except Exception as exc:  # a bug of ours: still one line, with a way to see more
             if os.environ.get("NNCERT_DEBUG"):
                 raise
-            click.echo(
-                f"Error: internal error ({type(exc).__name__}: {exc}); set NNCERT_DEBUG=1 for details", err=True
-            )
+            click.echo(f"Error: internal error ({type(exc).__name__}: {exc}); set NNCERT_DEBUG=1 for details", err=True)
             sys.exit(EXIT_INTERNAL)
 
     def _argument_message(self, ctx, exc: ArgumentError) -> str:

@@ -39,8 +39,9 @@ def plot_states(spec: Spec, text: str | None) -> tuple[int, int]:
     if len(parts) != 2:
         raise ArgumentError("plot_states", f"expected two states separated by a comma, got {text!r}")
     found = [
-        parse_target(p, sizes=signal_sizes(spec.plant), names=spec.state_names, default_signal="x",
-                     argument="plot_states")
+        parse_target(
+            p, sizes=signal_sizes(spec.plant), names=spec.state_names, default_signal="x", argument="plot_states"
+        )
         for p in parts
     ]
     if any(signal != "x" for signal, _ in found):

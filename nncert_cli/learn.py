@@ -37,7 +37,7 @@ import yaml
 from nncert_cli import cartpole
 from nncert_cli import spec as spec_module
 from nncert_cli.errors import DataError
-from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.spec import TOP_KEYS, default_spec_path, load_spec
 from nncert_cli.transfer import spectral_radius
 from nncert_cli.types import Matrix, Vector
 
@@ -494,22 +494,7 @@ def learned_spec_dict(
         doc["simulator"] = f"{policy_path_for(Path(file), out_dir)}:{function}"
     doc["data"] = data_summary(model, template)
     # Order as in docs/spec.md, so the file reads like a hand-written spec.
-    order = (
-        "nncert",
-        "name",
-        "units",
-        "plant",
-        "uncertainty",
-        "limits",
-        "attack",
-        "initial",
-        "watch",
-        "simulator",
-        "policy",
-        "certify",
-        "data",
-    )
-    return {k: doc[k] for k in order if k in doc}
+    return {k: doc[k] for k in TOP_KEYS if k in doc}
 
 
 def write_learned_spec(

@@ -35,7 +35,8 @@ from nncert_cli.units import Unit, parse_unit
 
 SCHEMA = 1
 SIGNALS = ("x", "y", "u")
-_TOP = {
+# The top-level keys, in the order of docs/spec.md (a written spec follows it).
+TOP_KEYS = (
     "nncert",
     "name",
     "units",
@@ -43,13 +44,13 @@ _TOP = {
     "uncertainty",
     "limits",
     "attack",
+    "initial",
     "watch",
+    "simulator",
     "policy",
     "certify",
-    "simulator",
     "data",
-    "initial",
-}
+)
 _MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
 _PLANT = {"state_names", "continuous", "dt", *_MATRICES}
 _POLICY = {"file", "activation", "input", "output", "K_d"}
@@ -241,7 +242,7 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
     network: the policy in memory (its layers and, where known, activations) instead of
     `policy.file` (which is then optional, and not read); the spec's policy input/output maps
     and `activation` apply to it as to a file."""
-    _mapping("spec", raw, _TOP, required={"plant"} if network is not None else {"plant", "policy"})
+    _mapping("spec", raw, set(TOP_KEYS), required={"plant"} if network is not None else {"plant", "policy"})
     version = raw.get("nncert", SCHEMA)
     if isinstance(version, bool) or version != SCHEMA:
         raise SpecError(f"nncert: unsupported spec format version {version!r} (this nncert reads {SCHEMA})")

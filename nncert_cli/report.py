@@ -137,7 +137,9 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
     }
     extras = dict(cert.extras)
     if "y_inf" in extras:  # Lemma 1's measurement radius, like every y quantity, in spec units
-        extras["y_inf"] = extras["y_inf"] / spec.scale
+        # (with per-component units it is one radius over components of different units: left
+        # in plant coordinates)
+        extras["y_inf"] = extras["y_inf"] / spec.scale if spec.uniform_units else extras["y_inf"]
     if cert.claims and not cert.sound:
         extras["claim"] = cert.status
     doc.update(extras)
@@ -149,7 +151,7 @@ def named_reason(reason: str, spec: Spec) -> str:
     """'x[2] bound exceeds its limit' -> 'x[2] (theta) bound exceeds its limit'."""
     match = re.match(r"^x\[(\d+)\]", reason)
     if match and int(match[1]) < len(spec.state_names) and spec.state_names[int(match[1])] != f"x{match[1]}":
-        return f"x[{match[1]}] ({spec.state_names[int(match[1])]}){reason[match.end():]}"
+        return f"x[{match[1]}] ({spec.state_names[int(match[1])]}){reason[match.end() :]}"
     return reason
 
 

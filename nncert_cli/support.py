@@ -19,11 +19,11 @@ from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepar
 from nncert_cli.initial import FreeResponse, free_response
 from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem
 from nncert_cli.transfer import (
+    ADD_UP,
+    ERR_SELF,
     LoopResponse,
     TailBoundError,
     closed_loop_matrix,
-    ADD_UP,
-    ERR_SELF,
     gamma,
     loop_response,
     outward,
@@ -72,7 +72,9 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
         resp = loop_response(plant, K)
-        free = None if setup.x0_dev is None else free_response(resp.A_cl, resp.C_all, *setup.x0_dev, dA=resp.dA, dC=resp.dC)
+        free = None
+        if setup.x0_dev is not None:
+            free = free_response(resp.A_cl, resp.C_all, *setup.x0_dev, dA=resp.dA, dC=resp.dC)
     except TailBoundError as exc:
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
 

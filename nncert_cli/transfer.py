@@ -24,24 +24,31 @@ is carried beside the streamed sums (standard analysis, u = 2^-53, gamma_k = k u
 |fl(M N) - M N| <= gamma_k |M| |N| for inner dimension k):
   * the inputs A_cl = fl(A + B K C), B_all, C_all, D are rounded: dA, dB, dC, dD bound that
     error elementwise, so the certificate speaks of the exact real matrices of the loop;
-  * the stored powers P^_j ~ A^j carry F_j >= |P^_j - A^j|:
-        F_j = F_(j-1) |A^| + gamma_n |P^_(j-1)| |A^| + (|P^_(j-1)| + F_(j-1)) dA,
-    likewise A_block = fl(P^_(BLOCK-1) A^) (F_block) and the running A^T (E_T);
-  * X^ ~ A^T B_all carries E_X (E_X = dB at T = 0); a block's terms fl(P^_j X^) err in total by
-    at most gamma_n Psum |X^| + Fsum |X^| + (Psum + Fsum) E_X =: e (Psum = sum_j |P^_j|,
-    Fsum = sum_j F_j), the rows of C_all by at most |C| 3 e (two products), and
-    | |a| - |b| | <= |a - b| carries e to the sums of absolute values; after X^ <- fl(A_block X^),
-    E_X <- gamma_n |A_block| |X^| + F_block |X^| + (|A_block| + F_block) E_X;
+  * the stored powers P^_j ~ A^j carry F_j >= |P^_j - A^j|. The recursion
+    F_j = F_(j-1) |A^| + ... would grow like rho(|A^|)^j (hopeless for a non-normal A_cl), so it is
+    unrolled: P^_j - A^j = sum_(i<=j) L_i A^(j-i), |L_i| <= gamma_n |P^_(i-1)||A^| + |P^_(i-1)| dA,
+    and each entry is <= f_j = sum_i ||L_i||_inf max|A^(j-i)| (max|A^k| <= max|P^_k| + f_k), so
+    F_j = f_j R with R the pattern where any power of A_cl can be nonzero; likewise A_block;
+  * the block level is unrolled the same way with aT[q] >= ||A^(q BLOCK)||_inf: the running A^T
+    errs by at most e_T = sum_(i<k) aT[k-1-i] max|lT_i| (lT_i the error made by block i's product,
+    gamma_n |A_block||A^T| + F_block |A^T|), and X^ ~ A^T B_all, column c, by at most
+    e_X[c] = aT[k] max|dB[:, c]| + sum_(i<k) aT[k-1-i] max|lX_i[:, c]|;
+  * a block's terms fl(P^_j X^) err in total by at most
+    gamma_n Psum |X^| + Fsum |X^| + (Psum + Fsum) E_X (Psum = sum_j |P^_j|, Fsum = sum_j F_j,
+    E_X = e_X on X's pattern), the rows of C_all by at most |C| 3 times that (two products), and
+    | |a| - |b| | <= |a - b| carries this to the sums of absolute values;
   * adding up N nonnegative terms errs by at most gamma_N of the sum (N = T/BLOCK + BLOCK here);
   * the rows of C_all whose matrix was rounded (C_a + D_au K C) add dC sum_t |A^t B_all|;
-  * the tail uses P_up = |A^_T| + E_T >= |A^T| and S_up >= sum_{s<T} |A^s B_all| exactly; the
+  * the tail uses P_up = |A^_T| + e_T R >= |A^T| and S_up >= sum_{s<T} |A^s B_all| exactly; the
     linear solve is not trusted: Z = (I - P_up)^-1 P_up S_up is solved, inflated, and accepted only
     if (I - P_up) Z >= P_up S_up and (I - P_up) z > 0 for a z > 0 are checked with a margin for
     the check's own rounding. z > 0 with P_up z < z proves rho(P_up) < 1 (Collatz-Wielandt), so
     (I - P_up)^-1 = sum_k P_up^k >= 0 and Z >= (I - P_up)^-1 P_up S_up.
 The bound arithmetic is itself in float, but every term is nonnegative, so a final factor
 (1 + 2^-40) on each error bound (and 2 gamma where a product of bounds is rounded) covers its own
-rounding, and (1 + 4u) the few additions of a sum and its error bound. On a well-conditioned loop the added error is ~1e-13 relative, far below ROUND_REL.
+rounding, and (1 + 4u) the few additions of a sum and its error bound. The norm-based steps make
+the bound pessimistic: on the shipped cart-pole loop (T = 4096) it adds ~5e-10 relative to x_bar;
+on strongly non-normal loops it can exceed the sums (sound, but loose).
 `impulse()` carries the same bound for its step-by-step powers (`impulse_error`), so the
 methods that sum H[t] themselves (support.py, residual.py) add it too.
 """

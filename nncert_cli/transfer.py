@@ -193,11 +193,6 @@ class LoopResponse:
         return self.impulse()
 
     @cached_property
-    def H_err(self) -> Matrix:
-        """Bound of sum_t |H[t] - H_exact[t]| for H (all outputs); see impulse_error."""
-        return self.impulse_error()[1]
-
-    @cached_property
     def _measurement(self) -> tuple[np.ndarray, Matrix]:
         return self.impulse_error("y")
 

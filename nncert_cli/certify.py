@@ -16,7 +16,7 @@ from nncert_cli.bounds import crown
 from nncert_cli.equilibrium import Equilibrium, find_equilibrium
 from nncert_cli.initial import FreeResponse, active, free_response
 from nncert_cli.policy import Policy
-from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
+from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers, first_violation
 from nncert_cli.transfer import (
     LoopResponse,
     TailBoundError,
@@ -130,10 +130,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
     a_ref = np.zeros(plant.na)
     responses = ResponseCache(problem)
 
-    def result(status: str, reason: str, k: int, **kw) -> Certificate:
-        return Certificate(
-            method="alg1", status=status, reason=reason, w_inf=problem.w_inf, iterations=k, equilibrium=eq, **kw
-        )
+    result = answers("alg1", problem, eq)
 
     last = None
     for k in range(1, problem.max_iter + 1):
@@ -143,9 +140,6 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
                 INCONCLUSIVE,
                 no_stabilising_k(setup),
                 k,
-                x_bar=_nan(plant.n),
-                y_bar=_nan(plant.p),
-                u_bar=_nan(plant.m),
                 K=setup.K_d,
                 rho=setup.rho_d,
             )
@@ -157,9 +151,6 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
                 INCONCLUSIVE,
                 f"tail bound could not be established ({exc})",
                 k,
-                x_bar=_nan(plant.n),
-                y_bar=_nan(plant.p),
-                u_bar=_nan(plant.m),
                 K=net.K,
                 rho=spectral_radius(closed_loop_matrix(plant, net.K)),
             )
@@ -228,7 +219,3 @@ def verdict(problem: Problem, last: dict, parts: tuple, invariant: bool, success
     if invariant:
         return CERTIFIED, success
     return None
-
-
-def _nan(n: int) -> Vector:
-    return np.full(n, np.nan)

@@ -123,7 +123,9 @@ def method_entry(found, spec: Spec) -> dict:
         signal, index = spec.watch
         entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal, index)
         entry["iterations"] = cert.iterations
+        # Methods with a gain kind (Lemma 1) say whether their claim is a proof.
+        extras = {**cert.extras, "sound": cert.sound} if "gamma_kind" in cert.extras else cert.extras
         for key in ("gamma_kind", "sound", "gamma_pi"):
-            if key in cert.extras:
-                entry[key] = cert.extras[key]
+            if key in extras:
+                entry[key] = extras[key]
     return entry

@@ -15,7 +15,7 @@ import numpy as np
 
 from nncert_cli.bounds import jacobian_bounds
 from nncert_cli.certify import Setup, no_stabilising_k, prepare
-from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, first_violation
+from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers, first_violation
 from nncert_cli.transfer import TailBoundError, loop_response, outward
 from nncert_cli.types import Matrix
 
@@ -45,21 +45,9 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
     setup = setup or prepare(problem)
     eq = setup.equilibrium
     K0 = setup.K_d
-    extras = {"gamma_kind": gamma, "sound": gamma == "certified"}
-    nan = dict(x_bar=np.full(plant.n, np.nan), y_bar=np.full(plant.p, np.nan), u_bar=np.full(plant.m, np.nan))
-
-    def result(status, reason, k, **kw):
-        fields = {**nan, "K": K0, "rho": setup.rho_d, **kw}
-        return Certificate(
-            method="lemma1",
-            status=status,
-            reason=reason,
-            w_inf=problem.w_inf,
-            iterations=k,
-            equilibrium=eq,
-            extras={**extras, **fields.pop("extras", {})},
-            **fields,
-        )
+    result = answers(
+        "lemma1", problem, eq, sound=gamma == "certified", K=K0, rho=setup.rho_d, extras={"gamma_kind": gamma}
+    )
 
     if not problem.policy.is_lipschitz:
         return result(INCONCLUSIVE, "policy not Lipschitz", 0)

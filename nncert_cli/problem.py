@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -85,11 +86,7 @@ class Certificate:
     a_bar: Vector | None = None
     horizon: int | None = None
     extras: dict = field(default_factory=dict)
-
-    @property
-    def sound(self) -> bool:
-        """False for a method whose claim is not a proof (Lemma 1 with a sampled gain)."""
-        return bool(self.extras.get("sound", True))
+    sound: bool = True  # False for a method whose claim is not a proof (Lemma 1, sampled gain)
 
     @property
     def claims(self) -> bool:
@@ -116,3 +113,32 @@ def first_violation(limits: Limits, x_bar: Vector, y_bar: Vector, u_bar: Vector)
                 return f"{name}[{i}] bound exceeds its limit by {100.0 * (b / lim - 1.0):.3g}%"
             return f"{name}[{i}] bound exceeds its limit ({b:.4g} against {lim:g})"
     return None
+
+
+def answers(
+    method: str, problem: Problem, equilibrium: Equilibrium, *, sound: bool = True, **defaults
+) -> Callable[..., Certificate]:
+    """result(status, reason, iterations, **fields) -> Certificate, for one run of `method`.
+
+    Fields a result does not give are `defaults` (K, rho, extras), else NaN bounds: no bound
+    holds. `extras` given to a result are merged over the default ones.
+    """
+    plant = problem.plant
+    nan = {"x_bar": np.full(plant.n, np.nan), "y_bar": np.full(plant.p, np.nan), "u_bar": np.full(plant.m, np.nan)}
+    base_extras = defaults.pop("extras", {})
+
+    def result(status: str, reason: str, iterations: int, **fields) -> Certificate:
+        extras = {**base_extras, **fields.pop("extras", {})}
+        return Certificate(
+            method=method,
+            status=status,
+            reason=reason,
+            w_inf=problem.w_inf,
+            iterations=iterations,
+            equilibrium=equilibrium,
+            sound=sound,
+            extras=extras,
+            **{**nan, **defaults, **fields},
+        )
+
+    return result

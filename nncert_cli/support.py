@@ -17,7 +17,7 @@ import numpy as np
 from nncert_cli.bounds import SupportSet, crown_over
 from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.initial import FreeResponse, free_response
-from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem
+from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem, answers
 from nncert_cli.transfer import (
     LoopResponse,
     TailBoundError,
@@ -49,13 +49,7 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
     setup = setup or prepare(problem)
     eq = setup.equilibrium
     K = setup.K_d if K is None else K
-    nan = dict(x_bar=np.full(plant.n, np.nan), y_bar=np.full(plant.p, np.nan), u_bar=np.full(plant.m, np.nan))
-
-    def result(status, reason, k, **kw):
-        fields = {**nan, "K": K, "rho": spectral_radius(closed_loop_matrix(plant, K)), **kw}
-        return Certificate(
-            method="support", status=status, reason=reason, w_inf=problem.w_inf, iterations=k, equilibrium=eq, **fields
-        )
+    result = answers("support", problem, eq, K=K, rho=spectral_radius(closed_loop_matrix(plant, K)))
 
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
         return result(INCONCLUSIVE, no_stabilising_k(setup), 0)

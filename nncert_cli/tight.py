@@ -23,7 +23,7 @@ import numpy as np
 
 from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.initial import free_response
-from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem
+from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
@@ -142,21 +142,11 @@ def tight_certificate(
         K = setup.K_d
         if fit and spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
             K, _ = fit_gain(problem, setup, K)
-    nan = dict(x_bar=np.full(plant.n, np.nan), y_bar=np.full(plant.p, np.nan), u_bar=np.full(plant.m, np.nan))
     tiles = 0
+    answer = answers("tight", problem, eq, K=K, rho=spectral_radius(closed_loop_matrix(plant, K)))
 
     def result(status, reason, k, **kw):
-        fields = {**nan, "K": K, "rho": spectral_radius(closed_loop_matrix(plant, K)), **kw}
-        return Certificate(
-            method="tight",
-            status=status,
-            reason=reason,
-            w_inf=problem.w_inf,
-            iterations=k,
-            equilibrium=eq,
-            extras={"tiles": tiles},
-            **fields,
-        )
+        return answer(status, reason, k, extras={"tiles": tiles}, **kw)  # the tiles spent so far
 
     if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
         return result(INCONCLUSIVE, no_stabilising_k(setup), 0)

@@ -65,7 +65,7 @@ class NNCertGroup(click.Group):
 @click.group(cls=NNCertGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="nncert")
 def main() -> None:
-    """Certify a ReLU control policy in a linear feedback loop under persistent l-inf attack."""
+    """Certify a neural-network control policy in a linear feedback loop under persistent l-inf attack."""
 
 
 for _module in (certify_cmd, bisect_cmd, attack_cmd, montecarlo_cmd, learn_cmd, batch_cmd):

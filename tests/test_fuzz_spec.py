@@ -177,6 +177,8 @@ def mutated_specs(draw):
             parent[leaf]  # the path may have been cut by an earlier edit
         except (KeyError, IndexError, TypeError):
             continue
+        if not isinstance(parent, (dict, list)):  # an earlier edit replaced it by a scalar (a str indexes)
+            continue
         if edit == "leaf":
             parent[leaf] = draw(scalars)
         elif edit == "replace":

@@ -53,6 +53,8 @@ def edited(draw):
             parent[path[-1]]
         except (KeyError, IndexError, TypeError):
             continue
+        if not isinstance(parent, (dict, list)):  # an earlier edit replaced it by a scalar (a str indexes)
+            continue
         parent[path[-1]] = draw(scalars if draw(st.booleans()) else structures)
     if isinstance(spec.get("plant"), dict) and draw(st.booleans()):  # a continuous-time reading too
         spec["plant"]["continuous"], spec["plant"]["dt"] = True, draw(st.sampled_from([0.02, 1e300, -1, 0, "x"]))

@@ -43,8 +43,10 @@ class _Loop:
         self.problem, self.setup, self.K = problem, setup, K
         self.resp = loop_response(plant, K)
         # The start anywhere in the initial set: its free response joins every bound.
-        self.free = None if setup.x0_dev is None else free_response(
-            self.resp.A_cl, self.resp.C_all, *setup.x0_dev, dA=self.resp.dA, dC=self.resp.dC
+        self.free = (
+            None
+            if setup.x0_dev is None
+            else free_response(self.resp.A_cl, self.resp.C_all, *setup.x0_dev, dA=self.resp.dA, dC=self.resp.dC)
         )
         self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K, free=self.free)
         eq = setup.equilibrium

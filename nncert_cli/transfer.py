@@ -285,9 +285,7 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     dC = np.zeros_like(C_all)
     dC[n + plant.p :] = g_in * (np.abs(plant.C_a) + np.abs(plant.D_au) @ absK @ np.abs(plant.C))
     dD = np.zeros_like(D)
-    dD[out_slices["a"], in_slices["w"]] = g_in * (
-        np.abs(plant.D_au) @ absK @ np.abs(plant.D_w) + np.abs(plant.D_aw)
-    )
+    dD[out_slices["a"], in_slices["w"]] = g_in * (np.abs(plant.D_au) @ absK @ np.abs(plant.D_w) + np.abs(plant.D_aw))
     g = gamma(max(n, 1))
     absA = np.abs(A_cl)
     absA_up = absA + dA  # >= |A| of the exact loop matrix
@@ -413,7 +411,7 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
             E_X = MX * e_X  # >= |X - A^T B_all exact|
             Err += (g * (P_sum @ absX) + F_sum @ absX + PF_sum @ E_X) * ERR_SELF
             absAT = np.abs(A_T)
-            lX.append(((g * (absAb @ absX) + F_block @ absX)).max(axis=0, initial=0.0) * ERR_SELF)
+            lX.append((g * (absAb @ absX) + F_block @ absX).max(axis=0, initial=0.0) * ERR_SELF)
             lT.append(float((g * (absAb @ absAT) + F_block @ absAT).max(initial=0.0)) * ERR_SELF)
             X = A_block @ X
             A_T = A_block @ A_T

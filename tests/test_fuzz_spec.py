@@ -22,25 +22,14 @@ from hypothesis import strategies as st
 
 from nncert_cli.errors import NNCertError
 from nncert_cli.policy_io import read_layers
-from nncert_cli.spec import Spec, load_spec, spec_from_dict
+from nncert_cli.spec import TOP_KEYS, Spec, load_spec, spec_from_dict
 
 FUZZ = settings(max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 
 # Names the loader knows, at any level, so random mappings often reach deep checks.
 KEYS = sorted(
     {
-        "nncert",
-        "name",
-        "units",
-        "plant",
-        "uncertainty",
-        "limits",
-        "attack",
-        "watch",
-        "policy",
-        "certify",
-        "simulator",
-        "data",
+        *TOP_KEYS,
         "scale",
         "state_names",
         "A",

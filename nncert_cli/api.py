@@ -117,29 +117,60 @@ _MODULE_ACTIVATIONS = {"ReLU": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Id
 
 
 def _module_network(module, nn) -> PolicyFile:
+    """nn.Sequential(Linear, activation, ..., Linear), a BatchNorm1d in eval mode allowed directly
+    before or after a Linear (folded into it with its rounding bounded: policy_io._fold_groups)."""
+    from nncert_cli.policy_io import _fold_groups
+
     children = list(module.children()) if isinstance(module, nn.Sequential) else [module]
-    layers, activations, expect_linear = [], [], True
+    groups: list[list[tuple[str, dict]]] = [[]]
+    activations, eps, expect_linear = [], [], True
     for k, child in enumerate(children):
         kind = type(child).__name__
         if isinstance(child, nn.Linear) and expect_linear:
             W = _array(f"policy[{k}].weight", child.weight)
             b = _array(f"policy[{k}].bias", child.bias) if child.bias is not None else np.zeros(W.shape[0])
-            layers.append((W, b))
+            groups[-1].append((str(k), {"weight": W, "bias": b}))
             expect_linear = False
+        elif isinstance(child, nn.BatchNorm1d):
+            groups[-1].append((str(k), _batchnorm_entry(k, child)))
+            eps.append(float(child.eps))
         elif not expect_linear and (kind in _MODULE_ACTIVATIONS or isinstance(child, nn.LeakyReLU)):
             leaky = isinstance(child, nn.LeakyReLU)
             name = f"leaky_relu({child.negative_slope})" if leaky else _MODULE_ACTIVATIONS[kind]
             activations.append(_activation(f"policy[{k}]", name))
+            groups.append([])
             expect_linear = True
         else:
             want = "Linear" if expect_linear else "an activation (ReLU, Tanh, Sigmoid, LeakyReLU, Identity)"
             raise PolicyError(
                 f"policy[{k}]: expected {want}, got {kind} "
-                "(nncert reads nn.Sequential(Linear, activation, ..., Linear))"
+                "(nncert reads nn.Sequential(Linear, activation, ..., Linear), BatchNorm1d beside a Linear)"
             )
-    if not layers or expect_linear:
+    if expect_linear:
         raise PolicyError("policy: expected nn.Sequential(Linear, activation, ..., Linear), ending with a Linear layer")
-    return PolicyFile(tuple(_checked(layers, "policy")), tuple(activations), kind="torch module")
+    layers, coef, bn = _fold_groups(groups, Path("policy"), eps or None)
+    return PolicyFile(
+        tuple(_checked(layers, "policy")), tuple(activations), kind="torch module", coefficient_error=coef, batchnorm=bn
+    )
+
+
+def _batchnorm_entry(k: int, child) -> dict:
+    """A BatchNorm1d's eval-mode statistics; one in training mode normalises by its batch."""
+    if child.training:
+        raise PolicyError(f"policy[{k}]: BatchNorm1d in training mode normalises by the batch: call model.eval() first")
+    if child.running_mean is None or child.running_var is None:
+        raise PolicyError(
+            f"policy[{k}]: BatchNorm1d without running statistics (track_running_stats=False) "
+            "normalises by the batch: not a policy of one observation"
+        )
+    entry = {
+        "running_mean": _array(f"policy[{k}].running_mean", child.running_mean),
+        "running_var": _array(f"policy[{k}].running_var", child.running_var),
+    }
+    if child.weight is not None:
+        entry["weight"] = _array(f"policy[{k}].weight", child.weight)
+        entry["bias"] = _array(f"policy[{k}].bias", child.bias)
+    return entry
 
 
 def _activation(field: str, name: str):

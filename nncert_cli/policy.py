@@ -19,9 +19,23 @@ import numpy as np
 
 from nncert_cli.activations import RELU, Activation, parse_activation
 from nncert_cli.errors import PolicyError
+from nncert_cli.policy_fold import U, Inexact
 from nncert_cli.types import Matrix, Vector
 
 Layer = tuple[Matrix, Vector]  # (W, b) of one affine layer; an activation follows all but the last
+
+
+def _check_coefficient_error(layers, coef) -> None:
+    if coef is None:
+        return
+    if len(coef) != len(layers):
+        raise PolicyError(f"coefficient errors for {len(coef)} layers, the network has {len(layers)}")
+    for (W, _), (rel, bias) in zip(layers, coef):
+        bias = np.asarray(bias)
+        if not (0.0 <= rel < 0.01) or bias.shape != (W.shape[0],) or not np.all(bias >= 0):
+            raise PolicyError("coefficient errors must be small nonnegative bounds, one bias bound per output")
+        if not np.all(np.isfinite(bias)):
+            raise PolicyError("coefficient errors must be finite")
 
 
 @dataclass(frozen=True)
@@ -33,6 +47,9 @@ class Network:
 
     layers: tuple[Layer, ...]
     activations: tuple[Activation, ...]
+    # Per layer (rel, bias): how far the float64 coefficients may be from the exact network's
+    # (policy_fold.py: a BatchNorm or a normalisation folded in); None: every layer is exact.
+    coefficient_error: tuple[Inexact, ...] | None = None
 
     def __post_init__(self):
         if len(self.activations) != len(self.layers) - 1:
@@ -40,6 +57,7 @@ class Network:
                 f"a network of {len(self.layers)} layers needs {len(self.layers) - 1} hidden activations, "
                 f"got {len(self.activations)}"
             )
+        _check_coefficient_error(self.layers, self.coefficient_error)
 
     @property
     def n_in(self) -> int:
@@ -65,13 +83,23 @@ class Network:
         the bias). An activation maps an error e on its input to lipschitz * e, plus its own
         evaluation error (activations.py: zero for relu and identity, an ulp of a z for
         leaky_relu, the libm allowance for tanh and sigmoid). `mag` bounds each computed value.
+
+        With coefficient errors (rel, bias) the bound is on the distance to the exact network:
+        |W_x h_x + b_x - W h| <= |W| |h_x - h| + rel |W| |h_x| + bias, one term more per layer;
+        `mag` then bounds the exact network's values as well.
         """
         eps = np.finfo(np.float64).eps
         mag = np.atleast_2d(np.asarray(magnitude, dtype=np.float64))
         err = np.zeros_like(mag)
+        coef = self.coefficient_error
         for k, (W, b) in enumerate(self.layers):
-            exact = mag @ np.abs(W).T + np.abs(b)
-            err = err @ np.abs(W).T + (W.shape[1] + 2) * eps * exact
+            absW = np.abs(W)
+            exact = mag @ absW.T + np.abs(b)
+            new = err @ absW.T + (W.shape[1] + 2) * eps * exact
+            if coef is not None:
+                rel, bias = coef[k]
+                new = new + rel * (mag @ absW.T) + bias
+            err = new
             mag = exact + err
             if k < len(self.activations):
                 act = self.activations[k]
@@ -146,9 +174,12 @@ class Policy:
     clip_hi: Vector | None = None
     quantiser: Quantiser | None = None
     offset: Vector | None = field(default=None)
+    # Per layer (rel, bias): Network.coefficient_error (a BatchNorm, a normalisation or a shift
+    # folded in by float arithmetic); None: the layers are the exact network.
+    coefficient_error: tuple[Inexact, ...] | None = None
 
     def __post_init__(self):
-        Network(self.layers, self.activations)  # validates one activation per hidden layer
+        Network(self.layers, self.activations, self.coefficient_error)  # one activation per hidden layer
         _ = self.clip_range  # raises PolicyError when the saturation misses the quantiser's levels
 
     @property
@@ -185,6 +216,7 @@ class Policy:
         """
         layers = list(self.layers)
         activations = list(self.activations)
+        coef = None if self.coefficient_error is None else list(self.coefficient_error)
         rng = self.clip_range
         if rng is not None:
             lo, hi = rng
@@ -193,10 +225,18 @@ class Policy:
             layers[-1] = (np.vstack([W, W]), np.concatenate([b - lo, b - hi]))
             layers.append((np.hstack([eye, -eye]), lo.copy()))
             activations.append(RELU)
+            if coef is not None:  # b - lo and b - hi: one rounding each, on top of b's own error
+                rel, bias = coef[-1]
+                shifted = np.concatenate([bias, bias]) + 2.0 * U * np.abs(layers[-2][1])
+                coef[-1] = (rel, shifted)
+                coef.append((0.0, np.zeros(self.n_out)))
         if self.offset is not None:
             W, b = layers[-1]
             layers[-1] = (W, b + self.offset)
-        return Network(tuple(layers), tuple(activations))
+            if coef is not None:
+                rel, bias = coef[-1]
+                coef[-1] = (rel, bias + 2.0 * U * np.abs(layers[-1][1]))
+        return Network(tuple(layers), tuple(activations), None if coef is None else tuple(coef))
 
     @property
     def relaxable_layers(self) -> tuple[Layer, ...]:
@@ -256,7 +296,17 @@ class Policy:
         (W1, b1), *rest = self.layers
         u_star = self(y_star)
         base = np.zeros(self.n_out) if self.offset is None else self.offset
-        return replace(self, layers=((W1, b1 + W1 @ y_star), *rest), offset=base - u_star)
+        if not np.any(y_star):  # b1 + W1 0 = b1 exactly
+            return replace(self, offset=base - u_star)
+        b_new = b1 + W1 @ y_star
+        # b1 + W1 y* is a sum of p + 1 terms: its rounding, and W1's own error times |y*|, go
+        # into the first layer's bias error (the shifted network must equal pi(y* + e) - u*).
+        coef = list(self.coefficient_error or [(0.0, np.zeros(len(b))) for _, b in self.layers])
+        rel, bias = coef[0]
+        term = np.abs(W1) @ np.abs(y_star)
+        p = W1.shape[1]
+        coef[0] = (rel, (bias + 2.0 * (p + 2) * U * (term + np.abs(b1)) + rel * term) * (1.0 + 8.0 * U))
+        return replace(self, layers=((W1, b_new), *rest), offset=base - u_star, coefficient_error=tuple(coef))
 
     @cached_property
     def _torch_parts(self):
@@ -298,23 +348,44 @@ def make_policy(
     output_scale: Vector | float | None = None,
     clip: tuple[Vector, Vector] | None = None,
     quantiser: Quantiser | None = None,
+    coefficient_error: tuple[Inexact, ...] | list | None = None,
 ) -> Policy:
     """Fold the input map v_in = (y - input_offset) * input_scale and the output scale into the net.
 
     activation: one activation for every hidden layer, or a list with one per hidden layer (names
     as activations.parse_activation reads them, or Activation objects).
+    coefficient_error: per layer (rel, bias), how far the layers may be from the exact network
+    (policy_fold.py); the folds here add their own rounding to it.
+
+    A scale folded into exact layers is one rounding per coefficient, which the float-error
+    bound's factor of two over the standard model already covers (so exact layers stay exact,
+    and their results are unchanged). An input offset is a sum of p + 1 terms, and folds into
+    layers that already carry an error are accounted for explicitly.
     """
     layers = [(np.array(W, dtype=np.float64), np.array(b, dtype=np.float64)) for W, b in layers]
     activations = hidden_activations(activation, len(layers) - 1)
+    coef = None if coefficient_error is None else [(float(r), np.asarray(e, np.float64)) for r, e in coefficient_error]
     W1, b1 = layers[0]
     p = W1.shape[1]
-    scale = np.ones(p) if input_scale is None else np.asarray(input_scale, dtype=np.float64)
-    offset = np.zeros(p) if input_offset is None else np.asarray(input_offset, dtype=np.float64)
-    layers[0] = (W1 * scale, b1 - W1 @ (scale * offset))
+    if input_offset is not None and np.any(input_offset) and coef is None:
+        coef = [(0.0, np.zeros(len(b))) for _, b in layers]
+    if input_scale is not None or input_offset is not None:
+        scale = np.ones(p) if input_scale is None else np.asarray(input_scale, dtype=np.float64)
+        offset = np.zeros(p) if input_offset is None else np.asarray(input_offset, dtype=np.float64)
+        layers[0] = (W1 * scale, b1 - W1 @ (scale * offset))
+        if coef is not None:
+            # W1 s: one rounding; W1 (s o): p + 1 terms, with o's own product s o.
+            rel, bias = coef[0]
+            term = np.abs(W1) @ np.abs(scale * offset)
+            e = 2.0 * (p + 3) * U * (term + np.abs(b1)) + rel * term + bias
+            coef[0] = ((rel + U) * (1.0 + 4.0 * U), e * (1.0 + 8.0 * U))
     if output_scale is not None:
         s = np.broadcast_to(np.asarray(output_scale, dtype=np.float64), (layers[-1][0].shape[0],))
         WL, bL = layers[-1]
         layers[-1] = (WL * s[:, None], bL * s)
+        if coef is not None:
+            rel, bias = coef[-1]
+            coef[-1] = ((rel + U) * (1.0 + 4.0 * U), (np.abs(s) * bias + 2.0 * U * np.abs(bL * s)) * (1.0 + 8.0 * U))
     lo = hi = None
     if clip is not None:
         m = layers[-1][0].shape[0]
@@ -322,7 +393,14 @@ def make_policy(
         hi = np.broadcast_to(np.asarray(clip[1], dtype=np.float64), (m,)).copy()
         if np.any(lo >= hi) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             raise PolicyError("policy.output.clip: expected finite [lo, hi] with lo < hi")
-    return Policy(layers=tuple(layers), activations=activations, clip_lo=lo, clip_hi=hi, quantiser=quantiser)
+    return Policy(
+        layers=tuple(layers),
+        activations=activations,
+        clip_lo=lo,
+        clip_hi=hi,
+        quantiser=quantiser,
+        coefficient_error=None if coef is None else tuple(coef),
+    )
 
 
 def hidden_activations(activation, n_hidden: int) -> tuple[Activation, ...]:

@@ -14,6 +14,7 @@ from pathlib import Path
 from nncert_cli.activations import Activation
 from nncert_cli.errors import PolicyError
 from nncert_cli.policy import Layer
+from nncert_cli.policy_fold import Inexact
 from nncert_cli.types import Vector
 
 
@@ -26,12 +27,17 @@ class PolicyFile:
     clip: (lo, hi) the file's own saturation of the network output (an SB3 PPO policy clips its
         mean action to the action space), or None.
     kind: a short description for messages ('torch state dict', 'SB3 PPO zip', ...).
+    coefficient_error: per layer (rel, bias), how far the float64 layers may be from the exact
+        network the file describes (policy_fold.py: a BatchNorm or a rescaling folded in), or
+        None when every layer is read exactly.
     """
 
     layers: tuple[Layer, ...]
     activations: tuple[Activation, ...] | None
     clip: tuple[Vector, Vector] | None = None
     kind: str = "torch state dict"
+    coefficient_error: tuple[Inexact, ...] | None = None
+    batchnorm: tuple[str, ...] = ()  # the BatchNorm layers folded in, by name (for messages)
 
     @property
     def n_hidden(self) -> int:

@@ -30,12 +30,17 @@ from nncert_cli.policy import Layer
 from nncert_cli.policy_file import PolicyFile, check_chain
 
 _SEQ = re.compile(r"^(?P<prefix>(?:.*\.)?)(?P<index>\d+)$")  # a module name ending in a Sequential index
-_SAFETENSORS_DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16}
+# safetensors dtypes nncert reads (little-endian); BF16 is the top half of a float32.
+_SAFETENSORS_DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "F16": np.dtype("<f2"), "BF16": np.dtype("<u2")}
 MAX_HEADER = 100_000_000  # bytes of a safetensors JSON header: far above any policy's
 
 
-def read_policy(path: Path, *, n_in: int, n_out: int) -> PolicyFile:
-    """The network in the policy file at `path`, checked to map n_in inputs to n_out outputs."""
+def read_policy(path: Path, *, n_in: int, n_out: int, batchnorm_eps: float | list[float] | None = None) -> PolicyFile:
+    """The network in the policy file at `path`, checked to map n_in inputs to n_out outputs.
+
+    batchnorm_eps: the eps of the file's BatchNorm layers (one number, or one per BatchNorm
+    layer in order), which a state dict does not record; refused when the file has none.
+    """
     path = Path(path)
     require_file(path, "policy file", PolicyError)
     if path.stat().st_size == 0:
@@ -46,9 +51,12 @@ def read_policy(path: Path, *, n_in: int, n_out: int) -> PolicyFile:
 
         result = read_onnx(path)
     elif suffix == ".safetensors":
-        result = PolicyFile(tuple(_module_layers(_safetensors(path), path, n_in, n_out, ordered=False)), None)
+        modules = _modules(_safetensors(path), path)
+        result = _state_dict_file(modules, path, n_in, n_out, batchnorm_eps, ordered=False)
     else:
-        result = _read_torch_or_zip(path, n_in, n_out)
+        result = _read_torch_or_zip(path, n_in, n_out, batchnorm_eps)
+    if batchnorm_eps is not None and not result.batchnorm:
+        raise PolicyError(f"policy.batchnorm_eps: {path.name} has no BatchNorm layers (remove the key)")
     check_chain(result.layers, path, n_in, n_out)
     return result
 
@@ -58,7 +66,7 @@ def read_layers(path: Path, *, n_in: int, n_out: int) -> list[Layer]:
     return list(read_policy(path, n_in=n_in, n_out=n_out).layers)
 
 
-def _read_torch_or_zip(path: Path, n_in: int, n_out: int) -> PolicyFile:
+def _read_torch_or_zip(path: Path, n_in: int, n_out: int, batchnorm_eps=None) -> PolicyFile:
     try:
         if zipfile.is_zipfile(path):
             with zipfile.ZipFile(path) as zf:
@@ -75,7 +83,12 @@ def _read_torch_or_zip(path: Path, n_in: int, n_out: int) -> PolicyFile:
     except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError) as exc:
         raise PolicyError(f"{path}: corrupt zip archive ({exc})") from None
     state = _torch_load(path, path.read_bytes())
-    return PolicyFile(tuple(_module_layers(state, path, n_in, n_out, ordered=True)), None)
+    return _state_dict_file(_modules(state, path), path, n_in, n_out, batchnorm_eps, ordered=True)
+
+
+def _state_dict_file(modules, path: Path, n_in: int, n_out: int, batchnorm_eps, *, ordered: bool) -> PolicyFile:
+    layers, coef, bn = _module_layers(modules, path, n_in, n_out, ordered=ordered, batchnorm_eps=batchnorm_eps)
+    return PolicyFile(tuple(layers), None, coefficient_error=coef, batchnorm=bn)
 
 
 def _torch_load(path: Path, raw: bytes) -> dict[str, np.ndarray]:
@@ -146,7 +159,7 @@ def _safetensors(path: Path) -> dict[str, np.ndarray]:
             raise PolicyError(f"{path}: malformed safetensors header entry {key!r:.60}")
         dtype = info["dtype"]
         if dtype not in _SAFETENSORS_DTYPES:
-            raise PolicyError(f"{path}: tensor {key!r:.60} has dtype {str(dtype):.12}, expected F64, F32 or F16")
+            raise PolicyError(f"{path}: tensor {key!r:.60} has dtype {str(dtype):.12}, expected F64, F32, F16 or BF16")
         shape, offsets = info["shape"], info["data_offsets"]
         if not (isinstance(shape, list) and all(isinstance(d, int) and d >= 0 for d in shape)):
             raise PolicyError(f"{path}: tensor {key!r:.60} has a malformed shape in the header")
@@ -157,16 +170,30 @@ def _safetensors(path: Path) -> dict[str, np.ndarray]:
             raise PolicyError(
                 f"{path}: tensor {key!r:.60} claims {need} bytes at offsets {offsets}, outside the file's {data_len}"
             )
-    from safetensors import SafetensorError
-    from safetensors.numpy import load
+    entries = sorted((info["data_offsets"], key) for key, info in header.items() if key != "__metadata__")
+    if not entries:
+        raise PolicyError(f"{path}: malformed safetensors file (it holds no tensors)")
+    end = 0
+    for (lo, hi), key in entries:  # the format's rule: the tensors tile the data buffer
+        if lo != end:
+            raise PolicyError(f"{path}: malformed safetensors file (tensor {key!r:.60} overlaps or leaves a gap)")
+        end = hi
+    if end != data_len:
+        raise PolicyError(f"{path}: malformed safetensors file (data after the last tensor)")
+    data = memoryview(raw)[8 + size :]
+    out = {}
+    for key, info in header.items():  # the header's order
+        if key == "__metadata__":
+            continue
+        lo, hi = info["data_offsets"]
+        values = np.frombuffer(data[lo:hi], dtype=_SAFETENSORS_DTYPES[info["dtype"]])
+        if info["dtype"] == "BF16":  # exactly the float32 with these top 16 bits
+            values = (values.astype(np.uint32) << 16).view(np.float32)
+        out[key] = values.astype(np.float64).reshape(info["shape"])
+    return out
 
-    try:
-        tensors = load(raw)
-    except (SafetensorError, ValueError, TypeError, OverflowError) as exc:
-        raise PolicyError(f"{path}: malformed safetensors file ({str(exc)[:80]})") from None
-    if not tensors:
-        raise PolicyError(f"{path}: the safetensors file holds no tensors")
-    return {k: np.asarray(v, dtype=np.float64) for k, v in tensors.items()}
+
+_KINDS = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
 
 
 def _modules(state: dict[str, np.ndarray], path: Path) -> dict[str, dict[str, np.ndarray]]:
@@ -176,28 +203,39 @@ def _modules(state: dict[str, np.ndarray], path: Path) -> dict[str, dict[str, np
     modules: dict[str, dict[str, np.ndarray]] = {}
     for key, tensor in state.items():
         name, _, kind = key.rpartition(".")
-        if kind not in ("weight", "bias") or (not name and not kind):
+        if kind not in _KINDS or (not name and not kind):
             raise PolicyError(
                 f"{path}: unexpected tensor {key!r} (expected the weight and bias of Linear layers, "
-                "e.g. '0.weight' / '0.bias' or 'fc1.weight' / 'fc1.bias')"
+                "e.g. '0.weight' / '0.bias' or 'fc1.weight' / 'fc1.bias', and BatchNorm1d statistics)"
             )
         modules.setdefault(name, {})[kind] = tensor
     return modules
+
+
+def _is_batchnorm(entry: dict) -> bool:
+    """A BatchNorm's tensors: running statistics, and a 1-D weight if any (a Linear's is 2-D)."""
+    stats = "running_mean" in entry or "running_var" in entry or "num_batches_tracked" in entry
+    return stats and ("weight" not in entry or np.ndim(entry["weight"]) == 1)
 
 
 def sequential_layers(state: dict[str, np.ndarray], path: Path) -> list[Layer]:
     """Linear layers of an nn.Sequential, from keys like '0.weight', '2.bias' (any common prefix):
     each two consecutive Linear layers must have exactly one module (the activation) between."""
     modules = _modules(state, path)
-    for name in modules:
+    for name, entry in modules.items():
         if _SEQ.match(name) is None:
             raise PolicyError(
                 f"{path}: unexpected tensor {name + '.weight'!r} (expected '<index>.weight' of Linear layers)"
             )
-    return _sequential(modules, path)
+        if _is_batchnorm(entry):
+            raise PolicyError(f"{path}: unexpected BatchNorm layer '{name}' in this network (not read here)")
+    layers, _, _ = _sequential(modules, path, None)
+    return layers
 
 
-def _sequential(modules: dict[str, dict], path: Path) -> list[Layer]:
+def _sequential(modules: dict[str, dict], path: Path, batchnorm_eps):
+    """The layers of an nn.Sequential (see _fold_groups), from the gaps between its indices:
+    a gap of 2 between two modules with parameters is one parameterless module (the activation)."""
     by_index, prefixes = {}, set()
     for name, entry in modules.items():
         match = _SEQ.match(name)
@@ -206,24 +244,124 @@ def _sequential(modules: dict[str, dict], path: Path) -> list[Layer]:
     if len(prefixes) > 1:
         raise PolicyError(f"{path}: tensors come from more than one module ({', '.join(sorted(prefixes))})")
     indices = sorted(by_index)
+    groups: list[list[tuple[str, dict]]] = [[by_index[indices[0]]]]
     for a, b in zip(indices, indices[1:]):
-        if b - a != 2:
+        if b - a == 1:
+            groups[-1].append(by_index[b])
+        elif b - a == 2:
+            groups.append([by_index[b]])
+        else:
             raise PolicyError(
                 f"{path}: layers {a} and {b} are not separated by exactly one activation "
                 "(expected nn.Sequential(Linear, activation, Linear, ...))"
             )
-    return [to_layer(by_index[i][1], by_index[i][0], path) for i in indices]
+    return _fold_groups(groups, path, batchnorm_eps)
 
 
-def _module_layers(state: dict[str, np.ndarray], path: Path, n_in: int, n_out: int, *, ordered: bool) -> list[Layer]:
-    """The Linear layers of a state dict in the order they apply (see the module doc).
+def _fold_groups(groups: list[list[tuple[str, dict]]], path: Path, batchnorm_eps):
+    """One affine layer per group of adjacent modules (one Linear, BatchNorm layers directly
+    before or after it), folded by policy_fold with its rounding bounded; an activation between
+    groups. Returns (layers, coefficient errors or None when nothing was folded, BatchNorm names)."""
+    from nncert_cli.policy_fold import after, before, exact
+
+    bn_names = [name for group in groups for name, entry in group if _is_batchnorm(entry)]
+    eps = _batchnorm_eps(bn_names, path, batchnorm_eps)
+    layers, errors = [], []
+    for group in groups:
+        linear = [k for k, (_, entry) in enumerate(group) if not _is_batchnorm(entry)]
+        names = ", ".join(name for name, _ in group)
+        if len(linear) > 1:
+            a, b = (_SEQ.match(group[k][0])["index"] for k in linear[:2])
+            raise PolicyError(
+                f"{path}: layers {a} and {b} are not separated by exactly one activation "
+                "(expected nn.Sequential(Linear, activation, Linear, ...))"
+            )
+        if len(linear) != 1:
+            what = "no Linear layer" if not linear else "two Linear layers"
+            raise PolicyError(
+                f"{path}: modules {names} apply with no activation between them and hold {what} "
+                "(expected nn.Sequential(Linear, activation, Linear, ...), a BatchNorm1d beside a Linear)"
+            )
+        k = linear[0]
+        name, entry = group[k]
+        layer = to_layer(entry, name, path)
+        err = exact(layer)
+        for bn_name, bn_entry in reversed(group[:k]):  # applied before the Linear: into its columns
+            layer, err = before(_batchnorm(bn_entry, bn_name, path, eps[bn_name], layer[0].shape[1]), layer, err)
+        for bn_name, bn_entry in group[k + 1 :]:  # after it: into its rows
+            layer, err = after(layer, err, _batchnorm(bn_entry, bn_name, path, eps[bn_name], layer[0].shape[0]))
+        layers.append(layer)
+        errors.append(err)
+    return layers, (tuple(errors) if bn_names else None), tuple(bn_names)
+
+
+def _batchnorm_eps(names: list[str], path: Path, given) -> dict[str, float]:
+    """The eps of each BatchNorm layer: a state dict does not record it, the spec must say."""
+    if not names:
+        return {}
+    if given is None:
+        raise PolicyError(
+            f"policy.batchnorm_eps: {path.name} has BatchNorm layers ({', '.join(names)}), whose eps a "
+            "state dict does not record: add `batchnorm_eps: 1.0e-5` under `policy:` (torch's default; "
+            "give the eps the modules were built with, or a list with one per BatchNorm layer)"
+        )
+    values = given if isinstance(given, (list, tuple)) else [given] * len(names)
+    if len(values) != len(names):
+        raise PolicyError(
+            f"policy.batchnorm_eps: {path.name} has {len(names)} BatchNorm layers, the list gives {len(values)}"
+        )
+    out = {}
+    for name, v in zip(names, values):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+            raise PolicyError(f"policy.batchnorm_eps: expected a number >= 0 for '{name}', got {v!r:.40}")
+        out[name] = float(v)
+    return out
+
+
+def _batchnorm(entry: dict, name: str, path: Path, eps: float, width: int):
+    """A BatchNorm1d's eval-mode map from its state-dict tensors (affine or not)."""
+    from nncert_cli.policy_fold import batch_norm
+
+    if "running_mean" not in entry or "running_var" not in entry:
+        raise PolicyError(
+            f"{path}: BatchNorm layer '{name}' without running_mean and running_var "
+            "(built with track_running_stats=False: its output depends on the batch, not a policy)"
+        )
+    if ("weight" in entry) != ("bias" in entry):
+        raise PolicyError(f"{path}: BatchNorm layer '{name}' has a weight without a bias or a bias without a weight")
+    parts = {
+        k: np.asarray(entry[k], np.float64) for k in ("running_mean", "running_var", "weight", "bias") if k in entry
+    }
+    for k, v in parts.items():
+        if v.shape != (width,):
+            raise PolicyError(
+                f"{path}: '{name}.{k}' has shape {tuple(v.shape)}, expected ({width},) to match its Linear"
+            )
+        if not np.all(np.isfinite(v)):
+            raise PolicyError(f"{path}: BatchNorm layer '{name}' has NaN or infinite entries")
+    try:
+        return batch_norm(parts["running_mean"], parts["running_var"], eps, parts.get("weight"), parts.get("bias"))
+    except PolicyError as exc:
+        raise PolicyError(f"{path}: BatchNorm layer '{name}': {exc}") from None
+
+
+def _module_layers(
+    modules: dict[str, dict[str, np.ndarray]], path: Path, n_in: int, n_out: int, *, ordered: bool, batchnorm_eps=None
+):
+    """The Linear layers of a state dict in the order they apply (see the module doc), with
+    BatchNorm layers folded in: (layers, coefficient errors or None, BatchNorm names).
 
     ordered: the container kept the registration order (torch); a safetensors file does not.
     """
-    modules = _modules(state, path)
     if all(_SEQ.match(name) for name in modules):
-        return _sequential(modules, path)
+        return _sequential(modules, path, batchnorm_eps)
     names = list(modules)
+    for name in names:
+        if _is_batchnorm(modules[name]):
+            raise PolicyError(
+                f"{path}: BatchNorm layer '{name}' in a module whose forward() is not recorded: it may apply "
+                "before or after the activation; save the state dict of an nn.Sequential (keys 0, 1, 2, ...)"
+            )
     layers = {name: to_layer(modules[name], name, path) for name in names}
     if ordered:
         order = names
@@ -232,7 +370,7 @@ def _module_layers(state: dict[str, np.ndarray], path: Path, n_in: int, n_out: i
                 f"{path}: the Linear layers, in the order saved, do not chain from {n_in} inputs to {n_out} "
                 f"outputs: {_listing(modules)}"
             )
-        return [layers[n] for n in order]
+        return [layers[n] for n in order], None, ()
     orders = _chain_orders(layers, n_in, n_out)
     if not orders:
         raise PolicyError(
@@ -244,7 +382,7 @@ def _module_layers(state: dict[str, np.ndarray], path: Path, n_in: int, n_out: i
             f"{path}: the file does not record the order of its layers and their shapes allow more than one "
             f"({_listing(modules)}): name them 0, 2, 4, ... as nn.Sequential does, or save a torch state dict"
         )
-    return [layers[n] for n in orders[0]]
+    return [layers[n] for n in orders[0]], None, ()
 
 
 def _chains(layers: list[Layer], n_in: int, n_out: int) -> bool:
@@ -279,16 +417,22 @@ def _listing(modules: dict[str, dict[str, np.ndarray]], limit: int = 12) -> str:
 
 
 def to_layer(entry: dict, name: str, path: Path) -> Layer:
-    """(W, b) float64 from a module's 'weight' (out x in) and 'bias' (out,) arrays."""
-    if "weight" not in entry or "bias" not in entry:
-        missing = "weight" if "weight" not in entry else "bias"
-        raise PolicyError(f"{path}: layer '{name}' has no {missing} tensor")
+    """(W, b) float64 from a module's 'weight' (out x in) and 'bias' (out,) arrays. A Linear built
+    with bias=False saves no bias: its map is W x exactly, so b = 0."""
+    if "weight" not in entry:
+        raise PolicyError(f"{path}: layer '{name}' has no weight tensor")
+    extra = sorted(set(entry) - {"weight", "bias"})
+    if extra:
+        raise PolicyError(
+            f"{path}: unexpected tensor '{name}.{extra[0]}' (a Linear layer holds a weight and a bias only)"
+        )
     W = np.asarray(entry["weight"], dtype=np.float64)
-    b = np.asarray(entry["bias"], dtype=np.float64)
     if W.ndim != 2:
         raise PolicyError(
-            f"{path}: '{name}.weight' has shape {tuple(W.shape)}, expected a 2-D Linear weight (not a Linear layer)"
+            f"{path}: '{name}.weight' has shape {tuple(W.shape)}, expected a 2-D Linear weight (not a Linear layer; "
+            "a normalisation layer without running statistics, such as LayerNorm, is not read)"
         )
+    b = np.asarray(entry["bias"], dtype=np.float64) if "bias" in entry else np.zeros(W.shape[0])
     if b.shape != (W.shape[0],):
         raise PolicyError(
             f"{path}: '{name}.bias' has shape {tuple(b.shape)}, expected ({W.shape[0]},) to match '{name}.weight'"

@@ -53,7 +53,7 @@ TOP_KEYS = (
 )
 _MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
 _PLANT = {"state_names", "continuous", "dt", *_MATRICES}
-_POLICY = {"file", "activation", "input", "output", "K_d"}
+_POLICY = {"file", "activation", "batchnorm_eps", "vec_normalize", "input", "output", "K_d"}
 SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
 _SIMULATOR = re.compile(
     r"^(?:(?P<file>[^:]+\.py)|(?P<module>[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*))"
@@ -514,9 +514,12 @@ def _simulator(raw, base_dir: Path) -> str | None:
 
 
 def _policy(raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | None = None) -> Policy:
+    bn_eps = _batchnorm_eps(raw.get("batchnorm_eps"))
     if network is None:
-        read = read_policy(policy_file, n_in=plant.p, n_out=plant.m)
+        read = read_policy(policy_file, n_in=plant.p, n_out=plant.m, batchnorm_eps=bn_eps)
     else:  # in memory (the front door): the same checks as a file's
+        if bn_eps is not None:
+            raise SpecError("policy.batchnorm_eps: an in-memory module records its own BatchNorm eps (remove the key)")
         check_chain(network.layers, policy_file, plant.p, plant.m)
         read = network
     activations = _activations(raw.get("activation"), read, policy_file)
@@ -545,7 +548,17 @@ def _policy(raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | No
         output_scale=out_scale,
         clip=clip,
         quantiser=quantiser,
+        coefficient_error=read.coefficient_error,
     )
+
+
+def _batchnorm_eps(raw) -> float | list[float] | None:
+    """policy.batchnorm_eps: one number for every BatchNorm layer, or a list with one each."""
+    if raw is None:
+        return None
+    if isinstance(raw, list):
+        return [_nonneg(f"policy.batchnorm_eps[{i}]", v) for i, v in enumerate(raw)]
+    return _nonneg("policy.batchnorm_eps", raw)
 
 
 _ACTIVATION_HINT = "relu, tanh, sigmoid, leaky_relu(<slope>) or identity, or a list with one per hidden layer"

@@ -387,7 +387,7 @@ def _truncated(path: Path) -> None:
 policy_case("truncated torch file", _truncated, "not a readable torch file")
 state_dict_case("extra tensor", edited({"0.running_mean": torch.zeros(8)}), "unexpected tensor '0.running_mean'")
 state_dict_case("extra named tensor", OrderedDict(relu_policy(), log_std=torch.zeros(1)), "unexpected tensor 'log_std'")
-state_dict_case("missing bias", edited({"2.bias": None}), "layer '2' has no bias tensor")
+state_dict_case("bias without weight", edited({"2.weight": None}), "layer '2' has no weight tensor")
 state_dict_case("missing weight", edited({"0.weight": None}), "layer '0' has no weight tensor")
 state_dict_case(
     "wrong inner shapes", edited({"2.weight": torch.zeros(1, 5)}), "layer 1 takes 5 inputs but layer 0 gives 8"
@@ -398,7 +398,7 @@ state_dict_case("NaN weight", edited({"0.weight": torch.full((8, 4), float("nan"
 state_dict_case(
     "BatchNorm layer",
     sequential(torch.nn.Linear(4, 8), torch.nn.BatchNorm1d(8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
-    "unexpected tensor '1.running_mean'",
+    "policy.batchnorm_eps: case_policy.pt has BatchNorm layers (1), whose eps a state dict does not record",
 )
 state_dict_case(
     "LayerNorm layer",
@@ -533,7 +533,7 @@ file_case(
     "safetensors integer tensor",
     "p.safetensors",
     _st_with(_st_entry(dtype="I64")),
-    "has dtype I64, expected F64, F32 or F16",
+    "has dtype I64, expected F64, F32, F16 or BF16",
 )
 file_case("safetensors bool tensor", "p.safetensors", _st_with(_st_entry(dtype="BOOL")), "has dtype BOOL")
 file_case(

@@ -19,7 +19,7 @@ import numpy as np
 
 from nncert_cli.activations import RELU, Activation, parse_activation
 from nncert_cli.errors import PolicyError
-from nncert_cli.policy_fold import U, Inexact
+from nncert_cli.policy_fold import Inexact, U
 from nncert_cli.types import Matrix, Vector
 
 Layer = tuple[Matrix, Vector]  # (W, b) of one affine layer; an activation follows all but the last

@@ -264,6 +264,10 @@ def _fold_groups(groups: list[list[tuple[str, dict]]], path: Path, batchnorm_eps
     groups. Returns (layers, coefficient errors or None when nothing was folded, BatchNorm names)."""
     from nncert_cli.policy_fold import after, before, exact
 
+    for group in groups:  # a module that is neither says why first (a 1-D weight: LayerNorm, ...)
+        for name, entry in group:
+            if not _is_batchnorm(entry):
+                to_layer(entry, name, path)
     bn_names = [name for group in groups for name, entry in group if _is_batchnorm(entry)]
     eps = _batchnorm_eps(bn_names, path, batchnorm_eps)
     layers, errors = [], []

@@ -91,9 +91,17 @@ def normalise(mean: Vector, var: Vector, eps: float) -> Affine:
 def rescale(low: Vector, high: Vector) -> Affine:
     """SB3's unscale_action, a in [-1, 1] -> low + (a + 1) (high - low) / 2, as s a + t with
     s = (high - low) / 2 and t = low + s (one rounding each: high - low, and the sum)."""
+    from fractions import Fraction
+
     low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     s = (high - low) / 2.0
     t = low + s
+    # Exact when the roundings were (the usual [-1, 1], [-2, 2], [0, 1] boxes): checked in rationals.
+    if all(
+        2 * Fraction(si) == Fraction(hi) - Fraction(lo) and Fraction(ti) == Fraction(lo) + Fraction(si)
+        for lo, hi, si, ti in zip(low, high, s, t)
+    ):
+        return Affine(s, t)
     return Affine(s, t, 2.0 * U, 2.0 * U * (np.abs(low) + np.abs(s)) * _SAFE)
 
 

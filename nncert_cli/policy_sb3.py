@@ -7,12 +7,15 @@ class is named inside a pickle, which is read as opcodes (pickletools), never ru
 `predict(obs, deterministic=True)` computes, per policy class:
 
   ActorCriticPolicy (PPO, A2C):  clip(action_net(policy_net(obs)), low, high)  (the mean action)
+    with gSDE and squash_output: low + (high - low) (tanh(action_net(policy_net(obs))) + 1) / 2
   SACPolicy:                     low + (high - low) (tanh(mu(latent_pi(obs))) + 1) / 2
+    with gSDE: mu is followed by Hardtanh(-clip_mean, clip_mean) before the tanh
   TD3Policy (TD3, DDPG):         low + (high - low) (mu(obs) + 1) / 2, mu ending in tanh
 
-Each becomes a PolicyFile: the rescaling is one more affine layer, the PPO clip its `clip`.
-Anything else (another policy class, a non-Box space, gSDE with squashing, an activation
-nncert does not relax, an unknown policy_kwargs entry) is refused, naming what was found.
+Each becomes a PolicyFile: the rescaling is one more affine layer (policy_fold.rescale, exact
+for the usual boxes, else with its rounding bounded), a Hardtanh two ReLU layers, the PPO clip
+its `clip`. Anything else (another policy class, a non-Box space, an activation nncert does not
+relax, an unknown policy_kwargs entry) is refused, naming what was found.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nncert_cli import policy_fold
 from nncert_cli.activations import Activation
 from nncert_cli.errors import PolicyError
 from nncert_cli.policy_file import PolicyFile
@@ -50,7 +54,11 @@ _CLASSES = {
 _HARMLESS_KWARGS = {
     "net_arch", "activation_fn", "log_std_init", "ortho_init", "n_critics", "share_features_extractor",
     "optimizer_class", "optimizer_kwargs", "normalize_images", "full_std", "use_expln", "squash_output", "use_sde",
+    "clip_mean",
 }  # fmt: skip
+# SACPolicy's clip_mean when policy_kwargs names none (its signature's default since SB3 0.x): with
+# gSDE the mean is nn.Sequential(Linear, Hardtanh(-clip_mean, clip_mean)), saved as 'actor.mu.0.*'.
+SAC_CLIP_MEAN = 2.0
 _BOX = re.compile(r"^<class '(gymnasium|gym)\.spaces\.box\.Box'>$")
 
 
@@ -81,42 +89,105 @@ def read_sb3(path: Path, zf: zipfile.ZipFile, load_state) -> PolicyFile:
         return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
     kind = f"SB3 {algo} zip"
+    bounded = bool(np.all(np.isfinite(low)) and np.all(np.isfinite(high)))
+    use_sde = data.get("use_sde") is True or kwargs.get("use_sde") == "True"
     if algo == "PPO / A2C":
-        if kwargs.get("squash_output") == "True":
-            raise PolicyError(f"{path}: the SB3 policy squashes its output (gSDE squash_output=True): not supported")
         hidden = part("mlp_extractor.policy_net.")
         head = part("action_net.")
         if not head:
             raise PolicyError(f"{path}: no 'action_net' tensors in policy.pth (not an SB3 actor-critic checkpoint)")
         layers = (sequential_layers(hidden, path) if hidden else []) + [to_layer(head, "action_net", path)]
         acts = (activation,) * (len(layers) - 1)
+        if kwargs.get("squash_output") == "True":
+            # gSDE's mode is tanh(mean) (TanhBijector), and predict() unscales it to the action space.
+            if not use_sde:
+                raise PolicyError(f"{path}: the SB3 policy has squash_output=True without gSDE (SB3 refuses it too)")
+            if not bounded:
+                raise PolicyError(f"{path}: the SB3 action space is unbounded, but the policy squashes to it")
+            return _squashed(layers, acts, low, high, kind)
         clip = None
-        if np.all(np.isfinite(low)) and np.all(np.isfinite(high)):
+        if bounded:
             clip = (low, high)  # predict() clips the mean action to the action space
         elif np.any(np.isfinite(low)) or np.any(np.isfinite(high)):
             raise PolicyError(f"{path}: the SB3 action space is bounded on some components only: not supported")
         return PolicyFile(tuple(layers), acts, clip, kind)
 
-    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+    if not bounded:
         raise PolicyError(f"{path}: the SB3 {algo} action space is unbounded, but its policy rescales to it")
-    if data.get("use_sde") is True or kwargs.get("use_sde") == "True":
-        raise PolicyError(f"{path}: the SB3 {algo} policy uses gSDE (its mean is clipped): not supported")
     if algo == "SAC":
         hidden = part("actor.latent_pi.")
         head = part("actor.mu.")
         if not head:
             raise PolicyError(f"{path}: no 'actor.mu' tensors in policy.pth (not an SB3 SAC checkpoint)")
-        layers = (sequential_layers(hidden, path) if hidden else []) + [to_layer(head, "actor.mu", path)]
-    else:
-        mu = part("actor.mu.")
-        if not mu:
-            raise PolicyError(f"{path}: no 'actor.mu' tensors in policy.pth (not an SB3 TD3 checkpoint)")
-        layers = sequential_layers(mu, path)
-    # The final tanh (SAC's squashing, TD3's last module), then unscale_action as an affine layer.
+        layers = sequential_layers(hidden, path) if hidden else []
+        acts = (activation,) * len(layers)
+        clipped = "0.weight" in head  # gSDE with clip_mean > 0: nn.Sequential(Linear, Hardtanh)
+        if clipped != (use_sde and _clip_mean(path, kwargs) > 0):
+            raise PolicyError(
+                f"{path}: the SB3 SAC actor's mean {'is' if clipped else 'is not'} clipped (actor.mu), which "
+                f"its use_sde / clip_mean settings do not explain: not supported"
+            )
+        if clipped:
+            mu = {k[2:]: v for k, v in head.items() if k.startswith("0.")}
+            if set(head) != {"0.weight", "0.bias"}:
+                raise PolicyError(f"{path}: unexpected tensors in the SB3 SAC actor.mu: {sorted(head)}")
+            return _squashed(layers, acts, low, high, kind, mu=to_layer(mu, "actor.mu.0", path),
+                             clip_mean=_clip_mean(path, kwargs))  # fmt: skip
+        layers.append(to_layer(head, "actor.mu", path))
+        return _squashed(layers, acts, low, high, kind)
+    if use_sde:
+        raise PolicyError(f"{path}: the SB3 {algo} policy records use_sde, which TD3 / DDPG do not have")
+    mu = part("actor.mu.")
+    if not mu:
+        raise PolicyError(f"{path}: no 'actor.mu' tensors in policy.pth (not an SB3 TD3 checkpoint)")
+    layers = sequential_layers(mu, path)
+    # The final tanh (TD3's last module), then unscale_action as an affine layer.
     acts = (activation,) * (len(layers) - 1) + (Activation("tanh"),)
-    half = (high - low) / 2.0
-    layers.append((np.diag(half), low + half))
-    return PolicyFile(tuple(layers), acts, None, kind)
+    rescale = policy_fold.rescale(low, high)
+    (layer, err) = rescale.as_layer()
+    errors = [policy_fold.exact(L) for L in layers] + [err]
+    return PolicyFile(tuple([*layers, layer]), acts, None, kind, coefficient_error=_or_none(errors))
+
+
+def _clip_mean(path: Path, kwargs: dict[str, str]) -> float:
+    text = kwargs.get("clip_mean")
+    if text is None:
+        return SAC_CLIP_MEAN
+    try:
+        value = float(text)
+    except ValueError:
+        raise PolicyError(f"{path}: the SB3 SAC clip_mean {text!r:.30} is not a number") from None
+    if not np.isfinite(value) or value < 0:
+        raise PolicyError(f"{path}: the SB3 SAC clip_mean {text!r:.30} is not a number >= 0")
+    return value
+
+
+def _squashed(layers, acts, low, high, kind: str, *, mu=None, clip_mean: float = 0.0) -> PolicyFile:
+    """low + (high - low) (tanh(v) + 1) / 2 with v the last layer's output, or, with `mu` and
+    clip_mean c, v = Hardtanh(mu(h), -c, c) = -c + relu(z + c) - relu(z - c), two exact layers."""
+    layers = list(layers)
+    errors = [policy_fold.exact(L) for L in layers]
+    acts = tuple(acts)
+    if mu is not None:
+        W, b = mu
+        m, c = W.shape[0], float(clip_mean)
+        shifted = np.concatenate([b + c, b - c])  # one rounding each (b + c is exact for most b)
+        layers.append((np.vstack([W, W]), shifted))
+        errors.append((0.0, 2.0 * policy_fold.U * np.abs(shifted) * (1.0 + 8.0 * policy_fold.U)))
+        eye = np.eye(m)
+        layers.append((np.hstack([eye, -eye]), np.full(m, -c)))
+        errors.append(policy_fold.exact(layers[-1]))
+        acts = (*acts, Activation("relu"))
+    acts = (*acts, Activation("tanh"))
+    layer, err = policy_fold.rescale(low, high).as_layer()
+    return PolicyFile(tuple([*layers, layer]), acts, None, kind, coefficient_error=_or_none([*errors, err]))
+
+
+def _or_none(errors):
+    """The coefficient errors, or None when every layer is exact (results as before)."""
+    if all(rel == 0 and not np.any(bias) for rel, bias in errors):
+        return None
+    return tuple(errors)
 
 
 def _policy_class(path: Path, data: dict) -> str:

@@ -29,12 +29,20 @@ ZIPS = {
     "sac": ("SAC", (RELU, RELU, TANH), True),
     "td3": ("TD3", (RELU, RELU, TANH), True),
     "ddpg_tanh": ("DDPG", (TANH, TANH, TANH), True),
+    "ppo_sde": ("PPO", (TANH, TANH), False),
+    "ppo_squash": ("PPO", (TANH, TANH, TANH), True),
+    # gSDE's mean through Hardtanh(-2, 2), written as two ReLU layers, then the tanh squashing
+    "sac_sde": ("SAC", (RELU, RELU, RELU, TANH), True),
+    "sac_sde_clip0": ("SAC", (RELU, RELU, TANH), True),
 }
 
 
 def nncert_policy(name: str):
     read = read_policy(FIXTURES / f"{name}.zip", n_in=3, n_out=1)
-    return read, make_policy(list(read.layers), activation=list(read.activations), clip=read.clip)
+    policy = make_policy(
+        list(read.layers), activation=list(read.activations), clip=read.clip, coefficient_error=read.coefficient_error
+    )
+    return read, policy
 
 
 def observations(n: int = 500, far: float = 1.0) -> np.ndarray:
@@ -113,3 +121,46 @@ def test_shipped_tanh_zip_equals_sb3_predict():
     obs = np.random.default_rng(1).normal(size=(500, 4)).astype(np.float32)
     expected, _ = model.predict(obs, deterministic=True)
     np.testing.assert_allclose(policy(obs.astype(np.float64)), expected, rtol=0, atol=1e-6)
+
+
+def _edited_zip(tmp_path, name: str, edit) -> Path:
+    """A copy of fixture `name` with its `data` JSON changed by edit(dict)."""
+    import json
+    import zipfile
+
+    out = tmp_path / f"{name}_edited.zip"
+    with zipfile.ZipFile(FIXTURES / f"{name}.zip") as src, zipfile.ZipFile(out, "w") as dst:
+        for info in src.infolist():
+            raw = src.read(info)
+            if info.filename == "data":
+                doc = json.loads(raw)
+                edit(doc)
+                raw = json.dumps(doc).encode()
+            dst.writestr(info.filename, raw)
+    return out
+
+
+def test_gsde_settings_that_do_not_explain_the_weights_are_refused(tmp_path):
+    from nncert_cli.errors import PolicyError
+
+    def no_sde(doc):
+        doc["use_sde"] = False
+        doc["policy_kwargs"]["use_sde"] = False
+
+    with pytest.raises(PolicyError, match=r"actor's mean is clipped \(actor.mu\), which its use_sde"):
+        read_policy(_edited_zip(tmp_path, "sac_sde", no_sde), n_in=3, n_out=1)
+    with pytest.raises(PolicyError, match="squash_output=True without gSDE"):
+        read_policy(_edited_zip(tmp_path, "ppo_squash", no_sde), n_in=3, n_out=1)
+    with pytest.raises(PolicyError, match="clip_mean 'x' is not a number"):
+        read_policy(
+            _edited_zip(tmp_path, "sac_sde", lambda d: d["policy_kwargs"].update(clip_mean="x")), n_in=3, n_out=1
+        )
+
+
+def test_sac_clip_mean_from_policy_kwargs_is_the_one_used(tmp_path):
+    # A clip_mean of 1 in policy_kwargs (the weights are the same): the Hardtanh bound is read from it.
+    edited = _edited_zip(tmp_path, "sac_sde", lambda d: d["policy_kwargs"].update(clip_mean=1.0))
+    read = read_policy(edited, n_in=3, n_out=1)
+    assert np.array_equal(read.layers[-2][1], [-1.0])  # -c of -c + relu(z + c) - relu(z - c)
+    default = read_policy(FIXTURES / "sac_sde.zip", n_in=3, n_out=1)
+    assert np.array_equal(default.layers[-2][1], [-2.0])

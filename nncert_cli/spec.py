@@ -28,6 +28,7 @@ from nncert_cli.plant_io import discretise, read_matrix
 from nncert_cli.policy import Policy, Quantiser, make_policy
 from nncert_cli.policy_file import PolicyFile, check_chain
 from nncert_cli.policy_io import read_policy
+from nncert_cli.policy_vecnorm import VecNormalize, in_front, read_vec_normalize
 from nncert_cli.problem import Limits, Problem
 from nncert_cli.target import label, parse_target, signal_sizes
 from nncert_cli.types import Vector
@@ -297,7 +298,7 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
     else:
         policy_raw = _mapping("policy", raw.get("policy", {}), _POLICY)
         policy_file = IN_MEMORY
-    policy = _policy(policy_raw, policy_file, plant, network)
+    policy = _policy(policy_raw, policy_file, plant, network, base_dir=Path(base_dir))
     K_d = None
     if "K_d" in policy_raw:
         K_d = as_matrix("policy.K_d", policy_raw["K_d"])
@@ -513,7 +514,9 @@ def _simulator(raw, base_dir: Path) -> str | None:
     )
 
 
-def _policy(raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | None = None) -> Policy:
+def _policy(
+    raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | None = None, *, base_dir: Path = Path(".")
+) -> Policy:
     bn_eps = _batchnorm_eps(raw.get("batchnorm_eps"))
     if network is None:
         read = read_policy(policy_file, n_in=plant.p, n_out=plant.m, batchnorm_eps=bn_eps)
@@ -540,15 +543,43 @@ def _policy(raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | No
     if read.clip is not None:
         clip = _with_file_clip(read, out_scale, clip, policy_file)
     quantiser = _quantiser(out["quantise"]) if "quantise" in out else None
+    layers, coefficient_error = list(read.layers), read.coefficient_error
+    vn = _vec_normalize(raw.get("vec_normalize"), base_dir, plant.p)
+    if vn is not None:  # SB3's observation normalisation, in front of the network it trained
+        layers, coefficient_error, activations = in_front(vn, layers, coefficient_error, activations)
     return make_policy(
-        list(read.layers),
+        layers,
         activation=activations,
         input_offset=offset,
         input_scale=in_scale,
         output_scale=out_scale,
         clip=clip,
         quantiser=quantiser,
-        coefficient_error=read.coefficient_error,
+        coefficient_error=coefficient_error,
+    )
+
+
+def _vec_normalize(raw, base_dir: Path, p: int) -> VecNormalize | None:
+    """policy.vec_normalize: {file: the VecNormalize.save file} or {mean, var, epsilon, clip_obs}."""
+    if raw is None:
+        return None
+    keys = {"file", "mean", "var", "epsilon", "clip_obs"}
+    vn = _mapping("policy.vec_normalize", raw, keys)
+    if "file" in vn:
+        if set(vn) != {"file"}:
+            raise SpecError("policy.vec_normalize: give either `file` or mean, var, epsilon and clip_obs, not both")
+        return read_vec_normalize(Path(base_dir) / _string("policy.vec_normalize.file", vn["file"]))
+    missing = [k for k in ("mean", "var", "epsilon", "clip_obs") if k not in vn]
+    if missing:
+        raise SpecError(
+            f"policy.vec_normalize: add `{missing[0]}` (VecNormalize's obs_rms.mean, obs_rms.var, epsilon and "
+            "clip_obs; or `file:` the file VecNormalize.save wrote)"
+        )
+    return VecNormalize(
+        _vector("policy.vec_normalize.mean", vn["mean"], p),
+        _vector("policy.vec_normalize.var", vn["var"], p),
+        _nonneg("policy.vec_normalize.epsilon", vn["epsilon"]),
+        _positive("policy.vec_normalize.clip_obs", vn["clip_obs"]),
     )
 
 

@@ -617,15 +617,23 @@ def _branch(model) -> None:
     model.graph.node.insert(2, helper.make_node("Relu", ["z0"], ["side"]))
 
 
-for _op in ("Softmax", "Elu", "Clip", "Dropout", "BatchNormalization", "Conv", "Mul"):
+for _op in ("Softmax", "Elu", "Clip", "Dropout", "Conv", "Squeeze"):
     file_case(f"ONNX with {_op}", "p.onnx", _onnx(extra_nodes=[(_op, {})]), f"ONNX operator {_op} is not supported")
+file_case("ONNX Mul without a constant", "p.onnx", _onnx(extra_nodes=[("Mul", {})]), "ONNX Mul must take the data")
+file_case(
+    "ONNX BatchNormalization without statistics",
+    "p.onnx",
+    _onnx(extra_nodes=[("BatchNormalization", {})]),
+    "ONNX BatchNormalization needs the data and constant scale, B, mean and var",
+)
+file_case("ONNX Transpose of the data", "p.onnx", _onnx(extra_nodes=[("Transpose", {})]), "ONNX Transpose of the data")
 file_case(
     "ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20), "not a readable ONNX model"
 )
 file_case("ONNX oversized tensor", "p.onnx", _onnx_edit(_oversized), "claims 1099511627776 elements")
 file_case("ONNX tensor shorter than its shape", "p.onnx", _onnx_edit(_short_tensor), "holds 16 values or bytes")
 file_case("ONNX external data", "p.onnx", _onnx_edit(_external), "stored in an external file")
-file_case("ONNX integer weights", "p.onnx", _onnx_edit(_int_weights), "has type INT64")
+file_case("ONNX integer weights", "p.onnx", _onnx_edit(_int_weights), "ONNX Gemm has an input of type INT64")
 file_case("ONNX custom-domain operator", "p.onnx", _onnx_edit(_custom_domain), "ONNX operator com.example.Relu")
 file_case("ONNX branching graph", "p.onnx", _onnx_edit(_branch), "not a single chain")
 file_case(
@@ -708,7 +716,11 @@ policy_case(
     "policy_kwargs has 'features_extractor_class'",
 )
 policy_case("SB3 zip without policy_class", sb3_zip(data=b'{"policy_kwargs": {}}'), "without a readable policy_class")
-policy_case("SB3 zip with a squashing PPO", sb3_zip(extra_kwargs={"squash_output": "True"}), "squashes its output")
+policy_case(
+    "SB3 zip with a squashing PPO without gSDE",
+    sb3_zip(extra_kwargs={"squash_output": "True"}),
+    "squash_output=True without gSDE",
+)
 policy_case(
     "SB3 SAC zip without actor.mu",
     sb3_zip(

@@ -89,6 +89,8 @@ def in_front(
     row = np.abs(W1).sum(axis=1)
     merged = (np.hstack([W1, -W1]), b1 - c * W1.sum(axis=1))
     merged_err = (rel, (bias + rel * c * row + 2.0 * (p + 3) * U * (np.abs(b1) + c * row)) * (1.0 + 8.0 * U))
+    if not all(np.all(np.isfinite(a)) for a in (*stacked, *merged, stacked_err[1], merged_err[1])):
+        raise PolicyError("policy.vec_normalize: the normalisation overflows float64 (a variance near zero?)")
     return (
         [stacked, merged, *layers[1:]],
         [stacked_err, merged_err, *errors[1:]],

@@ -162,3 +162,26 @@ def test_other_pickles_are_refused_by_name(tmp_path):
     env.save(tmp_path / "objects.pkl")
     with pytest.raises(PolicyError, match="array of objects"):
         read_vec_normalize(tmp_path / "objects.pkl")
+
+
+def test_cli_refusals_are_one_line_exit_2(trained, tmp_path, cli):
+    _, _, out = trained
+    (tmp_path / "evil.pkl").write_bytes(pickle.dumps(_Payload()))
+    base = {
+        "plant": {"A": [[0.9, 0.1, 0.0], [0.0, 0.8, 0.1], [0.0, 0.0, 0.7]], "B": [0.0, 0.0, 0.1]},
+        "policy": {"file": str(out / "ppo.zip")},
+    }
+    cases = {
+        "evil": ({"file": "evil.pkl"}, "expected a VecNormalize saved by stable-baselines3"),
+        "missing": ({"mean": [0, 0, 0], "var": [1, 1, 1], "clip_obs": 10}, "policy.vec_normalize: add `epsilon`"),
+        "short": ({"mean": [0, 0], "var": [1, 1, 1], "epsilon": 1e-8, "clip_obs": 10}, "policy.vec_normalize.mean"),
+        "negative": ({"mean": [0, 0, 0], "var": [1, -1, 1], "epsilon": 1e-8, "clip_obs": 10}, "variances >= 0"),
+        "overflow": ({"mean": [1e300] * 3, "var": [0, 0, 0], "epsilon": 1e-300, "clip_obs": 10}, "overflow"),
+        "both": ({"file": "evil.pkl", "epsilon": 1e-8}, "either `file` or"),
+    }
+    for label, (vn, expect) in cases.items():
+        doc = {**base, "policy": {**base["policy"], "vec_normalize": vn}}
+        (tmp_path / f"{label}.yaml").write_text(yaml.safe_dump(doc))
+        result = cli("certify", tmp_path / f"{label}.yaml")
+        assert result.exit_code == 2, (label, result.stderr)
+        assert result.stderr.count("\n") == 1 and expect in result.stderr, (label, result.stderr)

@@ -1,17 +1,33 @@
 """Benchmark: `nncert batch` over many policies with 1 and 2 local workers and a Dask cluster.
 
-    python benchmarks/bench_batch.py [--policies 100] [--rel 0.05] [--cluster-workers 2]
+    python benchmarks/bench_batch.py [--policies 100] [--heavy-policies 40] [--rel 0.05]
+        [--cases alg1,support,tight] [--repeat 3] [--cluster-workers 2] [--spawn]
 
 Targets (issue 15): the same answers whichever way they run, and the throughput ratio. The
 policies are random perturbations of the shipped cart-pole policy (each weight times
-1 + rel N(0, 1), seeds 0..N-1), written as .safetensors files and certified (alg1) in the
-shipped spec's loop. Each run starts its workers afresh (their start-up, torch-free, is part of
-the wall time). Prints wall time, policies per second, the ratio to one worker, and whether the
-answers (status and bounds of every entry) are identical.
+1 + rel N(0, 1), seeds 0..N-1), written as .safetensors files and certified in the shipped
+spec's loop, one case per method:
+    alg1     ~10 ms an entry: start-up and per-task costs weigh most;
+    support  ~40 ms an entry;
+    tight    ~0.2 s an entry (branch and bound): the work dominates (--heavy-policies of them).
+Runs per case: 1 worker (in this process, warm: imports done before timing), 2 local worker
+processes (a fresh pool per run; forked after the imports where safe, see batch.py), with
+--spawn 2 spawned workers too (each imports nncert itself), and a Dask LocalCluster of
+--cluster-workers processes (started once per case, outside the timing; its first run imports
+nncert on the workers, later runs find them warm). Each run is repeated --repeat times,
+interleaved; the table shows the median wall time, policies per second, the ratio to one worker,
+whether the answers (status and bounds of every entry) are identical to the 1-worker run, and
+"cores": the CPU seconds of this process and all its descendants (psutil) over the wall time,
+i.e. how many cores the run actually got. The machine's load average is printed before and
+after each case: on a shared machine a ratio below the worker count with cores well below it
+means the cores were busy with other work, not that the batch could not use them.
 """
 
 from __future__ import annotations
 
+import os
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -20,8 +36,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _arg(name: str, default: float) -> float:
-    return float(sys.argv[sys.argv.index(name) + 1]) if name in sys.argv else default
+def _arg(name: str, default: str) -> str:
+    return sys.argv[sys.argv.index(name) + 1] if name in sys.argv else default
 
 
 def write_policies(folder: Path, count: int, rel: float) -> None:
@@ -40,39 +56,96 @@ def write_policies(folder: Path, count: int, rel: float) -> None:
         )
 
 
-def main() -> None:
+def _cpu_seconds() -> float:
+    """CPU seconds (user + system) of this process and every live descendant, plus the reaped
+    children of this process (a finished pool's workers)."""
+    import psutil
+
+    me = psutil.Process()
+    total = sum(me.cpu_times()[:4])  # user, system, children_user, children_system
+    for child in me.children(recursive=True):
+        try:
+            total += sum(child.cpu_times()[:2])
+        except psutil.Error:
+            pass  # it ended in between: its time is in children_* once reaped
+    return total
+
+
+def _timed(fn) -> tuple[list[dict], float, float]:
+    cpu, t = _cpu_seconds(), time.perf_counter()
+    answers = fn()
+    wall = time.perf_counter() - t
+    return answers, wall, (_cpu_seconds() - cpu) / wall
+
+
+def run_case(method: str, folder: Path, count: int, repeat: int, cw: int, spawn: bool) -> None:
     from distributed import Client, LocalCluster
 
-    from nncert_cli.batch import collect, run_batch, summary
+    from nncert_cli.batch import collect, run_batch, run_entry, start_method, summary
     from nncert_cli.spec import default_spec_path
 
-    count, rel, cw = int(_arg("--policies", 100)), _arg("--rel", 0.05), int(_arg("--cluster-workers", 2))
+    entries = collect([folder], base=default_spec_path(), method=method)[:count]
+    run_entry(entries[0])  # this process warm: the 1-worker run times the work, not imports
+    plans = {"1 worker": {"workers": 1}, "2 local workers": {"workers": 2}}
+    if spawn:
+        plans["2 local workers (spawn)"] = {"workers": 2, "start_method": "spawn"}
+    times: dict[str, list[tuple[float, float]]] = {label: [] for label in plans}
+    answers: dict[str, list[dict]] = {}
+    load_before = os.getloadavg()
+    method_used = start_method()  # before any Dask client: its threads would rule out fork
+    for _ in range(repeat):  # the local runs first, interleaved (no Dask threads in this process yet)
+        for label, kw in plans.items():
+            answers[label], wall, cores = _timed(lambda kw=kw: run_batch(entries, **kw))
+            times[label].append((wall, cores))
+    cluster_label = f"Dask LocalCluster ({cw} processes)"
+    times[cluster_label] = []
+    with LocalCluster(n_workers=cw, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with Client(cluster) as client:
+            for _ in range(repeat):
+                answers[cluster_label], wall, cores = _timed(lambda: run_batch(entries, scheduler=client))
+                times[cluster_label].append((wall, cores))
+    load_after = os.getloadavg()
+
+    def comparable(found):
+        return [(a["key"], a["status"], a.get("bounds")) for a in found]
+
+    ref = answers["1 worker"]
+    ref_s = statistics.median(w for w, _ in times["1 worker"])
+    print(f"\n== {method}: {count} policies (perturbations of the shipped cart-pole policy), {repeat} runs each")
+    per_entry_ms = summary(ref)["seconds_sum"] / count * 1e3
+    print(f"statuses: {summary(ref)['by_status']};  compute per entry {per_entry_ms:.1f} ms")
+    print(f"local workers start by {method_used}")
+    before, after = (tuple(round(x, 2) for x in load) for load in (load_before, load_after))
+    print(f"load average before {before}, after {after}")
+    print(f"{'run':30s} {'wall s':>7s} {'policies/s':>11s} {'vs 1':>6s} {'cores':>6s}  same  (all walls)")
+    for label, runs in times.items():
+        wall = statistics.median(w for w, _ in runs)
+        cores = statistics.median(c for _, c in runs)
+        same = comparable(answers[label]) == comparable(ref)
+        walls = " ".join(f"{w:.2f}" for w, _ in runs)
+        print(f"{label:30s} {wall:7.2f} {count / wall:11.1f} {ref_s / wall:5.2f}x {cores:6.2f}  {same}  ({walls})")
+
+
+def main() -> None:
+    count, heavy = int(_arg("--policies", "100")), int(_arg("--heavy-policies", "40"))
+    rel, cw, repeat = float(_arg("--rel", "0.05")), int(_arg("--cluster-workers", "2")), int(_arg("--repeat", "3"))
+    spawn = "--spawn" in sys.argv
+    if "--one-case" in sys.argv:  # a case in a process of its own (see below)
+        method = _arg("--one-case", "alg1")
+        run_case(method, Path(_arg("--folder", ".")), heavy if method == "tight" else count, repeat, cw, spawn)
+        return
+    cases = _arg("--cases", "alg1,support,tight").split(",")
+    print(f"os.cpu_count() = {os.cpu_count()}, load average {os.getloadavg()}")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        write_policies(folder, count, rel)
-        entries = collect([folder], base=default_spec_path())
-        runs = {}
-        for label, kw in (("1 worker", {"workers": 1}), ("2 workers", {"workers": 2})):
-            t = time.perf_counter()
-            runs[label] = (run_batch(entries, **kw), time.perf_counter() - t)
-        with LocalCluster(n_workers=cw, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-            with Client(cluster) as client:
-                t = time.perf_counter()
-                runs[f"Dask LocalCluster ({cw} processes)"] = (
-                    run_batch(entries, scheduler=client),
-                    time.perf_counter() - t,
-                )
-
-    def comparable(answers):
-        return [(a["key"], a["status"], a.get("bounds")) for a in answers]
-
-    ref, ref_s = runs["1 worker"]
-    print(f"{count} policies (perturbations rel {rel:g} of the shipped cart-pole policy), alg1 each")
-    print(f"statuses: {summary(ref)['by_status']}")
-    print(f"{'run':34s} {'wall s':>8s} {'policies/s':>11s} {'vs 1 worker':>12s}  same answers")
-    for label, (answers, sec) in runs.items():
-        same = comparable(answers) == comparable(ref)
-        print(f"{label:34s} {sec:8.2f} {count / sec:11.2f} {ref_s / sec:11.2f}x  {same}")
+        write_policies(folder, max(count, heavy), rel)
+        for method in cases:
+            # Each case in a fresh process: a Dask client leaves threads behind, and a process
+            # with threads starts its workers by spawn (batch.start_method), not fork.
+            args = [sys.executable, __file__, "--one-case", method, "--folder", str(folder)]
+            for opt in ("--policies", "--heavy-policies", "--cluster-workers", "--repeat"):
+                args += [opt, _arg(opt, "")] if opt in sys.argv else []
+            subprocess.run(args + (["--spawn"] if spawn else []), check=True)
 
 
 if __name__ == "__main__":

@@ -18,16 +18,39 @@ is that entry's answer (status 'error', a one-line reason), never the end of the
 Resuming: with a results file, each answer is appended to it as one JSON line (flushed) as soon
 as it arrives; a rerun of the same batch skips the entries already there (keyed by `key`) and
 reports them from the file. An interrupted run leaves at most a partial last line, ignored.
+
+How the work runs (one entry of a small loop is ~10 ms, so start-up and per-task costs decide
+whether workers pay off; docs/performance.md, "Many policies"):
+  * workers persist for the whole batch and take CHUNKS of consecutive entries, not one entry
+    per task: guided sizes (a fraction of what is left per worker, so the last chunks are small
+    and the workers finish together), at most CHUNK_MAX entries;
+  * the modules an entry needs are imported once per worker, and the first entry's spec is
+    loaded once before the workers start. On Linux, when this process has a single OS thread
+    (nncert's default of one BLAS thread), the workers are forked from it after those imports:
+    they start with everything loaded and nothing to parse. A process with other threads (a
+    BLAS thread pool, a Dask client) cannot be forked safely, so the workers are spawned and
+    each imports the same modules in its initializer (in parallel);
+  * each worker keeps the parsed YAML of the spec files it has read (keyed by the file's size
+    and modification time, so an edited file is read again), and transfer.py's per-(plant, K)
+    cache, across the entries it runs: entries sharing a spec parse it once per worker;
+  * answers come back in entry order (a chunk's answers when it and every earlier chunk are
+    done), so the JSON lines and the results file are the same whichever way the batch ran.
+On a Dask cluster the same chunks are the tasks; an entry names files, so nothing big is sent:
+each worker reads (and keeps) the specs itself, from a file system the cluster shares.
 """
 
 from __future__ import annotations
 
 import glob
+import importlib
 import json
+import math
+import multiprocessing
 import os
+import sys
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from nncert_cli.errors import ArgumentError, NNCertError, SpecError
@@ -36,6 +59,12 @@ POLICY_SUFFIXES = (".pt", ".zip", ".safetensors", ".npz", ".onnx")
 SPEC_SUFFIXES = (".yaml", ".yml")
 COMMANDS = ("certify", "attack")
 ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target"}
+CHUNK_MAX = 16  # entries per task at most: answers stream back at least this often per worker
+# What an entry imports, by command (loaded once per worker, before its first entry).
+MODULES = {
+    "certify": ("nncert_cli.spec", "nncert_cli.report", "nncert_cli.certify", "nncert_cli.methods"),
+    "attack": ("nncert_cli.spec", "nncert_cli.report", "nncert_cli.attack", "nncert_cli.target"),
+}
 
 Entry = dict  # {"spec": str, "policy": str | None, "command": str, "method": str | None, "w": float | None, ...}
 
@@ -176,13 +205,13 @@ def run_entry(entry: Entry) -> dict:
 
 
 def _load(entry: Entry):
-    from nncert_cli.spec import load_spec, read_spec_yaml, spec_from_dict
+    from nncert_cli.spec import read_spec_yaml, spec_from_dict
 
     spec_path = Path(entry["spec"])
     if entry.get("policy") is None:
-        spec = load_spec(spec_path)
+        spec = spec_from_dict(_read_yaml(spec_path, read_spec_yaml), base_dir=spec_path.parent, path=spec_path)
     else:
-        raw = read_spec_yaml(spec_path)
+        raw = _read_yaml(spec_path, read_spec_yaml)
         if not isinstance(raw, dict) or not isinstance(raw.get("policy"), dict):
             raise SpecError(f"{spec_path}: the base spec needs a policy: section to put {entry['policy']} in")
         raw = {**raw, "policy": {**raw["policy"], "file": str(entry["policy"])}}
@@ -190,6 +219,29 @@ def _load(entry: Entry):
     if entry.get("w") is not None:
         spec = spec.with_w(float(entry["w"]))
     return spec
+
+
+_YAML_CACHE_SIZE = 16
+_yaml_cache: dict[tuple, object] = {}  # per process: parsed spec files, by path and file identity
+
+
+def _read_yaml(path: Path, read: Callable[[Path], object]):
+    """read(path), kept for the next entry of the same file (in this process) while the file is
+    unchanged: its identity is its inode, size and modification and change times. The parsed
+    YAML is plain data that spec_from_dict only reads; everything it names (policy and matrix
+    files) is still read per entry."""
+    try:
+        st = path.stat()
+    except OSError:
+        return read(path)  # the reader names the problem
+    ident = (str(path), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    hit = _yaml_cache.get(ident)
+    if hit is None:
+        hit = read(path)
+        if len(_yaml_cache) >= _YAML_CACHE_SIZE:
+            _yaml_cache.pop(next(iter(_yaml_cache)))
+        _yaml_cache[ident] = hit
+    return hit
 
 
 def _certify(spec, entry: Entry) -> dict:
@@ -253,12 +305,15 @@ def run_batch(
     scheduler: str | object | None = None,
     results: str | Path | None = None,
     on_result: Callable[[dict], None] | None = None,
+    start_method: str | None = None,
 ) -> list[dict]:
-    """Run every entry not yet in `results`; call on_result with each answer as it arrives
-    (resumed answers first, marked resumed: true); return all answers in entry order.
+    """Run every entry not yet in `results`; call on_result with each answer (resumed answers
+    first, marked resumed: true, then the others in entry order as they are done); return all
+    answers in entry order.
 
     workers: local processes (1: in this process); scheduler: a Dask scheduler address
-    ('tcp://host:8786') or a distributed.Client, which runs the entries instead."""
+    ('tcp://host:8786') or a distributed.Client, which runs the entries instead. start_method:
+    how local workers start ('fork', 'spawn', 'forkserver'); default: see the module doc."""
     done = read_results(results) if results is not None else {}
     answers: dict[str, dict] = {}
     todo = []
@@ -280,6 +335,7 @@ def run_batch(
             sink.seek(sink.tell() - 1)
             if sink.read(1) != "\n":
                 sink.write("\n")
+            sink.flush()
     try:
 
         def record(answer: dict) -> None:
@@ -296,14 +352,81 @@ def run_batch(
             for entry in todo:
                 record(run_entry(entry))
         else:
-            with ProcessPoolExecutor(max_workers=int(workers), initializer=_one_blas_thread) as pool:
-                futures = [pool.submit(run_entry, e) for e in todo]
-                for fut in as_completed(futures):
-                    record(fut.result())
+            _run_local(todo, int(workers), record, start_method)
     finally:
         if sink is not None:
             sink.close()
     return [answers[key(e)] for e in _unique(entries)]
+
+
+def run_chunk(entries: list[Entry]) -> list[dict]:
+    """run_entry over consecutive entries: the task a worker takes (one pickled call per chunk)."""
+    return [run_entry(e) for e in entries]
+
+
+def chunks(entries: list[Entry], workers: int) -> list[list[Entry]]:
+    """Consecutive chunks, guided: each takes 1/(2 workers) of what is left (at most CHUNK_MAX,
+    at least 1), so there are few tasks, and the last ones are short and keep every worker busy
+    until the end."""
+    out, i, n = [], 0, len(entries)
+    while i < n:
+        size = max(1, min(CHUNK_MAX, math.ceil((n - i) / (2 * max(workers, 1)))))
+        out.append(entries[i : i + size])
+        i += size
+    return out
+
+
+def start_method() -> str:
+    """'fork' where it is safe and cheap (Linux, this process has one OS thread: no lock of
+    another thread can be inherited), else 'spawn' (a fresh interpreter per worker)."""
+    if sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods():
+        try:
+            if len(os.listdir("/proc/self/task")) == 1:
+                return "fork"
+        except OSError:
+            pass
+    return "spawn"
+
+
+def modules_for(entries: list[Entry]) -> list[str]:
+    """The modules the entries' commands import (each worker loads them once, before work)."""
+    out: list[str] = []
+    for command in sorted({e["command"] for e in entries}):
+        out.extend(m for m in MODULES.get(command, ()) if m not in out)
+    return out
+
+
+def warm(modules: list[str], first: Entry | None) -> None:
+    """Import `modules` and load `first`'s spec (which imports what its policy file needs, e.g.
+    torch for a .pt file, and keeps its parsed YAML); a bad entry is left to report itself."""
+    _one_blas_thread()
+    for name in modules:
+        importlib.import_module(name)
+    if first is not None:
+        try:
+            _load(first)
+        except (NNCertError, ValueError, OSError):
+            pass
+
+
+def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], method: str | None) -> None:
+    method = method or start_method()
+    modules, first = modules_for(todo), todo[0]
+    if method == "fork":
+        warm(modules, first)  # in this process: every forked worker starts with it done
+        initializer, initargs = _one_blas_thread, ()
+    else:
+        initializer, initargs = warm, (modules, first)
+    for stream in (sys.stdout, sys.stderr):  # nothing buffered here is written twice by a child
+        stream.flush()
+    parts = chunks(todo, workers)
+    ctx = multiprocessing.get_context(method)
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(parts)), mp_context=ctx, initializer=initializer, initargs=initargs
+    ) as pool:
+        for answers in pool.map(run_chunk, parts):  # in order, each chunk as soon as it and the earlier are done
+            for answer in answers:
+                record(answer)
 
 
 def json_line(answer: dict) -> str:
@@ -333,7 +456,6 @@ def _one_blas_thread() -> None:
 def _run_dask(todo: list[Entry], scheduler, record: Callable[[dict], None]) -> None:
     try:
         from distributed import Client
-        from distributed import as_completed as dask_completed
     except ImportError:
         raise ArgumentError("scheduler", "needs the distributed package (pip install 'nncert[cluster]')") from None
     client = scheduler if isinstance(scheduler, Client) else None
@@ -344,10 +466,16 @@ def _run_dask(todo: list[Entry], scheduler, record: Callable[[dict], None]) -> N
         except (OSError, TimeoutError) as exc:
             raise ArgumentError("scheduler", f"cannot reach {scheduler} ({type(exc).__name__})") from None
     try:
+        if not todo:
+            return
+        # Every worker imports and loads the first spec once, all at the same time, before work.
+        client.run(warm, modules_for(todo), todo[0])
+        slots = sum(client.nthreads().values())  # task slots: every worker's threads
         # pure=False: the same entry twice in two runs is computed again, not taken from a cache.
-        futures = client.map(run_entry, todo, pure=False)
-        for fut in dask_completed(futures):
-            record(fut.result())
+        futures = client.map(run_chunk, chunks(todo, max(slots, 1)), pure=False)
+        for fut in futures:  # in order, each as soon as it and the earlier are done
+            for answer in fut.result():
+                record(answer)
     finally:
         if own:
             client.close()

@@ -1,15 +1,17 @@
-"""`nncert batch`: entries from paths, the same answers with 1 or 2 workers and on a Dask
-cluster, resuming after an interruption, one JSON line per result, exit codes."""
+"""`nncert batch`: entries from paths, the same answers with 1 or 2 workers (forked or spawned)
+and on a Dask cluster, answers streamed in entry order, chunks, the per-worker spec cache,
+resuming after an interruption, one JSON line per result, exit codes."""
 
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from nncert_cli.batch import collect, key, read_results, run_batch, run_entry
+from nncert_cli.batch import CHUNK_MAX, chunks, collect, key, read_results, run_batch, run_entry, start_method
 from nncert_cli.errors import SpecError
 from nncert_cli.spec import default_spec_path
 
@@ -75,6 +77,66 @@ def test_one_and_two_workers_and_a_dask_cluster_give_the_same_answers(runs):
     bounds = {a["watch"]["bound"] for a in one}
     assert len(bounds) == len(one)
     assert len({a["worker"] for a in two}) >= 1
+
+
+def test_spawned_workers_give_the_same_answers_and_stream_them_in_order(runs, tmp_path):
+    # Spawned workers import nncert themselves (the start a process with threads gets); two
+    # methods per policy, so entries sharing a spec and a policy meet in one worker's chunk.
+    entries = collect([runs / "checkpoints"], base=default_spec_path())
+    entries += collect([runs / "checkpoints"], base=default_spec_path(), method="support")
+    one = run_batch(entries, workers=1, results=tmp_path / "one.jsonl")
+    seen: list[dict] = []
+    spawned = run_batch(entries, workers=2, start_method="spawn", results=tmp_path / "two.jsonl", on_result=seen.append)
+    assert _comparable(one) == _comparable(spawned)
+    # Streamed in entry order: the callback and the results file, whatever finished first.
+    assert [a["key"] for a in seen] == [key(e) for e in entries]
+    lines = [json.loads(line) for line in (tmp_path / "two.jsonl").read_text().splitlines()]
+    assert [a["key"] for a in lines] == [key(e) for e in entries]
+    assert _comparable(lines) == _comparable([json.loads(x) for x in (tmp_path / "one.jsonl").read_text().splitlines()])
+    assert {a["method"] for a in spawned} == {"alg1", "support"}
+
+
+@pytest.mark.parametrize("count, workers", [(1, 2), (7, 2), (100, 2), (100, 5), (1000, 3), (33, 1)])
+def test_chunks_cover_the_entries_in_order_and_shrink_to_one(count, workers):
+    entries = [{"i": i} for i in range(count)]
+    parts = chunks(entries, workers)
+    assert [e for part in parts for e in part] == entries  # every entry once, in order
+    sizes = [len(p) for p in parts]
+    assert all(1 <= s <= CHUNK_MAX for s in sizes)
+    assert sizes == sorted(sizes, reverse=True)  # guided: never a big chunk after a small one
+    assert sizes[-1] == 1  # the last task is one entry: the workers finish close together
+    # Few tasks: about 2 workers ln(count / (2 workers)) + count / CHUNK_MAX, far below count.
+    assert len(parts) <= max(count / CHUNK_MAX + 2 * workers * (np.log(max(count, 1)) + 1), 1)
+    if count >= 100:
+        assert len(parts) < count / 2
+
+
+def test_workers_are_forked_only_from_a_single_threaded_process():
+    stop = threading.Event()
+    thread = threading.Thread(target=stop.wait)
+    thread.start()
+    try:
+        assert start_method() == "spawn"  # a second thread's locks could be inherited mid-use
+    finally:
+        stop.set()
+        thread.join()
+
+
+def test_an_edited_spec_is_read_again_not_taken_from_the_cache(tmp_path, make_case):
+    # The per-process YAML cache is keyed by the file's identity: a changed file is a new spec.
+    import yaml
+
+    path = Path(make_case(tmp_path))
+    entry = collect([path])[0]
+    first = run_entry(entry)
+    assert run_entry(entry)["bounds"] == first["bounds"]  # the cached parse: the same answer
+    raw = yaml.safe_load(path.read_text())
+    raw["attack"]["w_inf"] = 2.0 * raw["attack"]["w_inf"]
+    path.write_text(yaml.safe_dump(raw))
+    again = run_entry(entry)
+    assert again["w"] is None and again["status"] == first["status"] == "certified"
+    # Twice the attack level: a larger bound, so the file was parsed again.
+    assert again["watch"]["bound"] > first["watch"]["bound"]
 
 
 def test_an_entry_equals_the_certificate_of_its_own_spec(runs, tmp_path):

@@ -9,7 +9,10 @@ Cases (public API only, so any two trees compare):
     n100   a random stable plant, n = p = 100, m = 2, q = 1, a 100-256-256-256-2 residual ReLU
            policy around an LQR gain (the soundness suite's construction): alg1 and support;
     slow50 n = p = 50, A = 0.999 I + a small strictly upper coupling, a small ReLU policy: alg1;
-    grow   alg1 on n = 25, 50, 100 (growth in n).
+    grow   alg1 on n = 25, 50, 100 (growth in n);
+    init   the n100 construction at n = 50 and 100 with an initial set (every state starts in
+           x* +/- 0.01): alg1 and, at n = 100, support (the free response of initial.py);
+    initslow the slow50 loop with an initial set x* +/- 0.01: alg1.
 """
 
 from __future__ import annotations
@@ -66,7 +69,12 @@ def slow_problem(n=50, seed=0, w=0.01):
     return Problem(plant, make_policy(layers), Limits.none(plant), w)
 
 name, method, n, repeat = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-problem = slow_problem(n) if name == "slow" else residual_problem(n, 256, 3)
+problem = {"slow": slow_problem, "initslow": slow_problem}.get(
+    name, lambda n: residual_problem(n, 256, 3))(n)
+if name.startswith("init"):
+    from dataclasses import replace
+    from nncert_cli.initial import InitialSet
+    problem = replace(problem, initial=InitialSet(np.zeros(n), np.full(n, 0.01)))
 fn = algorithm1 if method == "alg1" else support_certificate
 times = []
 for _ in range(repeat):
@@ -102,9 +110,17 @@ def measure() -> list[tuple[str, float, str]]:
         plan += [("slow", "alg1", 50)]
     if "grow" in wanted:
         plan += [("grow", "alg1", n) for n in (25, 50)]
+    if "init" in wanted:
+        plan += [("init", "alg1", 50), ("init", "alg1", 100), ("init", "support", 100)]
+    if "initslow" in wanted:
+        plan += [("initslow", "alg1", 50)]
+    labels = {
+        "slow": "n=50 rho=0.999",
+        "initslow": "n=50 rho=0.999 initial set",
+    }
     for name, method, n in plan:
-        r = _run(name, method, n, 1 if name == "slow" else repeat)
-        label = f"{'n=%d 3x256' % n if name != 'slow' else 'n=50 rho=0.999'} {method}"
+        r = _run(name, method, n, 1 if "slow" in name else repeat)
+        label = f"{labels.get(name, f'n={n} 3x256' + (' initial set' if name == 'init' else ''))} {method}"
         rows.append((f"{label}: seconds", r["s"], f"{r['status']}, horizon {r['T']}"))
         rows.append((f"{label}: peak RSS MB", r["rss_mb"], "MB"))
         rows.append((f"{label}: max x_bar", r["x_bar_max"], "bound"))

@@ -295,30 +295,7 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
     n_in, n_rest = B_all.shape[1], C_rest.shape[0]
     # R: where any power of the (exact or computed) A_cl can be nonzero; every error lives there.
     R = _reach(absA_up)
-    powers = np.empty((BLOCK, n, n))  # A^j, j < BLOCK
-    powers[0] = np.eye(n)
-    # f[j] >= max entry of |powers[j] - A^j|, by the unrolled recursion
-    # powers[j] - A^j = sum_{i<=j} L_i A^(j-i), |L_i| <= gamma_n |P^_(i-1)| |A^| + |P^_(i-1)| dA:
-    # each entry <= sum_i rowsum(|L_i|) max|A^(j-i)|. (The recursion F_j = F_(j-1) |A^| + ... grows
-    # like rho(|A|)^j, hopeless for a non-normal A_cl; this one follows the true transient.)
-    lam = np.zeros(BLOCK + 1)
-    f = np.zeros(BLOCK + 1)
-    pmax = np.zeros(BLOCK + 1)
-    pmax[0] = 1.0 if n else 0.0
-    a_row = np.zeros(BLOCK + 1)  # >= ||A^j||_inf (row sums)
-    a_row[0] = 1.0 if n else 0.0
-    for j in range(1, BLOCK + 1):
-        prev = powers[j - 1]
-        absP = np.abs(prev)
-        cur = prev @ A_cl
-        if j < BLOCK:
-            powers[j] = cur
-        else:
-            A_block = cur  # A^BLOCK
-        lam[j] = _rowsum_max(g * (absP @ absA) + absP @ dA)
-        f[j] = float(np.dot(lam[1 : j + 1], (pmax + f)[j - 1 :: -1][:j])) * ERR_SELF
-        pmax[j] = np.abs(cur).max(initial=0.0)
-        a_row[j] = (_rowsum_max(np.abs(cur)) + n * f[j]) * ERR_SELF
+    powers, f, a_row, A_block = block_powers(A_cl, dA)
     P_sum = np.abs(powers).sum(axis=0)  # sum_j |powers[j]|
     F_sum = float(f[:BLOCK].sum()) * R  # >= sum_j |powers[j] - A^j|
     F_block = f[BLOCK] * R  # >= |A_block - A^BLOCK|
@@ -421,6 +398,41 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
             e_T = float(np.dot(back, lT)) * ERR_SELF
             aT.append((_rowsum_max(np.abs(A_T)) + n * e_T) * ERR_SELF)
             e_X = (aT[k] * dB_max + back @ np.asarray(lX)) * ERR_SELF
+
+
+def block_powers(A_cl: Matrix, dA: Matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray, Matrix]:
+    """(powers, f, a_row, A_block): powers[j] = fl(A_cl^j) for j < BLOCK (by successive
+    products), A_block = fl(A_cl^BLOCK), f[j] >= every entry of |fl(A_cl^j) - A^j| (A the exact
+    loop matrix, within dA of A_cl; the error lives on the reach pattern of |A_cl| + dA) and
+    a_row[j] >= ||A^j||_inf, for j <= BLOCK. Shared by the streamed sums here and initial.py."""
+    n = A_cl.shape[0]
+    g = gamma(max(n, 1))
+    absA = np.abs(A_cl)
+    powers = np.empty((BLOCK, n, n))  # A^j, j < BLOCK
+    powers[0] = np.eye(n)
+    # f[j] >= max entry of |powers[j] - A^j|, by the unrolled recursion
+    # powers[j] - A^j = sum_{i<=j} L_i A^(j-i), |L_i| <= gamma_n |P^_(i-1)| |A^| + |P^_(i-1)| dA:
+    # each entry <= sum_i rowsum(|L_i|) max|A^(j-i)|. (The recursion F_j = F_(j-1) |A^| + ... grows
+    # like rho(|A|)^j, hopeless for a non-normal A_cl; this one follows the true transient.)
+    lam = np.zeros(BLOCK + 1)
+    f = np.zeros(BLOCK + 1)
+    pmax = np.zeros(BLOCK + 1)
+    pmax[0] = 1.0 if n else 0.0
+    a_row = np.zeros(BLOCK + 1)  # >= ||A^j||_inf (row sums)
+    a_row[0] = 1.0 if n else 0.0
+    for j in range(1, BLOCK + 1):
+        prev = powers[j - 1]
+        absP = np.abs(prev)
+        cur = prev @ A_cl
+        if j < BLOCK:
+            powers[j] = cur
+        else:
+            A_block = cur  # A^BLOCK
+        lam[j] = _rowsum_max(g * (absP @ absA) + absP @ dA)
+        f[j] = float(np.dot(lam[1 : j + 1], (pmax + f)[j - 1 :: -1][:j])) * ERR_SELF
+        pmax[j] = np.abs(cur).max(initial=0.0)
+        a_row[j] = (_rowsum_max(np.abs(cur)) + n * f[j]) * ERR_SELF
+    return powers, f, a_row, A_block
 
 
 def _power_norms(resp: LoopResponse, steps: int) -> np.ndarray:

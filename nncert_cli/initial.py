@@ -131,10 +131,11 @@ class FreeResponse:
         `rows`, computed again on first use (the same products as the stream) and kept."""
         k = (rows.start, rows.stop, rows.step)
         if k not in self._terms:
-            picks = _row_picks(self.C_all)
-            G = np.empty((self.T, len(range(*rows.indices(self.C_all.shape[0]))), self.A_cl.shape[0]))
+            C = self.C_all[rows]
+            picks = _row_picks(C)
+            G = np.empty((self.T, C.shape[0], self.A_cl.shape[0]))
             for b, (block, *_) in zip(range(self.T // BLOCK), _power_blocks(self.A_cl, self.dA)):
-                G[b * BLOCK : (b + 1) * BLOCK] = _outputs(self.C_all, picks, block)[:, rows]
+                G[b * BLOCK : (b + 1) * BLOCK] = _outputs(C, picks, block)
             self._terms[k] = (G, np.abs(G).max(axis=0))
         return self._terms[k]
 
@@ -168,7 +169,7 @@ def free_response(
     n_out = C_all.shape[0]
     cr = np.abs(c) + r
     absC = np.abs(C_all)
-    picks = _row_picks(C_all)
+    picked, states, general = _row_picks(C_all)
     R = _reach(np.abs(A_cl) + dA)
     # Running maxima over t < T (all start below every possible value: they are maxima of |.|).
     v = np.zeros(n)  # max_t |A^t c| + |A^t| r
@@ -184,13 +185,18 @@ def free_response(
             while T < target:
                 terms, E, A_T, e_T = next(blocks)
                 abs_terms = np.abs(terms)
-                v = np.maximum(v, (np.abs(terms @ c) + abs_terms @ r).max(axis=0))
+                v_block = (np.abs(terms @ c) + abs_terms @ r).max(axis=0)
+                v = np.maximum(v, v_block)
                 A_max = abs_terms.max(axis=0)  # max over the block of |A^t^|
                 v_err = np.maximum(v_err, (g * A_max + E) @ cr)
-                G = _outputs(C_all, picks, terms)
-                abs_Gb = np.abs(G)
-                head = np.maximum(head, (np.abs(G @ c) + abs_Gb @ r).max(axis=0))
-                abs_G = np.maximum(abs_G, abs_Gb.max(axis=0))
+                # Rows of C_all that pick a state are that state's row of A^t: its maxima.
+                head[picked] = np.maximum(head[picked], v_block[states])
+                abs_G[picked] = np.maximum(abs_G[picked], A_max[states])
+                if general.size:
+                    G = np.matmul(C_all[general], terms)
+                    abs_Gb = np.abs(G)
+                    head[general] = np.maximum(head[general], (np.abs(G @ c) + abs_Gb @ r).max(axis=0))
+                    abs_G[general] = np.maximum(abs_G[general], abs_Gb.max(axis=0))
                 # |G - C A^t exact| <= gamma_n |C||A^t^| + |C| E + dC (|A^t^| + E)
                 err_G = np.maximum(err_G, absC @ (g * A_max + E) + dC @ (A_max + E))
                 T += BLOCK

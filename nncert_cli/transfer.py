@@ -400,11 +400,28 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
             e_X = (aT[k] * dB_max + back @ np.asarray(lX)) * ERR_SELF
 
 
+_powers_last: dict[bytes, tuple] = {}  # the last block_powers result (one entry)
+
+
 def block_powers(A_cl: Matrix, dA: Matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray, Matrix]:
     """(powers, f, a_row, A_block): powers[j] = fl(A_cl^j) for j < BLOCK (by successive
     products), A_block = fl(A_cl^BLOCK), f[j] >= every entry of |fl(A_cl^j) - A^j| (A the exact
     loop matrix, within dA of A_cl; the error lives on the reach pattern of |A_cl| + dA) and
-    a_row[j] >= ||A^j||_inf, for j <= BLOCK. Shared by the streamed sums here and initial.py."""
+    a_row[j] >= ||A^j||_inf, for j <= BLOCK. Shared by the streamed sums here and initial.py;
+    the last result is kept (read-only): the free response of an initial set asks for the same
+    loop matrix right after its loop response."""
+    key = repr((A_cl.shape, BLOCK)).encode() + np.ascontiguousarray(A_cl).tobytes() + np.ascontiguousarray(dA).tobytes()
+    hit = _powers_last.get(key)
+    if hit is None:
+        hit = _block_powers(A_cl, dA)
+        for a in hit:
+            a.flags.writeable = False
+        _powers_last.clear()
+        _powers_last[key] = hit
+    return hit
+
+
+def _block_powers(A_cl: Matrix, dA: Matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray, Matrix]:
     n = A_cl.shape[0]
     g = gamma(max(n, 1))
     absA = np.abs(A_cl)

@@ -2,10 +2,12 @@
 
     python benchmarks/bench_startup.py [--repeat 7] [--tree OLD --tree NEW]
 
-Targets (issue 15): `nncert --help` under 0.3 s; torch imported only to read .pt/.zip policies
-or to run torch; scipy.optimize only by the K search. Rows: `--help`, `certify` of the shipped
-cart-pole (a .pt policy: torch is needed to read it), and the import of the CLI with which
-heavy modules it loaded.
+Targets (issue 15): `nncert --help` under 0.3 s; `certify` of a safetensors policy under 0.6 s;
+torch imported only to read .pt/.zip policies or to run torch; scipy.optimize only by the K
+search. Rows: `--help`, `certify` of the shipped cart-pole (a .pt policy: torch is needed to read
+it), the same certificate with the policy's weights in a .safetensors file (no torch), and the
+import of the CLI with which heavy modules it loaded. A row a tree cannot run (no safetensors
+reader) reads nan.
 """
 
 from __future__ import annotations
@@ -20,15 +22,36 @@ from _compare import NEUTRAL_CWD, compare, env_for, median_s  # noqa: E402
 
 def _wall(cmd: list[str], repeat: int) -> float:
     env = env_for(None)
+    if subprocess.run(cmd, env=env, capture_output=True, check=False, cwd=NEUTRAL_CWD).returncode not in (0, 1):
+        return float("nan")  # the command is refused by this tree (exit 2) or failed
     return median_s(lambda: subprocess.run(cmd, env=env, capture_output=True, check=False, cwd=NEUTRAL_CWD), repeat)[0]
+
+
+def _safetensors_spec() -> str:
+    """specs/cartpole.yaml with its policy's weights re-saved as .safetensors (same values)."""
+    import tempfile
+
+    import torch
+    from safetensors.numpy import save_file
+
+    root = Path(__file__).resolve().parents[1]
+    state = torch.load(root / "nncert_cli/data/cartpole_policy.pt", weights_only=True)
+    folder = Path(tempfile.mkdtemp())
+    save_file({k: v.numpy() for k, v in state.items()}, str(folder / "policy.safetensors"))
+    text = (root / "specs/cartpole.yaml").read_text()
+    text = text.replace("file: ../nncert_cli/data/cartpole_policy.pt", "file: policy.safetensors")
+    (folder / "cartpole.yaml").write_text(text)
+    return str(folder / "cartpole.yaml")
 
 
 def measure() -> list[tuple[str, float, str]]:
     repeat = int(sys.argv[sys.argv.index("--repeat") + 1]) if "--repeat" in sys.argv else 7
     py = sys.executable
+    spec = _safetensors_spec()
     rows = [
         ("nncert --help", _wall([py, "-m", "nncert_cli", "--help"], repeat), "s"),
         ("nncert certify (shipped cart-pole, .pt policy)", _wall([py, "-m", "nncert_cli", "certify"], repeat), "s"),
+        ("nncert certify (the same, .safetensors policy)", _wall([py, "-m", "nncert_cli", "certify", spec], repeat), "s"),
     ]
     code = (
         "import sys; sys.argv=['nncert','--help']\nfrom nncert_cli.cli.main import main\n"

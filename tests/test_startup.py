@@ -41,6 +41,24 @@ def test_help_imports_neither_torch_nor_scipy_optimize():
     assert "click" in mods  # the check itself works: the CLI was loaded
     assert "torch" not in mods
     assert "scipy.optimize" not in mods
+    # The listing comes from main.COMMANDS: no command module, hence no numpy or rich either.
+    assert not {"numpy", "rich", "nncert_cli.cli.app"} & mods
+    assert not any(m.endswith("_cmd") for m in mods)
+
+
+def test_the_listing_names_every_command_with_its_own_line():
+    from click.testing import CliRunner
+
+    from nncert_cli.cli import main as main_module
+
+    out = CliRunner().invoke(main_module.main, ["--help"]).output
+    listed = out.split("Commands:")[1].split()
+    for name, (module, line) in main_module.COMMANDS.items():
+        command = main_module.main.get_command(None, name)
+        assert command.name == name and command.callback.__module__ == module
+        assert command.get_short_help_str(limit=200) == line  # what `nncert COMMAND --help` users see agrees
+        assert name in listed and " ".join(line.split()) in " ".join(out.split())
+    assert main_module.main.get_command(None, "certfy") is None
 
 
 def test_ksearch_imports_scipy_optimize_only_when_searching():

@@ -1,11 +1,11 @@
-"""What every command shares: exit codes, the two consoles, common options, output and progress.
+"""What every command shares: the two consoles, common options, output and progress.
 
 Streams (the Unix convention): stdout carries the result, a table and its summary for people or,
 with --json, exactly one JSON document; stderr carries progress (on a terminal only), warnings
 and errors. `-o/--output FILE` writes the JSON document to FILE as well, whichever is printed.
 
-Exit codes: 0 certified / no limit broken, 1 not certified, inconclusive or a limit broken,
-2 bad input (one `Error:` line on stderr, never a traceback), 3 an internal error (a bug).
+Exit codes (cli/exits.py): 0 certified / no limit broken, 1 not certified, inconclusive or a
+limit broken, 2 bad input (one `Error:` line on stderr), 3 an internal error (a bug).
 """
 
 from __future__ import annotations
@@ -24,15 +24,9 @@ from nncert_cli.bisect import parse_levels
 from nncert_cli.errors import NNCertError
 from nncert_cli.spec import Spec, default_spec_path, load_spec
 
-EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
-
 # Tables keep their shape in files and CI logs too (rich would fall back to 80 columns).
 stdout = Console(width=None if sys.stdout.isatty() else 110)
 stderr = Console(stderr=True, width=None if sys.stderr.isatty() else 110)
-
-# Library argument -> the command's parameter that sets it, where their names differ: the CLI
-# reports an ArgumentError under the option the user typed (errors.py).
-PARAMETER_OF = {"T": "horizon", "w_inf": "w", "x_lim": "xlim", "rel_tol": "tol"}
 
 
 class AliasedOption(click.Option):

@@ -14,8 +14,6 @@ from rich.table import Table
 from nncert_cli import api
 from nncert_cli.attack import METHODS, T_DEFAULT, AttackResult, AttackSettings
 from nncert_cli.cli.app import (
-    EXIT_FAIL,
-    EXIT_OK,
     AliasedOption,
     Stopwatch,
     emit,
@@ -28,6 +26,7 @@ from nncert_cli.cli.app import (
     target_option,
     w_option,
 )
+from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
 from nncert_cli.errors import NNCertError
 from nncert_cli.plot import pyplot, save_figure

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import click
 
-from nncert_cli.cli.app import EXIT_FAIL, EXIT_INPUT, EXIT_OK, stderr, stdout
+from nncert_cli.cli.app import stderr, stdout
+from nncert_cli.cli.exits import EXIT_FAIL, EXIT_INPUT, EXIT_OK
 
 OK_STATUS = {"certified", "holds"}
 

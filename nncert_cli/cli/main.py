@@ -1,21 +1,32 @@
-"""The `nncert` click group, and the one place errors become exit codes (codes in cli/app.py).
+"""The `nncert` click group, and the one place errors become exit codes (codes in cli/exits.py).
 
-The commands live one per module and import only cli/app.py; this module imports them and adds
-them to the group, so nothing imports back into it.
+The commands live one per module and import only cli/app.py. This module names them and imports
+a command's module only when that command runs (or its own --help is asked for): `nncert --help`
+and `nncert --version` load click and nothing of numpy, rich or the library.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 
 import click
-import numpy as np
 
 from nncert_cli import __version__
-from nncert_cli.cli import attack_cmd, batch_cmd, bisect_cmd, certify_cmd, learn_cmd, montecarlo_cmd
-from nncert_cli.cli.app import EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL, PARAMETER_OF
+from nncert_cli.cli.exits import EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL, PARAMETER_OF
 from nncert_cli.errors import ArgumentError, NNCertError
+
+# name -> (module defining `command`, the line `nncert --help` shows for it). The line is set on
+# the command when its module loads, so this table is the only place it is written.
+COMMANDS = {
+    "attack": ("nncert_cli.cli.attack_cmd", "Designed attacks at one level: the peaks they reach."),
+    "batch": ("nncert_cli.cli.batch_cmd", "Certify or attack many specs or policies at once."),
+    "bisect": ("nncert_cli.cli.bisect_cmd", "The largest certified attack level, per limit and method."),
+    "certify": ("nncert_cli.cli.certify_cmd", "Certify at one attack level: bounds that hold for ever."),
+    "learn": ("nncert_cli.cli.learn_cmd", "Learn a plant and its model error from data."),
+    "montecarlo": ("nncert_cli.cli.montecarlo_cmd", "Random persistent attacks: the peaks they reach."),
+}
 
 
 class InputError(click.ClickException):
@@ -23,6 +34,22 @@ class InputError(click.ClickException):
 
 
 class NNCertGroup(click.Group):
+    def list_commands(self, ctx) -> list[str]:
+        return sorted(COMMANDS)
+
+    def get_command(self, ctx, name: str) -> click.Command | None:
+        if name not in COMMANDS:
+            return None
+        module, short_help = COMMANDS[name]
+        command = importlib.import_module(module).command
+        command.short_help = short_help
+        return command
+
+    def format_commands(self, ctx, formatter) -> None:
+        # The listing reads the table, so `nncert --help` imports no command module.
+        with formatter.section("Commands"):
+            formatter.write_dl([(name, COMMANDS[name][1]) for name in self.list_commands(ctx)])
+
     def main(self, *args, **kwargs):
         # click prints usage errors over several lines; nncert promises one.
         try:
@@ -35,6 +62,8 @@ class NNCertGroup(click.Group):
             sys.exit(exc.exit_code)
 
     def invoke(self, ctx):
+        import numpy as np  # only once a command runs: --help and --version do without it
+
         try:
             # Overflow is detected and reported by value (inconclusive, or a NumericError);
             # numpy's RuntimeWarnings about it would only be noise on stderr.
@@ -66,7 +95,3 @@ class NNCertGroup(click.Group):
 @click.version_option(__version__, prog_name="nncert")
 def main() -> None:
     """Certify a neural-network control policy in a linear feedback loop under persistent l-inf attack."""
-
-
-for _module in (certify_cmd, bisect_cmd, attack_cmd, montecarlo_cmd, learn_cmd, batch_cmd):
-    main.add_command(_module.command)

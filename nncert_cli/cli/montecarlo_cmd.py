@@ -11,8 +11,6 @@ from rich.table import Table
 
 from nncert_cli import api
 from nncert_cli.cli.app import (
-    EXIT_FAIL,
-    EXIT_OK,
     Stopwatch,
     emit,
     output_options,
@@ -24,6 +22,7 @@ from nncert_cli.cli.app import (
     target_option,
     w_option,
 )
+from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
 from nncert_cli.montecarlo import DISTS, STEPS_DEFAULT, TRAJECTORIES_DEFAULT
 from nncert_cli.target import label

@@ -1,0 +1,12 @@
+"""Exit codes, and the command-line names of library arguments: what the group needs to turn an
+error into one line and a code, kept apart from cli/app.py so that `nncert --help` loads no more.
+
+Exit codes: 0 certified / no limit broken, 1 not certified, inconclusive or a limit broken,
+2 bad input (one `Error:` line on stderr, never a traceback), 3 an internal error (a bug).
+"""
+
+EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+
+# Library argument -> the command's parameter that sets it, where their names differ: the CLI
+# reports an ArgumentError under the option the user typed (errors.py).
+PARAMETER_OF = {"T": "horizon", "w_inf": "w", "x_lim": "xlim", "rel_tol": "tol"}

@@ -45,7 +45,7 @@ def prepare(problem: Problem) -> Setup:
     K_d = problem.K_d if problem.K_d is not None else problem.policy.jacobian(eq.y_star)
     x0_dev = problem.initial.deviation(eq.x_star) if active(problem.initial) else None
     return Setup(
-        eq, problem.policy.shifted(eq.y_star), K_d, spectral_radius(closed_loop_matrix(problem.plant, K_d)), x0_dev
+        eq, problem.policy.shifted(eq.y_star, eq.y_error), K_d, spectral_radius(closed_loop_matrix(problem.plant, K_d)), x0_dev
     )
 
 
@@ -125,7 +125,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
     setup = setup or prepare(problem)
     eq = setup.equilibrium
     w_bar = problem.w_bar
-    r_abs = np.abs(eq.residual)
+    r_abs = eq.r_bound
     e_ref = np.zeros(plant.p)
     a_ref = np.zeros(plant.na)
     responses = ResponseCache(problem)
@@ -154,10 +154,10 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
                 K=net.K,
                 rho=spectral_radius(closed_loop_matrix(plant, net.K)),
             )
-        d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
+        d_bar = plant.Gamma @ (eq.a_bound + a_ref)
         xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, net.u0_bar, d_bar, r_abs, free)
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
-        y_bar = outward(np.abs(eq.y_star) + e_bar)
+        y_bar = outward(eq.y_bound + e_bar)
         u_bar = outward(np.maximum(np.abs(net.u_lower), np.abs(net.u_upper)))
         last = dict(
             x_bar=x_bar,

@@ -61,8 +61,12 @@ class InitialSet:
 
     def deviation(self, x_star: Vector) -> tuple[Vector, Vector]:
         """(c, r): xi[0] = x[0] - x* lies in c +/- r."""
-        c = self.center if self.relative else self.center - x_star
-        return np.asarray(c, dtype=np.float64), np.asarray(self.radius, dtype=np.float64)
+        r = np.asarray(self.radius, dtype=np.float64)
+        if self.relative:
+            return np.asarray(self.center, dtype=np.float64), r
+        # center - x* is rounded (by at most half an ulp of it): the radius takes that in.
+        c = np.asarray(self.center - x_star, dtype=np.float64)
+        return c, r + np.finfo(np.float64).eps * np.abs(c)
 
     def bounds(self, x_star: Vector) -> tuple[Vector, Vector]:
         """(lower, upper) of x[0], absolute."""

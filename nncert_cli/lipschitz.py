@@ -67,8 +67,8 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
     beta1 = gamma_D * norm("a", "d")
     if not beta1 < 1.0:
         return result(INCONCLUSIVE, "beta1 >= 1 (uncertainty loop gain)", 0, extras={"beta1": beta1})
-    r_inf = float(np.abs(eq.residual).max())
-    a_star = float(np.abs(eq.a_star).max()) if eq.a_star.size else 0.0
+    r_inf = float(eq.r_bound.max())
+    a_star = float(eq.a_bound.max()) if eq.a_star.size else 0.0
     through_d = gamma_D / (1.0 - beta1) * norm("y", "d")
     # Constant part of ||e||: the attack, the residual r and the uncertainty offset gamma_D ||a*||.
     c = (
@@ -115,7 +115,7 @@ def _bounds(resp, eq, K0, w_inf, u0_inf, y_inf, gamma_D, a_star, norm, beta1):
         (
             norm("a", "w") * w_inf
             + norm("a", "u0") * u0_inf
-            + norm("a", "r") * float(np.abs(eq.residual).max())
+            + norm("a", "r") * float(eq.r_bound.max())
             + norm("a", "d") * gamma_D * a_star
         )
         / (1.0 - beta1)
@@ -128,9 +128,9 @@ def _bounds(resp, eq, K0, w_inf, u0_inf, y_inf, gamma_D, a_star, norm, beta1):
         resp.block("x", "w") @ np.full(q, w_inf)
         + resp.block("x", "u0") @ np.full(m, u0_inf)
         + resp.block("x", "d") @ np.full(nd, d_inf)
-        + resp.block("x", "r") @ np.abs(eq.residual)
+        + resp.block("x", "r") @ eq.r_bound
     )
     x_bar = outward(np.abs(eq.x_star) + xi)
-    y_bar = outward(np.abs(eq.y_star) + y_inf)
+    y_bar = outward(eq.y_bound + y_inf)
     u_bar = outward(np.abs(eq.u_star) + np.abs(K0).sum(axis=1) * y_inf + u0_inf)
     return x_bar, y_bar, u_bar

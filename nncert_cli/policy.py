@@ -80,6 +80,14 @@ class Network:
                 mag = act.magnitude(mag) + own
         return err
 
+    def propagated(self, first: np.ndarray) -> np.ndarray:
+        """How far the output can move (exact arithmetic) when every first-layer pre-activation
+        moves by at most `first` (n1,): through |W_k| and each activation's Lipschitz constant."""
+        err = np.asarray(first, dtype=np.float64)
+        for k, (W, _) in enumerate(self.layers[1:]):
+            err = np.abs(W) @ (self.activations[k].lipschitz * err)
+        return err
+
 
 @dataclass(frozen=True)
 class Quantiser:
@@ -146,6 +154,10 @@ class Policy:
     clip_hi: Vector | None = None
     quantiser: Quantiser | None = None
     offset: Vector | None = field(default=None)
+    # A shifted policy (`shifted`) remembers what runs: the unshifted policy pi at y = y* + e,
+    # a bound on |y*| (y* itself is C x* rounded), and a bound on how far its own first-layer
+    # pre-activations are from pi's at y in exact arithmetic (the shift was rounded).
+    origin: tuple[Policy, Vector, Vector] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         Network(self.layers, self.activations)  # validates one activation per hidden layer
@@ -251,12 +263,22 @@ class Policy:
             J = J * ((v > rng[0]) & (v <= rng[1]))[:, :, None]
         return J if batched else J[0]
 
-    def shifted(self, y_star: Vector) -> Policy:
-        """pi~(e) = pi(y* + e) - pi(y*): the policy seen by deviations around an equilibrium."""
+    def shifted(self, y_star: Vector, y_error: Vector | None = None) -> Policy:
+        """pi~(e) = pi(y* + e) - pi(y*): the policy seen by deviations around an equilibrium.
+
+        y_error bounds |y - (y* + e)| elementwise, for a y* that is itself rounded (C x* in
+        float). The first bias b1 + W1 y* is rounded too; both errors are carried in `origin`,
+        so that float_error bounds the policy that runs, pi(y) at the true y.
+        """
         (W1, b1), *rest = self.layers
         u_star = self(y_star)
         base = np.zeros(self.n_out) if self.offset is None else self.offset
-        return replace(self, layers=((W1, b1 + W1 @ y_star), *rest), offset=base - u_star)
+        eps = np.finfo(np.float64).eps
+        y_error = np.zeros(self.n_in) if y_error is None else np.asarray(y_error, dtype=np.float64)
+        # Standard model for fl(b1 + W1 y*): n_in + 1 roundings, taken twice over.
+        first = (W1.shape[1] + 2) * eps * (np.abs(b1) + np.abs(W1) @ np.abs(y_star)) + np.abs(W1) @ y_error
+        origin = (self, (np.abs(y_star) + y_error) * (1.0 + 4.0 * eps), first * (1.0 + 8.0 * eps))
+        return replace(self, layers=((W1, b1 + W1 @ y_star), *rest), offset=base - u_star, origin=origin)
 
     @cached_property
     def _torch_parts(self):
@@ -285,8 +307,18 @@ class Policy:
     def float_error(self, magnitude: np.ndarray) -> np.ndarray:
         """A bound on the float64 rounding error of evaluating pi's network at inputs with
         |y| <= magnitude ((B, p) -> (B, m)): Network.float_error of `network` (the clip adds no
-        error: np.clip is exact)."""
-        return self.network.float_error(magnitude)
+        error: np.clip is exact).
+
+        For a shifted policy, the distance from this network, in exact arithmetic at e, to the
+        policy that runs, in float at y = y* + e: the unshifted policy's float error at
+        |y| <= |y*| + y_error + magnitude, plus the shift's own error carried through the layers.
+        """
+        if self.origin is None:
+            return self.network.float_error(magnitude)
+        pi, y_reach, first = self.origin
+        eps = np.finfo(np.float64).eps
+        running = pi.float_error(y_reach + np.asarray(magnitude, dtype=np.float64))
+        return running + self.network.propagated(first) * (1.0 + 8.0 * eps)
 
 
 def make_policy(

@@ -242,7 +242,7 @@ class _Frame:
             T = np.eye(1)
         self.T, self.K, self.pi, self.Y = T, K, pi_tilde, Y
         (W1, b1), *rest = pi_tilde.layers
-        self.pi_s = replace(pi_tilde, layers=((W1 @ T, b1), *rest))
+        self.pi_s = replace(pi_tilde, layers=((W1 @ T, b1), *rest), origin=None)  # its running error: tile_bounds
         self.K_s = K @ T
         # |s_j| = |(T^-1 e)_j| <= h_Y(T_j) + |T^-1 - T'| |e|: the second term is a few ulps.
         ortho = np.abs(T.T @ T - np.eye(p)).max()

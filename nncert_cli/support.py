@@ -73,12 +73,12 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
 
     w_bar = problem.w_bar
-    r_abs = np.abs(eq.residual)
+    r_abs = eq.r_bound
     u0_bar = np.zeros(plant.m)
     a_ref = np.zeros(plant.na)
     last = {}
     for k in range(1, problem.max_iter + 1):
-        d_bar = plant.Gamma @ (np.abs(eq.a_star) + a_ref)
+        d_bar = plant.Gamma @ (eq.a_bound + a_ref)
         h = measurement_support(resp, np.concatenate([w_bar, u0_bar, d_bar, r_abs]), free)
         lb = crown_over(setup.pi_tilde, SupportSet(h, plant.p))
         K_L, b_L, K_U, b_U = lb.K_L[0], lb.b_L[0], lb.K_U[0], lb.b_U[0]
@@ -87,7 +87,7 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         u0_new = outward(np.minimum(u0_linear, u0_range))
         xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, u0_bar, d_bar, r_abs, free)
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
-        y_bar = outward(np.abs(eq.y_star) + e_bar)
+        y_bar = outward(eq.y_bound + e_bar)
         u_bar = outward(np.maximum(np.abs(eq.u_star + lb.lower[0]), np.abs(eq.u_star + lb.upper[0])))
         last = dict(
             x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, u0_bar=u0_bar.copy(), e_bar=e_bar, a_bar=a_ref.copy(), horizon=resp.T

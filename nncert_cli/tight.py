@@ -51,8 +51,8 @@ class _Loop:
         self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K, free=self.free)
         eq = setup.equilibrium
         self.w_bar = problem.w_bar  # per channel: the attack level and any fixed noise bound
-        self.r_abs = np.abs(eq.residual)
-        self.a_star = np.abs(eq.a_star)
+        self.r_abs = eq.r_bound
+        self.a_star = eq.a_bound
 
     def d_bar(self, a_ref: Vector) -> Vector:
         return self.problem.plant.Gamma @ (self.a_star + a_ref)
@@ -90,7 +90,7 @@ class _Loop:
         nothing is limited."""
         eq, lim = self.setup.equilibrium, self.problem.limits
         x_bar = np.abs(eq.x_star) + xi_bar
-        y_bar = np.abs(eq.y_star) + Y.box
+        y_bar = eq.y_bound + Y.box
         u_bar = np.abs(eq.u_star) + Y.row_support + u0_bar
         pairs = ((x_bar, lim.x), (y_bar, lim.y), (u_bar, lim.u))
         parts = [bound[np.isfinite(cap)] / cap[np.isfinite(cap)] for bound, cap in pairs]
@@ -165,7 +165,7 @@ def tight_certificate(
         xi_bar, e_bar, a_bar = loop.bounds(u, a)
         last = dict(
             x_bar=outward(np.abs(eq.x_star) + xi_bar),
-            y_bar=outward(np.abs(eq.y_star) + e_bar),
+            y_bar=outward(eq.y_bound + e_bar),
             u_bar=outward(np.abs(eq.u_star) + loop.at(u, a).row_support + u),
             u0_bar=u,
             e_bar=e_bar,
@@ -192,7 +192,7 @@ def tight_certificate(
         u_lo, u_hi = _control_range(K, Y, rb)
         last = dict(
             x_bar=outward(np.abs(eq.x_star) + xi_bar),
-            y_bar=outward(np.abs(eq.y_star) + e_bar),
+            y_bar=outward(eq.y_bound + e_bar),
             u_bar=outward(np.maximum(np.abs(eq.u_star + u_lo), np.abs(eq.u_star + u_hi))),
             u0_bar=u_c,
             e_bar=e_bar,

@@ -51,7 +51,11 @@ def measure() -> list[tuple[str, float, str]]:
     rows = [
         ("nncert --help", _wall([py, "-m", "nncert_cli", "--help"], repeat), "s"),
         ("nncert certify (shipped cart-pole, .pt policy)", _wall([py, "-m", "nncert_cli", "certify"], repeat), "s"),
-        ("nncert certify (the same, .safetensors policy)", _wall([py, "-m", "nncert_cli", "certify", spec], repeat), "s"),
+        (
+            "nncert certify (the same, .safetensors policy)",
+            _wall([py, "-m", "nncert_cli", "certify", spec], repeat),
+            "s",
+        ),
     ]
     code = (
         "import sys; sys.argv=['nncert','--help']\nfrom nncert_cli.cli.main import main\n"

@@ -45,7 +45,11 @@ def prepare(problem: Problem) -> Setup:
     K_d = problem.K_d if problem.K_d is not None else problem.policy.jacobian(eq.y_star)
     x0_dev = problem.initial.deviation(eq.x_star) if active(problem.initial) else None
     return Setup(
-        eq, problem.policy.shifted(eq.y_star, eq.y_error), K_d, spectral_radius(closed_loop_matrix(problem.plant, K_d)), x0_dev
+        eq,
+        problem.policy.shifted(eq.y_star, eq.y_error),
+        K_d,
+        spectral_radius(closed_loop_matrix(problem.plant, K_d)),
+        x0_dev,
     )
 
 

@@ -152,7 +152,9 @@ def test_equilibrium_bounds_hold_in_exact_arithmetic():
     A = 0.5 * np.eye(n) + 0.1 * rng.normal(size=(n, n))
     B = rng.normal(size=(n, m))
     C = rng.normal(size=(2, n))
-    pi = make_policy([(0.1 * rng.normal(size=(5, 2)), 1e3 * rng.normal(size=5)), (0.1 * rng.normal(size=(m, 5)), np.ones(m))])
+    pi = make_policy(
+        [(0.1 * rng.normal(size=(5, 2)), 1e3 * rng.normal(size=5)), (0.1 * rng.normal(size=(m, 5)), np.ones(m))]
+    )
     plant = make_plant(A, B, C=C, C_a=rng.normal(size=(2, n)), D_au=rng.normal(size=(2, m)))
     eq = find_equilibrium(plant, pi)
     assert np.abs(eq.x_star).max() > 1.0  # an equilibrium away from 0, where rounding shows

@@ -158,7 +158,7 @@ def gap_summary(methods: dict) -> dict:
     """From one limit's per-method results ({name: {"w_star"| "w_break": ...}}): the best sound
     certified level, the smallest level a designed attack breaks, and their ratio, gap_ratio
     (1.0: the question is settled; below 1 would mean an unsound certificate)."""
-    certified = [m["w_star"] for n, m in methods.items() if n in SOUND_CERTIFIERS]
+    certified = [m["w_star"] for n, m in methods.items() if n in SOUND_CERTIFIERS and m["w_star"] is not None]
     best = max(certified) if certified else None
     breaking = [m["w_break"] for n, m in methods.items() if n in ATTACKS and m.get("w_break")]
     out = {"best_certified": best}

@@ -275,10 +275,14 @@ class Policy:
         base = np.zeros(self.n_out) if self.offset is None else self.offset
         eps = np.finfo(np.float64).eps
         y_error = np.zeros(self.n_in) if y_error is None else np.asarray(y_error, dtype=np.float64)
-        # Standard model for fl(b1 + W1 y*): n_in + 1 roundings, taken twice over.
-        first = (W1.shape[1] + 2) * eps * (np.abs(b1) + np.abs(W1) @ np.abs(y_star)) + np.abs(W1) @ y_error
+        # Standard model for fl(b1 + fl(W1 y*)): n_in roundings of the product (taken twice over),
+        # then one of the sum. A row whose products are all zero adds exactly 0: no error at all.
+        b1_shifted = b1 + W1 @ y_star
+        products = np.abs(W1) @ np.abs(y_star)
+        shift = (W1.shape[1] + 2) * eps * products + np.where(products > 0, eps * np.abs(b1_shifted), 0.0)
+        first = shift + np.abs(W1) @ y_error
         origin = (self, (np.abs(y_star) + y_error) * (1.0 + 4.0 * eps), first * (1.0 + 8.0 * eps))
-        return replace(self, layers=((W1, b1 + W1 @ y_star), *rest), offset=base - u_star, origin=origin)
+        return replace(self, layers=((W1, b1_shifted), *rest), offset=base - u_star, origin=origin)
 
     @cached_property
     def _torch_parts(self):

@@ -57,3 +57,19 @@ def test_algorithm1_certifies_at_least_lemma1_on_random_cases(seed):
     # claim more than any sound method, Algorithm 1 included.)
     # The certified gain is an upper bound of the sampled one, so it never certifies more.
     assert star["lemma1"] <= star["lemma1-sampled"] * (1 + 2e-3)
+
+
+def test_a_limit_the_equilibrium_already_breaks_has_no_w_star():
+    """The double integrator rests away from 0 (its clone has pi(0) != 0): a limit below |x*|
+    fails even at w = 0. Its w* is None, not 0 (which would read as 'certified at 0'), and the
+    best certified level skips it; a limit above |x*| still gets a positive w*."""
+    from pathlib import Path
+
+    from nncert_cli import api
+
+    spec = Path(__file__).resolve().parents[1] / "specs" / "double-integrator.yaml"
+    doc = api.bisect(str(spec), [0.01, 1.0], methods=["alg1"]).to_dict()
+    low, high = doc["results"]
+    assert low["methods"]["alg1"]["w_star"] is None and low["best_certified"] is None
+    assert "exceeds its limit" in low["methods"]["alg1"]["reason_at_w_fail"]
+    assert high["methods"]["alg1"]["w_star"] > 0 and high["best_certified"] == high["methods"]["alg1"]["w_star"]

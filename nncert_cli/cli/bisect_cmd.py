@@ -89,7 +89,13 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
         stdout.print(bisect_table(doc, names))
         stdout.print(
             f"units: {spec.unit if spec.uniform_units else f'limit in {spec.watch_unit}, level in {spec.level_name}'}; "
-            f"relative tolerance {tol:g}\n"
+            f"relative tolerance {tol:g}"
+            + (
+                "; -: not certified even at w = 0"
+                if any(r["methods"][n].get("w_star", 0) is None for r in doc["results"] for n in names)
+                else ""
+            )
+            + "\n"
             f"[dim]{len(xlim)} limit(s) x {len(names)} method(s) in {clock.seconds:.2f} s[/]"
         )
 

@@ -108,6 +108,14 @@ class Network:
                 mag = act.magnitude(mag) + own
         return err
 
+    def propagated(self, first: np.ndarray) -> np.ndarray:
+        """How far the output can move (exact arithmetic) when every first-layer pre-activation
+        moves by at most `first` (n1,): through |W_k| and each activation's Lipschitz constant."""
+        err = np.asarray(first, dtype=np.float64)
+        for k, (W, _) in enumerate(self.layers[1:]):
+            err = np.abs(W) @ (self.activations[k].lipschitz * err)
+        return err
+
 
 @dataclass(frozen=True)
 class Quantiser:
@@ -177,6 +185,10 @@ class Policy:
     # Per layer (rel, bias): Network.coefficient_error (a BatchNorm, a normalisation or a shift
     # folded in by float arithmetic); None: the layers are the exact network.
     coefficient_error: tuple[Inexact, ...] | None = None
+    # A shifted policy (`shifted`) remembers what runs: the unshifted policy pi at y = y* + e,
+    # a bound on |y*| (y* itself is C x* rounded), and a bound on how far its own first-layer
+    # pre-activations are from pi's at y in exact arithmetic (the shift was rounded).
+    origin: tuple[Policy, Vector, Vector] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         Network(self.layers, self.activations, self.coefficient_error)  # one activation per hidden layer
@@ -291,22 +303,26 @@ class Policy:
             J = J * ((v > rng[0]) & (v <= rng[1]))[:, :, None]
         return J if batched else J[0]
 
-    def shifted(self, y_star: Vector) -> Policy:
-        """pi~(e) = pi(y* + e) - pi(y*): the policy seen by deviations around an equilibrium."""
+    def shifted(self, y_star: Vector, y_error: Vector | None = None) -> Policy:
+        """pi~(e) = pi(y* + e) - pi(y*): the policy seen by deviations around an equilibrium.
+
+        y_error bounds |y - (y* + e)| elementwise, for a y* that is itself rounded (C x* in
+        float). The first bias b1 + W1 y* is rounded too; both errors are carried in `origin`,
+        so that float_error bounds the policy that runs, pi(y) at the true y.
+        """
         (W1, b1), *rest = self.layers
         u_star = self(y_star)
         base = np.zeros(self.n_out) if self.offset is None else self.offset
-        if not np.any(y_star):  # b1 + W1 0 = b1 exactly
-            return replace(self, offset=base - u_star)
-        b_new = b1 + W1 @ y_star
-        # b1 + W1 y* is a sum of p + 1 terms: its rounding, and W1's own error times |y*|, go
-        # into the first layer's bias error (the shifted network must equal pi(y* + e) - u*).
-        coef = list(self.coefficient_error or [(0.0, np.zeros(len(b))) for _, b in self.layers])
-        rel, bias = coef[0]
-        term = np.abs(W1) @ np.abs(y_star)
-        p = W1.shape[1]
-        coef[0] = (rel, (bias + 2.0 * (p + 2) * U * (term + np.abs(b1)) + rel * term) * (1.0 + 8.0 * U))
-        return replace(self, layers=((W1, b_new), *rest), offset=base - u_star, coefficient_error=tuple(coef))
+        eps = np.finfo(np.float64).eps
+        y_error = np.zeros(self.n_in) if y_error is None else np.asarray(y_error, dtype=np.float64)
+        # Standard model for fl(b1 + fl(W1 y*)): n_in roundings of the product (taken twice over),
+        # then one of the sum. A row whose products are all zero adds exactly 0: no error at all.
+        b1_shifted = b1 + W1 @ y_star
+        products = np.abs(W1) @ np.abs(y_star)
+        shift = (W1.shape[1] + 2) * eps * products + np.where(products > 0, eps * np.abs(b1_shifted), 0.0)
+        first = shift + np.abs(W1) @ y_error
+        origin = (self, (np.abs(y_star) + y_error) * (1.0 + 4.0 * eps), first * (1.0 + 8.0 * eps))
+        return replace(self, layers=((W1, b1_shifted), *rest), offset=base - u_star, origin=origin)
 
     @cached_property
     def _torch_parts(self):
@@ -335,8 +351,18 @@ class Policy:
     def float_error(self, magnitude: np.ndarray) -> np.ndarray:
         """A bound on the float64 rounding error of evaluating pi's network at inputs with
         |y| <= magnitude ((B, p) -> (B, m)): Network.float_error of `network` (the clip adds no
-        error: np.clip is exact)."""
-        return self.network.float_error(magnitude)
+        error: np.clip is exact).
+
+        For a shifted policy, the distance from this network, in exact arithmetic at e, to the
+        policy that runs, in float at y = y* + e: the unshifted policy's float error at
+        |y| <= |y*| + y_error + magnitude, plus the shift's own error carried through the layers.
+        """
+        if self.origin is None:
+            return self.network.float_error(magnitude)
+        pi, y_reach, first = self.origin
+        eps = np.finfo(np.float64).eps
+        running = pi.float_error(y_reach + np.asarray(magnitude, dtype=np.float64))
+        return running + self.network.propagated(first) * (1.0 + 8.0 * eps)
 
 
 def make_policy(

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nncert_cli.backsub import absolute, back_substitute, holding_scratch
 from nncert_cli.policy import Network, Policy
 
 
@@ -106,7 +107,8 @@ def preactivation_bounds(net: Network, center: np.ndarray, radius: np.ndarray) -
     already proves its relaxation exact (a relu / leaky relu of one sign, an identity): there it
     is that interval bound (sound, and what the relaxation needs), and CROWN is not computed.
     """
-    return _preactivation_bounds(_network(net), BoxSet(center, radius))[0]
+    with holding_scratch():
+        return _preactivation_bounds(_network(net), BoxSet(center, radius))[0]
 
 
 def _preactivation_bounds(net: Network, inputs):
@@ -126,17 +128,22 @@ def _preactivation_bounds(net: Network, inputs):
     bounds = [(z - rad, z + rad)]
     relax: list = []  # each layer's relaxation, computed once from its bounds and reused
     for k in range(1, len(net.layers) - 1):
-        lo, hi = _interval_step(net, k, bounds[k - 1])
+        lo, hi, absW = _interval_step(net, k, bounds[k - 1])
         rows = np.flatnonzero(~np.all(_stable(net.activations[k], lo, hi), axis=0))
+        _relax_upto(net, relax, bounds, k)
         if rows.size == lo.shape[1]:
-            lb = _backward(net, k + 1, bounds, inputs, relax)
-            bounds.append((lb.lower, lb.upper))
-            continue
-        if rows.size:
-            lb = _backward(net, k + 1, bounds, inputs, relax, rows)
-            lo[:, rows], hi[:, rows] = lb.lower, lb.upper
+            lo, hi = back_substitute(net, k + 1, relax, inputs, None, absW)
+        elif rows.size:
+            lo[:, rows], hi[:, rows] = back_substitute(net, k + 1, relax, inputs, rows, absW)
         bounds.append((lo, hi))
     return bounds, relax
+
+
+def _relax_upto(net: Network, relax: list, bounds: list, k: int) -> None:
+    """Extend `relax` with the relaxations of layers len(relax) .. k - 1 (from their bounds)."""
+    while len(relax) < k:
+        j = len(relax)
+        relax.append(net.activations[j].relaxation(*bounds[j]))
 
 
 def _stable(act, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -151,21 +158,22 @@ def _stable(act, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.zeros(lo.shape, dtype=bool)
 
 
-def _interval_step(net: Network, k: int, bound: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Interval bounds (B, n_k) of layer k's pre-activation from layer k - 1's: W mid -+ |W| rad
+def _interval_step(net: Network, k: int, bound: tuple[np.ndarray, np.ndarray]):
+    """(lo, hi, |W_k|): interval bounds (B, n_k) of layer k's pre-activation from layer k - 1's,
+    W mid -+ |W| rad
     + b over the activation's interval [mid - rad, mid + rad], widened by (2 n + 8) eps
     (|W| max|h| + |b|), which covers the rounding of mid and rad (a few ulps of |h|) and of the
     products and sums (at most (n + 2) eps |W| max|h| + 2 eps |b| in any summation order), so a
     neuron is called stable only if it is."""
     h_lo, h_hi = net.activations[k - 1].interval(*bound)
     W, b = net.layers[k]
-    absW = np.abs(W)
+    absW = absolute(W)
     mid = 0.5 * (h_lo + h_hi)
     rad_mag = np.stack([0.5 * (h_hi - h_lo), np.maximum(np.abs(h_lo), np.abs(h_hi))]) @ absW.T
     z = mid @ W.T + b
     eps = np.finfo(np.float64).eps
     rad = rad_mag[0] + (2 * W.shape[1] + 8) * eps * (rad_mag[1] + np.abs(b)) + np.finfo(np.float64).tiny
-    return z - rad, z + rad
+    return z - rad, z + rad, absW
 
 
 def crown(policy_or_net: Policy | Network, center: np.ndarray, radius: np.ndarray) -> LinearBounds:
@@ -181,8 +189,10 @@ def crown_over(policy_or_net: Policy | Network, inputs: BoxSet | SupportSet) -> 
     """CROWN over any input set with a support function (a batch of boxes, or a SupportSet)."""
     policy = policy_or_net if isinstance(policy_or_net, Policy) else None
     net = policy.network if policy is not None else _network(policy_or_net)
-    bounds, relax = _preactivation_bounds(net, inputs)
-    lb = _backward(net, len(net.layers), bounds, inputs, relax)
+    with holding_scratch():
+        bounds, relax = _preactivation_bounds(net, inputs)
+        _relax_upto(net, relax, bounds, len(net.layers) - 1)
+        lb = LinearBounds(*back_substitute(net, len(net.layers), relax, inputs, keep=True))
     if policy is None:
         return lb
     off = 0.0 if policy.offset is None else policy.offset
@@ -208,168 +218,6 @@ def crown_over(policy_or_net: Policy | Network, inputs: BoxSet | SupportSet) -> 
         lower = np.maximum(lower, q(rng[0]) + off)
         upper = np.minimum(upper, q(rng[1]) + off)
     return LinearBounds(lb.K_L, b_L, lb.K_U, b_U, lower, upper)
-
-
-# Below this many columns q of the next layer's weights, a step multiplies the coefficients by
-# per-box row-scaled copies of [W | b] (about q extra multiply-adds per coefficient) instead of
-# relaxing them elementwise first (several passes over (B, 2R, n) arrays, each costing about a
-# dozen multiply-adds); measured with benchmarks/bench_crown.py.
-_SCALED_BELOW = 96
-
-
-def _backward(net: Network, depth: int, bounds, inputs, relax: list, rows: np.ndarray | None = None) -> LinearBounds:
-    """Back-substitute layer `depth` - 1 of `net` (its output before any activation; only `rows`
-    of it if given) through the activation relaxations of the layers below it to the input.
-
-    relax: the relaxations of layers 0, 1, ... computed so far; extended here as needed.
-    The upper bound's coefficients lam_U and the negated lower bound's -lam_L travel stacked, as
-    lam (B, 2R, n): both then take the upper line where positive and the lower line where
-    negative, so one rule and one product per layer serve both (negation is exact in floats).
-    With a_L, a_U the slopes, d = a_U - a_L, and c_L, c_U the intercepts, a step is
-    lam a_L + max(lam, 0) d and adds lam c_L + max(lam, 0) (c_U - c_L) to the constant.
-    """
-    layers = net.layers[:depth]
-    while len(relax) < depth - 1:
-        k = len(relax)
-        relax.append(net.activations[k].relaxation(*bounds[k]))
-    W_last, b_last = layers[-1]
-    if rows is not None:
-        W_last, b_last = W_last[rows], b_last[rows]
-    R = W_last.shape[0]
-    batch = inputs.batch
-    if depth == 1:
-        lam = np.broadcast_to(np.vstack([W_last, -W_last]), (batch, 2 * R, W_last.shape[1]))
-        const = np.broadcast_to(np.concatenate([b_last, -b_last]), (batch, 2 * R))
-    else:
-        lam, const = _first_step(W_last, b_last, relax[depth - 2], layers[depth - 2], batch)
-        for k in range(depth - 3, -1, -1):
-            lam, const = _step(lam, const, relax[k], layers[k])
-    lam = np.ascontiguousarray(lam)
-    value = inputs.center_term(lam) + inputs.radius_term(lam) + const  # max over the set, each row
-    lam_U, lam_L = lam[:, :R], -lam[:, R:]
-    return LinearBounds(
-        K_L=lam_L,
-        b_L=-const[:, R:],
-        K_U=np.ascontiguousarray(lam_U),
-        b_U=const[:, :R].copy(),
-        lower=-value[:, R:],
-        upper=value[:, :R].copy(),
-    )
-
-
-def _live(*arrays: np.ndarray) -> np.ndarray | None:
-    """Column indices where any of the (B, n) arrays is nonzero in some box; None if all are."""
-    mask = np.zeros(arrays[0].shape[1], dtype=bool)
-    for a in arrays:
-        mask |= np.any(a != 0.0, axis=0)
-    return None if mask.all() else np.flatnonzero(mask)
-
-
-def _scaled(scale: np.ndarray, W: np.ndarray, b: np.ndarray, extra: np.ndarray, cols) -> np.ndarray:
-    """(c, B, q + 1): for each box, the rows `cols` (all if None) of diag(scale) [W | b] with
-    `extra` (B, n) added to the last column. W (n, q), b (n,), scale (B, n)."""
-    if cols is not None:
-        scale, W, b, extra = scale[:, cols], W[cols], b[cols], extra[:, cols]
-    n, q = W.shape
-    out = np.empty((n, scale.shape[0], q + 1))
-    np.multiply(scale.T[:, :, None], W[:, None, :], out=out[:, :, :q])
-    np.multiply(scale.T, b[:, None], out=out[:, :, q])
-    out[:, :, q] += extra.T
-    return out
-
-
-def _times(M: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """M (r, c) times each box's (c, q + 1) slice of S (c, B, q + 1), as one product: (r, B, q + 1)."""
-    if M.shape[1] == 0:
-        return np.zeros((M.shape[0], *S.shape[1:]))
-    return (M @ S.reshape(S.shape[0], -1)).reshape(M.shape[0], *S.shape[1:])
-
-
-def _first_step(W: np.ndarray, b: np.ndarray, relax, layer, batch: int) -> tuple[np.ndarray, np.ndarray]:
-    """The first step, from the box-independent stack [W; -W] (2R, n) and [b; -b], through the
-    relaxation (B, n each) and the layer [W' | b'] (W' (n, q)) below: (lam (B, 2R, q), const).
-
-    max([W; -W], 0) = [W+; -W-] with W+ = max(W, 0), W- = min(W, 0). Below _SCALED_BELOW columns
-    the relaxed coefficients are never formed: [W; -W] a_L [W' | b'] and [W+; -W-] d [W' | b']
-    are products of W with per-box row-scaled copies of the small [W' | b'], one product for the
-    whole batch, d's only over the columns where some box has an unstable neuron (d = 0 and
-    c_U = c_L where a neuron's lines coincide).
-    """
-    slope_lo, icpt_lo, slope_up, icpt_up = relax
-    W_below, b_below = layer
-    R, n = W.shape
-    q = W_below.shape[1]
-    diff, dicpt = slope_up - slope_lo, icpt_up - icpt_lo
-    cols = _live(diff, dicpt)
-    Wc = W if cols is None else W[:, cols]
-    split = np.empty((2 * R, Wc.shape[1]))  # [W+; -W-] over those columns
-    np.maximum(Wc, 0.0, out=split[:R])
-    np.maximum(-Wc, 0.0, out=split[R:])
-    const = np.concatenate([b, -b])[:, None]  # (2R, 1), then (2R, B)
-    if q < _SCALED_BELOW:
-        live = _live(slope_lo, icpt_lo)
-        base = _times(W if live is None else W[:, live], _scaled(slope_lo, W_below, b_below, icpt_lo, live))
-        out = _times(split, _scaled(diff, W_below, b_below, dicpt, cols))
-        out[:R] += base
-        out[R:] -= base
-        out = out.transpose(1, 0, 2)  # (B, 2R, q + 1)
-        return out[:, :, :q], const.T + out[:, :, q]
-    # Wide layer below: form the relaxed coefficients (B, 2R, n), then one product.
-    lam = np.empty((batch, 2 * R, n))
-    np.multiply(W, slope_lo[:, None, :], out=lam[:, :R])
-    np.negative(lam[:, :R], out=lam[:, R:])
-    if np.any(icpt_lo):
-        const = const + np.vstack([W, -W]) @ icpt_lo.T
-    if cols is None:
-        lam += split * diff[:, None, :]
-        const = const + split @ dicpt.T
-    elif cols.size:
-        lam[:, :, cols] += split * diff[:, None, cols]
-        const = const + split @ dicpt[:, cols].T
-    lam_W, lam_b = _affine(lam, W_below, b_below)
-    return lam_W, const.T + lam_b
-
-
-def _affine(lam: np.ndarray, W: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(lam W, lam b) for lam (B, r, n), W (n, q): one product for the whole batch."""
-    B, r, n = lam.shape
-    flat = lam.reshape(B * r, n)
-    return (flat @ W).reshape(B, r, -1), (flat @ b).reshape(B, r)
-
-
-def _step(lam: np.ndarray, const: np.ndarray, relax, layer) -> tuple[np.ndarray, np.ndarray]:
-    """One step of box-dependent stacked coefficients lam (B, 2R, n) through the relaxation and
-    the layer [W | b] below (W (n, q)): the new (lam (B, 2R, q), const (B, 2R)).
-
-    Below _SCALED_BELOW columns: lam (a_L [W | b | c_L]) + max(lam, 0) (d [W | b | c_U - c_L]) with
-    per-box row-scaled copies of the small [W | b], the max only over the columns where some
-    box's two lines differ (the unstable neurons of a relu)."""
-    slope_lo, icpt_lo, slope_up, icpt_up = relax
-    W, b = layer
-    q = W.shape[1]
-    diff, dicpt = slope_up - slope_lo, icpt_up - icpt_lo
-    cols = _live(diff, dicpt)
-    if q < _SCALED_BELOW:
-        out = lam @ _scaled(slope_lo, W, b, icpt_lo, None).transpose(1, 0, 2)
-        if cols is None or cols.size:
-            pos = np.maximum(lam if cols is None else lam[:, :, cols], 0.0)
-            out += pos @ _scaled(diff, W, b, dicpt, cols).transpose(1, 0, 2)
-        return out[:, :, :q], const + out[:, :, q]
-    if cols is None or cols.size:
-        pos = np.maximum(lam if cols is None else lam[:, :, cols], 0.0)
-    new = lam * slope_lo[:, None, :]
-    if np.any(icpt_lo):  # relu's lower line passes through 0: skip the zero term
-        const = const + (lam @ icpt_lo[:, :, None])[:, :, 0]
-    if cols is None:
-        const = const + (pos @ dicpt[:, :, None])[:, :, 0]
-        pos *= diff[:, None, :]
-        new += pos
-    elif cols.size:
-        const = const + (pos @ dicpt[:, cols, None])[:, :, 0]
-        pos *= diff[:, None, cols]
-        new[:, :, cols] += pos
-    lam_W, lam_b = _affine(new, W, b)
-    return lam_W, const + lam_b
 
 
 def jacobian_bounds(net: Network, center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -132,8 +132,8 @@ def test_stable_neurons_skip_crown(monkeypatch):
     layers = tuple((rng.normal(size=(b, a)) * 0.1, np.full(b, 5.0)) for a, b in zip(sizes[:-1], sizes[1:]))
     net = Network(layers, (parse_activation("relu"),) * 2)
     calls = []
-    real = bounds_mod._backward
-    monkeypatch.setattr(bounds_mod, "_backward", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
+    real = bounds_mod.back_substitute
+    monkeypatch.setattr(bounds_mod, "back_substitute", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
     c, r = np.zeros((2, 3)), np.full((2, 3), 0.5)
     lb = crown(net, c, r)
     assert calls == [3]  # only the output's pass

@@ -100,7 +100,9 @@ def _nncert_side(cases_path: str, out_path: str, repeat: int) -> None:
 
 def _alirpa_table(trees: list[str | None], python: str, repeat: int) -> None:
     env = env_for(None)
-    probe = subprocess.run([python, "-c", "import auto_LiRPA"], capture_output=True, text=True, env=env, cwd=NEUTRAL_CWD)
+    probe = subprocess.run(
+        [python, "-c", "import auto_LiRPA"], capture_output=True, text=True, env=env, cwd=NEUTRAL_CWD
+    )
     if probe.returncode != 0:
         last = (probe.stderr.strip().splitlines() or ["no output"])[-1]
         print(f"auto_LiRPA column skipped: {python} cannot import auto_LiRPA ({last})")
@@ -125,7 +127,13 @@ def _alirpa_table(trees: list[str | None], python: str, repeat: int) -> None:
         out = Path(tmp) / "alirpa.npz"
         worker = str(Path(__file__).resolve().parent / "_alirpa_worker.py")
         env["OMP_NUM_THREADS"] = "1"
-        run = subprocess.run([python, worker, str(cases), str(out), str(repeat)], env=env, capture_output=True, text=True, cwd=NEUTRAL_CWD)
+        run = subprocess.run(
+            [python, worker, str(cases), str(out), str(repeat)],
+            env=env,
+            capture_output=True,
+            text=True,
+            cwd=NEUTRAL_CWD,
+        )
         if run.returncode != 0:
             sys.exit(f"auto_LiRPA side failed\n{run.stderr[-2000:]}")
         theirs = np.load(out)
@@ -136,7 +144,8 @@ def _alirpa_table(trees: list[str | None], python: str, repeat: int) -> None:
             secs = "".join(f"{float(r[f'seconds{i}']):16.6f}" for r in results)
             ours, alirpa = results[-1], float(theirs[f"seconds{i}"])
             diff = max(
-                np.abs(ours[f"lower{i}"] - theirs[f"lower{i}"]).max(), np.abs(ours[f"upper{i}"] - theirs[f"upper{i}"]).max()
+                np.abs(ours[f"lower{i}"] - theirs[f"lower{i}"]).max(),
+                np.abs(ours[f"upper{i}"] - theirs[f"upper{i}"]).max(),
             )
             ratio = alirpa / float(ours[f"seconds{i}"])
             print(f"{name:22s}{secs}{alirpa:16.6f}{ratio:10.2f}x{diff:12.2e}")

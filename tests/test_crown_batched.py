@@ -142,3 +142,39 @@ def test_stable_neurons_skip_crown(monkeypatch):
     K = layers[2][0] @ layers[1][0] @ layers[0][0]
     assert np.allclose(lb.upper, f + np.abs(K) @ r[0], atol=1e-12)
     assert np.allclose(lb.lower, f - np.abs(K) @ r[0], atol=1e-12)
+
+
+def test_threads_and_nested_calls_do_not_share_work_arrays():
+    """The work arrays (backsub._Scratch) are per thread, and a CROWN call made inside another
+    (here from a support function) gets its own: results equal those of one call alone."""
+    import threading
+
+    rng = np.random.default_rng(11)
+    nets = [random_network(rng, wide=True) for _ in range(6)]
+    boxes = [random_boxes(rng, net.n_in) for net in nets]
+    alone = [crown(net, c, r) for net, (c, r) in zip(nets, boxes)]
+    results: dict[int, list] = {}
+
+    def work(i: int) -> None:
+        results[i] = [crown(net, c, r) for _ in range(3) for net, (c, r) in zip(nets, boxes)]
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i in range(3):
+        for got, want in zip(results[i], alone * 3):
+            assert np.array_equal(got.upper, want.upper) and np.array_equal(got.lower, want.lower)
+
+    inner_net, (c_in, r_in) = nets[0], boxes[0]
+    p = nets[1].n_in
+
+    def support(L):  # a box's support, after running CROWN on another network in between
+        crown(inner_net, c_in, r_in)
+        return np.abs(L) @ np.full(p, 0.3)
+
+    nested = crown_over(nets[1], SupportSet(support, p))
+    plain = crown(nets[1], np.zeros((1, p)), np.full((1, p), 0.3))
+    assert np.allclose(nested.upper, plain.upper, rtol=1e-12, atol=1e-12)
+    assert np.allclose(nested.lower, plain.lower, rtol=1e-12, atol=1e-12)

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nncert_cli.affine_piece import base_piece
 from nncert_cli.attack_candidates import (
     Scored,
     Target,
@@ -79,6 +80,9 @@ class AttackSettings:
     pgd_scales: tuple[float, ...] = (1.0,)  # each pgd step tries these multiples of its step at once
     best_patience: int = 10  # best's pgd stage stops after this many steps without a gain (0: never)
     gradient: str = "auto"
+    # Search on the loop's base affine piece where it has one (affine_piece.py), replaying what
+    # is reported through the real loop; False: every candidate through `simulate`.
+    search: bool = True
 
 
 @dataclass(frozen=True)
@@ -167,11 +171,11 @@ def attack(
     # The sign candidate is scored by this one evaluation (a batch of one) whatever the method:
     # batched matmuls round differently by batch size and CPU kernel, and pgd and best keep it as
     # a start, so they can never fall below `sign`, not even by an ulp.
-    sign = run.evaluate(["sign"], run.w_bar * pattern[None])
+    sign = run.evaluate(["sign"], run.w_bar * pattern[None], search=False)
     if method == "sign":
         best = sign
     elif method == "pgd":
-        best = run.pgd(sign)
+        best = run.replay(sign, [("pgd", run.pgd(sign))])
     else:
         best = run.strongest(sign, pattern)
     return run.result(method, best)
@@ -205,17 +209,39 @@ class _Attack:
             return loop_gradient(loop, scored.w, scored.traj, target, t_star, sgn, method)
 
         self.gradient = gradient
+        # The search runs on the loop's base affine piece where it has one (affine_piece.py:
+        # equal to `simulate` up to rounding); what it finds is replayed through `simulate`.
+        piece = base_piece(loop)
+        self.search = settings.search and piece is not None and piece.forward and piece.powers(T) is not None
 
-    def evaluate(self, names: list[str], w: np.ndarray, x0: np.ndarray | None = None) -> Scored:
+    def evaluate(self, names: list[str], w: np.ndarray, x0: np.ndarray | None = None, search: bool = True) -> Scored:
         """Simulate and score; x0 (N, n) the starts (default: the sign attack's worst start with
-        an initial set, else loop.x0)."""
+        an initial set, else loop.x0). search: by the search engine where the loop has one."""
         if self.progress is not None:
             self.progress(names[0].split(":")[0])
         if x0 is None and self.x0_sign is not None:
             x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n))
-        return evaluate(self.loop, self.target, names, w, x0)
+        return evaluate(self.loop, self.target, names, w, x0, search=search and self.search)
+
+    def replay(self, sign: Scored, found: list[tuple[str, Scored]]) -> Scored:
+        """The candidates the search found (name, a batch of one), replayed through the real loop
+        (`simulate`) in one batch and logged with those peaks; the strongest of them and `sign`
+        (the first on a tie). Without the search engine they were simulated so already."""
+        todo = [i for i, (_, c) in enumerate(found) if c is not sign]
+        if self.search and todo:  # (no progress stage: a short last step)
+            batch = join(*(found[i][1] for i in todo))
+            ref = evaluate(self.loop, self.target, batch.names, batch.w, batch.x0)
+            for k, i in enumerate(todo):
+                found[i] = (found[i][0], ref.pick(k))
+        best = sign
+        for name, c in found:
+            self.log.append((name, float(c.score[0])))
+            if c.score[0] > best.score[0]:
+                best = c
+        return best
 
     def pgd(self, starts: Scored, patience: int = 0) -> Scored:
+        """pgd from every start; the strongest iterate (a batch of one, not yet replayed)."""
         s = self.settings
         best = pgd(
             self.evaluate,
@@ -228,9 +254,7 @@ class _Attack:
             patience,
             self.box,
         )
-        best = best.pick(best.top())
-        self.log.append(("pgd", float(best.score[0])))
-        return best
+        return best.pick(best.top())
 
     def strongest(self, sign: Scored, pattern: Matrix) -> Scored:
         """docs/method.md, "Attacks": the designed candidates in one batch, then the adjoint
@@ -249,20 +273,21 @@ class _Attack:
             x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n)).copy()
             x0[0] = 2.0 * self.box[0] - self.x0_sign
         designed = self.evaluate(names, np.concatenate(seqs), x0)
+        found: list[tuple[str, Scored]] = []
         if omegas is not None:
             i = 1 + int(np.argmax(designed.score[1:]))
             f, ph = divmod(i - 1, s.square_phases)
-            self.log.append((f"square(omega={omegas[f]:.4g}, phase={phases[ph]:.3g})", float(designed.score[i])))
-        self.log.append(("sign", float(sign.score[0])))
-        self.log.append(("sign-", float(designed.score[0])))
+            found.append((f"square(omega={omegas[f]:.4g}, phase={phases[ph]:.3g})", designed.pick(i)))
+        found += [("sign", sign), ("sign-", designed.pick(0))]
         # Starts: the sign attack first (so ties keep it), then the strongest other candidates.
         pool = join(sign, designed)
         order = np.argsort(-pool.score[1:], kind="stable")[: s.restarts - 1] + 1
         starts = pool.pick(np.concatenate([[0], order]))
         chains = adjoint_iteration(self.evaluate, self.gradient, starts, w_bar, s.adjoint_steps, self.box)
         if chains.score.max() > starts.score.max():
-            self.log.append(("adjoint", float(chains.score.max())))
-        return self.pgd(chains, s.best_patience)
+            found.append(("adjoint", chains.pick(chains.top())))
+        found.append(("pgd", self.pgd(chains, s.best_patience)))
+        return self.replay(sign, found)
 
     def result(self, method: str, best: Scored) -> AttackResult:
         signal, index = self.target

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nncert_cli.affine_piece import simulate_search
 from nncert_cli.plant import Plant
 from nncert_cli.simulate import ClosedLoop, Trajectory, simulate
 from nncert_cli.transfer import closed_loop_matrix
@@ -58,12 +59,18 @@ class Scored:
         )
 
 
-def evaluate(loop: ClosedLoop, target: Target, names, w: np.ndarray, x0: np.ndarray | None = None) -> Scored:
+def evaluate(
+    loop: ClosedLoop, target: Target, names, w: np.ndarray, x0: np.ndarray | None = None, search: bool = False
+) -> Scored:
     """Simulate the sequences w (N, T+1, q) in one batch, from x0 (N, n) (default loop.x0), and
-    score them."""
+    score them. search: by the search engine (affine_piece.simulate_search: equal to rounding,
+    not bit for bit) instead of `simulate`."""
     signal, index = target
     w = np.asarray(w, dtype=np.float64)
-    traj = simulate(loop, w) if x0 is None else simulate(loop, w, x0=np.asarray(x0, dtype=np.float64))
+    if search:
+        traj = simulate_search(loop, w, None if x0 is None else np.asarray(x0, dtype=np.float64))
+    else:
+        traj = simulate(loop, w) if x0 is None else simulate(loop, w, x0=np.asarray(x0, dtype=np.float64))
     z = traj.signal(signal)[:, :, index]
     mag = np.nan_to_num(np.abs(z), nan=np.inf)
     return Scored(tuple(names), w, traj, mag.max(axis=1), mag.argmax(axis=1), z)

@@ -112,10 +112,23 @@ def pgd(
         size = (step0 * decay * factors)[None, :, None, None]
         tries = np.clip(cur.w[:, None] + size * w_bar * np.sign(g.w)[:, None], -w_bar, w_bar)
         x0_tries = None
+        same = np.all((tries == cur.w[:, None]).reshape(idx.size, -1), axis=1)
         if box is not None:  # projected ascent on the start too, inside the initial set
             centre, r = box
             moved_x0 = cur.x0[:, None] + (step0 * decay * factors)[None, :, None] * r * np.sign(g.x0)[:, None]
-            x0_tries = np.clip(moved_x0, centre - r, centre + r).reshape(-1, cur.x0.shape[1])
+            x0_tries = np.clip(moved_x0, centre - r, centre + r)
+            same &= np.all((x0_tries == cur.x0[:, None]).reshape(idx.size, -1), axis=1)
+        if np.any(same):
+            # A chain none of whose tries moves it sits where every later step leaves it too
+            # (the same sequence has the same gradient, and any step size clips back): done.
+            live[idx[same]] = False
+            keep = np.nonzero(~same)[0]
+            idx, cur, tries = idx[keep], cur.pick(keep), tries[keep]
+            x0_tries = None if x0_tries is None else x0_tries[keep]
+            if idx.size == 0:
+                break
+        if x0_tries is not None:
+            x0_tries = x0_tries.reshape(-1, cur.x0.shape[1])
         tried = evaluate(["pgd"] * idx.size * R, tries.reshape(-1, *cur.w.shape[1:]), x0_tries)
         pick = np.arange(idx.size) * R + tried.score.reshape(idx.size, R).argmax(axis=1)
         moved = tried.pick(pick)

@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from nncert_cli.affine_piece import AffinePiece, base_piece
 from nncert_cli.errors import ArgumentError
 from nncert_cli.policy import Policy
 from nncert_cli.simulate import ClosedLoop, Trajectory, simulate_torch
@@ -162,9 +163,10 @@ def _adjoint(
     C, D_w = M["C"].T, M["D_w"].T
     N, T, q = w.shape
     n, m = loop.plant.n, loop.plant.m
-    J = policy_jacobians(loop.policy, traj.y)  # (N, T, m, p)
-    JC, JD = J @ C, J @ D_w  # (N, T, m, n), (N, T, m, q)
     F_x, F_u, F_w = plant_jacobians(loop, traj, w)
+    piece = None if F_x.ndim == 4 else base_piece(loop)
+    J, on = _jacobians(loop, piece, traj.y)  # (N, T, m, p), (N, T) on the base piece or None
+    JC, JD = J @ C, J @ D_w  # (N, T, m, n), (N, T, m, q)
     varying = F_x.ndim == 4
     rows = np.arange(N)
     grad = np.zeros_like(w)
@@ -178,6 +180,10 @@ def _adjoint(
         seed = JC[rows, t_star, index]
         grad[rows, t_star] += JD[rows, t_star, index]
     t_end = int(t_star.max()) if N else 0
+    if on is not None and N:
+        fast = _piecewise_adjoint(loop, piece, on, JC, JD, seed, grad, t_star)
+        if fast is not None:
+            return LoopGradient(fast[0] * sgn[:, None, None], fast[1] * sgn[:, None])
     starts: dict[int, np.ndarray] = {}
     for t in np.unique(t_star):
         starts[int(t)] = np.nonzero(t_star == t)[0]
@@ -211,6 +217,79 @@ def _adjoint(
             direct += L[:, :t_end] @ F_w
         grad[:, :t_end] += direct
     return LoopGradient(grad * sgn[:, None, None], lam * sgn[:, None])
+
+
+def _jacobians(loop: ClosedLoop, piece, y: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """(policy_jacobians along y (N, T, p), the flags of the points on the base piece or None).
+    Points on the piece get its Jacobian K_b directly: the derivative rule depends on the
+    activation pattern only, and it is the piece's."""
+    if piece is None:
+        return policy_jacobians(loop.policy, y), None
+    N, T, p = y.shape
+    flat = y.reshape(N * T, p)
+    on = piece.pattern(flat)[0]
+    J = np.empty((N * T, *piece.K.shape))
+    J[on] = piece.K
+    off = ~on
+    if np.any(off):
+        J[off] = policy_jacobians(loop.policy, flat[off])
+    return J.reshape(N, T, *piece.K.shape), on.reshape(N, T)
+
+
+def _piecewise_adjoint(
+    loop: ClosedLoop,
+    piece: AffinePiece,
+    on: np.ndarray,
+    JC: np.ndarray,
+    JD: np.ndarray,
+    seed: np.ndarray,
+    grad: np.ndarray,
+    t_star: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The backward sweep of one sequence at a time, crossing each run of steps on the base
+    piece (where lambda_t = lambda_{t+1} A_cl) with one product by the powers of A_cl:
+    lambda_t = lambda_b A_cl^(b - t). Steps off the piece are stepped as in the batched sweep.
+    None where that would take more numpy calls than the batched sweep (most steps off the
+    piece) or the powers overflow."""
+    N = on.shape[0]
+    t_end = int(t_star.max())
+    runs, off = [], 0
+    for i in range(N):
+        f = on[i, : t_star[i]].astype(np.int8)
+        cuts = np.flatnonzero(np.diff(f)) + 1
+        bounds = np.concatenate([[0], cuts, [f.size]]) if f.size else np.zeros(1, dtype=np.int64)
+        runs.append(bounds)
+        off += int(f.size - f.sum())
+    calls = sum(3 * (b.size - 1) for b in runs) + 4 * off
+    if calls >= 6 * t_end:
+        return None
+    P = piece.powers(t_end)
+    if P is None:
+        return None
+    M = loop._np
+    A, B, B_w = M["A"].T, M["B"].T, M["B_w"].T
+    n = A.shape[0]
+    L = np.zeros((N, max(t_end, 1), n))  # lambda_{t+1}
+    lam0 = np.empty((N, n))
+    for i in range(N):
+        lam = np.array(seed[i], dtype=np.float64)
+        bounds = runs[i]
+        for k in range(bounds.size - 2, -1, -1):  # segments [a, b), the last first
+            a, b = int(bounds[k]), int(bounds[k + 1])
+            if b <= a:
+                continue
+            if on[i, a]:  # lambda_{t+1} = lambda_b A_cl^(b - 1 - t) for t in [a, b)
+                L[i, a:b] = (lam @ P[: b - a])[::-1]
+                lam = lam @ P[b - a]
+            else:
+                for t in range(b - 1, a - 1, -1):
+                    L[i, t] = lam
+                    lam = lam @ A + (lam @ B) @ JC[i, t]
+        lam0[i] = lam
+    if t_end > 0:
+        G = L[:, :t_end] @ B  # lambda_{t+1} F_u
+        grad[:, :t_end] += np.matmul(G[:, :, None, :], JD[:, :t_end])[:, :, 0, :] + L[:, :t_end] @ B_w
+    return grad, lam0
 
 
 def _torch_gradient(

@@ -227,24 +227,27 @@ def simulate(loop: ClosedLoop, w: np.ndarray, *, x0: Vector | np.ndarray | None 
     return Trajectory(x=x, y=y, u=u)
 
 
-def _run(loop: ClosedLoop, policy: Policy, w: np.ndarray, x: np.ndarray, y: np.ndarray, u: np.ndarray) -> None:
+def _run(
+    loop: ClosedLoop, policy: Policy, w: np.ndarray, x: np.ndarray, y: np.ndarray, u: np.ndarray, t0: int = 0
+) -> None:
     # The arithmetic of loop.output, policy(y) and loop.advance, step by step, with every lookup
     # done once: a step is a dozen tiny numpy calls, so their overhead is the run time.
     # The input terms w D_w and w B_w of every step are one product each, before the loop.
+    # t0: start from x[:, t0] (the steps before it are given).
     pi = policy_forward(policy)
     M = loop._np
     C, A, B = M["C"], M["A"], M["B"]
     step = loop.step
     wD = w @ M["D_w"]
-    xt = x[:, 0]
+    xt = x[:, t0]
     if step is not None:
-        for t in range(w.shape[1]):
+        for t in range(t0, w.shape[1]):
             y[:, t] = yt = xt @ C + wD[:, t]
             u[:, t] = ut = pi(yt)
             x[:, t + 1] = xt = step(xt, ut, w[:, t])
         return
     wB = w @ M["B_w"]
-    for t in range(w.shape[1]):
+    for t in range(t0, w.shape[1]):
         y[:, t] = yt = xt @ C + wD[:, t]
         u[:, t] = ut = pi(yt)
         x[:, t + 1] = xt = xt @ A + ut @ B + wB[:, t]

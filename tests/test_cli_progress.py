@@ -60,7 +60,8 @@ def recording(log):
 @pytest.mark.parametrize(
     "module,args,expect",
     [
-        (attack_cmd, ["attack", "--w", "5", "--horizon", "300", "--method", "pgd", "--pgd-steps", "2"], "pgd step 2"),
+        # best, not pgd: pgd from the sign attack stops at once on this loop (no step moves it)
+        (attack_cmd, ["attack", "--w", "5", "--horizon", "300", "--method", "best", "--pgd-steps", "2"], "pgd step 2"),
         (bisect_cmd, ["bisect", "--xlim", "50", "--method", "alg1", "--tol", "0.05"], "alg1, limit 50 at w = "),
     ],
 )

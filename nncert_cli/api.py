@@ -81,7 +81,8 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
 
 def policy_network(policy) -> PolicyFile:
     """The network of an in-memory policy, as a file reader would return it:
-      an nn.Sequential of Linear layers and activations (ReLU, Tanh, Sigmoid, LeakyReLU, Identity);
+      an nn.Sequential of Linear layers and activations (ReLU, Tanh, Sigmoid, LeakyReLU, Identity),
+        with BatchNorm1d in eval mode beside a Linear (folded in, its own eps);
       a list of (W, b) pairs, optionally with activation names between them,
         [(W1, b1), "tanh", (W2, b2)]; without names the spec's `policy.activation` declares them.
     PolicyError names what does not fit."""

@@ -481,6 +481,10 @@ def learned_spec_dict(
     plant = {k: plant[k] for k in _PLANT_ORDER if k in plant}
     policy = dict(raw["policy"])
     policy["file"] = policy_path_for(checked.policy_file, out_dir)
+    vn = policy.get("vec_normalize")
+    if isinstance(vn, dict) and isinstance(vn.get("file"), str):  # resolves from the spec too
+        vn_file = Path(template).parent / vn["file"]
+        policy["vec_normalize"] = {**vn, "file": policy_path_for(vn_file, out_dir)}
     doc = {"nncert": 1, "name": name or f"{checked.name}-learned-N{model.episodes}"}
     for key in _COPIED:
         if key in raw:

@@ -3,10 +3,13 @@
   torch state dict (.pt, .pth: torch.save(model.state_dict()), loaded with weights_only=True):
       the Linear layers of any module, applied in the order they were registered (nn.Sequential
       keys '0.weight', '2.weight', ..., or names such as fc1, fc2, out under any wrapper prefix),
-      accepted when their shapes chain. A state dict does not record activations.
-  .safetensors (the safetensors package, no torch needed): the same tensors; the file does not
-      record their order, so it comes from Sequential indices or, for other names, from the one
-      order in which the shapes chain.
+      accepted when their shapes chain. A state dict does not record activations. A Linear
+      without bias (bias=False) is W x; float16 / bfloat16 tensors become float64 exactly.
+      BatchNorm1d (running statistics) beside a Linear in an nn.Sequential is folded into it
+      (_fold_groups, policy_fold.py), its eps from the spec (a state dict does not record it).
+  .safetensors (read here from its header and raw bytes, no torch needed; F64, F32, F16, BF16):
+      the same tensors; the file does not record their order, so it comes from Sequential
+      indices or, for other names, from the one order in which the shapes chain.
   .onnx (policy_onnx.py, the optional onnx package): Gemm / MatMul + Add / activation chains.
   stable-baselines3 .zip (policy_sb3.py): the deterministic actor, with its recorded activation.
 Refused, with a one-line reason: a pickled module (torch.save(model)), TorchScript, anything else.

@@ -219,6 +219,14 @@ def test_half_precision_weights_are_read_exactly(tmp_path, dtype):
         assert np.array_equal(read.layers[0][0], bits.view(np.float32).astype(np.float64))
 
 
+def test_in_memory_bfloat16_module_is_read_exactly():
+    torch.manual_seed(2)
+    model = torch.nn.Sequential(torch.nn.Linear(4, 6), torch.nn.ReLU(), torch.nn.Linear(6, 1)).to(torch.bfloat16)
+    net = policy_network(model)
+    assert np.array_equal(net.layers[0][0], model[0].weight.detach().double().numpy())
+    assert net.coefficient_error is None  # nothing folded: the layers are the network
+
+
 def _safetensors_torch(state) -> bytes:
     from safetensors.torch import save
 

@@ -185,3 +185,21 @@ def test_cli_refusals_are_one_line_exit_2(trained, tmp_path, cli):
         result = cli("certify", tmp_path / f"{label}.yaml")
         assert result.exit_code == 2, (label, result.stderr)
         assert result.stderr.count("\n") == 1 and expect in result.stderr, (label, result.stderr)
+
+
+def test_learned_spec_keeps_the_normalisation_file_reachable(tmp_path):
+    from conftest import write_case
+    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import VecNormalize as SB3VecNormalize
+
+    from nncert_cli.learn import cartpole_episodes, learn_model, write_learned_spec
+
+    env = SB3VecNormalize(DummyVecEnv([lambda: gym.make("CartPole-v1")]), clip_obs=1e6)
+    env.save(tmp_path / "vn.pkl")  # fresh statistics: mean 0, var 1, a clip far away
+    case = write_case(tmp_path, spec={"policy": {"vec_normalize": {"file": "vn.pkl"}}})
+    model = learn_model(cartpole_episodes(10, seed=0), bootstrap=5, seed=0)
+    out = tmp_path / "learned" / "model.yaml"
+    out.parent.mkdir()
+    doc = write_learned_spec(model, out, template=case)
+    assert doc["policy"]["vec_normalize"] == {"file": "../vn.pkl"}
+    assert load_spec(out).policy.coefficient_error is not None  # the normalisation is in the policy

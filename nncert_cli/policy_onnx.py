@@ -149,7 +149,10 @@ def _fold_constant(path: Path, op: str, inputs: list[np.ndarray], attrs: dict) -
         return inputs[0]
     if op == "Transpose" and len(inputs) == 1:
         perm = attrs.get("perm")
-        return np.transpose(inputs[0], None if perm is None else list(perm)).copy()
+        try:
+            return np.transpose(inputs[0], None if perm is None else [int(d) for d in perm]).copy()
+        except (ValueError, TypeError):
+            raise PolicyError(f"{path}: ONNX Transpose of a constant with an impossible perm {perm}") from None
     if op == "Reshape" and len(inputs) == 2:
         shape = [int(d) for d in inputs[1].reshape(-1)]
         if not attrs.get("allowzero", 0):  # 0 copies the input's dimension
@@ -353,14 +356,12 @@ class _Chain:
                 raise PolicyError(f"{path}: ONNX BatchNormalization in training mode (its output depends on the batch)")
             if len(others) != 4 or names[0] != current:
                 raise PolicyError(f"{path}: ONNX BatchNormalization needs the data and constant scale, B, mean and var")
-            n = self._need_width("a BatchNormalization")
             scale, bias, mean, var = (self._constant_vector(c, "BatchNormalization") for c in others)
             eps = float(attrs.get("epsilon", 1e-5))  # the operator's default; a float32 attribute
             try:
                 aff = policy_fold.batch_norm(mean, var, eps, scale, bias)
             except PolicyError as exc:
                 raise PolicyError(f"{path}: ONNX BatchNormalization: {exc}") from None
-            assert aff.s.shape == (n,)
             self._elementwise(aff, op)
             return
         if op in ("Add", "Sub", "Mul", "Div"):

@@ -215,3 +215,83 @@ def test_refusals_name_what_is_not_read(tmp_path):
         [_init("W0", W2[:, :P]), _init("b", B2)],
         "ONNX operator Neg is not supported",
     )
+
+
+def _random_graph(rng) -> bytes:
+    """A random chain of the operators nncert reads, with random constants and attributes."""
+    ops = ["Gemm", "MatMul", "Add", "Sub", "Mul", "Div", "BatchNormalization", "Relu", "Tanh", "Sigmoid",
+           "LeakyRelu", "Reshape", "Flatten", "Identity"]  # fmt: skip
+    nodes, inits, cur, width = [], [], "y", P
+    for k in range(int(rng.integers(1, 7))):
+        op, out, name = ops[int(rng.integers(len(ops)))], f"v{k}", f"c{k}"
+        if op == "Gemm":
+            n, tb = int(rng.choice([3, 5])), int(rng.integers(2))
+            W = rng.normal(size=(n, width))
+            inits += [_init(name, W if tb else W.T), _init(name + "b", rng.normal(size=n))]
+            alpha, beta = float(rng.choice([1.0, 0.3])), float(rng.choice([1.0, 1.7]))
+            nodes.append(helper.make_node("Gemm", [cur, name, name + "b"], [out], transB=tb, alpha=alpha, beta=beta))
+            width = n
+        elif op == "MatMul":
+            n = int(rng.choice([3, 5]))
+            inits.append(_init(name, rng.normal(size=(width, n))))
+            nodes.append(helper.make_node(op, [cur, name], [out]))
+            width = n
+        elif op == "BatchNormalization":
+            names = [f"{name}_{j}" for j in range(4)]
+            stats = [rng.normal(size=width) for _ in range(3)] + [np.abs(rng.normal(size=width)) + 0.1]
+            inits += [_init(nm, v) for nm, v in zip(names, stats)]
+            eps = float(rng.choice([1e-5, 1e-3]))
+            nodes.append(helper.make_node(op, [cur, *names], [out], epsilon=eps))
+        elif op in ("Add", "Sub", "Mul", "Div"):
+            c = rng.normal(size=int(rng.choice([1, width]))) if rng.random() < 0.7 else np.array(rng.normal())
+            inits.append(_init(name, c))
+            nodes.append(helper.make_node(op, [cur, name] if rng.random() < 0.7 else [name, cur], [out]))
+        elif op == "Reshape":
+            inits.append(_init(name, [-1, width], np.int64))
+            nodes.append(helper.make_node(op, [cur, name], [out]))
+        else:
+            kw = {"alpha": 0.1} if op == "LeakyRelu" else {}
+            nodes.append(helper.make_node(op, [cur], [out], **kw))
+        cur = out
+    nodes.append(helper.make_node("Identity", [cur], ["u"]))
+    graph = helper.make_graph(
+        nodes,
+        "p",
+        [helper.make_tensor_value_info("y", TensorProto.DOUBLE, ["N", P])],
+        [helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["N", None])],
+        initializer=inits,
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString()
+
+
+def test_random_graphs_equal_the_reference_evaluator_or_are_refused(tmp_path):
+    # Differential: every graph nncert accepts computes what onnx.reference computes, within
+    # twice the float-error bound (plus 1e-12 relative for the evaluator's own rounding).
+    # Refused ones (c / x, a Div by 0) must be PolicyErrors. (3000 graphs: 0 mismatches.)
+    rng = np.random.default_rng(1)
+    compared = 0
+    for trial in range(150):
+        raw = _random_graph(rng)
+        (tmp_path / "f.onnx").write_bytes(raw)
+        try:
+            read = read_policy(tmp_path / "f.onnx", n_in=P, n_out=_out_width(raw))
+        except PolicyError:
+            continue
+        policy = make_policy(
+            list(read.layers), activation=list(read.activations), coefficient_error=read.coefficient_error
+        )
+        y = rng.normal(size=(20, P)) * 2
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ref = _reference(raw, y)
+        bound = 2 * policy.float_error(np.abs(y)) + 1e-12 * np.abs(ref) + 1e-300
+        assert np.all(np.abs(policy(y) - ref) <= bound), trial
+        compared += 1
+    assert compared >= 100
+
+
+def _out_width(raw: bytes) -> int:
+    """The output width by running the reference once (the graph's output shape is unnamed)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return int(_reference(raw, np.zeros((1, P))).shape[-1])

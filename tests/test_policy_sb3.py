@@ -34,7 +34,10 @@ ZIPS = {
     # gSDE's mean through Hardtanh(-2, 2), written as two ReLU layers, then the tanh squashing
     "sac_sde": ("SAC", (RELU, RELU, RELU, TANH), True),
     "sac_sde_clip0": ("SAC", (RELU, RELU, TANH), True),
+    "sac_box": ("SAC", (RELU, RELU, TANH), True),  # actions in [-0.5, 1.5]
+    "ppo_box": ("PPO", (TANH, TANH), False),
 }
+BOX = {"sac_box": (-0.5, 1.5), "ppo_box": (-0.5, 1.5)}
 
 
 def nncert_policy(name: str):
@@ -71,12 +74,13 @@ def test_zip_metadata_gives_the_activations_and_the_action_map(name):
     _, acts, squashed = ZIPS[name]
     read, _ = nncert_policy(name)
     assert read.activations == acts
+    low, high = BOX.get(name, (-2.0, 2.0))
     if squashed:
-        # low + (high - low) (tanh(.) + 1) / 2 with the action space [-2, 2]: W = 2, b = 0.
+        # low + (high - low) (tanh(.) + 1) / 2: W = (high - low) / 2, b = low + W (exact here).
         W, b = read.layers[-1]
-        assert read.clip is None and np.array_equal(W, [[2.0]]) and np.array_equal(b, [0.0])
+        assert read.clip is None and np.array_equal(W, [[(high - low) / 2]]) and np.array_equal(b, [(high + low) / 2])
     else:
-        assert np.array_equal(read.clip[0], [-2.0]) and np.array_equal(read.clip[1], [2.0])
+        assert np.array_equal(read.clip[0], [low]) and np.array_equal(read.clip[1], [high])
 
 
 def test_spec_with_an_sb3_zip_needs_no_activation_and_keeps_the_action_clip(tmp_path):

@@ -1,7 +1,7 @@
 """Benchmark: CROWN over input boxes at widths 16-1024 and over a batch of boxes, optionally
 against auto_LiRPA on the same networks, boxes and bounds.
 
-    python benchmarks/bench_crown.py [--tree OLD --tree NEW] [--repeat 5] [--alirpa PYTHON]
+    python benchmarks/bench_crown.py [--tree OLD --tree NEW] [--repeat 5] [--alirpa PYTHON [--rounds 3]]
 
 Issue 15 asks CROWN at widths 256-1024 to be at least 5x auto_LiRPA on the same bounds. Random
 ReLU networks (weights N(0, 1/fan_in), biases 0.1 N(0, 1), seed 0), float64. One box: radius 0.1
@@ -12,8 +12,9 @@ Without --alirpa: the usual table per tree (_compare.py): seconds and the sum of
 With --alirpa PYTHON (an interpreter where auto_LiRPA imports; it is not a dependency of nncert):
 each tree (or this one) and auto_LiRPA (benchmarks/_alirpa_worker.py: method "CROWN", backward,
 no alpha, model.double()) bound the same arrays, read from one file; the table gives each one's
-seconds, auto_LiRPA / the last tree, and the largest |difference| of the bounds. If PYTHON cannot
-import auto_LiRPA the column is skipped with a message.
+seconds, auto_LiRPA / the last tree, and the largest |difference| of the bounds. The sides take
+turns --rounds times (each a median over --repeat calls); the table gives the median round. If
+PYTHON cannot import auto_LiRPA the column is skipped with a message.
 """
 
 from __future__ import annotations
@@ -98,14 +99,17 @@ def _nncert_side(cases_path: str, out_path: str, repeat: int) -> None:
     np.savez(out_path, **out)
 
 
-def _alirpa_table(trees: list[str | None], python: str, repeat: int) -> None:
+def _alirpa_table(trees: list[str | None], python: str, repeat: int, rounds: int) -> None:
     env = env_for(None)
-    probe = subprocess.run(
-        [python, "-c", "import auto_LiRPA"], capture_output=True, text=True, env=env, cwd=NEUTRAL_CWD
-    )
-    if probe.returncode != 0:
-        last = (probe.stderr.strip().splitlines() or ["no output"])[-1]
-        print(f"auto_LiRPA column skipped: {python} cannot import auto_LiRPA ({last})")
+    try:
+        probe = subprocess.run(
+            [python, "-c", "import auto_LiRPA"], capture_output=True, text=True, env=env, cwd=NEUTRAL_CWD
+        )
+        problem = None if probe.returncode == 0 else (probe.stderr.strip().splitlines() or ["no output"])[-1]
+    except OSError as exc:
+        problem = str(exc)
+    if problem is not None:
+        print(f"auto_LiRPA column skipped: {python} cannot import auto_LiRPA ({problem})")
         return
     with tempfile.TemporaryDirectory() as tmp:
         cases = Path(tmp) / "cases.npz"
@@ -116,27 +120,32 @@ def _alirpa_table(trees: list[str | None], python: str, repeat: int) -> None:
                 arrays[f"W{i}_{k}"], arrays[f"b{i}_{k}"] = W, b
             arrays[f"center{i}"], arrays[f"radius{i}"] = c, r
         np.savez(cases, **arrays)
-        results = []
-        for k, tree in enumerate(trees):
-            out = Path(tmp) / f"nncert{k}.npz"
-            cmd = [sys.executable, __file__, "--nncert-side", str(cases), str(out), str(repeat)]
-            run = subprocess.run(cmd, env=env_for(tree), capture_output=True, text=True, cwd=NEUTRAL_CWD)
-            if run.returncode != 0:
-                sys.exit(f"{tree or 'this tree'}: nncert side failed\n{run.stderr[-2000:]}")
-            results.append(np.load(out))
-        out = Path(tmp) / "alirpa.npz"
         worker = str(Path(__file__).resolve().parent / "_alirpa_worker.py")
         env["OMP_NUM_THREADS"] = "1"
-        run = subprocess.run(
-            [python, worker, str(cases), str(out), str(repeat)],
-            env=env,
-            capture_output=True,
-            text=True,
-            cwd=NEUTRAL_CWD,
-        )
-        if run.returncode != 0:
-            sys.exit(f"auto_LiRPA side failed\n{run.stderr[-2000:]}")
-        theirs = np.load(out)
+        seconds: list[list[list[float]]] = [[[] for _ in CASES] for _ in range(len(trees) + 1)]
+        for _ in range(rounds):  # the sides take turns, so a change of the machine's load hits all
+            results = []
+            for k, tree in enumerate(trees):
+                out = Path(tmp) / f"nncert{k}.npz"
+                cmd = [sys.executable, __file__, "--nncert-side", str(cases), str(out), str(repeat)]
+                run = subprocess.run(cmd, env=env_for(tree), capture_output=True, text=True, cwd=NEUTRAL_CWD)
+                if run.returncode != 0:
+                    sys.exit(f"{tree or 'this tree'}: nncert side failed\n{run.stderr[-2000:]}")
+                results.append(dict(np.load(out)))
+            out = Path(tmp) / "alirpa.npz"
+            cmd = [python, worker, str(cases), str(out), str(repeat)]
+            run = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=NEUTRAL_CWD)
+            if run.returncode != 0:
+                sys.exit(f"auto_LiRPA side failed\n{run.stderr[-2000:]}")
+            for k, res in enumerate([*results, dict(np.load(out))]):
+                for i in range(len(CASES)):
+                    seconds[k][i].append(float(res[f"seconds{i}"]))
+        for k, res in enumerate(results):
+            for i in range(len(CASES)):
+                res[f"seconds{i}"] = statistics.median(seconds[k][i])
+        theirs = dict(np.load(out))
+        for i in range(len(CASES)):
+            theirs[f"seconds{i}"] = statistics.median(seconds[-1][i])
         names = [Path(t).name if t else "this tree" for t in trees]
         head = "".join(f"{n + ' s':>16s}" for n in names)
         print(f"{'case':22s}{head}{'auto_LiRPA s':>16s}{'auto/last':>11s}{'max |diff|':>12s}")
@@ -164,6 +173,8 @@ if __name__ == "__main__":
     elif "--alirpa" in sys.argv and "--worker" not in sys.argv:
         trees = [sys.argv[i + 1] for i, a in enumerate(sys.argv) if a == "--tree"] or [None]
         python = os.path.expanduser(_arg("--alirpa", ""))
-        _alirpa_table(trees, python, int(_arg("--repeat", "5")))
+        _alirpa_table(trees, python, int(_arg("--repeat", "5")), int(_arg("--rounds", "3")))
     else:
         compare(__file__, sys.argv[1:], measure)
+        if "--worker" not in sys.argv:
+            print("auto_LiRPA column skipped: pass --alirpa PYTHON, an interpreter where auto_LiRPA imports")

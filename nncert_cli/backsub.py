@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import threading
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -119,7 +120,7 @@ def back_substitute(net, depth: int, relax: list, inputs, rows: np.ndarray | Non
         absWr = np.abs(Wr, out=_SCRATCH.take("absWb", Wr.shape)) if absW is None else absW[rs]
         for b0 in range(0, B, box_block):
             bs = slice(b0, min(B, b0 + box_block))
-            box_relax = [tuple(a[bs] for a in rl) for rl in relax[: depth - 1]]
+            box_relax = [rl.boxes(bs) for rl in relax[: depth - 1]]
             lam, const = _pass(net, depth, Wr, absWr, b[rs], box_relax, bs.stop - bs.start, closed)
             value = _maximum(inputs, lam, bs) + const
             r = rs.stop - rs.start
@@ -153,26 +154,40 @@ def _bmm(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def _halves(relax):
-    """(a_m, c_m, a_h, c_h) of a relaxation (module doc), each (Bc, n)."""
-    a_lo, c_lo, a_up, c_up = relax
-    return 0.5 * a_up + 0.5 * a_lo, 0.5 * c_up + 0.5 * c_lo, 0.5 * a_up - 0.5 * a_lo, 0.5 * c_up - 0.5 * c_lo
+@dataclass(frozen=True)
+class Relaxation:
+    """One layer's relaxation as the steps use it (module doc), each array (B, n): a_m, c_m over
+    all neurons; a_h, c_h only at `cols`, the neurons where some box's two lines differ (None:
+    all), with the rows W_h, b_h of the layer [W | b] that the relaxed activations feed."""
+
+    a_m: np.ndarray
+    c_m: np.ndarray
+    a_h: np.ndarray
+    c_h: np.ndarray
+    cols: np.ndarray | None
+    W_h: np.ndarray
+    b_h: np.ndarray
+
+    def boxes(self, bs: slice) -> Relaxation:
+        return replace(self, a_m=self.a_m[bs], c_m=self.c_m[bs], a_h=self.a_h[bs], c_h=self.c_h[bs])
 
 
-def _live(*arrays: np.ndarray) -> np.ndarray | None:
-    """Column indices where any of the (Bc, n) arrays is nonzero in some box; None if all are."""
-    mask = np.zeros(arrays[0].shape[1], dtype=bool)
-    for a in arrays:
-        mask |= np.any(a != 0.0, axis=0)
-    return None if mask.all() else np.flatnonzero(mask)
-
-
-def _scaled(slot: str, scale: np.ndarray, W: np.ndarray, b: np.ndarray, extra: np.ndarray, cols) -> np.ndarray:
-    """(c, Bc, q + 1) in work array `slot`: per box, rows `cols` (all if None) of
-    diag(scale) [W | b], plus `extra` (Bc, n) in the last column. W (n, q), b (n,), scale (Bc, n)."""
+def prepare(relaxation, layer) -> Relaxation:
+    """A Relaxation from activations.relaxation's (a_L, c_L, a_U, c_U) over the pre-activations
+    of `layer` (W, b), the layer a back-substitution step multiplies by after relaxing."""
+    a_lo, c_lo, a_up, c_up = relaxation
+    a_h, c_h = 0.5 * a_up - 0.5 * a_lo, 0.5 * c_up - 0.5 * c_lo
+    W, b = layer
+    mask = np.any(a_h != 0.0, axis=0) | np.any(c_h != 0.0, axis=0)
+    cols = None if mask.all() else np.flatnonzero(mask)
     if cols is not None:
-        scale, b, extra = scale[:, cols], b[cols], extra[:, cols]
-        W = np.take(W, cols, axis=0, out=_SCRATCH.take("Wg", (cols.size, W.shape[1])))
+        a_h, c_h, W, b = a_h[:, cols], c_h[:, cols], W[cols], b[cols]
+    return Relaxation(0.5 * a_up + 0.5 * a_lo, 0.5 * c_up + 0.5 * c_lo, a_h, c_h, cols, W, b)
+
+
+def _scaled(slot: str, scale: np.ndarray, W: np.ndarray, b: np.ndarray, extra: np.ndarray) -> np.ndarray:
+    """(n, Bc, q + 1) in work array `slot`: per box, diag(scale) [W | b] plus `extra` (Bc, n) in
+    the last column. W (n, q), b (n,), scale (Bc, n)."""
     n, q = W.shape
     out = _SCRATCH.take(slot, (n, scale.shape[0], q + 1))
     np.multiply(scale.T[:, :, None], W[:, None, :], out=out[:, :, :q])
@@ -190,29 +205,28 @@ def _pass(net, depth: int, W, absW, b, relax: list, Bc: int, closed: bool):
         return lam, np.broadcast_to(np.concatenate([b, -b]), (Bc, 2 * r)).copy()
     layer = net.layers[depth - 2]
     if closed:
-        lam, const = _first_closed(W, absW, b, _halves(relax[depth - 2]), layer)
+        lam, const = _first_closed(W, absW, b, relax[depth - 2], layer)
     else:
-        lam, const = _first_dense(W, absW, b, _halves(relax[depth - 2]), layer)
+        lam, const = _first_dense(W, absW, b, relax[depth - 2], layer)
     slot = "L0"  # where lam is; each step writes the other one
     for k in range(depth - 3, -1, -1):
         slot = "L1" if slot == "L0" else "L0"
-        lam, const = _step(lam, const, _halves(relax[k]), net.layers[k], slot)
+        lam, const = _step(lam, const, relax[k], net.layers[k], slot)
     return lam, const
 
 
-def _first_closed(W, absW, b, halves, layer):
+def _first_closed(W, absW, b, rl: Relaxation, layer):
     """The first step by products of W and |W| with scaled copies of the layer below (module doc)."""
-    a_m, c_m, a_h, c_h = halves
     Wb, bb = layer
     r, n = W.shape
-    Bc, q = a_m.shape[0], Wb.shape[1]
-    S = _scaled("Sm", a_m, Wb, bb, c_m, None)
+    Bc, q = rl.a_m.shape[0], Wb.shape[1]
+    S = _scaled("Sm", rl.a_m, Wb, bb, rl.c_m)
     P = np.matmul(W, S.reshape(n, -1), out=_SCRATCH.take("P", (r, Bc * (q + 1))))
     out = _SCRATCH.take("L0", (2 * r, Bc, q + 1))
     top, bottom = out[:r].reshape(r, -1), out[r:].reshape(r, -1)
-    cols = _live(a_h, c_h)
-    if cols is None or cols.size:
-        S = _scaled("Sh", a_h, Wb, bb, c_h, cols)
+    if rl.W_h.shape[0]:
+        S = _scaled("Sh", rl.a_h, rl.W_h, rl.b_h, rl.c_h)
+        cols = rl.cols
         A = absW if cols is None else np.take(absW, cols, axis=1, out=_SCRATCH.take("G", (r, cols.size)))
         Q = np.matmul(A, S.reshape(S.shape[0], -1), out=_SCRATCH.take("Q", (r, Bc * (q + 1))))
         np.add(Q, P, out=top)
@@ -224,19 +238,26 @@ def _first_closed(W, absW, b, halves, layer):
     return out.transpose(1, 0, 2)[:, :, :q], const
 
 
-def _first_dense(W, absW, b, halves, layer):
+def _first_dense(W, absW, b, rl: Relaxation, layer):
     """The first step by forming the relaxed coefficients, for a wide layer below and few rows."""
-    a_m, c_m, a_h, c_h = halves
     r, n = W.shape
-    Bc = a_m.shape[0]
+    Bc = rl.a_m.shape[0]
     lam = _SCRATCH.take("N", (Bc, 2 * r, n))
     top, bottom = lam[:, :r], lam[:, r:]
-    np.multiply(W, a_m[:, None, :], out=top)
+    np.multiply(W, rl.a_m[:, None, :], out=top)
     np.negative(top, out=bottom)
-    mag = np.multiply(absW, a_h[:, None, :], out=_SCRATCH.take("A", (Bc, r, n)))
-    top += mag
-    bottom += mag
-    Wc, Ac = W @ c_m.T, absW @ c_h.T  # (r, Bc)
+    Wc = W @ rl.c_m.T  # (r, Bc)
+    Ac = np.zeros_like(Wc)
+    if rl.W_h.shape[0]:
+        A = absW if rl.cols is None else absW[:, rl.cols]
+        mag = np.multiply(A, rl.a_h[:, None, :], out=_SCRATCH.take("A", (Bc, r, A.shape[1])))
+        if rl.cols is None:
+            top += mag
+            bottom += mag
+        else:
+            top[:, :, rl.cols] += mag
+            bottom[:, :, rl.cols] += mag
+        Ac = A @ rl.c_h.T
     const = np.concatenate([b[:, None] + Wc + Ac, -b[:, None] - Wc + Ac]).T
     return _times_layer(lam, const, layer, "L0")
 
@@ -250,29 +271,32 @@ def _times_layer(lam, const, layer, slot):
     return out.reshape(Bc, r2, -1), const + (flat @ b).reshape(Bc, r2)
 
 
-def _step(lam, const, halves, layer, slot):
+def _step(lam, const, rl: Relaxation, layer, slot):
     """A later step, of box-dependent stacked coefficients lam (Bc, 2r, n), into work array `slot`."""
-    a_m, c_m, a_h, c_h = halves
     Wb, bb = layer
     Bc, r2, n = lam.shape
     q = Wb.shape[1]
-    cols = _live(a_h, c_h)
+    cols, c = rl.cols, rl.W_h.shape[0]
     if q < _SCALED_BELOW:
-        S = _scaled("Sm", a_m, Wb, bb, c_m, None).transpose(1, 0, 2)
+        S = _scaled("Sm", rl.a_m, Wb, bb, rl.c_m).transpose(1, 0, 2)
         out = _bmm(lam, S, _SCRATCH.take(slot, (Bc, r2, q + 1)))
-        if cols is None or cols.size:
-            A = _SCRATCH.take("A", (Bc, r2, n if cols is None else cols.size))
+        if c:
+            A = _SCRATCH.take("A", (Bc, r2, c))
             np.abs(lam if cols is None else np.take(lam, cols, axis=2, out=A), out=A)
-            S = _scaled("Sh", a_h, Wb, bb, c_h, cols).transpose(1, 0, 2)
+            S = _scaled("Sh", rl.a_h, rl.W_h, rl.b_h, rl.c_h).transpose(1, 0, 2)
             out += _bmm(A, S, _SCRATCH.take("Q", (Bc, r2, q + 1)))
         return out[:, :, :q], const + out[:, :, q]
-    new = np.multiply(lam, a_m[:, None, :], out=_SCRATCH.take("N", lam.shape))
-    if np.any(c_m):
-        const = const + (lam @ c_m[:, :, None])[:, :, 0]
-    if cols is None or cols.size:
-        A = np.abs(lam, out=_SCRATCH.take("A", lam.shape))
-        if np.any(c_h):
-            const = const + (A @ c_h[:, :, None])[:, :, 0]
-        A *= a_h[:, None, :]
-        new += A
+    new = np.multiply(lam, rl.a_m[:, None, :], out=_SCRATCH.take("N", lam.shape))
+    if np.any(rl.c_m):
+        const = const + (lam @ rl.c_m[:, :, None])[:, :, 0]
+    if c:
+        A = _SCRATCH.take("A", (Bc, r2, c))
+        np.abs(lam if cols is None else np.take(lam, cols, axis=2, out=A), out=A)
+        if np.any(rl.c_h):
+            const = const + (A @ rl.c_h[:, :, None])[:, :, 0]
+        A *= rl.a_h[:, None, :]
+        if cols is None:
+            new += A
+        else:
+            new[:, :, cols] += A
     return _times_layer(new, const, layer, slot)

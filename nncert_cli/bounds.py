@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nncert_cli.backsub import absolute, back_substitute, holding_scratch
+from nncert_cli.backsub import absolute, back_substitute, holding_scratch, prepare
 from nncert_cli.policy import Network, Policy
 
 
@@ -143,7 +143,7 @@ def _relax_upto(net: Network, relax: list, bounds: list, k: int) -> None:
     """Extend `relax` with the relaxations of layers len(relax) .. k - 1 (from their bounds)."""
     while len(relax) < k:
         j = len(relax)
-        relax.append(net.activations[j].relaxation(*bounds[j]))
+        relax.append(prepare(net.activations[j].relaxation(*bounds[j]), net.layers[j]))
 
 
 def _stable(act, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

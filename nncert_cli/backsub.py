@@ -103,25 +103,31 @@ def back_substitute(net, depth: int, relax: list, inputs, rows: np.ndarray | Non
     R, n = W.shape
     B = inputs.batch
     p = net.layers[0][0].shape[1]
-    widest = max([layer[0].shape[1] for layer in net.layers[:depth]] + [n])
     budget = _BLOCK_BYTES // 8
     q = net.layers[depth - 2][0].shape[1] if depth >= 2 else p
     closed = depth >= 2 and q < 5 * R  # the first step's per-box copies of [W' | b'] pay off
-    per_box = 2 * n * (q + 1) if closed else 1
+    # the per-box scaled copies: built once per block of boxes, shared by its blocks of rows
+    copied = ([depth - 2] if closed else []) + [
+        k for k in range(depth - 2) if net.layers[k][0].shape[1] < _SCALED_BELOW
+    ]
+    per_box = max([1] + [net.layers[k][0].shape[0] * (net.layers[k][0].shape[1] + 1) for k in copied])
     box_block = max(1, min(B, budget // per_box))
+    # the coefficient arrays of one block: (boxes, 2 rows, width) for the widths below the first step
+    widest = max([p] + [layer[0].shape[0] for layer in net.layers[: max(depth - 2, 0)]])
     row_block = max(1, min(R, budget // (box_block * 2 * (widest + 1))))
     row_block = -(-R // -(-R // row_block))  # even blocks
     lower, upper = np.empty((B, R)), np.empty((B, R))
     if keep:
         K_L, K_U, b_L, b_U = np.empty((B, R, p)), np.empty((B, R, p)), np.empty((B, R)), np.empty((B, R))
-    for r0 in range(0, R, row_block):
-        rs = slice(r0, min(R, r0 + row_block))
-        Wr = W[rs]
-        absWr = np.abs(Wr, out=_SCRATCH.take("absWb", Wr.shape)) if absW is None else absW[rs]
-        for b0 in range(0, B, box_block):
-            bs = slice(b0, min(B, b0 + box_block))
-            box_relax = [rl.boxes(bs) for rl in relax[: depth - 1]]
-            lam, const = _pass(net, depth, Wr, absWr, b[rs], box_relax, bs.stop - bs.start, closed)
+    for b0 in range(0, B, box_block):
+        bs = slice(b0, min(B, b0 + box_block))
+        box_relax = [rl.boxes(bs) for rl in relax[: depth - 1]]
+        copies = {k: _copies(k, box_relax[k], net.layers[k]) for k in copied}
+        for r0 in range(0, R, row_block):
+            rs = slice(r0, min(R, r0 + row_block))
+            Wr = W[rs]
+            absWr = np.abs(Wr, out=_SCRATCH.take("absWb", Wr.shape)) if absW is None else absW[rs]
+            lam, const = _pass(net, depth, Wr, absWr, b[rs], box_relax, copies, bs.stop - bs.start, closed)
             value = _maximum(inputs, lam, bs) + const
             r = rs.stop - rs.start
             upper[bs, rs], lower[bs, rs] = value[:, :r], -value[:, r:]
@@ -134,6 +140,15 @@ def back_substitute(net, depth: int, relax: list, inputs, rows: np.ndarray | Non
     return lower, upper
 
 
+def _copies(k: int, rl: Relaxation, layer) -> tuple[np.ndarray, np.ndarray | None]:
+    """(S_m, S_h): per box, a_m [W | b | c_m] and a_h [W_h | b_h | c_h] of layer k, each
+    (rows, boxes, q + 1); S_h is None where no neuron's lines differ."""
+    W, b = layer
+    S_m = _scaled(f"Sm{k}", rl.a_m, W, b, rl.c_m)
+    S_h = _scaled(f"Sh{k}", rl.a_h, rl.W_h, rl.b_h, rl.c_h) if rl.W_h.shape[0] else None
+    return S_m, S_h
+
+
 def _maximum(inputs, lam: np.ndarray, bs: slice) -> np.ndarray:
     """max over the input set of lam y, for each row of lam (Bc, r, p): boxes bs of a BoxSet, or
     the one set of a SupportSet (through its support function)."""
@@ -141,7 +156,7 @@ def _maximum(inputs, lam: np.ndarray, bs: slice) -> np.ndarray:
         return inputs.center_term(lam) + inputs.radius_term(np.ascontiguousarray(lam))
     center, radius = inputs.center[bs], inputs.radius[bs]
     mag = np.abs(lam, out=_SCRATCH.take("A", lam.shape))
-    return np.einsum("bij,bj->bi", lam, center) + np.einsum("bij,bj->bi", mag, radius)
+    return (lam @ center[:, :, None])[:, :, 0] + (mag @ radius[:, :, None])[:, :, 0]
 
 
 def _bmm(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -196,7 +211,7 @@ def _scaled(slot: str, scale: np.ndarray, W: np.ndarray, b: np.ndarray, extra: n
     return out
 
 
-def _pass(net, depth: int, W, absW, b, relax: list, Bc: int, closed: bool):
+def _pass(net, depth: int, W, absW, b, relax: list, copies: dict, Bc: int, closed: bool):
     """One block of Bc boxes: coefficients (Bc, 2r, p) (a work array) and constants (Bc, 2r) of
     the stacked [upper; -lower] bounds of W h + b, h the activations after layer depth - 2."""
     r = W.shape[0]
@@ -205,30 +220,30 @@ def _pass(net, depth: int, W, absW, b, relax: list, Bc: int, closed: bool):
         return lam, np.broadcast_to(np.concatenate([b, -b]), (Bc, 2 * r)).copy()
     layer = net.layers[depth - 2]
     if closed:
-        lam, const = _first_closed(W, absW, b, relax[depth - 2], layer)
+        lam, const = _first_closed(W, absW, b, relax[depth - 2], copies[depth - 2])
     else:
         lam, const = _first_dense(W, absW, b, relax[depth - 2], layer)
     slot = "L0"  # where lam is; each step writes the other one
     for k in range(depth - 3, -1, -1):
         slot = "L1" if slot == "L0" else "L0"
-        lam, const = _step(lam, const, relax[k], net.layers[k], slot)
+        lam, const = _step(lam, const, relax[k], net.layers[k], copies.get(k), slot)
     return lam, const
 
 
-def _first_closed(W, absW, b, rl: Relaxation, layer):
+def _first_closed(W, absW, b, rl: Relaxation, copies):
     """The first step by products of W and |W| with scaled copies of the layer below (module doc)."""
-    Wb, bb = layer
+    S_m, S_h = copies
     r, n = W.shape
-    Bc, q = rl.a_m.shape[0], Wb.shape[1]
-    S = _scaled("Sm", rl.a_m, Wb, bb, rl.c_m)
-    P = np.matmul(W, S.reshape(n, -1), out=_SCRATCH.take("P", (r, Bc * (q + 1))))
-    out = _SCRATCH.take("L0", (2 * r, Bc, q + 1))
+    _, Bc, q1 = S_m.shape
+    q = q1 - 1
+    P = np.matmul(W, S_m.reshape(n, -1), out=_SCRATCH.take("P", (r, Bc * q1)))
+    out = _SCRATCH.take("L0", (2 * r, Bc, q1))
     top, bottom = out[:r].reshape(r, -1), out[r:].reshape(r, -1)
-    if rl.W_h.shape[0]:
-        S = _scaled("Sh", rl.a_h, rl.W_h, rl.b_h, rl.c_h)
+    if S_h is not None:
+        S = S_h
         cols = rl.cols
         A = absW if cols is None else np.take(absW, cols, axis=1, out=_SCRATCH.take("G", (r, cols.size)))
-        Q = np.matmul(A, S.reshape(S.shape[0], -1), out=_SCRATCH.take("Q", (r, Bc * (q + 1))))
+        Q = np.matmul(A, S.reshape(S.shape[0], -1), out=_SCRATCH.take("Q", (r, Bc * q1)))
         np.add(Q, P, out=top)
         np.subtract(Q, P, out=bottom)
     else:
@@ -271,20 +286,20 @@ def _times_layer(lam, const, layer, slot):
     return out.reshape(Bc, r2, -1), const + (flat @ b).reshape(Bc, r2)
 
 
-def _step(lam, const, rl: Relaxation, layer, slot):
-    """A later step, of box-dependent stacked coefficients lam (Bc, 2r, n), into work array `slot`."""
+def _step(lam, const, rl: Relaxation, layer, copies, slot):
+    """A later step, of box-dependent stacked coefficients lam (Bc, 2r, n), into work array `slot`
+    (by the scaled copies of the layer below where given, else elementwise)."""
     Wb, bb = layer
     Bc, r2, n = lam.shape
     q = Wb.shape[1]
     cols, c = rl.cols, rl.W_h.shape[0]
-    if q < _SCALED_BELOW:
-        S = _scaled("Sm", rl.a_m, Wb, bb, rl.c_m).transpose(1, 0, 2)
-        out = _bmm(lam, S, _SCRATCH.take(slot, (Bc, r2, q + 1)))
-        if c:
+    if copies is not None:
+        S_m, S_h = copies
+        out = _bmm(lam, S_m.transpose(1, 0, 2), _SCRATCH.take(slot, (Bc, r2, q + 1)))
+        if S_h is not None:
             A = _SCRATCH.take("A", (Bc, r2, c))
             np.abs(lam if cols is None else np.take(lam, cols, axis=2, out=A), out=A)
-            S = _scaled("Sh", rl.a_h, rl.W_h, rl.b_h, rl.c_h).transpose(1, 0, 2)
-            out += _bmm(A, S, _SCRATCH.take("Q", (Bc, r2, q + 1)))
+            out += _bmm(A, S_h.transpose(1, 0, 2), _SCRATCH.take("Q", (Bc, r2, q + 1)))
         return out[:, :, :q], const + out[:, :, q]
     new = np.multiply(lam, rl.a_m[:, None, :], out=_SCRATCH.take("N", lam.shape))
     if np.any(rl.c_m):

@@ -387,7 +387,7 @@ def _truncated(path: Path) -> None:
 policy_case("truncated torch file", _truncated, "not a readable torch file")
 state_dict_case("extra tensor", edited({"0.running_mean": torch.zeros(8)}), "unexpected tensor '0.running_mean'")
 state_dict_case("extra named tensor", OrderedDict(relu_policy(), log_std=torch.zeros(1)), "unexpected tensor 'log_std'")
-state_dict_case("missing bias", edited({"2.bias": None}), "layer '2' has no bias tensor")
+state_dict_case("bias without weight", edited({"2.weight": None}), "layer '2' has no weight tensor")
 state_dict_case("missing weight", edited({"0.weight": None}), "layer '0' has no weight tensor")
 state_dict_case(
     "wrong inner shapes", edited({"2.weight": torch.zeros(1, 5)}), "layer 1 takes 5 inputs but layer 0 gives 8"
@@ -398,7 +398,7 @@ state_dict_case("NaN weight", edited({"0.weight": torch.full((8, 4), float("nan"
 state_dict_case(
     "BatchNorm layer",
     sequential(torch.nn.Linear(4, 8), torch.nn.BatchNorm1d(8), torch.nn.ReLU(), torch.nn.Linear(8, 1)),
-    "unexpected tensor '1.running_mean'",
+    "policy.batchnorm_eps: case_policy.pt has BatchNorm layers (1), whose eps a state dict does not record",
 )
 state_dict_case(
     "LayerNorm layer",
@@ -533,7 +533,7 @@ file_case(
     "safetensors integer tensor",
     "p.safetensors",
     _st_with(_st_entry(dtype="I64")),
-    "has dtype I64, expected F64, F32 or F16",
+    "has dtype I64, expected F64, F32, F16 or BF16",
 )
 file_case("safetensors bool tensor", "p.safetensors", _st_with(_st_entry(dtype="BOOL")), "has dtype BOOL")
 file_case(
@@ -617,15 +617,23 @@ def _branch(model) -> None:
     model.graph.node.insert(2, helper.make_node("Relu", ["z0"], ["side"]))
 
 
-for _op in ("Softmax", "Elu", "Clip", "Dropout", "BatchNormalization", "Conv", "Mul"):
+for _op in ("Softmax", "Elu", "Clip", "Dropout", "Conv", "Squeeze"):
     file_case(f"ONNX with {_op}", "p.onnx", _onnx(extra_nodes=[(_op, {})]), f"ONNX operator {_op} is not supported")
+file_case("ONNX Mul without a constant", "p.onnx", _onnx(extra_nodes=[("Mul", {})]), "ONNX Mul must take the data")
+file_case(
+    "ONNX BatchNormalization without statistics",
+    "p.onnx",
+    _onnx(extra_nodes=[("BatchNormalization", {})]),
+    "ONNX BatchNormalization needs the data and constant scale, B, mean and var",
+)
+file_case("ONNX Transpose of the data", "p.onnx", _onnx(extra_nodes=[("Transpose", {})]), "ONNX Transpose of the data")
 file_case(
     "ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20), "not a readable ONNX model"
 )
 file_case("ONNX oversized tensor", "p.onnx", _onnx_edit(_oversized), "claims 1099511627776 elements")
 file_case("ONNX tensor shorter than its shape", "p.onnx", _onnx_edit(_short_tensor), "holds 16 values or bytes")
 file_case("ONNX external data", "p.onnx", _onnx_edit(_external), "stored in an external file")
-file_case("ONNX integer weights", "p.onnx", _onnx_edit(_int_weights), "has type INT64")
+file_case("ONNX integer weights", "p.onnx", _onnx_edit(_int_weights), "ONNX Gemm has an input of type INT64")
 file_case("ONNX custom-domain operator", "p.onnx", _onnx_edit(_custom_domain), "ONNX operator com.example.Relu")
 file_case("ONNX branching graph", "p.onnx", _onnx_edit(_branch), "not a single chain")
 file_case(
@@ -708,7 +716,11 @@ policy_case(
     "policy_kwargs has 'features_extractor_class'",
 )
 policy_case("SB3 zip without policy_class", sb3_zip(data=b'{"policy_kwargs": {}}'), "without a readable policy_class")
-policy_case("SB3 zip with a squashing PPO", sb3_zip(extra_kwargs={"squash_output": "True"}), "squashes its output")
+policy_case(
+    "SB3 zip with a squashing PPO without gSDE",
+    sb3_zip(extra_kwargs={"squash_output": "True"}),
+    "squash_output=True without gSDE",
+)
 policy_case(
     "SB3 SAC zip without actor.mu",
     sb3_zip(

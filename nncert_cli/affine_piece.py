@@ -19,9 +19,12 @@ report through `simulate` (attack.py). The same region flags let the adjoint swe
 (loop_gradient.py) cross a run of steps on the base piece with one product by a power of A_cl.
 
 It applies to a linear update (no step function), a plain `Policy` whose activations are
-piecewise linear, and a state size up to MAX_STATES (the powers are stored: (T+1) n^2 floats).
-A quantised policy has no affine pieces: `forward` is False there, and only the gradient (which
-passes the quantiser straight through) uses the piece.
+piecewise linear, without a quantiser, and a state size up to MAX_STATES (the powers are stored:
+(T+1) n^2 floats); elsewhere `simulate_search` is `simulate`. A quantised loop runs open between
+level changes, so a difference of rounding grows at the open-loop rate until it moves a level
+change: on the quantised cart-pole a different summation order gives a trajectory 3% away
+after 400 steps (measured), no longer a search model of the real one. Its piece still serves
+the gradient, which passes the quantiser straight through.
 """
 
 from __future__ import annotations
@@ -48,8 +51,9 @@ class AffinePiece:
     A_cl: np.ndarray
     B_cl: np.ndarray
     region: tuple[np.ndarray, np.ndarray]  # (G (p, c), g (c,)): the region is y G + g >= 0
-    affine: tuple[np.ndarray, np.ndarray]  # (K^T, k): pi(y) = y K^T + k on the region
-    forward: bool  # whether that is the policy's value (no quantiser)
+    affine: tuple[np.ndarray, np.ndarray]  # (K^T, k): clip(v(y)) = y K^T + k on the region
+    offset: np.ndarray  # (m,) pi = quantise(clip(v)) + offset
+    quantiser: object  # Quantiser or None
     _powers: np.ndarray | None = None
     _cache: dict = field(default_factory=dict)  # T -> the convolution's spectra
 
@@ -72,12 +76,12 @@ class AffinePiece:
             return None
         return P[: T + 1]
 
-    def pattern(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(on, u) for points y (R, p): whether each lies in the base region, and K_b y + k_b (the
-        policy there, if `forward`).
+    def on_piece(self, y: np.ndarray) -> np.ndarray:
+        """Whether each point y (R, p) lies in the base region (the activation pattern and the
+        saturation's side at y_ref; a quantiser plays no part).
 
         On the region every pre-activation is affine in y, so the region is the polyhedron
-        y L + l >= 0 (one column per kink: s z >= 0 with s = +1 for an active neuron, -1 for an
+        y G + g >= 0 (one column per kink: s z >= 0 with s = +1 for an active neuron, -1 for an
         inactive one, and the saturation's sides). Columns that cannot reach 0 over the points'
         bounding box are dropped first, so the test is usually a product with a few columns."""
         on = np.isfinite(y).all(axis=-1)
@@ -88,8 +92,7 @@ class AffinePiece:
             near = np.nonzero(~(reach > 0.0))[0]
             if near.size:
                 on &= ((y @ G[:, near] + g[near]) >= 0.0).all(axis=-1)
-        K_T, k = self.affine
-        return on, y @ K_T + k
+        return on
 
     def _spectra(self, T: int, P: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
         """(nfft, rfft of G_k = (A_cl^k B_cl)^T for k < T, S_t = sum_{k<t} A_cl^k r (T+1, n))."""
@@ -157,10 +160,12 @@ def _build(loop: ClosedLoop) -> AffinePiece | None:
     p = y_ref.size
     G = np.ascontiguousarray(np.hstack(cols)) if cols else np.zeros((p, 0))
     g = np.concatenate(offs) if offs else np.zeros(0)
+    c_ref = v if rng is None else np.minimum(np.maximum(v, rng[0]), rng[1])
+    offset = np.zeros(v.size) if policy.offset is None else np.asarray(policy.offset, dtype=np.float64)
     K = policy_jacobians(policy, y_ref[None])[0]
     with np.errstate(over="ignore", invalid="ignore"):
-        u_ref = policy(y_ref[None])[0]
-        f_ref = loop.advance(x_ref[None], u_ref[None], np.zeros((1, loop.plant.q)))[0]
+        # r: the step from x_ref without the quantiser (its error enters as an input, `_quantised`)
+        f_ref = loop.advance(x_ref[None], (c_ref + offset)[None], np.zeros((1, loop.plant.q)))[0]
         A_cl = A + B @ K @ C
         B_cl = B @ K @ D_w + B_w
     if not (np.all(np.isfinite(f_ref)) and np.all(np.isfinite(A_cl)) and np.all(np.isfinite(B_cl))):
@@ -172,8 +177,9 @@ def _build(loop: ClosedLoop) -> AffinePiece | None:
         A_cl=A_cl,
         B_cl=B_cl,
         region=(G, g),
-        affine=(np.ascontiguousarray(K.T), u_ref - y_ref @ K.T),
-        forward=policy.quantiser is None,
+        affine=(np.ascontiguousarray(K.T), c_ref - y_ref @ K.T),
+        offset=offset,
+        quantiser=policy.quantiser,
     )
 
 
@@ -185,12 +191,13 @@ def simulate_search(loop: ClosedLoop, w: np.ndarray, x0: np.ndarray | None = Non
 
     piece = base_piece(loop)
     N, T, q = w.shape
-    P = None if piece is None or not piece.forward else piece.powers(T)
+    P = None if piece is None or piece.quantiser is not None else piece.powers(T)
     if P is None:
         return simulate(loop, w) if x0 is None else simulate(loop, w, x0=x0)
     n = loop.plant.n
     M = loop._np
     nfft, G_hat, S = piece._spectra(T, P)
+    KT, k = piece.affine
     with np.errstate(over="ignore", invalid="ignore"):
         W_hat = np.fft.rfft(w, n=nfft, axis=1)  # (N, F, q)
         conv = np.fft.irfft(np.einsum("nfq,fqi->nfi", W_hat, G_hat), n=nfft, axis=1)  # (N, nfft, n)
@@ -204,9 +211,8 @@ def simulate_search(loop: ClosedLoop, w: np.ndarray, x0: np.ndarray | None = Non
             if np.any(e0 != 0):
                 x += np.einsum("tij,nj->nti", P, e0)
         y = x[:, :T] @ M["C"] + w @ M["D_w"]
-        on, u = piece.pattern(y.reshape(N * T, -1))
-        u = u.reshape(N, T, -1)
-        on = on.reshape(N, T)
+        u = y @ KT + k + piece.offset
+        on = piece.on_piece(y.reshape(N * T, -1)).reshape(N, T)
         left = np.nonzero(~on.all(axis=1))[0]
         if left.size:  # the real loop from the first step off the piece (x there is right)
             t0 = int(np.argmin(on[left], axis=1).min())

@@ -212,7 +212,7 @@ class _Attack:
         # The search runs on the loop's base affine piece where it has one (affine_piece.py:
         # equal to `simulate` up to rounding); what it finds is replayed through `simulate`.
         piece = base_piece(loop)
-        self.search = settings.search and piece is not None and piece.forward and piece.powers(T) is not None
+        self.search = settings.search and piece is not None and piece.quantiser is None and piece.powers(T) is not None
 
     def evaluate(self, names: list[str], w: np.ndarray, x0: np.ndarray | None = None, search: bool = True) -> Scored:
         """Simulate and score; x0 (N, n) the starts (default: the sign attack's worst start with

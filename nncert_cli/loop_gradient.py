@@ -227,7 +227,7 @@ def _jacobians(loop: ClosedLoop, piece, y: np.ndarray) -> tuple[np.ndarray, np.n
         return policy_jacobians(loop.policy, y), None
     N, T, p = y.shape
     flat = y.reshape(N * T, p)
-    on = piece.pattern(flat)[0]
+    on = piece.on_piece(flat)
     J = np.empty((N * T, *piece.K.shape))
     J[on] = piece.K
     off = ~on

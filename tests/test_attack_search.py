@@ -10,6 +10,8 @@ value), far below any difference a wrong formula would make (the response of one
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -20,7 +22,7 @@ from nncert_cli.attack_optimisers import objective, pgd
 from nncert_cli.certify import prepare
 from nncert_cli.loop_gradient import loop_gradient
 from nncert_cli.plant import make_plant
-from nncert_cli.policy import Quantiser, make_policy
+from nncert_cli.policy import make_policy
 from nncert_cli.problem import Limits, Problem
 from nncert_cli.simulate import closed_loop, simulate
 from nncert_cli.spec import default_spec_path, load_spec
@@ -63,7 +65,7 @@ def test_search_simulation_equals_the_real_loop(w_inf):
     for s in ("x", "y", "u"):
         _close(fast.signal(s), ref.signal(s), s)
     piece = base_piece(loop)
-    on = piece.pattern(ref.y.reshape(-1, 4))[0].reshape(len(w), -1)
+    on = piece.on_piece(ref.y.reshape(-1, 4)).reshape(len(w), -1)
     if w_inf == 1.0:
         assert on.all()
     left = [int(np.argmin(row)) if not row.all() else None for row in on]
@@ -74,7 +76,7 @@ def test_search_simulation_equals_the_real_loop(w_inf):
 
 
 def test_the_region_test_agrees_with_the_activation_pattern():
-    # pattern(y) says "on the piece" exactly where every neuron and the saturation are on the
+    # on_piece(y) says "on the piece" exactly where every neuron and the saturation are on the
     # side they are at y_ref (points at an exact kink aside): checked against the layer values.
     spec, loop = _cartpole(1.0)
     piece = base_piece(loop)
@@ -82,7 +84,7 @@ def test_the_region_test_agrees_with_the_activation_pattern():
     rng = np.random.default_rng(2)
     y_ref = loop.x0 @ loop._np["C"]
     y = y_ref + rng.standard_normal((4000, 4)) * np.array([0.5, 0.5, 0.05, 0.5]) * rng.uniform(0, 1, (4000, 1))
-    on, u = piece.pattern(y)
+    on = piece.on_piece(y)
     (W1, b1), (W2, b2), (W3, b3) = policy.layers
     z1 = y @ W1.T + b1
     z2 = np.maximum(z1, 0) @ W2.T + b2
@@ -92,25 +94,49 @@ def test_the_region_test_agrees_with_the_activation_pattern():
     same = ((z1 > 0) == (r1 > 0)).all(axis=1) & ((z2 > 0) == (r2 > 0)).all(axis=1) & (np.abs(v[:, 0]) < 10)
     np.testing.assert_array_equal(on, same)
     assert 0.1 < on.mean() < 0.9  # both sides were sampled
-    _close(u[on], policy(y[on]), "u on the piece")
+    KT, k = piece.affine
+    _close(y[on] @ KT + k + piece.offset, policy(y[on]), "u on the piece")
 
 
 def test_search_falls_back_to_the_real_loop_bit_for_bit():
-    # No affine pieces (a quantiser, tanh) or no linear update: the engine is `simulate` itself.
+    # No affine pieces (tanh), a nonlinear update, or too many states: the engine is `simulate`.
     rng = np.random.default_rng(3)
     plant = make_plant(0.6 * np.eye(2), [[1.0], [0.5]], B_w=[[1.0], [0.0]])
     layers = [(rng.standard_normal((5, 2)), rng.standard_normal(5)), (0.2 * rng.standard_normal((1, 5)), [0.0])]
     w = rng.uniform(-0.2, 0.2, (3, 80, 1))
-    for policy in (
-        make_policy(layers, clip=(-0.5, 0.5), quantiser=Quantiser(step=0.01)),
-        make_policy(layers, activation="tanh"),
-    ):
-        loop = closed_loop(Problem(plant, policy, Limits.none(plant), 0.2), x0=np.zeros(2))
-        assert base_piece(loop) is None or not base_piece(loop).forward
-        np.testing.assert_array_equal(simulate_search(loop, w).x, simulate(loop, w).x)
+    loop = closed_loop(Problem(plant, make_policy(layers, activation="tanh"), Limits.none(plant), 0.2), x0=np.zeros(2))
+    assert base_piece(loop) is None
+    np.testing.assert_array_equal(simulate_search(loop, w).x, simulate(loop, w).x)
+    spec = load_spec(default_spec_path())
+    nonlinear = closed_loop(spec.problem, plant="nonlinear", simulator="cartpole")
+    assert base_piece(nonlinear) is None
     big = make_plant(0.5 * np.eye(MAX_STATES + 1), np.ones((MAX_STATES + 1, 1)))
     policy = make_policy([(np.ones((1, MAX_STATES + 1)) * 0.01, [0.0])])
     assert base_piece(closed_loop(Problem(big, policy, Limits.none(big), 0.1), x0=np.zeros(MAX_STATES + 1))) is None
+
+
+def test_quantised_loop_is_left_to_the_real_loop():
+    # A quantised loop runs open between level changes: rounding differences grow at the
+    # open-loop rate (1.08 a step on the cart-pole), so the engine leaves it to `simulate`
+    # (bit for bit) and only its gradient uses the piece. What the engine would give instead,
+    # the same LTI loop driven by the quantisation error, drifts away within a few hundred steps.
+    spec = load_spec(Path(default_spec_path()).resolve().parents[2] / "specs" / "cartpole-quantised.yaml")
+    loop = closed_loop(spec.problem)
+    piece = base_piece(loop)
+    assert piece.quantiser is not None
+    w = _candidates(spec, 2500, np.random.default_rng(5))
+    ref = simulate(loop, w)
+    np.testing.assert_array_equal(simulate_search(loop, w).x, ref.x)
+    KT, k = piece.affine
+    M = loop._np
+    x = np.empty_like(ref.x)
+    x[:, 0] = loop.x0
+    for t in range(w.shape[1]):  # the same loop (x A_cl^T - y K^T B^T = x A^T - w D_w^T K^T B^T), other sums
+        y = x[:, t] @ M["C"] + w[:, t] @ M["D_w"]
+        u = piece.quantiser.apply(y @ KT + k)
+        x[:, t + 1] = x[:, t] @ piece.A_cl.T + (u - y @ KT) @ M["B"] + w[:, t] @ (M["B_w"] + M["D_w"] @ KT @ M["B"])
+    drift = np.abs(x - ref.x).max(axis=(0, 2)) / np.abs(ref.x).max()
+    assert drift[100] < 1e-9 and drift[-1] > 1e-3
 
 
 @pytest.mark.parametrize("w_inf, pick", [(1.0, [0, 2, 4, 6]), (25.0, [8, 9, 10]), (25.0, [0, 2, 4, 6])])
@@ -137,7 +163,7 @@ def test_piecewise_adjoint_equals_autograd(w_inf, pick, monkeypatch):
     _close(adj.w, tor.w, "d/dw")
     _close(adj.x0, tor.x0, "d/dx0")
     assert np.all(adj.w[1, 151:] == 0) and np.abs(adj.w[1, :150]).max() > 0
-    on = base_piece(loop).pattern(scored.traj.y.reshape(-1, 4))[0].reshape(len(pick), -1)
+    on = base_piece(loop).on_piece(scored.traj.y.reshape(-1, 4)).reshape(len(pick), -1)
     fast = taken[-1] is not None
     if w_inf == 1.0:
         assert on.all() and fast

@@ -7,19 +7,21 @@ or higher peaks on the shipped case and on the soundness suite's random specs
 (tests/test_soundness.py's random_loop, T = 300, default settings: the peak of `best` on x[0]).
 Only the public API is used (attack(), simulate(), montecarlo()), so any two trees can be
 compared. Rows: wall times (medians over --repeat) and peaks (absolute, spec units for the
-cart-pole); also 1M Monte Carlo steps (docs/reproduction.md quotes that row).
+cart-pole); also 1M Monte Carlo steps (docs/reproduction.md quotes that row) and the wall time of
+the whole `nncert attack` command on the shipped spec (a fresh process: start-up and imports too).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _compare import compare, median_s  # noqa: E402
+from _compare import NEUTRAL_CWD, compare, median_s  # noqa: E402
 
 
 def _arg(name: str, default: int) -> int:
@@ -65,6 +67,13 @@ def measure() -> list[tuple[str, float, str]]:
         sec, res = median_s(lambda: attack(q.problem, q.watch, "best"), 1)
         rows.append(("best cart-pole-quantised w=1: seconds", sec, "s"))
         rows.append(("best cart-pole-quantised w=1: peak", res.max_deviation / q.scale, "peak"))
+    shipped = Path(default_spec_path()).resolve().parents[2] / "specs" / "cartpole.yaml"
+    if shipped.exists():  # the whole command, start-up included, in a fresh process
+        cmd = [sys.executable, "-m", "nncert_cli", "attack", str(shipped), "--w", "1", "--method", "best"]
+        run = lambda: subprocess.run(cmd, capture_output=True, cwd=NEUTRAL_CWD, check=False)  # noqa: E731
+        sec, done = median_s(run, repeat)
+        if done.returncode == 0:
+            rows.append(("nncert attack cartpole.yaml --w 1 --method best: wall seconds", sec, "s"))
     if "--quick" not in sys.argv:
         random_loop = _random_loop()
         total = 0.0

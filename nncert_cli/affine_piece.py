@@ -38,6 +38,7 @@ from nncert_cli.simulate import ClosedLoop, Trajectory, _run
 
 MAX_STATES = 32  # the powers of A_cl take (T+1) n^2 floats: 20 MB at n = 32, T = 2500
 _PWL = ("relu", "leaky_relu", "identity")
+_CHUNK = 16  # sequences per FFT batch: bounds the (chunk, nfft, n) work arrays
 
 
 @dataclass
@@ -198,18 +199,21 @@ def simulate_search(loop: ClosedLoop, w: np.ndarray, x0: np.ndarray | None = Non
     M = loop._np
     nfft, G_hat, S = piece._spectra(T, P)
     KT, k = piece.affine
+    x = np.empty((N, T + 1, n))
     with np.errstate(over="ignore", invalid="ignore"):
-        W_hat = np.fft.rfft(w, n=nfft, axis=1)  # (N, F, q)
-        conv = np.fft.irfft(np.einsum("nfq,fqi->nfi", W_hat, G_hat), n=nfft, axis=1)  # (N, nfft, n)
-        x = np.empty((N, T + 1, n))
+        for a in range(0, N, _CHUNK):  # the spectra of a chunk of sequences at a time
+            W_hat = np.fft.rfft(w[a : a + _CHUNK], n=nfft, axis=1)  # (chunk, F, q)
+            conv = np.fft.irfft(np.einsum("nfq,fqi->nfi", W_hat, G_hat), n=nfft, axis=1)
+            x[a : a + _CHUNK, 1:] = conv[:, :T]
         x[:, 0] = 0.0
-        x[:, 1:] = conv[:, :T]
         x += S
         x += piece.x_ref
         if x0 is not None:
-            e0 = np.asarray(x0, dtype=np.float64) - piece.x_ref
+            x0 = np.asarray(x0, dtype=np.float64)
+            e0 = x0 - piece.x_ref
             if np.any(e0 != 0):
                 x += np.einsum("tij,nj->nti", P, e0)
+            x[:, 0] = x0  # the start itself, not x_ref + (x0 - x_ref): it may be a vertex of the initial set
         y = x[:, :T] @ M["C"] + w @ M["D_w"]
         u = y @ KT + k + piece.offset
         on = piece.on_piece(y.reshape(N * T, -1)).reshape(N, T)

@@ -271,7 +271,8 @@ class _Attack:
         x0 = None
         if self.x0_sign is not None:  # sign- starts from the mirrored vertex, the others at the sign start
             x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n)).copy()
-            x0[0] = 2.0 * self.box[0] - self.x0_sign
+            centre, r = self.box  # (clipped: 2 c - x0 may round an ulp out of the set)
+            x0[0] = np.clip(2.0 * centre - self.x0_sign, centre - r, centre + r)
         designed = self.evaluate(names, np.concatenate(seqs), x0)
         found: list[tuple[str, Scored]] = []
         if omegas is not None:

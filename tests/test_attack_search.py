@@ -236,3 +236,20 @@ def test_pgd_stops_at_a_fixed_point_and_keeps_it():
     half = evaluate(loop, spec.watch, ["half"], 0.5 * sign.w[None])
     out = pgd(counting, gradient, half, spec.problem.w_bar, 5, 0.5)
     assert calls and out.score[0] > half.score[0]
+
+
+def test_initial_set_starts_are_replayed_from_the_set_itself(tmp_path, make_case):
+    # With an initial set the search moves the start too (on the engine: x = x_ref + A_cl^t e0
+    # + ...); the start returned is inside the set exactly, and the peak is the real loop's
+    # from it, at least the sign attack's from its own worst vertex.
+    spec = load_spec(make_case(tmp_path, spec={"initial": {"box": {"theta": 8, "theta_dot": 8, "eta": 40}}}))
+    problem = spec.with_w(1.0).problem
+    loop = closed_loop(problem)
+    lo, hi = problem.initial.bounds(prepare(problem).equilibrium.x_star)
+    sign = attack(problem, spec.watch, "sign", T=800)
+    for method in ("pgd", "best"):
+        res = attack(problem, spec.watch, method, T=800)
+        assert np.all(res.x0 >= lo) and np.all(res.x0 <= hi)
+        traj = simulate(loop, res.w, x0=res.x0)
+        assert res.max_deviation == pytest.approx(np.abs(traj.x[0, :, 2]).max(), rel=1e-13, abs=0)
+        assert res.max_deviation >= sign.max_deviation

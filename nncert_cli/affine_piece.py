@@ -78,32 +78,43 @@ class AffinePiece:
         return P[: T + 1]
 
     def on_piece(self, y: np.ndarray) -> np.ndarray:
-        """Whether each point y (R, p) lies in the base region (the activation pattern and the
-        saturation's side at y_ref; a quantiser plays no part).
+        """Whether each point y (N, T, p) lies in the base region (the activation pattern and the
+        saturation's side at y_ref; a quantiser plays no part) -> (N, T).
 
         On the region every pre-activation is affine in y, so the region is the polyhedron
         y G + g >= 0 (one column per kink: s z >= 0 with s = +1 for an active neuron, -1 for an
-        inactive one, and the saturation's sides). Columns that cannot reach 0 over the points'
-        bounding box are dropped first, so the test is usually a product with a few columns."""
-        on = np.isfinite(y).all(axis=-1)
+        inactive one, and the saturation's sides). Columns that cannot reach 0 over a sequence's
+        bounding box are dropped for it, so the test is usually a product with a few columns, on
+        a few of the sequences."""
+        N, T, p = y.shape
         G, g = self.region
-        if G.shape[1] and on.any():
-            lo, hi = np.nanmin(y[on], axis=0), np.nanmax(y[on], axis=0)
-            reach = g + np.minimum(lo[:, None] * G, hi[:, None] * G).sum(axis=0)  # min over the box
-            near = np.nonzero(~(reach > 0.0))[0]
-            if near.size:
-                on &= ((y @ G[:, near] + g[near]) >= 0.0).all(axis=-1)
+        lo, hi = y.min(axis=1), y.max(axis=1)  # (N, p); nan where a point is nan
+        finite = np.isfinite(lo).all(axis=1) & np.isfinite(hi).all(axis=1)
+        on = np.ones((N, T), dtype=bool)
+        if not finite.all():  # a diverged trajectory: its non-finite points are off the piece
+            bad = np.nonzero(~finite)[0]
+            on[bad] = np.isfinite(y[bad]).all(axis=-1)
+        if not G.shape[1]:
+            return on
+        with np.errstate(invalid="ignore"):
+            reach = g + np.minimum(lo[:, :, None] * G, hi[:, :, None] * G).sum(axis=1)  # (N, c) box minima
+        near = ~(reach > 0.0)  # nan (a diverged trajectory) counts as near
+        rows = np.nonzero(near.any(axis=1))[0]
+        if rows.size:
+            cols = np.nonzero(near[rows].any(axis=0))[0]
+            with np.errstate(invalid="ignore"):
+                on[rows] &= ((y[rows] @ G[:, cols] + g[cols]) >= 0.0).all(axis=-1)
         return on
 
     def _spectra(self, T: int, P: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
-        """(nfft, rfft of G_k = (A_cl^k B_cl)^T for k < T, S_t = sum_{k<t} A_cl^k r (T+1, n))."""
+        """(nfft, rfft of G_k = (A_cl^k B_cl)^T for k < T, x_ref + sum_{k<t} A_cl^k r (T+1, n))."""
         hit = self._cache.get(T)
         if hit is None:
             nfft = _fast_length(2 * T - 1)
             G = np.einsum("kij,jq->kqi", P[:T], self.B_cl)  # (T, q, n)
             S = np.zeros((T + 1, self.A_cl.shape[0]))
             np.cumsum(P[:T] @ self.r, axis=0, out=S[1:])
-            hit = self._cache[T] = (nfft, np.fft.rfft(G, n=nfft, axis=0), S)
+            hit = self._cache[T] = (nfft, np.fft.rfft(G, n=nfft, axis=0), S + self.x_ref)
         return hit
 
 
@@ -207,7 +218,6 @@ def simulate_search(loop: ClosedLoop, w: np.ndarray, x0: np.ndarray | None = Non
             x[a : a + _CHUNK, 1:] = conv[:, :T]
         x[:, 0] = 0.0
         x += S
-        x += piece.x_ref
         if x0 is not None:
             x0 = np.asarray(x0, dtype=np.float64)
             e0 = x0 - piece.x_ref
@@ -216,7 +226,7 @@ def simulate_search(loop: ClosedLoop, w: np.ndarray, x0: np.ndarray | None = Non
             x[:, 0] = x0  # the start itself, not x_ref + (x0 - x_ref): it may be a vertex of the initial set
         y = x[:, :T] @ M["C"] + w @ M["D_w"]
         u = y @ KT + k + piece.offset
-        on = piece.on_piece(y.reshape(N * T, -1)).reshape(N, T)
+        on = piece.on_piece(y)
         left = np.nonzero(~on.all(axis=1))[0]
         if left.size:  # the real loop from the first step off the piece (x there is right)
             t0 = int(np.argmin(on[left], axis=1).min())

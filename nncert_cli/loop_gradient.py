@@ -225,15 +225,13 @@ def _jacobians(loop: ClosedLoop, piece, y: np.ndarray) -> tuple[np.ndarray, np.n
     activation pattern only, and it is the piece's."""
     if piece is None:
         return policy_jacobians(loop.policy, y), None
-    N, T, p = y.shape
-    flat = y.reshape(N * T, p)
-    on = piece.on_piece(flat)
-    J = np.empty((N * T, *piece.K.shape))
+    on = piece.on_piece(y)
+    J = np.empty((*on.shape, *piece.K.shape))
     J[on] = piece.K
     off = ~on
     if np.any(off):
-        J[off] = policy_jacobians(loop.policy, flat[off])
-    return J.reshape(N, T, *piece.K.shape), on.reshape(N, T)
+        J[off] = policy_jacobians(loop.policy, y[off])
+    return J, on
 
 
 def _piecewise_adjoint(

@@ -65,7 +65,7 @@ def test_search_simulation_equals_the_real_loop(w_inf):
     for s in ("x", "y", "u"):
         _close(fast.signal(s), ref.signal(s), s)
     piece = base_piece(loop)
-    on = piece.on_piece(ref.y.reshape(-1, 4)).reshape(len(w), -1)
+    on = piece.on_piece(ref.y)
     if w_inf == 1.0:
         assert on.all()
     left = [int(np.argmin(row)) if not row.all() else None for row in on]
@@ -84,7 +84,7 @@ def test_the_region_test_agrees_with_the_activation_pattern():
     rng = np.random.default_rng(2)
     y_ref = loop.x0 @ loop._np["C"]
     y = y_ref + rng.standard_normal((4000, 4)) * np.array([0.5, 0.5, 0.05, 0.5]) * rng.uniform(0, 1, (4000, 1))
-    on = piece.on_piece(y)
+    on = piece.on_piece(y[None])[0]
     (W1, b1), (W2, b2), (W3, b3) = policy.layers
     z1 = y @ W1.T + b1
     z2 = np.maximum(z1, 0) @ W2.T + b2
@@ -163,7 +163,7 @@ def test_piecewise_adjoint_equals_autograd(w_inf, pick, monkeypatch):
     _close(adj.w, tor.w, "d/dw")
     _close(adj.x0, tor.x0, "d/dx0")
     assert np.all(adj.w[1, 151:] == 0) and np.abs(adj.w[1, :150]).max() > 0
-    on = base_piece(loop).on_piece(scored.traj.y.reshape(-1, 4)).reshape(len(pick), -1)
+    on = base_piece(loop).on_piece(scored.traj.y)
     fast = taken[-1] is not None
     if w_inf == 1.0:
         assert on.all() and fast

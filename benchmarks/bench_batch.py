@@ -21,6 +21,9 @@ whether the answers (status and bounds of every entry) are identical to the 1-wo
 i.e. how many cores the run actually got. The machine's load average is printed before and
 after each case: on a shared machine a ratio below the worker count with cores well below it
 means the cores were busy with other work, not that the batch could not use them.
+
+The same script measures an older tree: `PYTHONPATH=/tmp/before python benchmarks/bench_batch.py`
+(run it right after this tree's run, the load changes by the minute).
 """
 
 from __future__ import annotations
@@ -81,18 +84,21 @@ def _timed(fn) -> tuple[list[dict], float, float]:
 def run_case(method: str, folder: Path, count: int, repeat: int, cw: int, spawn: bool) -> None:
     from distributed import Client, LocalCluster
 
-    from nncert_cli.batch import collect, run_batch, run_entry, start_method, summary
+    from nncert_cli import batch
+    from nncert_cli.batch import collect, run_batch, run_entry, summary
     from nncert_cli.spec import default_spec_path
 
     entries = collect([folder], base=default_spec_path(), method=method)[:count]
     run_entry(entries[0])  # this process warm: the 1-worker run times the work, not imports
     plans = {"1 worker": {"workers": 1}, "2 local workers": {"workers": 2}}
-    if spawn:
+    if spawn and hasattr(batch, "start_method"):
         plans["2 local workers (spawn)"] = {"workers": 2, "start_method": "spawn"}
     times: dict[str, list[tuple[float, float]]] = {label: [] for label in plans}
     answers: dict[str, list[dict]] = {}
     load_before = os.getloadavg()
-    method_used = start_method()  # before any Dask client: its threads would rule out fork
+    # Before any Dask client (its threads would rule out fork). A tree from before chunks and
+    # warm workers (run with its PYTHONPATH to compare) had the multiprocessing default.
+    method_used = batch.start_method() if hasattr(batch, "start_method") else "the default, one entry per task"
     for _ in range(repeat):  # the local runs first, interleaved (no Dask threads in this process yet)
         for label, kw in plans.items():
             answers[label], wall, cores = _timed(lambda kw=kw: run_batch(entries, **kw))

@@ -421,12 +421,17 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
         stream.flush()
     parts = chunks(todo, workers)
     ctx = multiprocessing.get_context(method)
-    with ProcessPoolExecutor(
+    pool = ProcessPoolExecutor(
         max_workers=min(workers, len(parts)), mp_context=ctx, initializer=initializer, initargs=initargs
-    ) as pool:
+    )
+    try:
         for answers in pool.map(run_chunk, parts):  # in order, each chunk as soon as it and the earlier are done
             for answer in answers:
                 record(answer)
+    except BaseException:  # an interruption: the chunks not started are dropped, not run
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
 
 
 def json_line(answer: dict) -> str:

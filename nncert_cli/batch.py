@@ -51,6 +51,7 @@ import sys
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from nncert_cli.errors import ArgumentError, NNCertError, SpecError
@@ -424,10 +425,19 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
     pool = ProcessPoolExecutor(
         max_workers=min(workers, len(parts)), mp_context=ctx, initializer=initializer, initargs=initargs
     )
+    done = 0  # entries recorded so far
     try:
         for answers in pool.map(run_chunk, parts):  # in order, each chunk as soon as it and the earlier are done
             for answer in answers:
                 record(answer)
+            done += len(answers)
+    except BrokenProcessPool:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise NNCertError(
+            f"batch: a worker process ended abruptly (killed, e.g. out of memory, or a crash outside Python) "
+            f"with entry {done + 1} of {len(todo)} ({Path(todo[done].get('policy') or todo[done]['spec']).name}) "
+            "or one after it still running; the answers before it are recorded (with a results file, a rerun resumes)"
+        ) from None
     except BaseException:  # an interruption: the chunks not started are dropped, not run
         pool.shutdown(wait=False, cancel_futures=True)
         raise

@@ -188,3 +188,34 @@ def test_cli_json_lines_summary_and_exit_codes(cli, runs, tmp_path):
     assert len(docs) == 4 and res.exit_code == 2
     res = cli("batch", str(runs / "checkpoints"))
     assert res.exit_code == 2 and "Error:" in res.stderr and "\n" not in res.stderr.strip()
+
+
+def _dies_on_the_third(entries):
+    import os
+    import time
+
+    from nncert_cli.batch import run_entry as run
+
+    out = []
+    for e in entries:
+        if e["policy"].endswith("policy_002.safetensors"):
+            time.sleep(1.0)  # the other worker's entry is done by then (on a machine not overloaded)
+            os._exit(9)  # what the out-of-memory killer or a crash in native code leaves
+        out.append(run(e))
+    return out
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork to hand the worker this function")
+def test_a_worker_that_dies_is_one_error_naming_the_entry(runs, tmp_path, monkeypatch):
+    import nncert_cli.batch as batch
+    from nncert_cli.errors import NNCertError
+
+    monkeypatch.setattr(batch, "CHUNK_MAX", 1)  # one entry per task: the first two are done
+    monkeypatch.setattr(batch, "run_chunk", _dies_on_the_third)
+    entries = collect([runs / "checkpoints"], base=default_spec_path())
+    results = tmp_path / "r.jsonl"
+    with pytest.raises(NNCertError, match=r"worker process ended abruptly .* entry [23] of 4 \(policy_00[12]") as err:
+        run_batch(entries, workers=2, start_method="fork", results=results)
+    # Every entry before the one named is recorded, in order; the one that killed its worker is not.
+    named = int(str(err.value).split(" entry ")[1].split(" ")[0])
+    assert [a["policy"] for a in read_results(results).values()] == [e["policy"] for e in entries[: named - 1]]

@@ -18,7 +18,8 @@ nncert on the workers, later runs find them warm). Each run is repeated --repeat
 interleaved; the table shows the median wall time, policies per second, the ratio to one worker,
 whether the answers (status and bounds of every entry) are identical to the 1-worker run, and
 "cores": the CPU seconds of this process and all its descendants (psutil) over the wall time,
-i.e. how many cores the run actually got. The machine's load average is printed before and
+i.e. how many cores the run actually got, and "CPU s", those CPU seconds (the work plus every
+overhead: on free cores, wall ~ CPU s / workers). The machine's load average is printed before and
 after each case: on a shared machine a ratio below the worker count with cores well below it
 means the cores were busy with other work, not that the batch could not use them.
 
@@ -123,13 +124,15 @@ def run_case(method: str, folder: Path, count: int, repeat: int, cw: int, spawn:
     print(f"local workers start by {method_used}")
     before, after = (tuple(round(x, 2) for x in load) for load in (load_before, load_after))
     print(f"load average before {before}, after {after}")
-    print(f"{'run':30s} {'wall s':>7s} {'policies/s':>11s} {'vs 1':>6s} {'cores':>6s}  same  (all walls)")
+    print(f"{'run':30s} {'wall s':>7s} {'policies/s':>11s} {'vs 1':>6s} {'cores':>6s} {'CPU s':>6s}  same  (all walls)")
     for label, runs in times.items():
         wall = statistics.median(w for w, _ in runs)
         cores = statistics.median(c for _, c in runs)
+        cpu = statistics.median(w * c for w, c in runs)
         same = comparable(answers[label]) == comparable(ref)
         walls = " ".join(f"{w:.2f}" for w, _ in runs)
-        print(f"{label:30s} {wall:7.2f} {count / wall:11.1f} {ref_s / wall:5.2f}x {cores:6.2f}  {same}  ({walls})")
+        rate = f"{wall:7.2f} {count / wall:11.1f} {ref_s / wall:5.2f}x"
+        print(f"{label:30s} {rate} {cores:6.2f} {cpu:6.2f}  {same}  ({walls})")
 
 
 def main() -> None:

@@ -38,7 +38,7 @@ OK_STATUS = {"certified", "holds"}
     type=click.IntRange(min=1),
     default=1,
     show_default=True,
-    help="Local worker processes (one BLAS thread each).",
+    help="Local worker processes (one BLAS thread each), started once, each taking chunks of entries.",
 )
 @click.option(
     "--scheduler",

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nncert_cli.backsub import absolute, back_substitute, holding_scratch
 from nncert_cli.policy import Network, Policy
 
 
@@ -100,22 +101,79 @@ def ibp(net: Network, center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarra
 
 
 def preactivation_bounds(net: Network, center: np.ndarray, radius: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """CROWN bounds (l, u) on the pre-activation of every hidden layer over boxes, each (B, n_k)."""
-    return _preactivation_bounds(_network(net), BoxSet(center, radius))[0]
+    """The pre-activation bounds (l, u) CROWN uses for every hidden layer over boxes, each (B, n_k).
+
+    A neuron's bound is its CROWN bound, except where the interval bound from the layer below
+    already proves its relaxation exact (a relu / leaky relu of one sign, an identity): there it
+    is that interval bound (sound, and what the relaxation needs), and CROWN is not computed.
+    """
+    with holding_scratch():
+        return _preactivation_bounds(_network(net), BoxSet(center, radius))[0]
 
 
 def _preactivation_bounds(net: Network, inputs):
     """(bounds, relaxations): the pre-activation bounds of every hidden layer, and the
-    relaxations of all but the last (what the backward passes have used so far)."""
+    relaxations of all but the last (what the backward passes have used so far).
+
+    Layer 0's bounds are exact intervals. For each later layer an interval step from the bounds
+    below comes first; CROWN back-substitutes only the rows (neurons) where that does not already
+    make the relaxation exact in some box (the same rows for the whole batch, so the products stay
+    batched). Where it does, a tighter bound would change no line: the relaxations, hence every
+    later bound and the output's, are those of full CROWN whenever full CROWN proves the same
+    neurons stable, and otherwise exact where full CROWN's were not.
+    """
     W1, b1 = net.layers[0]
     lam = np.broadcast_to(W1, (inputs.batch, *W1.shape))
     z, rad = inputs.center_term(lam) + b1, inputs.radius_term(lam)
     bounds = [(z - rad, z + rad)]
     relax: list = []  # each layer's relaxation, computed once from its bounds and reused
     for k in range(1, len(net.layers) - 1):
-        lb = _backward(net, k + 1, bounds, inputs, relax)
-        bounds.append((lb.lower, lb.upper))
+        lo, hi, absW = _interval_step(net, k, bounds[k - 1])
+        rows = np.flatnonzero(~np.all(_stable(net.activations[k], lo, hi), axis=0))
+        _relax_upto(net, relax, bounds, k)
+        if rows.size == lo.shape[1]:
+            lo, hi = back_substitute(net, k + 1, relax, inputs, None, absW)
+        elif rows.size:
+            lo[:, rows], hi[:, rows] = back_substitute(net, k + 1, relax, inputs, rows, absW)
+        bounds.append((lo, hi))
     return bounds, relax
+
+
+def _relax_upto(net: Network, relax: list, bounds: list, k: int) -> None:
+    """Extend `relax` with the relaxations of layers len(relax) .. k - 1 (from their bounds)."""
+    while len(relax) < k:
+        j = len(relax)
+        relax.append(net.activations[j].relaxation(*bounds[j]))
+
+
+def _stable(act, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Where act's CROWN relaxation over [lo, hi] is exact, hence the same for every narrower
+    interval: relu and leaky relu on a neuron of one sign (the test of
+    activations._leaky_relaxation), identity everywhere; tanh and sigmoid never (their tangent
+    points and chords use both bounds)."""
+    if act.name == "identity":
+        return np.ones(lo.shape, dtype=bool)
+    if act.name in ("relu", "leaky_relu"):
+        return (lo >= 0.0) | (hi <= 0.0)
+    return np.zeros(lo.shape, dtype=bool)
+
+
+def _interval_step(net: Network, k: int, bound: tuple[np.ndarray, np.ndarray]):
+    """(lo, hi, |W_k|): interval bounds (B, n_k) of layer k's pre-activation from layer k - 1's,
+    W mid -+ |W| rad
+    + b over the activation's interval [mid - rad, mid + rad], widened by (2 n + 8) eps
+    (|W| max|h| + |b|), which covers the rounding of mid and rad (a few ulps of |h|) and of the
+    products and sums (at most (n + 2) eps |W| max|h| + 2 eps |b| in any summation order), so a
+    neuron is called stable only if it is."""
+    h_lo, h_hi = net.activations[k - 1].interval(*bound)
+    W, b = net.layers[k]
+    absW = absolute(W)
+    mid = 0.5 * (h_lo + h_hi)
+    rad_mag = np.stack([0.5 * (h_hi - h_lo), np.maximum(np.abs(h_lo), np.abs(h_hi))]) @ absW.T
+    z = mid @ W.T + b
+    eps = np.finfo(np.float64).eps
+    rad = rad_mag[0] + (2 * W.shape[1] + 8) * eps * (rad_mag[1] + np.abs(b)) + np.finfo(np.float64).tiny
+    return z - rad, z + rad, absW
 
 
 def crown(policy_or_net: Policy | Network, center: np.ndarray, radius: np.ndarray) -> LinearBounds:
@@ -131,8 +189,10 @@ def crown_over(policy_or_net: Policy | Network, inputs: BoxSet | SupportSet) -> 
     """CROWN over any input set with a support function (a batch of boxes, or a SupportSet)."""
     policy = policy_or_net if isinstance(policy_or_net, Policy) else None
     net = policy.network if policy is not None else _network(policy_or_net)
-    bounds, relax = _preactivation_bounds(net, inputs)
-    lb = _backward(net, len(net.layers), bounds, inputs, relax)
+    with holding_scratch():
+        bounds, relax = _preactivation_bounds(net, inputs)
+        _relax_upto(net, relax, bounds, len(net.layers) - 1)
+        lb = LinearBounds(*back_substitute(net, len(net.layers), relax, inputs, keep=True))
     if policy is None:
         return lb
     off = 0.0 if policy.offset is None else policy.offset
@@ -158,46 +218,6 @@ def crown_over(policy_or_net: Policy | Network, inputs: BoxSet | SupportSet) -> 
         lower = np.maximum(lower, q(rng[0]) + off)
         upper = np.minimum(upper, q(rng[1]) + off)
     return LinearBounds(lb.K_L, b_L, lb.K_U, b_U, lower, upper)
-
-
-def _backward(net: Network, depth: int, bounds, inputs, relax: list) -> LinearBounds:
-    """Back-substitute layer `depth` - 1 of `net` (its output before any activation) through the
-    activation relaxations of the layers below it to the input.
-
-    relax: the relaxations of layers 0, 1, ... computed so far; extended here as needed.
-    """
-    layers = net.layers[:depth]
-    while len(relax) < depth - 1:
-        k = len(relax)
-        relax.append(net.activations[k].relaxation(*bounds[k]))
-    W_last, b_last = layers[-1]
-    batch = inputs.batch
-    lam_U = np.broadcast_to(W_last, (batch, *W_last.shape)).copy()
-    lam_L = lam_U.copy()
-    const_U = np.broadcast_to(b_last, (batch, b_last.shape[0])).copy()
-    const_L = const_U.copy()
-    for k in range(len(layers) - 2, -1, -1):
-        # a_L z + c_L <= sigma_k(z) <= a_U z + c_U over the pre-activation bounds of layer k.
-        slope_lo, icpt_lo, slope_up, icpt_up = relax[k]
-        # Upper bound: positive coefficients take the upper relaxation, negative the lower one.
-        pos, neg = np.maximum(lam_U, 0.0), np.minimum(lam_U, 0.0)
-        const_U = const_U + np.einsum("bij,bj->bi", pos, icpt_up)
-        if np.any(icpt_lo):  # relu's lower line passes through 0: skip the zero term
-            const_U = const_U + np.einsum("bij,bj->bi", neg, icpt_lo)
-        lam_U = pos * slope_up[:, None, :] + neg * slope_lo[:, None, :]
-        pos, neg = np.maximum(lam_L, 0.0), np.minimum(lam_L, 0.0)
-        const_L = const_L + np.einsum("bij,bj->bi", neg, icpt_up)
-        if np.any(icpt_lo):
-            const_L = const_L + np.einsum("bij,bj->bi", pos, icpt_lo)
-        lam_L = neg * slope_up[:, None, :] + pos * slope_lo[:, None, :]
-        W, b = layers[k]
-        const_U = const_U + lam_U @ b
-        const_L = const_L + lam_L @ b
-        lam_U = lam_U @ W
-        lam_L = lam_L @ W
-    upper = inputs.center_term(lam_U) + inputs.radius_term(lam_U) + const_U
-    lower = inputs.center_term(lam_L) - inputs.radius_term(lam_L) + const_L
-    return LinearBounds(K_L=lam_L, b_L=const_L, K_U=lam_U, b_U=const_U, lower=lower, upper=upper)
 
 
 def jacobian_bounds(net: Network, center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

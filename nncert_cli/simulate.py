@@ -269,15 +269,25 @@ def policy_forward(policy: Policy) -> Callable[[np.ndarray], np.ndarray]:
     rng = policy.clip_range
     lo, hi = (None, None) if rng is None else rng
     quant, offset = policy.quantiser, policy.offset
+    # Quantiser.apply's uniform rules as their ufuncs: np.round(x) with no decimals is np.rint(x)
+    # (numpy rounds with rint there), without the wrapper's Python frames on every step.
+    rounder = None
+    if quant is not None and quant.levels is None:
+        rounder = {"floor": np.floor, "ceil": np.ceil}.get(quant.rule, np.rint)
+        q_step = quant.step
+
+    relu = np.maximum
 
     def forward(y: np.ndarray) -> np.ndarray:
         h = y
         for WkT, bk, act in steps:
-            h = act(h @ WkT + bk)
+            h = relu(h @ WkT + bk, 0.0) if act is _relu else act(h @ WkT + bk)
         v = h @ W + b
         if lo is not None:  # np.clip's value, without its wrapper's overhead
             v = np.minimum(np.maximum(v, lo), hi)
-        if quant is not None:
+        if rounder is not None:
+            v = rounder(v / q_step) * q_step
+        elif quant is not None:
             v = quant.apply(v)
         return v if offset is None else v + offset
 

@@ -211,14 +211,25 @@ def _variants():
     yield "clip", make_policy(layers, clip=(-0.5, 0.4))
     yield "quantised", make_policy(layers, clip=(-0.5, 0.4), quantiser=Quantiser(step=0.05))
     yield "floor", make_policy(layers, quantiser=Quantiser(step=0.1, rule="floor"))
+    yield "ceil", make_policy(layers, clip=(-0.5, 0.4), quantiser=Quantiser(step=0.1, rule="ceil"))
     yield "levels", make_policy(layers, quantiser=Quantiser(levels=(-0.3, 0.0, 0.2)))
     yield "shifted", make_policy(layers, clip=(-0.5, 0.4)).shifted(np.array([0.1, -0.2, 0.3]))
     for act in ("tanh", "sigmoid", "leaky_relu"):
         yield act, make_policy(layers, activation=act if act != "leaky_relu" else "leaky_relu(0.1)", clip=(-0.5, 0.4))
 
 
+def test_rint_is_numpys_round_on_ties():
+    # policy_forward rounds with np.rint where Quantiser.apply calls np.round: equal, ties to even
+    # included (exact halves, and halves of the step grid computed as v / step).
+    halves = np.arange(-20, 20) + 0.5
+    np.testing.assert_array_equal(np.rint(halves), np.round(halves))
+    v = np.arange(-40, 40) * 0.005
+    np.testing.assert_array_equal(np.rint(v / 0.01), np.round(v / 0.01))
+    assert np.rint(2.5) == 2.0 and np.rint(-0.5) == 0.0
+
+
 @pytest.mark.parametrize(
-    "name", ["plain", "clip", "quantised", "floor", "levels", "shifted", "tanh", "sigmoid", "leaky_relu"]
+    "name", ["plain", "clip", "quantised", "floor", "ceil", "levels", "shifted", "tanh", "sigmoid", "leaky_relu"]
 )
 def test_policy_forward_is_bit_identical_to_the_policy(name):
     policy = dict(_variants())[name]

@@ -40,9 +40,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 _BLOCK_BYTES = 8 * 2**20  # the largest work array of one block (the budget that sizes blocks)
-# Onto a layer with fewer inputs than this, a step multiplies by per-box scaled copies of it
+# Onto a layer with fewer inputs q than this, a step multiplies by per-box scaled copies of it
 # (about q extra multiply-adds per coefficient) instead of relaxing elementwise first (four
-# passes over (B, 2R, n), each costing about a dozen multiply-adds); benchmarks/bench_crown.py.
+# passes over (B, 2R, n), each costing about a dozen multiply-adds). Around q = 50 to 100 the two
+# forms measured the same within this machine's noise (benchmarks/bench_crown.py's networks).
 _SCALED_BELOW = 96
 
 

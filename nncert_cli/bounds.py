@@ -4,9 +4,12 @@ All functions take a Network (layers with their activations; a Policy's is `poli
 are vectorised over a leading batch of boxes: `center` and `radius` have shape (B, p) and every
 result has the batch axis first. CROWN follows Zhang et al. 2018 (backward linear relaxation:
 for relu the adaptive lower slope, for tanh / sigmoid tangent and chord lines; activations.py);
-the intermediate pre-activation bounds are themselves CROWN bounds, so every layer is as tight
-as the method allows. The activation-specific parts (value, derivative and line bounds over an
-interval) live in activations.py, each sound for the exact function despite libm's rounding.
+the intermediate pre-activation bounds are themselves CROWN bounds, except for the neurons an
+interval step from the layer below already proves stable (a relu of one sign), whose relaxation
+is then exact and needs no tighter bound (_preactivation_bounds). The back-substitution itself,
+batched over boxes and rows, is backsub.py. The activation-specific parts (value, derivative and
+line bounds over an interval) live in activations.py, each sound for the exact function despite
+libm's rounding.
 """
 
 from __future__ import annotations

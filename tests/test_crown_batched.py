@@ -178,3 +178,29 @@ def test_threads_and_nested_calls_do_not_share_work_arrays():
     plain = crown(nets[1], np.zeros((1, p)), np.full((1, p), 0.3))
     assert np.allclose(nested.upper, plain.upper, rtol=1e-12, atol=1e-12)
     assert np.allclose(nested.lower, plain.lower, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("scaled_below", [0, 96, 10**6])
+def test_blocks_and_both_step_forms(monkeypatch, scaled_below):
+    """Tiny work-array budgets split every pass into many blocks of boxes and rows, and the step
+    threshold forces the elementwise form (0), the scaled one (10**6) or the default: the bounds
+    stay those of plain CROWN and sound."""
+    from nncert_cli import backsub
+
+    monkeypatch.setattr(backsub, "_BLOCK_BYTES", 4096)
+    monkeypatch.setattr(backsub, "_SCALED_BELOW", scaled_below)
+    backsub.release_scratch()
+    rng = np.random.default_rng(100 + scaled_below % 7)
+    for trial in range(30):
+        net = random_network(rng, wide=trial % 3 == 0)
+        center, radius = random_boxes(rng, net.n_in)
+        center = np.vstack([center] * 3)  # more boxes than one block holds
+        radius = np.vstack([radius] * 3)
+        new = crown(net, center, radius)
+        ref, _ = reference_crown(net, BoxSet(center, radius))
+        assert_no_looser(new, ref)
+        y = center[:, None, :] + radius[:, None, :] * rng.uniform(-1.0, 1.0, size=(center.shape[0], 100, net.n_in))
+        f = net(y)
+        slack = 1e-9 * (1.0 + np.abs(f))
+        assert np.all(f <= new.upper[:, None, :] + slack) and np.all(f >= new.lower[:, None, :] - slack)
+    backsub.release_scratch()

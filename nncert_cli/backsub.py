@@ -39,7 +39,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-_BLOCK_BYTES = 8 * 2**20  # the largest work array of one block (the budget that sizes blocks)
+_BLOCK_BYTES = 4 * 2**20  # the largest work array of one block (the budget that sizes blocks)
 # Onto a layer with fewer inputs q than this, a step multiplies by per-box scaled copies of it
 # (about q extra multiply-adds per coefficient) instead of relaxing elementwise first (four
 # passes over (B, 2R, n), each costing about a dozen multiply-adds). Around q = 50 to 100 the two

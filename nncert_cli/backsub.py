@@ -122,7 +122,7 @@ def back_substitute(net, depth: int, relax: list, inputs, rows: np.ndarray | Non
         K_L, K_U, b_L, b_U = np.empty((B, R, p)), np.empty((B, R, p)), np.empty((B, R)), np.empty((B, R))
     for b0 in range(0, B, box_block):
         bs = slice(b0, min(B, b0 + box_block))
-        box_relax = [rl.boxes(bs) for rl in relax[: depth - 1]]
+        box_relax = relax[: depth - 1] if box_block == B else [rl.boxes(bs) for rl in relax[: depth - 1]]
         copies = {k: _copies(k, box_relax[k], net.layers[k]) for k in copied}
         for r0 in range(0, R, row_block):
             rs = slice(r0, min(R, r0 + row_block))

@@ -39,10 +39,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-_BLOCK_BYTES = 8 * 2**20  # the largest work array of one block (the budget that sizes blocks)
-# Onto a layer with fewer inputs than this, a step multiplies by per-box scaled copies of it
+_BLOCK_BYTES = 4 * 2**20  # the largest work array of one block (the budget that sizes blocks)
+# Onto a layer with fewer inputs q than this, a step multiplies by per-box scaled copies of it
 # (about q extra multiply-adds per coefficient) instead of relaxing elementwise first (four
-# passes over (B, 2R, n), each costing about a dozen multiply-adds); benchmarks/bench_crown.py.
+# passes over (B, 2R, n), each costing about a dozen multiply-adds). Around q = 50 to 100 the two
+# forms measured the same within this machine's noise (benchmarks/bench_crown.py's networks).
 _SCALED_BELOW = 96
 
 
@@ -121,7 +122,7 @@ def back_substitute(net, depth: int, relax: list, inputs, rows: np.ndarray | Non
         K_L, K_U, b_L, b_U = np.empty((B, R, p)), np.empty((B, R, p)), np.empty((B, R)), np.empty((B, R))
     for b0 in range(0, B, box_block):
         bs = slice(b0, min(B, b0 + box_block))
-        box_relax = [rl.boxes(bs) for rl in relax[: depth - 1]]
+        box_relax = relax[: depth - 1] if box_block == B else [rl.boxes(bs) for rl in relax[: depth - 1]]
         copies = {k: _copies(k, box_relax[k], net.layers[k]) for k in copied}
         for r0 in range(0, R, row_block):
             rs = slice(r0, min(R, r0 + row_block))

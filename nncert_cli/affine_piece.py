@@ -37,6 +37,7 @@ from nncert_cli.policy import Policy
 from nncert_cli.simulate import ClosedLoop, Trajectory, _run
 
 MAX_STATES = 32  # the powers of A_cl take (T+1) n^2 floats: 20 MB at n = 32, T = 2500
+MAX_POWER_FLOATS = 8_000_000  # 64 MB of powers at most (a longer horizon keeps the real loop)
 _PWL = ("relu", "leaky_relu", "identity")
 _CHUNK = 16  # sequences per FFT batch: bounds the (chunk, nfft, n) work arrays
 
@@ -59,7 +60,10 @@ class AffinePiece:
     _cache: dict = field(default_factory=dict)  # T -> the convolution's spectra
 
     def powers(self, T: int) -> np.ndarray | None:
-        """A_cl^k for k = 0..T (T+1, n, n), by doubling; None if they overflow."""
+        """A_cl^k for k = 0..T (T+1, n, n), by doubling; None if they overflow or would take more
+        than MAX_POWER_FLOATS."""
+        if (T + 1) * self.A_cl.size > MAX_POWER_FLOATS:
+            return None
         P = self._powers
         if P is None or P.shape[0] < T + 1:
             n = self.A_cl.shape[0]

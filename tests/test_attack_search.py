@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nncert_cli import affine_piece
 from nncert_cli.affine_piece import MAX_STATES, base_piece, simulate_search
 from nncert_cli.attack import AttackSettings, attack, sign_pattern, square_waves
 from nncert_cli.attack_candidates import evaluate, square_grid
@@ -98,8 +99,9 @@ def test_the_region_test_agrees_with_the_activation_pattern():
     _close(y[on] @ KT + k + piece.offset, policy(y[on]), "u on the piece")
 
 
-def test_search_falls_back_to_the_real_loop_bit_for_bit():
-    # No affine pieces (tanh), a nonlinear update, or too many states: the engine is `simulate`.
+def test_search_falls_back_to_the_real_loop_bit_for_bit(monkeypatch):
+    # No affine pieces (tanh), a nonlinear update, too long a horizon for the stored powers, or
+    # too many states: the engine is `simulate`.
     rng = np.random.default_rng(3)
     plant = make_plant(0.6 * np.eye(2), [[1.0], [0.5]], B_w=[[1.0], [0.0]])
     layers = [(rng.standard_normal((5, 2)), rng.standard_normal(5)), (0.2 * rng.standard_normal((1, 5)), [0.0])]
@@ -110,6 +112,11 @@ def test_search_falls_back_to_the_real_loop_bit_for_bit():
     spec = load_spec(default_spec_path())
     nonlinear = closed_loop(spec.problem, plant="nonlinear", simulator="cartpole")
     assert base_piece(nonlinear) is None
+    spec, cartpole = _cartpole(1.0)  # a horizon whose powers would take too much memory
+    monkeypatch.setattr(affine_piece, "MAX_POWER_FLOATS", 16 * 1000)
+    w = _candidates(spec, 1000, rng)
+    np.testing.assert_array_equal(simulate_search(cartpole, w).x, simulate(cartpole, w).x)
+    assert base_piece(cartpole).powers(998) is not None and base_piece(cartpole).powers(1000) is None
     big = make_plant(0.5 * np.eye(MAX_STATES + 1), np.ones((MAX_STATES + 1, 1)))
     policy = make_policy([(np.ones((1, MAX_STATES + 1)) * 0.01, [0.0])])
     assert base_piece(closed_loop(Problem(big, policy, Limits.none(big), 0.1), x0=np.zeros(MAX_STATES + 1))) is None

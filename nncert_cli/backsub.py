@@ -194,7 +194,7 @@ def prepare(relaxation, layer) -> Relaxation:
     a_lo, c_lo, a_up, c_up = relaxation
     a_h, c_h = 0.5 * a_up - 0.5 * a_lo, 0.5 * c_up - 0.5 * c_lo
     W, b = layer
-    mask = np.any(a_h != 0.0, axis=0) | np.any(c_h != 0.0, axis=0)
+    mask = np.any((a_h != 0.0) | (c_h != 0.0), axis=0)
     cols = None if mask.all() else np.flatnonzero(mask)
     if cols is not None:
         a_h, c_h, W, b = a_h[:, cols], c_h[:, cols], W[cols], b[cols]

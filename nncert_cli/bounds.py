@@ -21,6 +21,8 @@ import numpy as np
 from nncert_cli.backsub import absolute, back_substitute, holding_scratch, prepare
 from nncert_cli.policy import Network, Policy
 
+_EPS, _TINY = float(np.finfo(np.float64).eps), float(np.finfo(np.float64).tiny)
+
 
 def _network(net) -> Network:
     # A bare tuple of layers says nothing about its activations: never assume relu.
@@ -162,20 +164,19 @@ def _stable(act, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def _interval_step(net: Network, k: int, bound: tuple[np.ndarray, np.ndarray]):
-    """(lo, hi, |W_k|): interval bounds (B, n_k) of layer k's pre-activation from layer k - 1's,
-    W mid -+ |W| rad
-    + b over the activation's interval [mid - rad, mid + rad], widened by (2 n + 8) eps
-    (|W| max|h| + |b|), which covers the rounding of mid and rad (a few ulps of |h|) and of the
-    products and sums (at most (n + 2) eps |W| max|h| + 2 eps |b| in any summation order), so a
-    neuron is called stable only if it is."""
+    """(lo, hi, |W_k|): interval bounds (B, n_k) of layer k's pre-activation from layer k - 1's.
+
+    W mid -+ |W| rad + b over the activation's interval [mid - rad, mid + rad], widened by
+    (2 n + 8) eps (|W| max|h| + |b|): that covers the rounding of mid and rad (a few ulps of |h|)
+    and of the products and sums (at most (n + 2) eps |W| max|h| + 2 eps |b| in any summation
+    order), so a neuron is called stable only if it is."""
     h_lo, h_hi = net.activations[k - 1].interval(*bound)
     W, b = net.layers[k]
     absW = absolute(W)
     mid = 0.5 * (h_lo + h_hi)
     rad_mag = np.stack([0.5 * (h_hi - h_lo), np.maximum(np.abs(h_lo), np.abs(h_hi))]) @ absW.T
     z = mid @ W.T + b
-    eps = np.finfo(np.float64).eps
-    rad = rad_mag[0] + (2 * W.shape[1] + 8) * eps * (rad_mag[1] + np.abs(b)) + np.finfo(np.float64).tiny
+    rad = rad_mag[0] + (2 * W.shape[1] + 8) * _EPS * (rad_mag[1] + np.abs(b)) + _TINY
     return z - rad, z + rad, absW
 
 

@@ -180,7 +180,8 @@ def _build(loop: ClosedLoop) -> AffinePiece | None:
     offset = np.zeros(v.size) if policy.offset is None else np.asarray(policy.offset, dtype=np.float64)
     K = policy_jacobians(policy, y_ref[None])[0]
     with np.errstate(over="ignore", invalid="ignore"):
-        # r: the step from x_ref without the quantiser (its error enters as an input, `_quantised`)
+        # r: the step from x_ref on the piece's affine map (the quantiser, if any, left out: the
+        # piece then serves the gradient only, which passes it straight through)
         f_ref = loop.advance(x_ref[None], (c_ref + offset)[None], np.zeros((1, loop.plant.q)))[0]
         A_cl = A + B @ K @ C
         B_cl = B @ K @ D_w + B_w

@@ -9,7 +9,10 @@ policies are random perturbations of the shipped cart-pole policy (each weight t
 spec's loop, one case per method:
     alg1     ~10 ms an entry: start-up and per-task costs weigh most;
     support  ~40 ms an entry;
-    tight    ~0.2 s an entry (branch and bound): the work dominates (--heavy-policies of them).
+    tight    ~0.2 s an entry (branch and bound): the work dominates (--heavy-policies of them);
+    cli      alg1 through the command line, `nncert batch FOLDER --spec BASE --workers N` (and
+             `--scheduler ADDRESS` of a LocalCluster started here), a fresh process per run: what
+             a user waits for, the imports and the workers' start included.
 Runs per case: 1 worker (in this process, warm: imports done before timing), 2 local worker
 processes (a fresh pool per run; forked after the imports where safe, see batch.py), with
 --spawn 2 spawned workers too (each imports nncert itself), and a Dask LocalCluster of
@@ -86,7 +89,7 @@ def run_case(method: str, folder: Path, count: int, repeat: int, cw: int, spawn:
     from distributed import Client, LocalCluster
 
     from nncert_cli import batch
-    from nncert_cli.batch import collect, run_batch, run_entry, summary
+    from nncert_cli.batch import collect, run_batch, run_entry
     from nncert_cli.spec import default_spec_path
 
     entries = collect([folder], base=default_spec_path(), method=method)[:count]
@@ -111,20 +114,66 @@ def run_case(method: str, folder: Path, count: int, repeat: int, cw: int, spawn:
             for _ in range(repeat):
                 answers[cluster_label], wall, cores = _timed(lambda: run_batch(entries, scheduler=client))
                 times[cluster_label].append((wall, cores))
-    load_after = os.getloadavg()
+    title = (
+        f"{method}: {count} policies (perturbations of the shipped cart-pole policy); local workers by {method_used}"
+    )
+    _table(title, answers, times, load_before)
+
+
+def run_cli_case(folder: Path, count: int, repeat: int, cw: int) -> None:
+    import json
+
+    from distributed import LocalCluster
+
+    from nncert_cli.spec import default_spec_path
+
+    files = sorted(folder.glob("*.safetensors"))[:count]
+    sub = folder / "cli"
+    sub.mkdir(exist_ok=True)
+    for f in files:
+        if not (sub / f.name).exists():
+            (sub / f.name).symlink_to(f)
+    base = [sys.executable, "-m", "nncert_cli", "batch", str(sub), "--spec", str(default_spec_path()), "--json"]
+
+    def run(extra: list[str]) -> list[dict]:
+        out = subprocess.run(base + extra, capture_output=True, text=True, cwd=tempfile.gettempdir())
+        if out.returncode not in (0, 1):
+            sys.exit(f"nncert batch failed ({out.returncode}): {out.stderr[-2000:]}")
+        return [json.loads(line) for line in out.stdout.splitlines()]
+
+    load_before = os.getloadavg()
+    plans = {"nncert batch --workers 1": ["--workers", "1"], "nncert batch --workers 2": ["--workers", "2"]}
+    times: dict[str, list[tuple[float, float]]] = {label: [] for label in plans}
+    answers: dict[str, list[dict]] = {}
+    for _ in range(repeat):
+        for label, extra in plans.items():
+            answers[label], wall, cores = _timed(lambda extra=extra: run(extra))
+            times[label].append((wall, cores))
+    label = f"nncert batch --scheduler ({cw} proc.)"
+    times[label] = []
+    with LocalCluster(n_workers=cw, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        for _ in range(repeat):
+            answers[label], wall, cores = _timed(lambda: run(["--scheduler", cluster.scheduler_address]))
+            times[label].append((wall, cores))
+    _table(f"cli: {len(files)} policies, alg1, a fresh `nncert batch` process per run", answers, times, load_before)
+
+
+def _table(title: str, answers: dict, times: dict, load_before) -> None:
+    from nncert_cli.batch import summary
 
     def comparable(found):
         return [(a["key"], a["status"], a.get("bounds")) for a in found]
 
-    ref = answers["1 worker"]
-    ref_s = statistics.median(w for w, _ in times["1 worker"])
-    print(f"\n== {method}: {count} policies (perturbations of the shipped cart-pole policy), {repeat} runs each")
-    per_entry_ms = summary(ref)["seconds_sum"] / count * 1e3
-    print(f"statuses: {summary(ref)['by_status']};  compute per entry {per_entry_ms:.1f} ms")
-    print(f"local workers start by {method_used}")
-    before, after = (tuple(round(x, 2) for x in load) for load in (load_before, load_after))
+    first = next(iter(answers))
+    ref, count = answers[first], len(answers[first])
+    ref_s = statistics.median(w for w, _ in times[first])
+    print(f"\n== {title}, {len(times[first])} runs each")
+    print(
+        f"statuses: {summary(ref)['by_status']};  compute per entry {summary(ref)['seconds_sum'] / count * 1e3:.1f} ms"
+    )
+    before, after = (tuple(round(x, 2) for x in load) for load in (load_before, os.getloadavg()))
     print(f"load average before {before}, after {after}")
-    print(f"{'run':30s} {'wall s':>7s} {'policies/s':>11s} {'vs 1':>6s} {'cores':>6s} {'CPU s':>6s}  same  (all walls)")
+    print(f"{'run':34s} {'wall s':>7s} {'policies/s':>11s} {'vs 1':>6s} {'cores':>6s} {'CPU s':>6s}  same  (all walls)")
     for label, runs in times.items():
         wall = statistics.median(w for w, _ in runs)
         cores = statistics.median(c for _, c in runs)
@@ -132,7 +181,7 @@ def run_case(method: str, folder: Path, count: int, repeat: int, cw: int, spawn:
         same = comparable(answers[label]) == comparable(ref)
         walls = " ".join(f"{w:.2f}" for w, _ in runs)
         rate = f"{wall:7.2f} {count / wall:11.1f} {ref_s / wall:5.2f}x"
-        print(f"{label:30s} {rate} {cores:6.2f} {cpu:6.2f}  {same}  ({walls})")
+        print(f"{label:34s} {rate} {cores:6.2f} {cpu:6.2f}  {same}  ({walls})")
 
 
 def main() -> None:
@@ -140,10 +189,13 @@ def main() -> None:
     rel, cw, repeat = float(_arg("--rel", "0.05")), int(_arg("--cluster-workers", "2")), int(_arg("--repeat", "3"))
     spawn = "--spawn" in sys.argv
     if "--one-case" in sys.argv:  # a case in a process of its own (see below)
-        method = _arg("--one-case", "alg1")
-        run_case(method, Path(_arg("--folder", ".")), heavy if method == "tight" else count, repeat, cw, spawn)
+        method, folder = _arg("--one-case", "alg1"), Path(_arg("--folder", "."))
+        if method == "cli":
+            run_cli_case(folder, count, repeat, cw)
+        else:
+            run_case(method, folder, heavy if method == "tight" else count, repeat, cw, spawn)
         return
-    cases = _arg("--cases", "alg1,support,tight").split(",")
+    cases = _arg("--cases", "alg1,support,tight,cli").split(",")
     print(f"os.cpu_count() = {os.cpu_count()}, load average {os.getloadavg()}")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)

@@ -41,6 +41,7 @@ each worker reads (and keeps) the specs itself, from a file system the cluster s
 
 from __future__ import annotations
 
+import gc
 import glob
 import importlib
 import json
@@ -427,7 +428,15 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
     )
     done = 0  # entries recorded so far
     try:
-        for answers in pool.map(run_chunk, parts):  # in order, each chunk as soon as it and the earlier are done
+        if method == "fork":
+            # Inherited objects frozen: the workers' garbage collections skip them, so they do
+            # not write to (and copy) every page they share with this process.
+            gc.freeze()
+        try:
+            answers_in_order = pool.map(run_chunk, parts)  # submits every chunk: the workers start here
+        finally:
+            gc.unfreeze()
+        for answers in answers_in_order:  # in order, each chunk as soon as it and the earlier are done
             for answer in answers:
                 record(answer)
             done += len(answers)

@@ -428,14 +428,17 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
     )
     done = 0  # entries recorded so far
     try:
-        if method == "fork":
-            # Inherited objects frozen: the workers' garbage collections skip them, so they do
-            # not write to (and copy) every page they share with this process.
+        # Inherited objects frozen: the workers' garbage collections skip them, so they do not
+        # write to (and copy) every page they share with this process. Not where the program
+        # froze objects itself (unfreeze would undo that).
+        freeze = method == "fork" and gc.get_freeze_count() == 0
+        if freeze:
             gc.freeze()
         try:
             answers_in_order = pool.map(run_chunk, parts)  # submits every chunk: the workers start here
         finally:
-            gc.unfreeze()
+            if freeze:
+                gc.unfreeze()
         for answers in answers_in_order:  # in order, each chunk as soon as it and the earlier are done
             for answer in answers:
                 record(answer)

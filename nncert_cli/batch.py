@@ -401,7 +401,6 @@ def modules_for(entries: list[Entry]) -> list[str]:
 def warm(modules: list[str], first: Entry | None) -> None:
     """Import `modules` and load `first`'s spec (which imports what its policy file needs, e.g.
     torch for a .pt file, and keeps its parsed YAML); a bad entry is left to report itself."""
-    _one_blas_thread()
     for name in modules:
         importlib.import_module(name)
     if first is not None:
@@ -418,7 +417,7 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
         warm(modules, first)  # in this process: every forked worker starts with it done
         initializer, initargs = _one_blas_thread, ()
     else:
-        initializer, initargs = warm, (modules, first)
+        initializer, initargs = _init_spawned, (modules, first)
     for stream in (sys.stdout, sys.stderr):  # nothing buffered here is written twice by a child
         stream.flush()
     parts = chunks(todo, workers)
@@ -471,6 +470,11 @@ def _unique(entries: list[Entry]) -> list[Entry]:
             seen.add(k)
             out.append(e)
     return out
+
+
+def _init_spawned(modules: list[str], first: Entry | None) -> None:
+    _one_blas_thread()  # before warm imports numpy
+    warm(modules, first)
 
 
 def _one_blas_thread() -> None:

@@ -4,8 +4,8 @@
 
 Run by bench_crown.py with an interpreter where auto_LiRPA imports (not a dependency of nncert).
 CASES.npz holds, per case i, the layers W{i}_{k}, b{i}_{k} and the boxes center{i}, radius{i};
-OUT.npz gets lower{i}, upper{i} (B, m) and seconds{i} (the median over REPEAT calls of
-compute_bounds(method="CROWN"), after one untimed call). float64, one torch thread, no autograd.
+OUT.npz gets lower{i}, upper{i} (B, m), seconds{i} and fastest{i} (the median and the least
+over REPEAT calls of compute_bounds(method="CROWN"), after one untimed call). float64, one torch thread, no autograd.
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ def main(cases_path: str, out_path: str, repeat: int) -> None:
                 times.append(time.perf_counter() - t)
         out[f"lower{i}"], out[f"upper{i}"] = lb.numpy(), ub.numpy()
         out[f"seconds{i}"] = np.array(statistics.median(times))
+        out[f"fastest{i}"] = np.array(min(times))
         i += 1
     np.savez(out_path, **out)
 

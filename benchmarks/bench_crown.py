@@ -13,7 +13,8 @@ With --alirpa PYTHON (an interpreter where auto_LiRPA imports; it is not a depen
 each tree (or this one) and auto_LiRPA (benchmarks/_alirpa_worker.py: method "CROWN", backward,
 no alpha, model.double()) bound the same arrays, read from one file; the table gives each one's
 seconds, auto_LiRPA / the last tree, and the largest |difference| of the bounds. The sides take
-turns --rounds times (each a median over --repeat calls); the table gives the median round. If
+turns --rounds times (each a median over --repeat calls); the table gives the median round, a
+second one the fastest call of all (less sensitive to other processes on a shared machine). If
 PYTHON cannot import auto_LiRPA the column is skipped with a message.
 """
 
@@ -96,6 +97,7 @@ def _nncert_side(cases_path: str, out_path: str, repeat: int) -> None:
             times.append(time.perf_counter() - t)
         out[f"lower{i}"], out[f"upper{i}"] = lb.lower, lb.upper
         out[f"seconds{i}"] = np.array(statistics.median(times))
+        out[f"fastest{i}"] = np.array(min(times))
     np.savez(out_path, **out)
 
 
@@ -123,6 +125,7 @@ def _alirpa_table(trees: list[str | None], python: str, repeat: int, rounds: int
         worker = str(Path(__file__).resolve().parent / "_alirpa_worker.py")
         env["OMP_NUM_THREADS"] = "1"
         seconds: list[list[list[float]]] = [[[] for _ in CASES] for _ in range(len(trees) + 1)]
+        fastest: list[list[float]] = [[float("inf")] * len(CASES) for _ in range(len(trees) + 1)]
         for _ in range(rounds):  # the sides take turns, so a change of the machine's load hits all
             results = []
             for k, tree in enumerate(trees):
@@ -140,6 +143,7 @@ def _alirpa_table(trees: list[str | None], python: str, repeat: int, rounds: int
             for k, res in enumerate([*results, dict(np.load(out))]):
                 for i in range(len(CASES)):
                     seconds[k][i].append(float(res[f"seconds{i}"]))
+                    fastest[k][i] = min(fastest[k][i], float(res[f"fastest{i}"]))
         for k, res in enumerate(results):
             for i in range(len(CASES)):
                 res[f"seconds{i}"] = statistics.median(seconds[k][i])
@@ -164,6 +168,11 @@ def _alirpa_table(trees: list[str | None], python: str, repeat: int, rounds: int
                 for i in range(len(CASES))
             )
             print(f"max |diff| of the bounds, {names[k]} vs {names[-1]}: {worst:.2e}")
+        # the least time of any call: less sensitive to other processes on a shared machine
+        print(f"\n{'case (fastest call)':22s}{head}{'auto_LiRPA s':>16s}{'auto/last':>11s}")
+        for i, (name, *_rest) in enumerate(CASES):
+            secs = "".join(f"{fastest[k][i]:16.6f}" for k in range(len(trees)))
+            print(f"{name:22s}{secs}{fastest[-1][i]:16.6f}{fastest[-1][i] / fastest[-2][i]:10.2f}x")
 
 
 if __name__ == "__main__":

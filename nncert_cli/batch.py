@@ -41,6 +41,7 @@ each worker reads (and keeps) the specs itself, from a file system the cluster s
 
 from __future__ import annotations
 
+import gc
 import glob
 import importlib
 import json
@@ -400,7 +401,6 @@ def modules_for(entries: list[Entry]) -> list[str]:
 def warm(modules: list[str], first: Entry | None) -> None:
     """Import `modules` and load `first`'s spec (which imports what its policy file needs, e.g.
     torch for a .pt file, and keeps its parsed YAML); a bad entry is left to report itself."""
-    _one_blas_thread()
     for name in modules:
         importlib.import_module(name)
     if first is not None:
@@ -417,7 +417,7 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
         warm(modules, first)  # in this process: every forked worker starts with it done
         initializer, initargs = _one_blas_thread, ()
     else:
-        initializer, initargs = warm, (modules, first)
+        initializer, initargs = _init_spawned, (modules, first)
     for stream in (sys.stdout, sys.stderr):  # nothing buffered here is written twice by a child
         stream.flush()
     parts = chunks(todo, workers)
@@ -427,7 +427,18 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
     )
     done = 0  # entries recorded so far
     try:
-        for answers in pool.map(run_chunk, parts):  # in order, each chunk as soon as it and the earlier are done
+        # Inherited objects frozen: the workers' garbage collections skip them, so they do not
+        # write to (and copy) every page they share with this process. Not where the program
+        # froze objects itself (unfreeze would undo that).
+        freeze = method == "fork" and gc.get_freeze_count() == 0
+        if freeze:
+            gc.freeze()
+        try:
+            answers_in_order = pool.map(run_chunk, parts)  # submits every chunk: the workers start here
+        finally:
+            if freeze:
+                gc.unfreeze()
+        for answers in answers_in_order:  # in order, each chunk as soon as it and the earlier are done
             for answer in answers:
                 record(answer)
             done += len(answers)
@@ -459,6 +470,11 @@ def _unique(entries: list[Entry]) -> list[Entry]:
             seen.add(k)
             out.append(e)
     return out
+
+
+def _init_spawned(modules: list[str], first: Entry | None) -> None:
+    _one_blas_thread()  # before warm imports numpy
+    warm(modules, first)
 
 
 def _one_blas_thread() -> None:

@@ -37,6 +37,7 @@ from nncert_cli.policy import Policy
 from nncert_cli.simulate import ClosedLoop, Trajectory, _run
 
 MAX_STATES = 32  # the powers of A_cl take (T+1) n^2 floats: 20 MB at n = 32, T = 2500
+MAX_POWER_FLOATS = 8_000_000  # 64 MB of powers at most (a longer horizon keeps the real loop)
 _PWL = ("relu", "leaky_relu", "identity")
 _CHUNK = 16  # sequences per FFT batch: bounds the (chunk, nfft, n) work arrays
 
@@ -59,7 +60,10 @@ class AffinePiece:
     _cache: dict = field(default_factory=dict)  # T -> the convolution's spectra
 
     def powers(self, T: int) -> np.ndarray | None:
-        """A_cl^k for k = 0..T (T+1, n, n), by doubling; None if they overflow."""
+        """A_cl^k for k = 0..T (T+1, n, n), by doubling; None if they overflow or would take more
+        than MAX_POWER_FLOATS."""
+        if (T + 1) * self.A_cl.size > MAX_POWER_FLOATS:
+            return None
         P = self._powers
         if P is None or P.shape[0] < T + 1:
             n = self.A_cl.shape[0]
@@ -176,7 +180,8 @@ def _build(loop: ClosedLoop) -> AffinePiece | None:
     offset = np.zeros(v.size) if policy.offset is None else np.asarray(policy.offset, dtype=np.float64)
     K = policy_jacobians(policy, y_ref[None])[0]
     with np.errstate(over="ignore", invalid="ignore"):
-        # r: the step from x_ref without the quantiser (its error enters as an input, `_quantised`)
+        # r: the step from x_ref on the piece's affine map (the quantiser, if any, left out: the
+        # piece then serves the gradient only, which passes it straight through)
         f_ref = loop.advance(x_ref[None], (c_ref + offset)[None], np.zeros((1, loop.plant.q)))[0]
         A_cl = A + B @ K @ C
         B_cl = B @ K @ D_w + B_w

@@ -4,9 +4,12 @@ All functions take a Network (layers with their activations; a Policy's is `poli
 are vectorised over a leading batch of boxes: `center` and `radius` have shape (B, p) and every
 result has the batch axis first. CROWN follows Zhang et al. 2018 (backward linear relaxation:
 for relu the adaptive lower slope, for tanh / sigmoid tangent and chord lines; activations.py);
-the intermediate pre-activation bounds are themselves CROWN bounds, so every layer is as tight
-as the method allows. The activation-specific parts (value, derivative and line bounds over an
-interval) live in activations.py, each sound for the exact function despite libm's rounding.
+the intermediate pre-activation bounds are themselves CROWN bounds, except for the neurons an
+interval step from the layer below already proves stable (a relu of one sign), whose relaxation
+is then exact and needs no tighter bound (_preactivation_bounds). The back-substitution itself,
+batched over boxes and rows, is backsub.py. The activation-specific parts (value, derivative and
+line bounds over an interval) live in activations.py, each sound for the exact function despite
+libm's rounding.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import numpy as np
 
 from nncert_cli.backsub import absolute, back_substitute, holding_scratch, prepare
 from nncert_cli.policy import Network, Policy
+
+_EPS, _TINY = float(np.finfo(np.float64).eps), float(np.finfo(np.float64).tiny)
 
 
 def _network(net) -> Network:
@@ -159,20 +164,19 @@ def _stable(act, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def _interval_step(net: Network, k: int, bound: tuple[np.ndarray, np.ndarray]):
-    """(lo, hi, |W_k|): interval bounds (B, n_k) of layer k's pre-activation from layer k - 1's,
-    W mid -+ |W| rad
-    + b over the activation's interval [mid - rad, mid + rad], widened by (2 n + 8) eps
-    (|W| max|h| + |b|), which covers the rounding of mid and rad (a few ulps of |h|) and of the
-    products and sums (at most (n + 2) eps |W| max|h| + 2 eps |b| in any summation order), so a
-    neuron is called stable only if it is."""
+    """(lo, hi, |W_k|): interval bounds (B, n_k) of layer k's pre-activation from layer k - 1's.
+
+    W mid -+ |W| rad + b over the activation's interval [mid - rad, mid + rad], widened by
+    (2 n + 8) eps (|W| max|h| + |b|): that covers the rounding of mid and rad (a few ulps of |h|)
+    and of the products and sums (at most (n + 2) eps |W| max|h| + 2 eps |b| in any summation
+    order), so a neuron is called stable only if it is."""
     h_lo, h_hi = net.activations[k - 1].interval(*bound)
     W, b = net.layers[k]
     absW = absolute(W)
     mid = 0.5 * (h_lo + h_hi)
     rad_mag = np.stack([0.5 * (h_hi - h_lo), np.maximum(np.abs(h_lo), np.abs(h_hi))]) @ absW.T
     z = mid @ W.T + b
-    eps = np.finfo(np.float64).eps
-    rad = rad_mag[0] + (2 * W.shape[1] + 8) * eps * (rad_mag[1] + np.abs(b)) + np.finfo(np.float64).tiny
+    rad = rad_mag[0] + (2 * W.shape[1] + 8) * _EPS * (rad_mag[1] + np.abs(b)) + _TINY
     return z - rad, z + rad, absW
 
 

@@ -115,8 +115,8 @@ def _breaking_entry(name: str, spec: Spec, x_lim: float, tol: float, mc_steps: i
 
 
 def method_entry(found, spec: Spec) -> dict:
-    # Nothing certified, not even w = 0 (the equilibrium itself breaks a limit): no w*, rather
-    # than a 0 that would read as "certified at 0".
+    # Nothing certified, not even w = 0 (the equilibrium itself breaks a limit, or no K
+    # stabilises the loop): no w*, rather than a 0 that would read as "certified at 0".
     w_star = found.w_star if found.certificate is not None else None
     entry = {"w_star": w_star, "w_fail": found.w_fail, "evaluations": found.evaluations}
     if found.failure is not None:

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from nncert_cli.certify import Setup, algorithm1
 from nncert_cli.lipschitz import lemma1
 from nncert_cli.problem import Certificate, Problem
+from nncert_cli.qc import qc_certificate
 from nncert_cli.support import support_certificate
 from nncert_cli.tight import tight_certificate
 
@@ -19,6 +20,8 @@ METHODS: dict[str, CertifyFn] = {
     "support": lambda problem, setup: support_certificate(problem, setup=setup),
     # Branch-and-bound residual over the reachable set, K fitted to the network over it.
     "tight": lambda problem, setup: tight_certificate(problem, setup=setup),
+    # An invariant ellipsoid with local quadratic constraints, its solver answer proved exactly.
+    "qc": lambda problem, setup: qc_certificate(problem, setup=setup),
 }
 
 

@@ -430,14 +430,16 @@ def _rows(lf: _Lifted, pair_all: int = PAIR_ALL) -> _Rows:
         rows.extend(new)
         owner.extend([idx] * len(new))
     R = len(rows)
-    if R <= pair_all:
-        pairs = [(a, b) for a, b in combinations(range(R), 2)] + [(0, 0)]
-    else:
-        # Fewer pairs: each row with the constant and the input rows, and within each neuron.
-        pairs = [(0, 0)]
-        for a, b in combinations(range(R), 2):
-            if owner[a] < 0 or owner[b] < 0 or owner[a] == owner[b]:
-                pairs.append((a, b))
+    many = R > pair_all
+    pairs = [(0, 0)]
+    for a, b in combinations(range(R), 2):
+        oa, ob = owner[a], owner[b]
+        if many:  # fewer pairs: each row with the constant and the inputs, and within a neuron
+            keep = oa < 0 or ob < 0 or oa == ob
+        else:
+            keep = True
+        if keep:
+            pairs.append((a, b))
     return _Rows(np.array(rows, dtype=rows[0].dtype), owner, pairs, Q)
 
 
@@ -481,7 +483,13 @@ class _Solution:
     tau: Vector
     mu: Vector
     t: float
+    accurate: bool = True  # the solver says "optimal", not "optimal_inaccurate"
     solves: int = 0
+
+    @property
+    def score(self) -> float:
+        """The objective, an inaccurate answer ranked after every accurate one (its proof mostly fails)."""
+        return self.t if self.accurate else 1e6 + self.t
 
 
 class _SDP:
@@ -497,6 +505,7 @@ class _SDP:
         self.mu = cp.Variable(len(eqs))
         self.t = cp.Variable()
         self.lam = cp.Parameter(nonneg=True)
+        self.margin = cp.Parameter(nonneg=True, value=MARGIN)
         E11 = np.zeros((N, N))
         E11[lf.one, lf.one] = 1.0
         J = np.zeros((n, N))
@@ -507,7 +516,7 @@ class _SDP:
             R = R - cp.reshape(self.mu @ eqs.reshape(len(eqs), N * N), (N, N), order="C")
         MP = M.T @ self.P
         L = cp.bmat([[R, MP], [MP.T, self.P]])
-        cons = [(L + L.T) / 2 >> MARGIN * np.eye(N + n)]
+        cons = [(L + L.T) / 2 >> self.margin * np.eye(N + n)]
         for c, cap in objective:
             block = cp.bmat([[cp.reshape(self.t * cap, (1, 1), order="C"), c[None, :]], [c[:, None], self.P]])
             cons.append((block + block.T) / 2 >> 0)
@@ -528,14 +537,15 @@ class _SDP:
         if self.problem.status not in ("optimal", "optimal_inaccurate") or self.P.value is None:
             return None
         mu = self.mu.value if self.mu.size else np.zeros(0)
-        return _Solution(self.P.value, lam, self.tau.value, mu, float(self.t.value))
+        return _Solution(self.P.value, lam, self.tau.value, mu, float(self.t.value), self.problem.status == "optimal")
 
     def best(self, hint: float | None) -> _Solution | None:
         """The lambda in (0, 1) with the smallest objective: a coarse grid in log(1 - lambda) (or
         around the last round's lambda), then golden-section steps."""
-        grid = np.array([0.5, 0.2, 0.08, 0.03, 0.012, 0.005, 0.002, 8e-4, 3e-4]) if hint is None else None
-        if grid is None:
-            grid = (1.0 - hint) * np.array([3.0, 1.7, 1.0, 0.6, 0.35])
+        if hint is None:
+            grid, steps = np.array([0.5, 0.2, 0.08, 0.03, 0.012, 0.005, 0.002, 8e-4, 3e-4]), 3
+        else:
+            grid, steps = (1.0 - hint) * np.array([1.6, 1.0, 0.6]), 2
             grid = grid[(grid > 1e-6) & (grid < 0.9)]
         tried: dict[float, _Solution | None] = {}
 
@@ -543,7 +553,7 @@ class _SDP:
             if gap not in tried:
                 tried[gap] = self.solve(1.0 - gap)
             s = tried[gap]
-            return s.t if s is not None else math.inf
+            return s.score if s is not None else math.inf
 
         vals = [f(g) for g in grid]
         i = int(np.argmin(vals))
@@ -553,15 +563,16 @@ class _SDP:
         hi = math.log(grid[max(i - 1, 0)])
         golden = (math.sqrt(5) - 1) / 2
         a, b = hi, lo  # log gaps, a > b
-        for _ in range(4):
+        for _ in range(steps):
             x1, x2 = b + golden * (a - b), a - golden * (a - b)
             if f(math.exp(x1)) <= f(math.exp(x2)):
                 b = x2
             else:
                 a = x1
-        best = min((s for s in tried.values() if s is not None), key=lambda s: s.t)
-        best.solves = len(tried)
-        return best
+        found = sorted((s for s in tried.values() if s is not None), key=lambda s: s.score)
+        self.found = found
+        found[0].solves = len(tried)
+        return found[0]
 
 
 # -- the fixed point on the neuron bounds --------------------------------------------------------
@@ -591,10 +602,16 @@ def _next_bounds(lf: _Lifted, net: _Net, bounds: Bounds, Pinv: Matrix) -> tuple[
     for li, layer in enumerate(net.layers):
         lo_f, hi_f = _ranges(lf, lf.Z[li], Pinv)
         old, old_lo, old_hi = bounds.kinds[li], bounds.lo[li], bounds.hi[li]
+        # With a little room, so that the exact check (other rounding) agrees with this one.
+        room = 1e-7 * (np.abs(lo_f) + np.abs(hi_f)) + 1e-12
         inside = np.where(
             old == "on",
-            lo_f >= 0,
-            np.where(old == "off", hi_f <= 0, np.where(old == "linear", True, (lo_f >= old_lo) & (hi_f <= old_hi))),
+            lo_f >= room,
+            np.where(
+                old == "off",
+                hi_f <= -room,
+                np.where(old == "linear", True, (lo_f >= old_lo + room) & (hi_f <= old_hi - room)),
+            ),
         )
         ok = ok and bool(np.all(inside))
         k = np.array([_kind(layer.act, a, b) for a, b in zip(lo_f, hi_f)], dtype=object)
@@ -660,16 +677,17 @@ def _vertices(setup: Setup, S: Vector) -> list[Vector] | None:
     return [v / S for v in out]  # S is a power of two: exact
 
 
-def _fixed_point(ctx: _Context):
+def _fixed_point(ctx: _Context, bounds: Bounds, margin: float, hint: float | None = None):
     """(solution, bounds, lifted, rounds) or (None, reason, None, rounds)."""
-    bounds = _at_equilibrium(ctx.net)
-    hint, n, k = None, ctx.problem.plant.n, ctx.loop.bound.size
-    t_solve = 0.0
+    n, k = ctx.problem.plant.n, ctx.loop.bound.size
+    t_solve = ctx.timings.get("solve_s", 0.0)
     for rnd in range(1, ROUNDS + 1):
         lf = _lift(ctx.net, ctx.loop.input_rows(_Float), _Float, n, k, bounds)
         rows = _rows(lf)
         t0 = time.perf_counter()
-        sol = _SDP(lf, ctx.loop, rows, ctx.objective, ctx.vertices).best(hint)
+        sdp = _SDP(lf, ctx.loop, rows, ctx.objective, ctx.vertices)
+        sdp.margin.value = margin
+        sol = sdp.best(hint)
         t_solve += time.perf_counter() - t0
         ctx.timings["solve_s"] = round(t_solve, 2)
         if sol is None:
@@ -842,16 +860,25 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
         return result(NOT_CERTIFIED, why, 0)
     vertices = _vertices(setup, S)
     ctx = _Context(problem, setup, _qc_net(setup.pi_tilde), loop, objective, vertices)
-    sol, bounds, _, rounds = _fixed_point(ctx)
-    extras = {"solve_s": ctx.timings.get("solve_s")}
-    if sol is None:
-        return result(INCONCLUSIVE, bounds, rounds, extras=extras)
-    t0 = time.perf_counter()
-    failed, bars = verify(ctx, sol, bounds)
+    bounds, hint, rounds, t_exact = _at_equilibrium(ctx.net), None, 0, 0.0
+    for margin in (MARGIN, 10 * MARGIN, 100 * MARGIN):
+        sol, found, _, used = _fixed_point(ctx, bounds, margin, hint)
+        rounds += used
+        extras = {"solve_s": ctx.timings.get("solve_s")}
+        if sol is None:
+            return result(INCONCLUSIVE, found, rounds, extras=extras)
+        bounds, hint = found, sol.lam
+        t0 = time.perf_counter()
+        failed, bars = verify(ctx, sol, bounds)
+        t_exact += time.perf_counter() - t0
+        # The solver meets the margin only to its own tolerance: where the rounded answer fails
+        # the exact LMI, ask for more room and settle the bounds again from where they are.
+        if failed is None or "LMI" not in failed:
+            break
     extras.update(
-        lambda_=sol.lam,
+        lambda_=float(sol.lam),
         switching=bounds.switching(),
-        exact_s=round(time.perf_counter() - t0, 2),
+        exact_s=round(t_exact, 2),
         total_s=round(time.perf_counter() - t_start, 2),
     )
     extras["lambda"] = extras.pop("lambda_")

@@ -39,10 +39,10 @@ def _random_loop():
 
 
 def measure() -> list[tuple[str, float, str]]:
-    from nncert_cli.attack import attack
-    from nncert_cli.montecarlo import montecarlo
-    from nncert_cli.simulate import closed_loop, simulate
-    from nncert_cli.spec import default_spec_path, load_spec
+    from nncert_cli.attacks.montecarlo import montecarlo
+    from nncert_cli.attacks.search import attack
+    from nncert_cli.loop.simulate import closed_loop, simulate
+    from nncert_cli.spec.loader import default_spec_path, load_spec
 
     repeat, seeds = _arg("--repeat", 3), _arg("--seeds", 12)
     rows: list[tuple[str, float, str]] = []

@@ -51,7 +51,7 @@ def write_policies(folder: Path, count: int, rel: float) -> None:
     import torch
     from safetensors.numpy import save_file
 
-    from nncert_cli.spec import default_spec_path
+    from nncert_cli.spec.loader import default_spec_path
 
     sd = torch.load(default_spec_path().parent / "cartpole_policy.pt", weights_only=True)
     base = {k: v.numpy().astype(np.float64) for k, v in sd.items()}
@@ -90,7 +90,7 @@ def run_case(method: str, folder: Path, count: int, repeat: int, cw: int, spawn:
 
     from nncert_cli import batch
     from nncert_cli.batch import collect, run_batch, run_entry
-    from nncert_cli.spec import default_spec_path
+    from nncert_cli.spec.loader import default_spec_path
 
     entries = collect([folder], base=default_spec_path(), method=method)[:count]
     run_entry(entries[0])  # this process warm: the 1-worker run times the work, not imports
@@ -125,7 +125,7 @@ def run_cli_case(folder: Path, count: int, repeat: int, cw: int) -> None:
 
     from distributed import LocalCluster
 
-    from nncert_cli.spec import default_spec_path
+    from nncert_cli.spec.loader import default_spec_path
 
     files = sorted(folder.glob("*.safetensors"))[:count]
     sub = folder / "cli"

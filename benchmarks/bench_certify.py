@@ -14,9 +14,9 @@ import subprocess
 import sys
 import time
 
-from nncert_cli.certify import prepare
-from nncert_cli.methods import METHODS
-from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.certificates.methods import METHODS
+from nncert_cli.loop.setup import prepare
+from nncert_cli.spec.loader import default_spec_path, load_spec
 
 
 def median_ms(fn, repeat: int) -> float:

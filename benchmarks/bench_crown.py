@@ -58,14 +58,14 @@ def case_arrays(p: int, width: int, depth: int, boxes: int):
 
 
 def _network(layers):
-    from nncert_cli.policy import make_policy
+    from nncert_cli.policy.network import make_policy
 
     policy = make_policy(layers)
     return getattr(policy, "network", None) or policy.relaxable_layers
 
 
 def measure() -> list[tuple[str, float, str]]:
-    from nncert_cli.bounds import crown
+    from nncert_cli.bounds.crown import crown
 
     repeat = int(_arg("--repeat", "5"))
     rows = []
@@ -81,7 +81,7 @@ def measure() -> list[tuple[str, float, str]]:
 
 def _nncert_side(cases_path: str, out_path: str, repeat: int) -> None:
     """Bound the cases of CASES_PATH with this tree's crown; write lower/upper/seconds per case."""
-    from nncert_cli.bounds import crown
+    from nncert_cli.bounds.crown import crown
 
     data, out = np.load(cases_path), {}
     for i in range(len(CASES)):

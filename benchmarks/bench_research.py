@@ -22,14 +22,14 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
-from nncert_cli.bisect import largest_certified
-from nncert_cli.certify import prepare
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.spec import load_spec
-from nncert_cli.support import support_certificate
-from nncert_cli.tight import tight_certificate
+from nncert_cli.certificates.support import support_certificate
+from nncert_cli.certificates.tight import tight_certificate
+from nncert_cli.levels.bisection import largest_certified
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.setup import prepare
+from nncert_cli.policy.network import make_policy
+from nncert_cli.spec.loader import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 

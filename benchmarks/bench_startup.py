@@ -74,7 +74,7 @@ def _yaml_read(repeat: int) -> float:
 
     import numpy as np
 
-    from nncert_cli.spec import read_spec_yaml
+    from nncert_cli.spec.loader import read_spec_yaml
 
     rng = np.random.default_rng(0)
     A, B = rng.normal(size=(100, 100)), rng.normal(size=(100, 100))

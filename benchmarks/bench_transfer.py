@@ -30,11 +30,11 @@ CASE = r"""
 import json, resource, statistics, sys, time
 import numpy as np
 import scipy.linalg
-from nncert_cli.certify import algorithm1
-from nncert_cli.support import support_certificate
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
-from nncert_cli.problem import Limits, Problem
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.support import support_certificate
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.policy.network import make_policy
+from nncert_cli.loop.problem import Limits, Problem
 
 RES = 0.002  # the residual's output gain: small enough for a box certificate at n = 100
 def residual_problem(n, width, depth, seed=0, w=0.01):
@@ -73,7 +73,7 @@ problem = {"slow": slow_problem, "initslow": slow_problem}.get(
     name, lambda n: residual_problem(n, 256, 3))(n)
 if name.startswith("init"):
     from dataclasses import replace
-    from nncert_cli.initial import InitialSet
+    from nncert_cli.loop.initial import InitialSet
     problem = replace(problem, initial=InitialSet(np.zeros(n), np.full(n, 0.01)))
 fn = algorithm1 if method == "alg1" else support_certificate
 times = []

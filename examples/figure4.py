@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nncert_cli.attack import T_DEFAULT, attack, sign_pattern
-from nncert_cli.certify import prepare
-from nncert_cli.montecarlo import montecarlo
-from nncert_cli.simulate import closed_loop, simulate
-from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.search import T_DEFAULT, attack, sign_pattern
+from nncert_cli.loop.setup import prepare
+from nncert_cli.loop.simulate import closed_loop, simulate
+from nncert_cli.spec.loader import default_spec_path, load_spec
 
 # The figures of docs/, wherever the script is run from.
 FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from nncert_cli.bisect import largest_certified, parse_levels
-from nncert_cli.certify import algorithm1, prepare
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.cli.plot import level_plot
 from nncert_cli.learn import cartpole_episodes, learn_model, learned_spec_dict
-from nncert_cli.plot import level_plot
-from nncert_cli.spec import Spec, default_spec_path, load_spec, spec_from_dict
+from nncert_cli.levels.bisection import largest_certified, parse_levels
+from nncert_cli.loop.setup import prepare
+from nncert_cli.spec.loader import Spec, default_spec_path, load_spec, spec_from_dict
 
 # The figures of docs/, wherever the script is run from.
 FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"

@@ -11,12 +11,12 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from nncert_cli.bisect import largest_certified, parse_levels
-from nncert_cli.certify import prepare
-from nncert_cli.methods import METHODS
-from nncert_cli.plot import level_plot
-from nncert_cli.policy import Quantiser
-from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.certificates.methods import METHODS
+from nncert_cli.cli.plot import level_plot
+from nncert_cli.levels.bisection import largest_certified, parse_levels
+from nncert_cli.loop.setup import prepare
+from nncert_cli.policy.network import Quantiser
+from nncert_cli.spec.loader import default_spec_path, load_spec
 
 # The figures of docs/, wherever the script is run from.
 FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from nncert_cli.attack import AttackSettings, attack
-from nncert_cli.bisect import gap_summary, largest_certified
-from nncert_cli.breaking import smallest_breaking_level
-from nncert_cli.certify import prepare
-from nncert_cli.initial import active
-from nncert_cli.methods import METHODS
-from nncert_cli.plot import pyplot, save_figure
-from nncert_cli.spec import Spec, load_spec
+from nncert_cli.attacks.search import AttackSettings, attack
+from nncert_cli.certificates.methods import METHODS
+from nncert_cli.cli.plot import pyplot, save_figure
+from nncert_cli.levels.bisection import gap_summary, largest_certified
+from nncert_cli.levels.breaking import smallest_breaking_level
+from nncert_cli.loop.initial import active
+from nncert_cli.loop.setup import prepare
+from nncert_cli.spec.loader import Spec, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 # (spec files in specs/ (a glob), what they show). Patterns with no file are listed as missing.
@@ -39,7 +39,7 @@ GALLERY = (
         "LQR clone (24-24 ReLU); matrices from a .mat file, continuous-time, own simulator, initial set",
     ),
 )
-# The sound certifiers, in this order, with any further ones registered in nncert_cli.methods.
+# The sound certifiers, in this order, with any further ones registered in nncert_cli.certificates.methods.
 CERTIFIERS = tuple(dict.fromkeys(("alg1", "support", "lemma1", *(n for n in METHODS if n != "lemma1-sampled"))))
 ATTACKS = {"attack": "best", "attack-sign": "sign"}
 

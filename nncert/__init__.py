@@ -26,7 +26,7 @@ from nncert_cli.api import (
     policy_network,
 )
 from nncert_cli.errors import ArgumentError, DataError, NNCertError, NumericError, PolicyError, SpecError
-from nncert_cli.spec import Spec, default_spec_path, load_spec
+from nncert_cli.spec.loader import Spec, default_spec_path, load_spec
 
 __all__ = [
     "ArgumentError",

@@ -21,20 +21,20 @@ from pathlib import Path
 
 import numpy as np
 
-from nncert_cli.activations import parse_activation
-from nncert_cli.attack import T_DEFAULT, AttackSettings
-from nncert_cli.certify import prepare
+from nncert_cli.attacks.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
+from nncert_cli.attacks.search import T_DEFAULT, AttackSettings
+from nncert_cli.attacks.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
+from nncert_cli.certificates.methods import METHODS
 from nncert_cli.errors import ArgumentError, PolicyError
-from nncert_cli.levels import LevelProgress, level_sweep
-from nncert_cli.methods import METHODS
-from nncert_cli.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
-from nncert_cli.policy_file import PolicyFile
-from nncert_cli.problem import Certificate
+from nncert_cli.levels.per_limit import LevelProgress, level_sweep
+from nncert_cli.loop.problem import Certificate
+from nncert_cli.loop.setup import prepare
+from nncert_cli.loop.simulate import closed_loop
+from nncert_cli.policy.activations import parse_activation
+from nncert_cli.policy.readers.contents import PolicyFile
 from nncert_cli.report import attack_dict, certificate_dict, clean, montecarlo_dict, schema, sweep_dict, units
-from nncert_cli.simulate import closed_loop
-from nncert_cli.spec import Spec, default_spec_path, read_spec_yaml, spec_from_dict
-from nncert_cli.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
-from nncert_cli.target import Target, resolve_target
+from nncert_cli.spec.loader import Spec, default_spec_path, read_spec_yaml, spec_from_dict
+from nncert_cli.spec.targets import Target, resolve_target
 
 SpecLike = str | Path | Spec | Mapping | None
 Layers = list[tuple[np.ndarray, np.ndarray]]
@@ -120,7 +120,7 @@ _MODULE_ACTIVATIONS = {"ReLU": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Id
 def _module_network(module, nn) -> PolicyFile:
     """nn.Sequential(Linear, activation, ..., Linear), a BatchNorm1d in eval mode allowed directly
     before or after a Linear (folded into it with its rounding bounded: policy_io._fold_groups)."""
-    from nncert_cli.policy_io import _fold_groups
+    from nncert_cli.policy.readers.files import _fold_groups
 
     children = list(module.children()) if isinstance(module, nn.Sequential) else [module]
     groups: list[list[tuple[str, dict]]] = [[]]
@@ -322,7 +322,7 @@ def bisect(
 ) -> BisectResult:
     """`nncert bisect`: for each limit (spec units; '10:100:10' too; default the spec's own),
     the largest level each certifier certifies and the smallest each attack breaks."""
-    from nncert_cli.bisect import parse_levels
+    from nncert_cli.levels.bisection import parse_levels
 
     loaded = load(spec, policy=policy)
     if xlim is None:

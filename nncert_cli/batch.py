@@ -64,8 +64,13 @@ ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target"}
 CHUNK_MAX = 16  # entries per task at most: answers stream back at least this often per worker
 # What an entry imports, by command (loaded once per worker, before its first entry).
 MODULES = {
-    "certify": ("nncert_cli.spec", "nncert_cli.report", "nncert_cli.certify", "nncert_cli.methods"),
-    "attack": ("nncert_cli.spec", "nncert_cli.report", "nncert_cli.attack", "nncert_cli.target"),
+    "certify": (
+        "nncert_cli.spec.loader",
+        "nncert_cli.report",
+        "nncert_cli.certificates.alg1",
+        "nncert_cli.certificates.methods",
+    ),
+    "attack": ("nncert_cli.spec.loader", "nncert_cli.report", "nncert_cli.attacks.search", "nncert_cli.spec.targets"),
 }
 
 Entry = dict  # {"spec": str, "policy": str | None, "command": str, "method": str | None, "w": float | None, ...}
@@ -140,7 +145,7 @@ def _read_manifest(path: Path):
 
 def _maybe_manifest(path: Path):
     """The parsed manifest if the YAML file is one ({batch: [...]}), else None (a spec)."""
-    from nncert_cli.spec import read_spec_yaml
+    from nncert_cli.spec.loader import read_spec_yaml
 
     try:
         raw = read_spec_yaml(path)
@@ -207,7 +212,7 @@ def run_entry(entry: Entry) -> dict:
 
 
 def _load(entry: Entry):
-    from nncert_cli.spec import read_spec_yaml, spec_from_dict
+    from nncert_cli.spec.loader import read_spec_yaml, spec_from_dict
 
     spec_path = Path(entry["spec"])
     if entry.get("policy") is None:
@@ -247,8 +252,8 @@ def _read_yaml(path: Path, read: Callable[[Path], object]):
 
 
 def _certify(spec, entry: Entry) -> dict:
-    from nncert_cli.certify import prepare
-    from nncert_cli.methods import METHODS
+    from nncert_cli.certificates.methods import METHODS
+    from nncert_cli.loop.setup import prepare
     from nncert_cli.report import certificate_dict, clean
 
     method = entry.get("method") or "alg1"
@@ -260,9 +265,9 @@ def _certify(spec, entry: Entry) -> dict:
 
 
 def _attack(spec, entry: Entry) -> dict:
-    from nncert_cli.attack import T_DEFAULT, attack
+    from nncert_cli.attacks.search import T_DEFAULT, attack
     from nncert_cli.report import clean
-    from nncert_cli.target import resolve_target
+    from nncert_cli.spec.targets import resolve_target
 
     method = entry.get("method") or "sign"
     target = resolve_target(spec, entry.get("target"))

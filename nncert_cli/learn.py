@@ -34,11 +34,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from nncert_cli import cartpole
-from nncert_cli import spec as spec_module
 from nncert_cli.errors import DataError
-from nncert_cli.spec import TOP_KEYS, default_spec_path, load_spec
-from nncert_cli.transfer import spectral_radius
+from nncert_cli.loop import cartpole
+from nncert_cli.loop.transfer import spectral_radius
+from nncert_cli.spec import loader as spec_module
+from nncert_cli.spec.loader import TOP_KEYS, default_spec_path, load_spec
 from nncert_cli.types import Matrix, Vector
 
 EPISODES = 100  # Section 5.2: N = 100 gives a certificate close to the true model's
@@ -221,7 +221,7 @@ def simulator_episodes(
     """Episodes of the simulator the spec names (`simulator:`, simulator.py): the built-in
     cart-pole exactly as `cartpole_episodes`, or the user's own step x+ = f(x, u), imported and
     run here. x0_range None: the cart-pole's X0_RANGE, else the spec's initial box (0 without)."""
-    from nncert_cli.simulator import load_step
+    from nncert_cli.loop.simulators import load_step
 
     if spec.simulator is None:
         raise DataError(

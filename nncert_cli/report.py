@@ -9,13 +9,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from nncert_cli.attack import AttackResult
-from nncert_cli.initial import active
-from nncert_cli.montecarlo import MonteCarloResult
-from nncert_cli.problem import NOT_CERTIFIED, Certificate
-from nncert_cli.spec import Spec
-from nncert_cli.sweep import Sweep
-from nncert_cli.target import label
+from nncert_cli.attacks.montecarlo import MonteCarloResult
+from nncert_cli.attacks.search import AttackResult
+from nncert_cli.attacks.sweep import Sweep
+from nncert_cli.loop.initial import active
+from nncert_cli.loop.problem import NOT_CERTIFIED, Certificate
+from nncert_cli.spec.loader import Spec
+from nncert_cli.spec.targets import label
 
 SCHEMA_PREFIX = "nncert"
 

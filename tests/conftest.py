@@ -26,7 +26,7 @@ import scipy.linalg
 import torch
 import yaml
 
-from nncert_cli.cartpole import ANGLE_UNIT, STATE_NAMES, linearised
+from nncert_cli.loop.cartpole import ANGLE_UNIT, STATE_NAMES, linearised
 
 DELETE = object()  # a spec override that removes the key
 

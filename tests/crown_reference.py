@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nncert_cli.bounds import LinearBounds
+from nncert_cli.bounds.crown import LinearBounds
 
 
 def reference_crown(net, inputs) -> tuple[LinearBounds, list]:

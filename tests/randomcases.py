@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
-from nncert_cli.problem import Limits, Problem
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.policy.network import make_policy
 
 
 def random_mlp(rng: np.random.Generator, n_in: int, n_out: int, depth: int, width: int, scale: float = 1.0):

@@ -13,27 +13,28 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nncert_cli.attack import (
+from nncert_cli.attacks.candidates import evaluate
+from nncert_cli.attacks.loop_gradient import loop_gradient, policy_jacobians
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.optimisers import objective
+from nncert_cli.attacks.search import (
     AttackSettings,
     attack,
     resonance,
     sign_pattern,
     square_waves,
 )
-from nncert_cli.attack_candidates import evaluate
-from nncert_cli.attack_optimisers import objective
-from nncert_cli.breaking import smallest_breaking_level
-from nncert_cli.certify import algorithm1, prepare
+from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.errors import ArgumentError
-from nncert_cli.loop_gradient import loop_gradient, policy_jacobians
-from nncert_cli.montecarlo import montecarlo
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import Quantiser, make_policy
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.simulate import closed_loop
-from nncert_cli.spec import default_spec_path, load_spec
-from nncert_cli.target import resolve_target
-from nncert_cli.transfer import spectral_radius
+from nncert_cli.levels.breaking import smallest_breaking_level
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.setup import prepare
+from nncert_cli.loop.simulate import closed_loop
+from nncert_cli.loop.transfer import spectral_radius
+from nncert_cli.policy.network import Quantiser, make_policy
+from nncert_cli.spec.loader import default_spec_path, load_spec
+from nncert_cli.spec.targets import resolve_target
 
 FAST = AttackSettings(pgd_steps=6, adjoint_steps=3, square_freqs=5, square_phases=2)
 DEV_SPEC = Path("/tmp/dev/cartpole.yaml")
@@ -102,7 +103,7 @@ def test_targets_y_and_u(make_case, tmp_path):
     # the attack stays below it, and reaches the linear loop's own L1 bound sum_t |K Phi_yw[t]| w.
     res = attack(spec.problem, ("u", 0), "sign")
     assert res.max_deviation <= cert.u_bar[0]
-    from nncert_cli.transfer import loop_response
+    from nncert_cli.loop.transfer import loop_response
 
     K = prepare(spec.problem).K_d
     resp = loop_response(spec.plant, K)
@@ -214,7 +215,7 @@ def test_pgd_and_best_never_weaker_than_sign_and_stronger_where_it_saturates(w_i
         assert res["best"].max_deviation > 1.5 * res["sign"].max_deviation
     # The reported peak is that of the returned sequence, replayed.
     replay = closed_loop(problem)
-    from nncert_cli.simulate import simulate
+    from nncert_cli.loop.simulate import simulate
 
     traj = simulate(replay, res["best"].w)
     assert np.abs(traj.x[0, :, 0]).max() == pytest.approx(res["best"].max_deviation, rel=1e-12)

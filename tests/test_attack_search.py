@@ -15,18 +15,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nncert_cli import affine_piece
-from nncert_cli.affine_piece import MAX_STATES, base_piece, simulate_search
-from nncert_cli.attack import AttackSettings, attack, sign_pattern, square_waves
-from nncert_cli.attack_candidates import evaluate, square_grid
-from nncert_cli.attack_optimisers import objective, pgd
-from nncert_cli.certify import prepare
-from nncert_cli.loop_gradient import loop_gradient
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.simulate import closed_loop, simulate
-from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.attacks import affine_piece
+from nncert_cli.attacks.affine_piece import MAX_STATES, base_piece, simulate_search
+from nncert_cli.attacks.candidates import evaluate, square_grid
+from nncert_cli.attacks.loop_gradient import loop_gradient
+from nncert_cli.attacks.optimisers import objective, pgd
+from nncert_cli.attacks.search import AttackSettings, attack, sign_pattern, square_waves
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.setup import prepare
+from nncert_cli.loop.simulate import closed_loop, simulate
+from nncert_cli.policy.network import make_policy
+from nncert_cli.spec.loader import default_spec_path, load_spec
 
 TOL = 1e-11
 
@@ -152,7 +152,7 @@ def test_piecewise_adjoint_equals_autograd(w_inf, pick, monkeypatch):
     # on the piece (runs crossed by powers of A_cl); w = 25, random sequences that leave it at a
     # few steps (runs and single steps mixed), then the square waves, mostly off it (the batched
     # sweep: stepping them one by one would take more calls).
-    import nncert_cli.loop_gradient as lg
+    import nncert_cli.attacks.loop_gradient as lg
 
     taken = []
     original = lg._piecewise_adjoint

@@ -13,7 +13,7 @@ import pytest
 
 from nncert_cli.batch import CHUNK_MAX, chunks, collect, key, read_results, run_batch, run_entry, start_method
 from nncert_cli.errors import SpecError
-from nncert_cli.spec import default_spec_path
+from nncert_cli.spec.loader import default_spec_path
 
 safetensors_numpy = pytest.importorskip("safetensors.numpy")
 

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from nncert_cli.bisect import largest_certified, parse_levels
-from nncert_cli.certify import prepare
-from nncert_cli.methods import METHODS
-from nncert_cli.problem import Certificate, Limits
+from nncert_cli.certificates.methods import METHODS
+from nncert_cli.levels.bisection import largest_certified, parse_levels
+from nncert_cli.loop.problem import Certificate, Limits
+from nncert_cli.loop.setup import prepare
 from tests.randomcases import random_problem
 
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from nncert_cli.certify import algorithm1
+from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.cli.main import main
-from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.spec.loader import default_spec_path, load_spec
 
 REQUIRED = {"schema", "status", "reason", "w_inf", "iterations", "bounds", "limits", "K", "equilibrium"}
 
@@ -94,7 +94,7 @@ def test_module_entry_point_runs():
 
 
 def test_shipped_sb3_zip_is_the_same_actor_as_the_state_dict():
-    from nncert_cli.policy_io import read_layers
+    from nncert_cli.policy.readers.files import read_layers
 
     data = default_spec_path().parent
     from_zip = read_layers(data / "cartpole_ppo.zip", n_in=4, n_out=1)

@@ -15,7 +15,7 @@ import sys
 import pytest
 from conftest import zero_policy
 
-from nncert_cli.methods import METHODS
+from nncert_cli.certificates.methods import METHODS
 
 EXIT_CODE = {"certified": 0, "not_certified": 1, "inconclusive": 1}
 

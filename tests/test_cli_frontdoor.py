@@ -15,7 +15,7 @@ import torch
 import yaml
 
 import nncert
-from nncert_cli.spec import load_spec
+from nncert_cli.spec.loader import load_spec
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from conftest import relu_policy, write_case
 
-from nncert_cli.attack import attack
+from nncert_cli.attacks.search import attack
+from nncert_cli.certificates.methods import METHODS
 from nncert_cli.errors import NumericError
-from nncert_cli.methods import METHODS
-from nncert_cli.spec import load_spec
-from nncert_cli.transfer import TailBoundError, loop_response, spectral_radius
+from nncert_cli.loop.transfer import TailBoundError, loop_response, spectral_radius
+from nncert_cli.spec.loader import load_spec
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -59,7 +59,7 @@ def test_spectral_radius_of_an_overflowed_matrix_is_inf():
 @pytest.mark.parametrize("which", ["plant", "policy"])
 def test_library_gives_inconclusive_with_a_reason_and_no_warning(which, method, tmp_path):
     spec = load_spec((huge_plant_case if which == "plant" else huge_policy_case)(tmp_path))
-    from nncert_cli.certify import prepare
+    from nncert_cli.loop.setup import prepare
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a numpy RuntimeWarning fails the test

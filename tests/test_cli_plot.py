@@ -11,7 +11,7 @@ pytest.importorskip("matplotlib")
 import nncert  # noqa: E402
 from nncert_cli.cli.set_plot import plot_states, projection  # noqa: E402
 from nncert_cli.errors import ArgumentError  # noqa: E402
-from nncert_cli.spec import load_spec  # noqa: E402
+from nncert_cli.spec.loader import load_spec  # noqa: E402
 
 
 def test_plot_states_grammar(case):

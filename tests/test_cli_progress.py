@@ -10,9 +10,9 @@ import pytest
 from rich.console import Console
 
 import nncert
-from nncert_cli.attack import AttackSettings, attack
+from nncert_cli.attacks.search import AttackSettings, attack
 from nncert_cli.cli import app, attack_cmd, bisect_cmd
-from nncert_cli.spec import load_spec
+from nncert_cli.spec.loader import load_spec
 
 FAST = AttackSettings(pgd_steps=3, adjoint_steps=2, square_freqs=3, square_phases=2)
 

@@ -8,12 +8,12 @@ import json
 import pytest
 from conftest import DELETE
 
-from nncert_cli.attack import attack
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.search import attack
+from nncert_cli.attacks.sweep import attack_targets, default_targets
 from nncert_cli.errors import ArgumentError, NNCertError, PolicyError, SpecError
-from nncert_cli.montecarlo import montecarlo
-from nncert_cli.spec import load_spec
-from nncert_cli.sweep import attack_targets, default_targets
-from nncert_cli.target import parse_target, resolve_target
+from nncert_cli.spec.loader import load_spec
+from nncert_cli.spec.targets import parse_target, resolve_target
 
 SIZES = {"x": 4, "y": 4, "u": 1}
 NAMES = ("eta", "eta_dot", "theta", "theta_dot")

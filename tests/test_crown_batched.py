@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nncert_cli import bounds as bounds_mod
-from nncert_cli.activations import parse_activation
-from nncert_cli.bounds import BoxSet, SupportSet, crown, crown_over, preactivation_bounds
-from nncert_cli.policy import Network
+from nncert_cli.bounds import crown as bounds_mod
+from nncert_cli.bounds.crown import BoxSet, SupportSet, crown, crown_over, preactivation_bounds
+from nncert_cli.policy.activations import parse_activation
+from nncert_cli.policy.network import Network
 from tests.crown_reference import reference_crown
 
 ACTIVATIONS = ("relu", "relu", "relu", "leaky_relu(0.1)", "tanh", "sigmoid", "identity")
@@ -185,7 +185,7 @@ def test_blocks_and_both_step_forms(monkeypatch, scaled_below):
     """Tiny work-array budgets split every pass into many blocks of boxes and rows, and the step
     threshold forces the elementwise form (0), the scaled one (10**6) or the default: the bounds
     stay those of plain CROWN and sound."""
-    from nncert_cli import backsub
+    from nncert_cli.bounds import backsub
 
     monkeypatch.setattr(backsub, "_BLOCK_BYTES", 4096)
     monkeypatch.setattr(backsub, "_SCALED_BELOW", scaled_below)

@@ -7,15 +7,15 @@ certified bounds."""
 import numpy as np
 import pytest
 
-from nncert_cli.bounds import crown
-from nncert_cli.certify import algorithm1
+from nncert_cli.bounds.crown import crown
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.lemma1 import lemma1
+from nncert_cli.certificates.support import support_certificate
 from nncert_cli.errors import PolicyError
-from nncert_cli.lipschitz import lemma1
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import Quantiser, make_policy
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.simulate import closed_loop, simulate
-from nncert_cli.support import support_certificate
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.simulate import closed_loop, simulate
+from nncert_cli.policy.network import Quantiser, make_policy
 
 METHODS = (algorithm1, support_certificate)
 
@@ -145,7 +145,7 @@ def test_equilibrium_bounds_hold_in_exact_arithmetic():
     each checked in rationals on a loop whose equilibrium is far from 0."""
     from fractions import Fraction
 
-    from nncert_cli.equilibrium import find_equilibrium
+    from nncert_cli.loop.equilibrium import find_equilibrium
 
     rng = np.random.default_rng(3)
     n, m = 4, 1

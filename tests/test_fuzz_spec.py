@@ -21,8 +21,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from nncert_cli.errors import NNCertError
-from nncert_cli.policy_io import read_layers
-from nncert_cli.spec import TOP_KEYS, Spec, load_spec, spec_from_dict
+from nncert_cli.policy.readers.files import read_layers
+from nncert_cli.spec.loader import TOP_KEYS, Spec, load_spec, spec_from_dict
 
 FUZZ = settings(max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 

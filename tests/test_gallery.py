@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import torch
 
-from nncert_cli.attack import attack
-from nncert_cli.certify import algorithm1
-from nncert_cli.simulate import closed_loop, simulate
-from nncert_cli.spec import load_spec
-from nncert_cli.support import support_certificate
+from nncert_cli.attacks.search import attack
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.support import support_certificate
+from nncert_cli.loop.simulate import closed_loop, simulate
+from nncert_cli.spec.loader import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = sorted((ROOT / "specs").glob("*.yaml"))
@@ -41,8 +41,8 @@ def _module(path: Path):
 def test_every_shipped_spec_certifies_soundly_at_its_level(path):
     """The first sound method (alg1, support, then any other registered) that certifies the spec
     at its own level; no attack at that level passes its bound."""
-    from nncert_cli.certify import prepare
-    from nncert_cli.methods import METHODS
+    from nncert_cli.certificates.methods import METHODS
+    from nncert_cli.loop.setup import prepare
 
     spec = load_spec(path)
     setup = prepare(spec.problem)

@@ -7,12 +7,13 @@ from dataclasses import replace
 import numpy as np
 from click.testing import CliRunner
 
-from nncert_cli.certify import algorithm1, prepare
+from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.cli.main import main
-from nncert_cli.ksearch import tune_k
-from nncert_cli.plant import make_plant
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.transfer import closed_loop_matrix, spectral_radius
+from nncert_cli.levels.ksearch import tune_k
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.setup import prepare
+from nncert_cli.loop.transfer import closed_loop_matrix, spectral_radius
 from tests.test_reference import linear_relu_policy
 
 

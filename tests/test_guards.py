@@ -6,11 +6,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from nncert_cli import transfer
-from nncert_cli.certify import algorithm1
-from nncert_cli.plant import make_plant
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.support import support_certificate
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.support import support_certificate
+from nncert_cli.loop import transfer
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
 from tests.randomcases import random_problem
 from tests.test_reference import linear_relu_policy
 
@@ -58,7 +58,7 @@ def test_iteration_limit_is_inconclusive():
 def test_tail_bound_not_established_is_inconclusive(monkeypatch):
     # A slowly decaying rotation, rho(A) = 0.9999 < 1, but rho(|A^T|) >= 1 for every T up to a
     # small T_MAX (|A^T| of a rotation has row sums |cos| + |sin| > 1): no tail bound, no certificate.
-    from nncert_cli.policy import make_policy
+    from nncert_cli.policy.network import make_policy
 
     monkeypatch.setattr(transfer, "T_MAX", 128)
     c, s = np.cos(0.3), np.sin(0.3)
@@ -75,7 +75,7 @@ def test_non_finite_bound_is_inconclusive():
 
 
 def test_unstabilisable_loop_is_never_certified_by_any_method():
-    from nncert_cli.lipschitz import lemma1
+    from nncert_cli.certificates.lemma1 import lemma1
 
     plant = make_plant([[1.5]], [[1.0]], D_w=[[1.0]])
     problem = Problem(plant, linear_relu_policy(0.0), Limits.none(plant), 0.0)

@@ -30,7 +30,7 @@ import torch
 from conftest import DELETE, relu_policy, write_case
 from policy_builders import onnx_bytes, safetensors_bytes, state_dict
 
-from nncert_cli.activations import Activation
+from nncert_cli.policy.activations import Activation
 
 HOSTILE_DIR = Path(__file__).parent / "hostile"
 RELU = "<class 'torch.nn.modules.activation.ReLU'>"

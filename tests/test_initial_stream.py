@@ -9,8 +9,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from nncert_cli.initial import free_response
-from nncert_cli.transfer import BLOCK, T_MIN
+from nncert_cli.loop.initial import free_response
+from nncert_cli.loop.transfer import BLOCK, T_MIN
 
 
 def _loop(rng: np.random.Generator, n: int, rho: float, skew: float) -> np.ndarray:

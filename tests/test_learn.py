@@ -6,8 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nncert_cli.cartpole import linearised
-from nncert_cli.certify import algorithm1
+from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.errors import DataError
 from nncert_cli.learn import (
     Trajectories,
@@ -22,7 +21,8 @@ from nncert_cli.learn import (
     write_learned_spec,
     write_trajectories,
 )
-from nncert_cli.spec import load_spec, spec_from_dict
+from nncert_cli.loop.cartpole import linearised
+from nncert_cli.spec.loader import load_spec, spec_from_dict
 
 # A known linear system (stable, 2 states, 1 input) for the statistical tests.
 A_TRUE = np.array([[0.9, 0.1], [-0.2, 0.8]])

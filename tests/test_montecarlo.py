@@ -8,15 +8,15 @@ import json
 import numpy as np
 import pytest
 
-from nncert_cli.attack import attack
-from nncert_cli.certify import algorithm1
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.search import attack
+from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.errors import ArgumentError
-from nncert_cli.montecarlo import montecarlo
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.simulate import closed_loop
-from nncert_cli.spec import load_spec
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.simulate import closed_loop
+from nncert_cli.policy.network import make_policy
+from nncert_cli.spec.loader import load_spec
 
 
 def linear_policy(K, offset: float = 10.0):

@@ -32,7 +32,7 @@ LEAVES = [p for p in PATHS if not isinstance(_at(RICH, p), (dict, list))]
 def rich_dir(tmp_path_factory) -> Path:
     directory = tmp_path_factory.mktemp("plantfuzz")
     write_case(directory)
-    from nncert_cli.cartpole import linearised
+    from nncert_cli.loop.cartpole import linearised
 
     np.save(directory / "A.npy", linearised()[0])
     return directory

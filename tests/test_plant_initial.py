@@ -16,15 +16,15 @@ from conftest import DELETE
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nncert_cli.attack import attack
-from nncert_cli.certify import algorithm1
-from nncert_cli.initial import InitialSet, free_response
-from nncert_cli.montecarlo import montecarlo
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.search import attack
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.support import support_certificate
+from nncert_cli.loop.initial import InitialSet, free_response
+from nncert_cli.loop.simulate import closed_loop, simulate
+from nncert_cli.loop.transfer import TailBoundError
 from nncert_cli.report import certificate_dict, dumps
-from nncert_cli.simulate import closed_loop, simulate
-from nncert_cli.spec import load_spec
-from nncert_cli.support import support_certificate
-from nncert_cli.transfer import TailBoundError
+from nncert_cli.spec.loader import load_spec
 
 
 # --------------------------------------------------------------------------- the free response
@@ -82,7 +82,7 @@ def boxed(tmp_path, make_case):
 
 @pytest.mark.parametrize("method", ["alg1", "support", "tight"])
 def test_attacks_from_the_set_never_exceed_the_certified_bound(boxed, method):
-    from nncert_cli.tight import tight_certificate
+    from nncert_cli.certificates.tight import tight_certificate
 
     spec = boxed.with_w(1.0)
     fn = {"alg1": algorithm1, "support": support_certificate, "tight": tight_certificate}[method]
@@ -124,7 +124,7 @@ def test_tight_takes_the_initial_set(boxed):
     # initial-set term, and at least the bound without the set.
     from dataclasses import replace
 
-    from nncert_cli.tight import tight_certificate
+    from nncert_cli.certificates.tight import tight_certificate
 
     with_set = tight_certificate(boxed.problem)
     without = tight_certificate(replace(boxed.problem, initial=None))
@@ -145,8 +145,8 @@ def test_an_absolute_box_is_its_centre_plus_radius(tmp_path, make_case):
 
 @pytest.mark.parametrize("method", ["lemma1", "lemma1-sampled"])
 def test_methods_without_the_set_answer_inconclusive(boxed, method):
-    from nncert_cli.certify import prepare
-    from nncert_cli.methods import METHODS
+    from nncert_cli.certificates.methods import METHODS
+    from nncert_cli.loop.setup import prepare
 
     if method not in METHODS:
         pytest.skip(f"{method} is not registered")
@@ -242,7 +242,7 @@ def test_bad_initial_sets_exit_2_with_one_line(tmp_path, make_case, cli, initial
 def test_shipped_cartpole_with_a_set_is_never_attacked_past_its_bound():
     """The paper's cart-pole policy (PPO, saturated), starting up to 10 units of angle and 20 of
     angular rate off its equilibrium: the strongest attack from the worst start stays inside."""
-    from nncert_cli.spec import default_spec_path, read_spec_yaml, spec_from_dict
+    from nncert_cli.spec.loader import default_spec_path, read_spec_yaml, spec_from_dict
 
     path = default_spec_path()
     raw = read_spec_yaml(path)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import scipy.io
 
-from nncert_cli.cartpole import CartPoleParams
-from nncert_cli.spec import load_spec
+from nncert_cli.loop.cartpole import CartPoleParams
+from nncert_cli.spec.loader import load_spec
 
 
 def continuous_cartpole(p: CartPoleParams = CartPoleParams()):

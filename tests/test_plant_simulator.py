@@ -8,16 +8,16 @@ import textwrap
 import numpy as np
 import pytest
 
-from nncert_cli.attack import attack
-from nncert_cli.cartpole import step as cartpole_step
+from nncert_cli.attacks.search import attack
 from nncert_cli.learn import learn_model, simulator_episodes
-from nncert_cli.simulate import closed_loop, simulate
-from nncert_cli.spec import load_spec
+from nncert_cli.loop.cartpole import step as cartpole_step
+from nncert_cli.loop.simulate import closed_loop, simulate
+from nncert_cli.spec.loader import load_spec
 
 # The cart-pole of Appendix B written as a user would: x (N, 4), u (N, 1) -> x+ (N, 4).
 CARTPOLE_MODULE = """
     import numpy as np
-    from nncert_cli.cartpole import step as _step
+    from nncert_cli.loop.cartpole import step as _step
 
     def step(x, u):
         return _step(x, u[:, 0])

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from conftest import DELETE
 
-from nncert_cli.bisect import largest_certified
-from nncert_cli.cartpole import ANGLE_UNIT
-from nncert_cli.certify import algorithm1
-from nncert_cli.spec import load_spec
-from nncert_cli.units import parse_unit
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.levels.bisection import largest_certified
+from nncert_cli.loop.cartpole import ANGLE_UNIT
+from nncert_cli.spec.loader import load_spec
+from nncert_cli.spec.units import parse_unit
 
 
 @pytest.mark.parametrize(
@@ -96,8 +96,8 @@ def test_noise_stays_fixed_while_the_attack_level_scales(tmp_path, make_case, cl
     noisy = load_spec(make_case(tmp_path / "b", spec={**TWO_CHANNELS, "attack": {"w_inf": 1.0, "noise": {1: 1.0}}}))
     # At level 1, noise 1 on channel 1 is the same bound as attacking it at level 1.
     np.testing.assert_array_equal(noisy.problem.w_bar, both.problem.w_bar)
-    from nncert_cli.certify import prepare
-    from nncert_cli.methods import METHODS
+    from nncert_cli.certificates.methods import METHODS
+    from nncert_cli.loop.setup import prepare
 
     assert algorithm1(noisy.problem).x_bar.tolist() == algorithm1(both.problem).x_bar.tolist()
     # The same bounds |w| <= [s, s/2] spelled as noise and as per-channel units: every method

@@ -11,15 +11,15 @@ import pytest
 import torch
 from conftest import cartpole_gain, write_case
 
-from nncert_cli.activations import EVAL_REL, Activation, parse_activation
-from nncert_cli.attack import attack
-from nncert_cli.bounds import crown, ibp, jacobian_bounds
-from nncert_cli.certify import algorithm1
+from nncert_cli.attacks.search import attack
+from nncert_cli.bounds.crown import crown, ibp, jacobian_bounds
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.lemma1 import lemma1
+from nncert_cli.certificates.support import support_certificate
 from nncert_cli.errors import SpecError
-from nncert_cli.lipschitz import lemma1
-from nncert_cli.policy import Network, make_policy
-from nncert_cli.spec import load_spec
-from nncert_cli.support import support_certificate
+from nncert_cli.policy.activations import EVAL_REL, Activation, parse_activation
+from nncert_cli.policy.network import Network, make_policy
+from nncert_cli.spec.loader import load_spec
 
 SMOOTH = [Activation("tanh"), Activation("sigmoid")]
 ALL = [
@@ -261,8 +261,8 @@ def test_gradient_attacks_and_equilibrium_use_the_true_smooth_network(tmp_path):
     # The adjoint gradient (numpy, Policy.jacobian) and autograd (torch_forward) are two
     # computations of the same loop gradient: pgd driven by either reaches the same peak, to
     # rounding. The equilibrium Newton step, with the Tanh Jacobian, converges quadratically.
-    from nncert_cli.attack import AttackSettings
-    from nncert_cli.certify import prepare
+    from nncert_cli.attacks.search import AttackSettings
+    from nncert_cli.loop.setup import prepare
 
     layers = [(np.array(W), np.array(b)) for W, b in zip(*_sigmoid_parts())]
     spec = load_spec(write_case(tmp_path, spec={"policy": {"activation": "sigmoid"}}, state_dict=_torch_sd(layers)))

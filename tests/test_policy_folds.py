@@ -20,9 +20,9 @@ from policy_builders import safetensors_bytes
 
 from nncert_cli.api import policy_network
 from nncert_cli.errors import PolicyError
-from nncert_cli.policy import make_policy
-from nncert_cli.policy_fold import after, batch_norm, before
-from nncert_cli.policy_io import read_policy
+from nncert_cli.policy.folds import after, batch_norm, before
+from nncert_cli.policy.network import make_policy
+from nncert_cli.policy.readers.files import read_policy
 
 getcontext().prec = 60
 

@@ -14,9 +14,9 @@ import torch
 from conftest import write_case
 from policy_builders import onnx_bytes, safetensors_bytes, state_dict, tanh_layers
 
-from nncert_cli.activations import Activation
 from nncert_cli.errors import PolicyError
-from nncert_cli.policy_io import read_policy
+from nncert_cli.policy.activations import Activation
+from nncert_cli.policy.readers.files import read_policy
 
 TANH = (Activation("tanh"),)
 

@@ -17,8 +17,8 @@ from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 from onnx.reference import ReferenceEvaluator  # noqa: E402
 
 from nncert_cli.errors import PolicyError  # noqa: E402
-from nncert_cli.policy import make_policy  # noqa: E402
-from nncert_cli.policy_io import read_policy  # noqa: E402
+from nncert_cli.policy.network import make_policy  # noqa: E402
+from nncert_cli.policy.readers.files import read_policy  # noqa: E402
 
 P, M = 4, 2
 

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import yaml
 
-from nncert_cli.activations import Activation
-from nncert_cli.policy import make_policy
-from nncert_cli.policy_io import read_policy
-from nncert_cli.spec import load_spec
+from nncert_cli.policy.activations import Activation
+from nncert_cli.policy.network import make_policy
+from nncert_cli.policy.readers.files import read_policy
+from nncert_cli.spec.loader import load_spec
 
 FIXTURES = Path(__file__).parent / "fixtures" / "sb3"
 RELU, TANH = Activation("relu"), Activation("tanh")
@@ -104,7 +104,7 @@ def test_spec_with_an_sb3_zip_needs_no_activation_and_keeps_the_action_clip(tmp_
 def test_shipped_tanh_cartpole_case():
     # specs/cartpole-tanh.yaml: SB3's default activation, read from the zip's own metadata, is
     # the network the state dict export holds, and the case certifies at the spec's level.
-    from nncert_cli.certify import algorithm1
+    from nncert_cli.certificates.alg1 import algorithm1
 
     root = Path(__file__).resolve().parents[1]
     spec = load_spec(root / "specs" / "cartpole-tanh.yaml")

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from test_soundness import check_instance, random_loop
 
-from nncert_cli import policy_fold
-from nncert_cli.certify import algorithm1
-from nncert_cli.policy import make_policy
-from nncert_cli.policy_vecnorm import VecNormalize, in_front
-from nncert_cli.problem import Problem
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.loop.problem import Problem
+from nncert_cli.policy import folds as policy_fold
+from nncert_cli.policy.network import make_policy
+from nncert_cli.policy.readers.vecnormalize import VecNormalize, in_front
 
 
 def _exact_errors(layers):

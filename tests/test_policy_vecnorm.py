@@ -12,10 +12,10 @@ import pytest
 import yaml
 
 from nncert_cli.errors import PolicyError
-from nncert_cli.policy import make_policy
-from nncert_cli.policy_io import read_policy
-from nncert_cli.policy_vecnorm import VecNormalize, in_front, read_vec_normalize
-from nncert_cli.spec import load_spec
+from nncert_cli.policy.network import make_policy
+from nncert_cli.policy.readers.files import read_policy
+from nncert_cli.policy.readers.vecnormalize import VecNormalize, in_front, read_vec_normalize
+from nncert_cli.spec.loader import load_spec
 
 sb3 = pytest.importorskip("stable_baselines3")
 gym = pytest.importorskip("gymnasium")

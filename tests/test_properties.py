@@ -5,11 +5,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nncert_cli.bounds import crown, ibp, jacobian_bounds
-from nncert_cli.certify import algorithm1
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import Quantiser, make_policy
-from nncert_cli.transfer import closed_loop_matrix, loop_response, spectral_radius
+from nncert_cli.bounds.crown import crown, ibp, jacobian_bounds
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.transfer import closed_loop_matrix, loop_response, spectral_radius
+from nncert_cli.policy.network import Quantiser, make_policy
 from tests.randomcases import random_mlp, random_problem
 
 SETTINGS = settings(max_examples=40, deadline=None)
@@ -121,7 +121,7 @@ def test_unstable_loop_is_never_certified():
     # Open-loop unstable plant, zero network: rho(A + B K C) = rho(A) > 1 for every K the net offers.
     plant = make_plant([[1.5, 0.0], [0.0, 0.5]], [[0.0], [1.0]], D_w=[[1.0], [0.0]])
     layers = [(np.zeros((4, 2)), np.zeros(4)), (np.zeros((1, 4)), np.zeros(1))]
-    from nncert_cli.problem import Limits, Problem
+    from nncert_cli.loop.problem import Limits, Problem
 
     cert = algorithm1(Problem(plant, make_policy(layers), Limits.none(plant), 0.1))
     assert cert.status == "inconclusive" and cert.reason == "no stabilising K"

@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from nncert_cli.attack import attack
-from nncert_cli.bounds import crown
-from nncert_cli.certify import algorithm1
-from nncert_cli.lipschitz import lemma1
-from nncert_cli.montecarlo import montecarlo
-from nncert_cli.policy import Quantiser, make_policy
-from nncert_cli.simulate import closed_loop, simulate
-from nncert_cli.spec import load_spec
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.search import attack
+from nncert_cli.bounds.crown import crown
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.lemma1 import lemma1
+from nncert_cli.loop.simulate import closed_loop, simulate
+from nncert_cli.policy.network import Quantiser, make_policy
+from nncert_cli.spec.loader import load_spec
 
 QUANTISED = "specs/cartpole-quantised.yaml"
 

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from nncert_cli.activations import RELU
-from nncert_cli.bounds import crown, ibp
-from nncert_cli.certify import algorithm1
-from nncert_cli.lipschitz import lemma1
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import Network, make_policy
-from nncert_cli.problem import Limits, Problem
+from nncert_cli.bounds.crown import crown, ibp
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.lemma1 import lemma1
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.policy.activations import RELU
+from nncert_cli.policy.network import Network, make_policy
 
 
 def linear_relu_policy(k: float):

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nncert_cli.certify import prepare
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
-from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Limits, Problem
-from nncert_cli.residual import ReachableSet, default_directions, residual_bound
-from nncert_cli.tight import tight_certificate
-from nncert_cli.transfer import loop_response
+from nncert_cli.certificates.residual import ReachableSet, default_directions, residual_bound
+from nncert_cli.certificates.tight import tight_certificate
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Limits, Problem
+from nncert_cli.loop.setup import prepare
+from nncert_cli.loop.transfer import loop_response
+from nncert_cli.policy.network import make_policy
 from tests.randomcases import random_mlp
 
 
@@ -139,9 +139,9 @@ def test_fitted_k_beats_the_jacobian_on_a_clone_with_a_kink_near_zero():
 def test_shipped_double_integrator_certificate_holds_against_attacks():
     from pathlib import Path
 
-    from nncert_cli.attack import attack
-    from nncert_cli.spec import load_spec
-    from nncert_cli.support import support_certificate
+    from nncert_cli.attacks.search import attack
+    from nncert_cli.certificates.support import support_certificate
+    from nncert_cli.spec.loader import load_spec
 
     spec = load_spec(Path(__file__).resolve().parents[1] / "specs" / "double-integrator.yaml")
     problem = spec.with_limit(2.0).with_w(1.7).problem

@@ -3,10 +3,10 @@ stronger than random search, and the stronger attacks are never weaker than the 
 
 import numpy as np
 
-from nncert_cli.attack import attack
-from nncert_cli.certify import algorithm1
-from nncert_cli.montecarlo import montecarlo
-from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.search import attack
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.spec.loader import default_spec_path, load_spec
 
 
 def test_sign_attack_is_several_times_monte_carlo_and_pgd_is_not_weaker():

@@ -7,13 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from nncert_cli import cartpole
-from nncert_cli.equilibrium import find_equilibrium
 from nncert_cli.errors import ArgumentError, SpecError
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import Quantiser, make_policy
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.simulate import (
+from nncert_cli.loop import cartpole
+from nncert_cli.loop.equilibrium import find_equilibrium
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.simulate import (
     broken_limits,
     closed_loop,
     policy_forward,
@@ -21,7 +20,8 @@ from nncert_cli.simulate import (
     simulate,
     simulate_torch,
 )
-from nncert_cli.spec import load_spec
+from nncert_cli.policy.network import Quantiser, make_policy
+from nncert_cli.spec.loader import load_spec
 
 
 def linear_policy(K, offset: float = 10.0, **kw):

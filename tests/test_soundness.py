@@ -17,17 +17,17 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from nncert_cli.activations import Activation, parse_activation
-from nncert_cli.attack import AttackSettings, attack
-from nncert_cli.bounds import crown, ibp
-from nncert_cli.certify import algorithm1
-from nncert_cli.montecarlo import montecarlo
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import Quantiser, make_policy
-from nncert_cli.problem import Limits, Problem
-from nncert_cli.simulate import closed_loop
-from nncert_cli.support import support_certificate
-from nncert_cli.tight import tight_certificate
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.search import AttackSettings, attack
+from nncert_cli.bounds.crown import crown, ibp
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.support import support_certificate
+from nncert_cli.certificates.tight import tight_certificate
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.simulate import closed_loop
+from nncert_cli.policy.activations import Activation, parse_activation
+from nncert_cli.policy.network import Quantiser, make_policy
 
 SETTINGS = AttackSettings(pgd_steps=6, adjoint_steps=3, square_freqs=6, square_phases=2)
 T = 300
@@ -344,7 +344,7 @@ def test_tight_soundness_long():
 def test_tight_covers_the_initial_set():
     """With an initial box around x*, trajectories started anywhere in it, under attack, stay in
     the certified bounds (the free response of the start is part of the reachable set)."""
-    from nncert_cli.initial import InitialSet
+    from nncert_cli.loop.initial import InitialSet
 
     checked = 0
     for seed in range(6):

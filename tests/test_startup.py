@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from nncert_cli import spec as spec_module
 from nncert_cli.errors import SpecError
+from nncert_cli.spec import loader as spec_module
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,8 +62,8 @@ def test_the_listing_names_every_command_with_its_own_line():
 
 
 def test_ksearch_imports_scipy_optimize_only_when_searching():
-    mods = _imported_after("import nncert_cli.ksearch")
-    assert "nncert_cli.ksearch" in mods and "scipy.optimize" not in mods
+    mods = _imported_after("import nncert_cli.levels.ksearch")
+    assert "nncert_cli.levels.ksearch" in mods and "scipy.optimize" not in mods
 
 
 def test_cli_defaults_to_one_blas_thread_but_keeps_the_users_choice():

@@ -7,10 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nncert_cli.bisect import largest_certified
-from nncert_cli.certify import algorithm1, prepare
-from nncert_cli.problem import Limits
-from nncert_cli.support import support_certificate
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.support import support_certificate
+from nncert_cli.levels.bisection import largest_certified
+from nncert_cli.loop.problem import Limits
+from nncert_cli.loop.setup import prepare
 from tests.randomcases import random_problem
 from tests.test_properties import simulate_worst
 

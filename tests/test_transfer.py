@@ -3,8 +3,8 @@
 import control
 import numpy as np
 
-from nncert_cli.plant import make_plant
-from nncert_cli.transfer import closed_loop_ss, loop_response, spectral_radius
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.transfer import closed_loop_ss, loop_response, spectral_radius
 
 
 def example_plant():

@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from nncert_cli import cartpole  # noqa: E402
+from nncert_cli.loop import cartpole  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 

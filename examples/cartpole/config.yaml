@@ -6,7 +6,7 @@ seed: 0
 total_timesteps: 2000000
 
 env:
-  tau: 0.02                        # Euler step of nncert_cli.cartpole.step (fixed there)
+  tau: 0.02                        # Euler step of nncert_cli.loop.cartpole.step (fixed there)
   obs_scale: [2.4, 3.0, 0.21, 3.0] # observation = state / obs_scale (no VecNormalize)
   force_scale: 10.0                # force (N) = force_scale * action
   action_clip: [-1.0, 1.0]         # action units (force clipped to [-10, 10] N)

@@ -1,4 +1,4 @@
-"""Train a PPO cart-pole policy on the nonlinear model of nncert_cli.cartpole and export it.
+"""Train a PPO cart-pole policy on the nonlinear model of nncert_cli.loop.cartpole and export it.
 
 Usage (from the repository root):
 
@@ -37,7 +37,7 @@ REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from nncert_cli import cartpole  # noqa: E402
+from nncert_cli.loop import cartpole  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_CONFIG = HERE / "config.yaml"
@@ -52,7 +52,7 @@ class CartPoleEnv(gym.Env):
     def __init__(self, env_cfg: dict, reward_cfg: dict):
         super().__init__()
         if abs(float(env_cfg.get("tau", 0.02)) - cartpole.CartPoleParams().tau) > 1e-12:
-            raise ValueError("tau is fixed by nncert_cli.cartpole.CartPoleParams")
+            raise ValueError("tau is fixed by nncert_cli.loop.cartpole.CartPoleParams")
         self.obs_scale = np.asarray(env_cfg["obs_scale"], dtype=np.float64)
         self.force_scale = float(env_cfg["force_scale"])
         self.a_low, self.a_high = (float(v) for v in env_cfg["action_clip"])

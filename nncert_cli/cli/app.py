@@ -20,9 +20,9 @@ import click
 from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-from nncert_cli.bisect import parse_levels
 from nncert_cli.errors import NNCertError
-from nncert_cli.spec import Spec, default_spec_path, load_spec
+from nncert_cli.levels.bisection import parse_levels
+from nncert_cli.spec.loader import Spec, default_spec_path, load_spec
 
 # Tables keep their shape in files and CI logs too (rich would fall back to 80 columns).
 stdout = Console(width=None if sys.stdout.isatty() else 110)
@@ -71,7 +71,7 @@ def target_option(verb: str):
 
 
 def plant_option(f):
-    from nncert_cli.simulate import PLANTS
+    from nncert_cli.loop.simulate import PLANTS
 
     return click.option(
         "--plant",

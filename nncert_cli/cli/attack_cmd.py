@@ -12,7 +12,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from nncert_cli import api
-from nncert_cli.attack import METHODS, T_DEFAULT, AttackResult, AttackSettings
+from nncert_cli.attacks.search import METHODS, T_DEFAULT, AttackResult, AttackSettings
 from nncert_cli.cli.app import (
     AliasedOption,
     Stopwatch,
@@ -27,11 +27,11 @@ from nncert_cli.cli.app import (
     w_option,
 )
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
+from nncert_cli.cli.plot import pyplot, save_figure
 from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
 from nncert_cli.errors import NNCertError
-from nncert_cli.plot import pyplot, save_figure
-from nncert_cli.spec import Spec
-from nncert_cli.target import label
+from nncert_cli.spec.loader import Spec
+from nncert_cli.spec.targets import label
 
 # attack.py's progress names its batches by their first candidate.
 STAGES = {"sign": "sign attack", "sign-": "both signs and square waves", "adjoint": "adjoint iteration"}

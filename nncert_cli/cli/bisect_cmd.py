@@ -8,10 +8,10 @@ import click
 from rich.table import Table
 
 from nncert_cli import api
+from nncert_cli.certificates.methods import parse_methods
 from nncert_cli.cli.app import LimitsType, Stopwatch, emit, output_options, resolve_spec, spec_argument, status, stdout
 from nncert_cli.cli.render import fmt, fmt_against
-from nncert_cli.levels import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
-from nncert_cli.methods import parse_methods
+from nncert_cli.levels.per_limit import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
 
 
 class MethodsType(click.ParamType):
@@ -103,7 +103,7 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
 
 
 def bisect_plot(doc: dict, names: list[str], spec, path: Path) -> None:
-    from nncert_cli.plot import level_plot
+    from nncert_cli.cli.plot import level_plot
 
     curves = {}
     for n in names:

@@ -8,11 +8,11 @@ from pathlib import Path
 import click
 
 from nncert_cli import api
+from nncert_cli.certificates.methods import METHODS
 from nncert_cli.cli.app import LimitsType, emit, output_options, resolve_spec, spec_argument, status, stdout, w_option
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.render import certificate_summary, certificate_table
 from nncert_cli.errors import NNCertError
-from nncert_cli.methods import METHODS
 
 
 @click.command(name="certify")

@@ -25,7 +25,7 @@ from nncert_cli.learn import (
     write_learned_spec,
 )
 from nncert_cli.report import schema
-from nncert_cli.spec import default_spec_path, load_spec
+from nncert_cli.spec.loader import default_spec_path, load_spec
 
 SIMULATION_OPTIONS = ("episodes", "steps", "control", "control_scale", "x0_range")
 SHOWN = {"steps": "horizon"}  # parameter -> its option, where they differ

@@ -10,6 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from nncert_cli import api
+from nncert_cli.attacks.montecarlo import DISTS, STEPS_DEFAULT, TRAJECTORIES_DEFAULT
 from nncert_cli.cli.app import (
     Stopwatch,
     emit,
@@ -24,8 +25,7 @@ from nncert_cli.cli.app import (
 )
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
-from nncert_cli.montecarlo import DISTS, STEPS_DEFAULT, TRAJECTORIES_DEFAULT
-from nncert_cli.target import label
+from nncert_cli.spec.targets import label
 
 
 @click.command(name="montecarlo")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from rich.table import Table
 
-from nncert_cli.spec import Spec
+from nncert_cli.spec.loader import Spec
 
 STATUS_STYLE = {"certified": "bold green", "not_certified": "bold red", "inconclusive": "bold yellow"}
 DIGITS = 4  # significant digits of a number that decides nothing

@@ -14,14 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from nncert_cli.attack import attack
+from nncert_cli.attacks.search import attack
+from nncert_cli.attacks.sweep import default_targets
+from nncert_cli.cli.plot import pyplot, save_figure
 from nncert_cli.errors import ArgumentError
-from nncert_cli.plot import pyplot, save_figure
-from nncert_cli.problem import Certificate
-from nncert_cli.simulate import closed_loop, simulate
-from nncert_cli.spec import Spec
-from nncert_cli.sweep import default_targets
-from nncert_cli.target import label, parse_target, signal_sizes
+from nncert_cli.loop.problem import Certificate
+from nncert_cli.loop.simulate import closed_loop, simulate
+from nncert_cli.spec.loader import Spec
+from nncert_cli.spec.targets import label, parse_target, signal_sizes
 
 ATTACK_HORIZON = 2500
 

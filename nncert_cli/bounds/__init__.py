@@ -1,0 +1,1 @@
+"""Bounds of the network over a set: CROWN (`crown`) and its back-substitution (`backsub`)."""

@@ -1,0 +1,106 @@
+"""The support-function certificate (docs/method.md, "Methods"): Algorithm 1 without the box.
+
+With K fixed, every reachable deviation e = y - y* lies in
+    Y = sum_t Phi_ew[t] W + sum_t Phi_eu0[t] U0 + sum_t Phi_ed[t] D + sum_t Phi_er[t] {r},
+W, U0, D the boxes of w, u0, d. Its support function is exact and cheap:
+    h_Y(L) = sum_t |L Phi_e.[t]| [w_bar; u0_bar; d_bar; |r|]    (+ the sound tail bound)
+CROWN meets its input set only through such maxima, so it runs over Y itself. The iteration is
+on u0_bar: if |u0| <= u0_bar in the past keeps e in Y, and CROWN over Y gives |u0| <= u0_new
+<= u0_bar, the assumption holds for ever (induction, as for Algorithm 1's box). Y is contained
+in the box of its coordinate bounds, so this is never looser than the box in any direction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nncert_cli.bounds.crown import SupportSet, crown_over
+from nncert_cli.loop.initial import FreeResponse, free_response
+from nncert_cli.loop.problem import INCONCLUSIVE, Certificate, Problem, answers
+from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
+from nncert_cli.loop.transfer import (
+    ADD_UP,
+    ERR_SELF,
+    LoopResponse,
+    TailBoundError,
+    closed_loop_matrix,
+    gamma,
+    loop_response,
+    outward,
+    spectral_radius,
+)
+from nncert_cli.types import Matrix, Vector
+
+
+def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse | None = None):
+    """h_Y for the set of deviations e driven by inputs bounded by `bounds` ([w; u0; d; r]), plus
+    the support of the initial set's free response {C A^t xi0} (a union over t) when given."""
+    o = resp.out_slices["y"]
+    D, H, C = resp.D[o], resp.measurement_impulse, resp.C_all[o]
+    # Float error, bounded (transfer.py's docstring): H's own error (H_err), the products with L
+    # (gamma_p |L| |M|) and the sum of T nonnegative terms (gamma_T).
+    H_err, H_abs = resp.measurement_impulse_err, np.abs(H).sum(axis=0)
+    g_p, g_T = gamma(max(C.shape[0], 1)), gamma(H.shape[0] + 1)
+    absD, absC = np.abs(D), np.abs(C)
+
+    def h(L: np.ndarray) -> np.ndarray:
+        absL = np.abs(L)
+        head = np.abs(L @ D) + np.abs(np.matmul(L, H)).sum(axis=0)
+        err = absL @ H_err + g_p * (absL @ (absD + H_abs)) + g_T * head
+        LC = np.abs(L @ C) + g_p * (absL @ absC)
+        forced = outward(((head + err * ERR_SELF) * ADD_UP + LC @ resp.tail_factor) @ bounds)
+        return forced if free is None else outward(forced + free.support(L, o))
+
+    return h
+
+
+@np.errstate(over="ignore", invalid="ignore")  # overflow is caught below as "bound not finite"
+def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Setup | None = None) -> Certificate:
+    plant = problem.plant
+    setup = setup or prepare(problem)
+    eq = setup.equilibrium
+    K = setup.K_d if K is None else K
+    result = answers("support", problem, eq, K=K, rho=spectral_radius(closed_loop_matrix(plant, K)))
+
+    if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
+    try:
+        resp = loop_response(plant, K)
+        free = None
+        if setup.x0_dev is not None:
+            free = free_response(resp.A_cl, resp.C_all, *setup.x0_dev, dA=resp.dA, dC=resp.dC)
+    except TailBoundError as exc:
+        return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
+
+    w_bar = problem.w_bar
+    r_abs = eq.r_bound
+    u0_bar = np.zeros(plant.m)
+    a_ref = np.zeros(plant.na)
+    last = {}
+    for k in range(1, problem.max_iter + 1):
+        d_bar = plant.Gamma @ (eq.a_bound + a_ref)
+        h = measurement_support(resp, np.concatenate([w_bar, u0_bar, d_bar, r_abs]), free)
+        lb = crown_over(setup.pi_tilde, SupportSet(h, plant.p))
+        K_L, b_L, K_U, b_U = lb.K_L[0], lb.b_L[0], lb.K_U[0], lb.b_U[0]
+        u0_linear = np.maximum(h(K_U - K) + b_U, h(K_L - K) - b_L)
+        u0_range = np.maximum(np.abs(lb.lower[0]), np.abs(lb.upper[0])) + h(K)
+        u0_new = outward(np.minimum(u0_linear, u0_range))
+        xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, u0_bar, d_bar, r_abs, free)
+        x_bar = outward(np.abs(eq.x_star) + xi_bar)
+        y_bar = outward(eq.y_bound + e_bar)
+        u_bar = outward(np.maximum(np.abs(eq.u_star + lb.lower[0]), np.abs(eq.u_star + lb.upper[0])))
+        last = dict(
+            x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, u0_bar=u0_bar.copy(), e_bar=e_bar, a_bar=a_ref.copy(), horizon=resp.T
+        )
+        done = verdict(
+            problem,
+            last,
+            (u0_new, xi_bar, e_bar, a_bar),
+            np.all(u0_new <= u0_bar) and np.all(a_bar <= a_ref),
+            "invariant support set found",
+        )
+        if done is not None:
+            return result(*done, k, **last)
+        u0_bar = (1.0 + problem.eps) * u0_new
+        a_ref = (1.0 + problem.eps) * a_bar
+    return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)

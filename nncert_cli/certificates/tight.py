@@ -1,0 +1,265 @@
+"""The tight-residual certificate (docs/method.md, "Tight residuals and a fitted K").
+
+The support method's argument with two changes that matter on cloned policies:
+
+1. u0_bar, the bound of the residual u0(e) = pi~(e) - K e over the reachable set Y, is computed
+   by branch and bound over tiles of Y (residual.py) instead of one CROWN pass over all of Y.
+2. K is fitted to the network over Y (least squares on points of Y, iterated with the set,
+   because Y depends on K), instead of the Jacobian at x*, whose slope a clone matches only
+   near x*.
+
+Invariance, as for the support method: let Y(u0_bar) be the set of deviations e reachable when
+|u0[s]| <= u0_bar for all s < t. If max_{e in Y(u0_bar)} |u0(e)| <= u0_bar, then by induction
+|u0[t]| <= u0_bar for all t and every e[t] lies in Y(u0_bar), whose bounds then hold for ever.
+Any u0_bar with that property is a proof, however it was found: here the candidate comes from a
+cheap estimate (|u0| at points of Y), inflated by a small slack, and branch and bound checks it.
+The choice of K never affects soundness (any K with rho(A + B K C) < 1 gives valid transfer
+matrices); it only decides how much is proved.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nncert_cli.certificates.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
+from nncert_cli.loop.initial import free_response
+from nncert_cli.loop.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
+from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
+from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
+from nncert_cli.types import Matrix, Vector
+
+SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the current value; doubles when the tile budget runs out
+SLACK_MAX = 0.05
+WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconclusive`
+FIT_ROUNDS = 4
+TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
+
+
+class _Loop:
+    """The loop around one K: transfer matrices, the reachable-set machinery, the input bounds."""
+
+    def __init__(self, problem: Problem, setup: Setup, K: Matrix):
+        plant = problem.plant
+        self.problem, self.setup, self.K = problem, setup, K
+        self.resp = loop_response(plant, K)
+        # The start anywhere in the initial set: its free response joins every bound.
+        self.free = (
+            None
+            if setup.x0_dev is None
+            else free_response(self.resp.A_cl, self.resp.C_all, *setup.x0_dev, dA=self.resp.dA, dC=self.resp.dC)
+        )
+        self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K, free=self.free)
+        eq = setup.equilibrium
+        self.w_bar = problem.w_bar  # per channel: the attack level and any fixed noise bound
+        self.r_abs = eq.r_bound
+        self.a_star = eq.a_bound
+
+    def d_bar(self, a_ref: Vector) -> Vector:
+        return self.problem.plant.Gamma @ (self.a_star + a_ref)
+
+    def at(self, u0_bar: Vector, a_ref: Vector) -> ReachableSet:
+        return self.Y.set_bounds(np.concatenate([self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs]))
+
+    def bounds(self, u0_bar: Vector, a_ref: Vector):
+        return deviation_bounds(self.resp, self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs, self.free)
+
+    def estimate(self, iterations: int = 200, rtol: float = 1e-6) -> tuple[Vector, Vector, bool]:
+        """The fixed point of u0_bar -> max |u0| at points of Y(u0_bar) (and a_ref -> a_bar):
+        a LOWER estimate of the certificate's fixed point (points of Y give lower bounds).
+        (u0_bar, a_ref, settled): settled is False when it ran far past the limits (then the
+        last iterate before that is returned, still useful to fit K on)."""
+        m, na = self.problem.plant.m, self.problem.plant.na
+        u, a = np.zeros(m), np.zeros(na)
+        for _ in range(iterations):
+            Y = self.at(u, a)
+            pts = Y.points
+            u_new = np.max(np.abs(self.setup.pi_tilde(pts) - pts @ self.K.T), axis=0)
+            xi_bar, _, a_new = self.bounds(u, a)
+            finite = np.all(np.isfinite(u_new)) and np.all(np.isfinite(a_new))
+            if not finite or self.ratio(xi_bar, Y, u) > 10.0:
+                return u, a, False
+            done = np.all(u_new <= u * (1 + rtol)) and np.all(a_new <= a * (1 + rtol))
+            u, a = np.maximum(u, u_new), np.maximum(a, a_new)
+            if done:
+                return u, a, True
+        return u, a, True
+
+    def ratio(self, xi_bar: Vector, Y: ReachableSet, u0_bar: Vector) -> float:
+        """How close the bounds come to the limits (max of bound / limit; > 1 is a violation),
+        with |u| <= |u*| + h_Y(K) + u0_bar; a small multiple of the state bounds' sum when
+        nothing is limited."""
+        eq, lim = self.setup.equilibrium, self.problem.limits
+        x_bar = np.abs(eq.x_star) + xi_bar
+        y_bar = eq.y_bound + Y.box
+        u_bar = np.abs(eq.u_star) + Y.row_support + u0_bar
+        pairs = ((x_bar, lim.x), (y_bar, lim.y), (u_bar, lim.u))
+        parts = [bound[np.isfinite(cap)] / cap[np.isfinite(cap)] for bound, cap in pairs]
+        parts = np.concatenate(parts)
+        return float(parts.max()) if parts.size else float(xi_bar.sum()) * 1e-6
+
+
+def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[dict]]:
+    """K fitted to pi~ by least squares over points of the estimated Y, iterated with the set
+    (Y depends on K), keeping the candidate whose estimated bounds sit furthest inside the
+    limits. Only a choice: any stabilising K is sound."""
+    plant = problem.plant
+    history, best, best_score = [], K0, np.inf
+    K = K0
+    for _ in range(FIT_ROUNDS):
+        try:
+            loop = _Loop(problem, setup, K)
+        except TailBoundError:
+            break
+        u, a, settled = loop.estimate()
+        Y = loop.at(u, a)
+        score = loop.ratio(loop.bounds(u, a)[0], Y, u) if settled else np.inf
+        history.append({"K": K, "score": score})
+        if score < best_score:
+            best, best_score = K, score
+        pts = Y.points
+        sol, *_ = np.linalg.lstsq(pts, setup.pi_tilde(pts), rcond=None)
+        K_new = sol.T
+        if not (np.all(np.isfinite(K_new)) and spectral_radius(closed_loop_matrix(plant, K_new)) < 1.0):
+            break
+        if np.abs(K_new - K).max() <= 1e-4 * (np.abs(K).max() + 1e-12):
+            break
+        K = K_new
+    return best, history
+
+
+@np.errstate(over="ignore", invalid="ignore")  # overflow is caught below as "bound not finite"
+def tight_certificate(
+    problem: Problem,
+    *,
+    K: Matrix | None = None,
+    setup: Setup | None = None,
+    fit: bool = True,
+    max_tiles: int = MAX_TILES,
+    total_tiles: int = TOTAL_TILES,
+) -> Certificate:
+    """Certify with the branch-and-bound residual bound; K given, or fitted from K_d (fit=True),
+    or K_d itself (fit=False)."""
+    plant = problem.plant
+    setup = setup or prepare(problem)
+    eq = setup.equilibrium
+    if K is None:
+        K = setup.K_d
+        if fit and spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
+            K, _ = fit_gain(problem, setup, K)
+    tiles = 0
+    answer = answers("tight", problem, eq, K=K, rho=spectral_radius(closed_loop_matrix(plant, K)))
+
+    def result(status, reason, k, **kw):
+        return answer(status, reason, k, extras={"tiles": tiles}, **kw)  # the tiles spent so far
+
+    if not spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
+    try:
+        loop = _Loop(problem, setup, K)
+    except TailBoundError as exc:
+        return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
+    u, a, settled = loop.estimate()
+    if not settled:
+        # The estimate is a lower bound of what the proof needs at every u0_bar, so a proof
+        # below the limits would have stopped it there (up to sampling): report where it went.
+        xi_bar, e_bar, a_bar = loop.bounds(u, a)
+        last = dict(
+            x_bar=outward(np.abs(eq.x_star) + xi_bar),
+            y_bar=outward(eq.y_bound + e_bar),
+            u_bar=outward(np.abs(eq.u_star) + loop.at(u, a).row_support + u),
+            u0_bar=u,
+            e_bar=e_bar,
+            a_bar=a,
+            horizon=loop.resp.T,
+        )
+        done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
+        if done is not None:
+            return result(*done, 0, **last)
+        return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
+    slack, history, jumps, jumped, widened = SLACK, [], True, False, 0
+    last = {}
+    for k in range(1, problem.max_iter + 1):
+        budget = min(max_tiles, total_tiles - tiles)
+        if budget < 1:
+            return result(INCONCLUSIVE, f"tile budget ({total_tiles} tiles in all) ran out", k, **last)
+        # The candidate: slightly above the current value, so that a fixed point can be proved.
+        u_c = outward((1.0 + slack) * u + 1e-12)
+        a_c = (1.0 + slack) * a
+        Y = loop.at(u_c, a_c)
+        xi_bar, e_bar, a_bar = loop.bounds(u_c, a_c)
+        rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=slack / 4.0, max_tiles=budget)
+        tiles += rb.tiles
+        u_lo, u_hi = _control_range(K, Y, rb)
+        last = dict(
+            x_bar=outward(np.abs(eq.x_star) + xi_bar),
+            y_bar=outward(eq.y_bound + e_bar),
+            u_bar=outward(np.maximum(np.abs(eq.u_star + u_lo), np.abs(eq.u_star + u_hi))),
+            u0_bar=u_c,
+            e_bar=e_bar,
+            a_bar=a_c,
+            horizon=loop.resp.T,
+        )
+        invariant = rb.proves(u_c) and np.all(a_bar <= a_c)
+        done = verdict(problem, last, (rb.upper, xi_bar, e_bar, a_bar), invariant, "invariant support set found")
+        if done is not None and done[0] == NOT_CERTIFIED and jumped:
+            # An extrapolated candidate overshot into a limit: back to the plain iteration.
+            jumps, jumped = False, False
+            z = history[-1]
+            u, a = z[: plant.m], z[plant.m :]
+            continue
+        if done is not None:
+            return result(*done, k, **last)
+        if rb.exhausted and np.all(rb.lower <= u_c):
+            # Undecided: the tiles could not settle the candidate within the budget. Their bound
+            # is still sound, so take it as the next candidate (looser, and easier to prove).
+            widened += 1
+            if widened > WIDEN_MAX:
+                return result(
+                    INCONCLUSIVE,
+                    f"tile budget ({budget} tiles per bound) ran out {WIDEN_MAX} times: the residual "
+                    f"bound stayed {_excess(rb.upper, u_c)} above the assumed u0_bar",
+                    k,
+                    **last,
+                )
+            u, a = np.maximum(u, rb.upper), np.maximum(a, a_bar)
+            slack = min(2.0 * slack, SLACK_MAX)
+            continue
+        history.append(np.concatenate([rb.upper, a_bar]))
+        z = _extrapolate(history) if jumps else history[-1]
+        jumped = bool(np.any(z > history[-1]))
+        u, a = np.maximum(u, z[: plant.m]), np.maximum(a, z[plant.m :])
+    return result(
+        INCONCLUSIVE,
+        f"iteration limit ({problem.max_iter}) reached: the residual bound was "
+        f"{_excess(history[-1][: plant.m], last['u0_bar']) if history else 'not settled'} above the assumed u0_bar",
+        problem.max_iter,
+        **last,
+    )
+
+
+def _control_range(K: Matrix, Y: ReachableSet, rb) -> tuple[Vector, Vector]:
+    """pi~(e) on Y: within the tiles' range, and within K e +- u0_bar, |K_j e| <= h_Y(K_j)
+    (Y is symmetric about 0); the second is the tight one when the residual is small."""
+    reach = outward(Y.row_support + rb.upper)
+    return np.maximum(rb.u_lower, -reach), np.minimum(rb.u_upper, reach)
+
+
+def _extrapolate(history: list[Vector]) -> Vector:
+    """Aitken's step on a slowly converging increasing sequence: the predicted limit when the
+    last increments shrink geometrically (ratio < 0.95), else the last value. Only a guess for
+    the next candidate; the candidate is then checked."""
+    z = history[-1]
+    if len(history) < 3:
+        return z
+    d1, d2 = history[-2] - history[-3], history[-1] - history[-2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(d1 > 0, d2 / d1, 0.0)
+    ok = (d2 > 0) & (s > 0) & (s < 0.95)
+    return np.where(ok, z + d2 * s / (1.0 - s), z)
+
+
+def _excess(value: Vector, assumed: Vector) -> str:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(assumed > 0, value / assumed - 1.0, np.inf)
+    j = int(np.argmax(rel))
+    return f"{100 * rel[j]:.2g}% (u0[{j}]: {value[j]:.4g} against {assumed[j]:.4g})"

@@ -1,0 +1,1 @@
+"""Policy files into a `PolicyFile`, one module per format, never running code from them."""

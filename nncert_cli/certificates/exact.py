@@ -53,6 +53,7 @@ def is_positive_definite(M: FractionArray) -> tuple[bool, int]:
         raise ValueError(f"expected a square matrix, got {A.shape}")
     if not np.all(A == A.T):
         raise ValueError("expected an exactly symmetric matrix")
+    _check_exact(A)
     for k in range(n):
         pivot = A[k, k]
         if not pivot > 0:
@@ -64,8 +65,16 @@ def is_positive_definite(M: FractionArray) -> tuple[bool, int]:
     return True, -1
 
 
+def _check_exact(A: np.ndarray) -> None:
+    """A float that slipped into an exact computation (int / int, a float constant) would make
+    every later step rounded: refuse it."""
+    if A.dtype != object or not all(isinstance(v, (Fraction, int)) for v in A.flat):
+        raise TypeError("an exact check got a float: every entry must be a Fraction or an int")
+
+
 def inverse(M: FractionArray) -> FractionArray:
     """The exact inverse of a nonsingular square matrix (Gauss-Jordan in Fractions)."""
+    _check_exact(np.asarray(M))
     n = M.shape[0]
     aug = np.concatenate([np.array(M, dtype=object), fractions(np.eye(n))], axis=1)
     for k in range(n):
@@ -84,6 +93,9 @@ def inverse(M: FractionArray) -> FractionArray:
 def quadratic_at_most(c: FractionArray, Q: FractionArray, t: Fraction) -> bool:
     """Exactly: sqrt(c' Q c) <= t, for Q positive semidefinite (the support function of the
     ellipsoid {x' P x <= 1} in direction c is sqrt(c' P^-1 c), so Q = P^-1)."""
+    _check_exact(np.asarray(c, dtype=object))
+    if not isinstance(t, (Fraction, int)):
+        raise TypeError("an exact check got a float: t must be a Fraction")
     if t < 0:
         return False
     return c @ Q @ c <= t * t

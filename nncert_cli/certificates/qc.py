@@ -59,6 +59,7 @@ MARGIN = 1e-6  # the LMI >= MARGIN I after scaling: what lets the rounded answer
 ROUNDS = 10  # fixed-point rounds on the neuron bounds
 WIDEN = 0.03  # a switching neuron's next bounds: the range found, widened by this share of its width
 PAIR_ALL = 60  # up to this many rows, every pair of rows gets a multiplier; above it, fewer pairs
+MAX_NONLINEAR = 24  # switching + smooth neurons: beyond this the SDP is too large to solve in minutes
 MAX_VERTICES = 4096  # an initial box with more vertices than this is not checked (inconclusive)
 _EPS = float(np.finfo(np.float64).eps)
 
@@ -211,7 +212,7 @@ def _lines(num, act, lo, hi):
         aL = 1 if hi >= -lo else A  # either line through 0 lies below max(z, a z)
         zero = Fraction(0) if num.exact else 0.0
         return (Fraction(aL) if num.exact else float(aL)), zero, aU, cU, A
-    aL, cL, aU, cU = (float(v) for v in act.relaxation(np.array([lo]), np.array([hi])))
+    aL, cL, aU, cU = (float(np.ravel(v)[0]) for v in act.relaxation(np.array([lo]), np.array([hi])))
     if num.exact:
         return Fraction(aL), Fraction(cL), Fraction(aU), Fraction(cU), None
     return aL, cL, aU, cU, None
@@ -454,7 +455,7 @@ def _rows(lf: _Lifted, pair_all: int = PAIR_ALL) -> _Rows:
 def _sym(g: np.ndarray, h: np.ndarray) -> np.ndarray:
     """The symmetric form of the product (g zeta)(h zeta)."""
     outer = np.outer(g, h)
-    return (outer + outer.T) / 2
+    return (outer + outer.T) * Fraction(1, 2)  # not / 2: int / int is a float
 
 
 def _lmi_parts(lf: _Lifted, loop: _Loop, rows: _Rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -503,9 +504,12 @@ class _Solution:
 class _SDP:
     """The invariance LMI for one set of neuron bounds, with lambda a parameter (one compile)."""
 
-    def __init__(self, lf: _Lifted, loop: _Loop, rows: _Rows, objective: list[tuple[Vector, float]], vertices):
+    def __init__(
+        self, lf: _Lifted, loop: _Loop, rows: _Rows, objective: list[tuple[Vector, float]], vertices, rho: float
+    ):
         import cvxpy as cp
 
+        self.rho = min(max(rho, 0.0), 0.999)
         n, N = lf.n, lf.cols
         M, prods, eqs = _lmi_parts(lf, loop, rows)
         self.P = cp.Variable((n, n), symmetric=True)
@@ -550,11 +554,11 @@ class _SDP:
     def best(self, hint: float | None) -> _Solution | None:
         """The lambda in (0, 1) with the smallest objective: a coarse grid in log(1 - lambda) (or
         around the last round's lambda), then golden-section steps."""
-        if hint is None:
-            grid, steps = np.array([0.5, 0.2, 0.08, 0.03, 0.012, 0.005, 0.002, 8e-4, 3e-4]), 3
+        if hint is None:  # lambda near the linear loop's spectral radius (exact for one state)
+            grid, steps = (1.0 - self.rho) * np.array([2.5, 1.6, 1.0, 0.6, 0.35, 0.2, 0.1]), 3
         else:
             grid, steps = (1.0 - hint) * np.array([1.6, 1.0, 0.6]), 2
-            grid = grid[(grid > 1e-6) & (grid < 0.9)]
+        grid = np.unique(np.clip(grid, 1e-6, 0.995))[::-1]
         tried: dict[float, _Solution | None] = {}
 
         def f(gap: float) -> float:
@@ -645,6 +649,7 @@ class _Context:
     loop: _Loop
     objective: list[tuple[Vector, float]]
     vertices: list[Vector]
+    rho: float
     timings: dict = field(default_factory=dict)
 
 
@@ -691,9 +696,11 @@ def _fixed_point(ctx: _Context, bounds: Bounds, margin: float, hint: float | Non
     t_solve = ctx.timings.get("solve_s", 0.0)
     for rnd in range(1, ROUNDS + 1):
         lf = _lift(ctx.net, ctx.loop.input_rows(_Float), _Float, n, k, bounds)
+        if len(lf.phis) > MAX_NONLINEAR:
+            return None, f"more than {MAX_NONLINEAR} neurons switch over the ellipsoid (round {rnd})", None, rnd
         rows = _rows(lf)
         t0 = time.perf_counter()
-        sdp = _SDP(lf, ctx.loop, rows, ctx.objective, ctx.vertices)
+        sdp = _SDP(lf, ctx.loop, rows, ctx.objective, ctx.vertices, ctx.rho)
         sdp.margin.value = margin
         sol = sdp.best(hint)
         t_solve += time.perf_counter() - t0
@@ -826,6 +833,16 @@ def _output_range(policy) -> Vector | None:
 
 
 def _unsupported(problem: Problem, setup: Setup) -> str | None:
+    smooth = sum(
+        W.shape[0]
+        for (W, _), act in zip(setup.pi_tilde.layers, setup.pi_tilde.activations)
+        if act.name in ("tanh", "sigmoid")
+    )
+    if smooth > MAX_NONLINEAR:
+        return (
+            f"qc models every Tanh / Sigmoid neuron as a constraint: {smooth} here, more than the "
+            f"{MAX_NONLINEAR} it can solve for; use support or tight"
+        )
     if problem.plant.has_uncertainty:
         return "qc does not yet support an uncertainty block (Gamma); use alg1, support or tight"
     if setup.x0_dev is not None and _vertices(setup, np.ones(problem.plant.n)) is None:
@@ -865,7 +882,8 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
     if why is not None:
         return result(NOT_CERTIFIED, why, 0)
     vertices = _vertices(setup, S)
-    ctx = _Context(problem, setup, _qc_net(setup.pi_tilde), loop, objective, vertices)
+    rho = spectral_radius(resp.A_cl)
+    ctx = _Context(problem, setup, _qc_net(setup.pi_tilde), loop, objective, vertices, rho)
     bounds, hint, rounds, t_exact = _at_equilibrium(ctx.net), None, 0, 0.0
     for margin in (MARGIN, 10 * MARGIN, 100 * MARGIN):
         sol, found, _, used = _fixed_point(ctx, bounds, margin, hint)

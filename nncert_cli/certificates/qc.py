@@ -175,6 +175,7 @@ class _Lifted:
         self.phis: list[_Phi] = []
         self.Z: list[np.ndarray] = []  # per layer, (n_l, cols at that layer)
         self.U = None  # (m, cols): pi~(e) (without the float error, which is a channel)
+        self.clip: tuple[int, int] | None = None  # (layer, m) of the clip's relu(v - hi), relu(lo - v)
 
     def pad(self, R: np.ndarray) -> np.ndarray:
         R = np.atleast_2d(R)
@@ -244,6 +245,7 @@ def _lift(net: _Net, Ein: np.ndarray, num, n: int, k: int, bounds: Bounds) -> _L
     # pi~ = W_out h + b_out (+ the clip's two relus) + offset
     if net.clipped:
         m = net.W_out.shape[0]
+        lf.clip = (len(net.layers) - 1, m)
         v = num.of(net.W_out) @ lf.pad(below)
         H = lf.pad(H)
         U = v - H[:m] + H[m:]
@@ -438,6 +440,15 @@ def _rows(lf: _Lifted, pair_all: int = PAIR_ALL) -> _Rows:
             new = [lower, upper]
         rows.extend(new)
         owner.extend([idx] * len(new))
+    if lf.clip is not None:
+        # v > hi and v < lo exclude each other: relu(v - hi) relu(lo - v) = 0
+        layer, m = lf.clip
+        cols = {ph.index: ph.col for ph in lf.phis if ph.layer == layer}
+        for i in range(m):
+            if i in cols and i + m in cols:
+                Fa, Fb = vec(), vec()
+                Fa[cols[i]], Fb[cols[i + m]] = 1, 1
+                Q.append(_sym(Fa, Fb))
     R = len(rows)
     many = R > pair_all
     pairs = [(0, 0)]
@@ -505,7 +516,13 @@ class _SDP:
     """The invariance LMI for one set of neuron bounds, with lambda a parameter (one compile)."""
 
     def __init__(
-        self, lf: _Lifted, loop: _Loop, rows: _Rows, objective: list[tuple[Vector, float]], vertices, rho: float
+        self,
+        lf: _Lifted,
+        loop: _Loop,
+        rows: _Rows,
+        objective: list[tuple[Vector, float]],
+        vertices,
+        rho: float,
     ):
         import cvxpy as cp
 
@@ -554,10 +571,11 @@ class _SDP:
     def best(self, hint: float | None) -> _Solution | None:
         """The lambda in (0, 1) with the smallest objective: a coarse grid in log(1 - lambda) (or
         around the last round's lambda), then golden-section steps."""
+        full = (1.0 - self.rho) * np.array([2.5, 1.6, 1.0, 0.6, 0.35, 0.2, 0.1, 0.05])
         if hint is None:  # lambda near the linear loop's spectral radius (exact for one state)
-            grid, steps = (1.0 - self.rho) * np.array([2.5, 1.6, 1.0, 0.6, 0.35, 0.2, 0.1]), 3
+            grid, steps = full, 3
         else:
-            grid, steps = (1.0 - hint) * np.array([1.6, 1.0, 0.6]), 2
+            grid, steps = (1.0 - hint) * np.array([1.6, 1.0, 0.6, 0.35]), 2
         grid = np.unique(np.clip(grid, 1e-6, 0.995))[::-1]
         tried: dict[float, _Solution | None] = {}
 
@@ -568,6 +586,9 @@ class _SDP:
             return s.score if s is not None else math.inf
 
         vals = [f(g) for g in grid]
+        if hint is not None and not any(math.isfinite(v) for v in vals):
+            grid = np.unique(np.clip(full, 1e-6, 0.995))[::-1]  # the hint was off: the whole grid
+            vals = [f(g) for g in grid]
         i = int(np.argmin(vals))
         if not math.isfinite(vals[i]):
             return None
@@ -888,9 +909,9 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
     for margin in (MARGIN, 10 * MARGIN, 100 * MARGIN):
         sol, found, _, used = _fixed_point(ctx, bounds, margin, hint)
         rounds += used
-        extras = {"solve_s": ctx.timings.get("solve_s")}
         if sol is None:
-            return result(INCONCLUSIVE, found, rounds, extras=extras)
+            failed = found
+            break
         bounds, hint = found, sol.lam
         t0 = time.perf_counter()
         failed, bars = verify(ctx, sol, bounds)
@@ -899,6 +920,11 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
         # the exact LMI, ask for more room and settle the bounds again from where they are.
         if failed is None or "LMI" not in failed:
             break
+    extras = {"solve_s": ctx.timings.get("solve_s")}
+    if sol is None:
+        return result(INCONCLUSIVE, failed, rounds, extras=extras)
+    if failed is not None:
+        return result(INCONCLUSIVE, f"exact check failed: {failed}", rounds, extras=extras)
     extras.update(
         lambda_=float(sol.lam),
         switching=bounds.switching(),
@@ -906,8 +932,6 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
         total_s=round(time.perf_counter() - t_start, 2),
     )
     extras["lambda"] = extras.pop("lambda_")
-    if failed is not None:
-        return result(INCONCLUSIVE, f"exact check failed: {failed}", rounds, extras=extras)
     violation = first_violation(problem.limits, bars["x_bar"], bars["y_bar"], bars["u_bar"])
     if violation is not None:
         return result(NOT_CERTIFIED, violation, rounds, extras=extras, **bars)

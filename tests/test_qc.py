@@ -7,6 +7,7 @@ level (the slow tier for the larger ones).
 
 from __future__ import annotations
 
+from dataclasses import replace
 from fractions import Fraction
 
 import numpy as np
@@ -15,10 +16,11 @@ import pytest
 from nncert_cli.attacks.search import AttackSettings, attack
 from nncert_cli.certificates import exact, qc
 from nncert_cli.certificates.qc import qc_certificate
+from nncert_cli.loop.initial import InitialSet
 from nncert_cli.loop.plant import make_plant
 from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.setup import prepare
-from nncert_cli.policy.network import make_policy
+from nncert_cli.policy.network import Quantiser, make_policy
 
 pytest.importorskip("cvxpy")
 
@@ -43,7 +45,8 @@ def test_exact_positive_definite_by_pivots():
     M = exact.fractions(np.array([[3.0, 1.0], [1.0, 2.0]]))
     assert np.all(exact.inverse(M) @ M == exact.fractions(np.eye(2)))
     assert exact.quadratic_at_most(exact.fractions([1.0, 0.0]), exact.fractions(np.eye(2)), Fraction(1))
-    assert not exact.quadratic_at_most(exact.fractions([1.0, 0.0]), exact.fractions(np.eye(2)), Fraction(1) - Fraction(eps))
+    below_one = Fraction(1) - Fraction(eps)
+    assert not exact.quadratic_at_most(exact.fractions([1.0, 0.0]), exact.fractions(np.eye(2)), below_one)
 
 
 def test_one_state_linear_piece_matches_the_hand_value():
@@ -144,8 +147,9 @@ SETTINGS = AttackSettings(pgd_steps=6, adjoint_steps=3, square_freqs=6, square_p
 
 
 def random_loop(seed: int) -> Problem:
-    """A stable random plant, a small ReLU network near an LQR-like gain, often clipped, with
-    an offset (pi(0) != 0), C != I on some, several attack channels and a noise channel."""
+    """A stable random plant and a small network near a stabilising gain: ReLU, leaky ReLU or
+    Tanh hidden units, often clipped, sometimes quantised, with biases (pi(0) != 0), C != I on
+    some, one or two attack channels (the second a fixed noise bound) and sometimes an initial box."""
     rng = np.random.default_rng(seed)
     n, q = int(rng.integers(1, 4)), int(rng.integers(1, 3))
     A = rng.normal(size=(n, n))
@@ -158,11 +162,15 @@ def random_loop(seed: int) -> Problem:
     W2 = rng.normal(size=(1, width)) * 0.2
     b2 = rng.normal(size=1) * 0.05
     clip = ([-0.3], [0.3]) if rng.random() < 0.6 else None
-    policy = make_policy([(W1, b1), (W2, b2)], clip=clip)
+    activation = str(rng.choice(["relu", "relu", "leaky_relu(0.1)", "tanh"]))
+    quantiser = Quantiser(step=0.002) if rng.random() < 0.25 else None
+    policy = make_policy([(W1, b1), (W2, b2)], activation=activation, clip=clip, quantiser=quantiser)
     plant = make_plant(A, B, C=C, B_w=rng.normal(size=(n, q)) * 0.5, D_w=rng.normal(size=(n, q)) * 0.5)
     fixed = np.zeros(q)
     fixed[-1] = 0.01 if q > 1 else 0.0
-    return Problem(plant, policy, Limits.none(plant), float(rng.uniform(0.05, 1.0)), w_fixed=fixed)
+    initial = InitialSet(np.zeros(n), np.full(n, 0.05)) if rng.random() < 0.3 else None
+    w = float(rng.uniform(0.05, 1.0))
+    return Problem(plant, policy, Limits.none(plant), w, w_fixed=fixed, initial=initial)
 
 
 def _attacked_inside(problem: Problem, cert, methods=("sign", "best")) -> None:
@@ -172,17 +180,25 @@ def _attacked_inside(problem: Problem, cert, methods=("sign", "best")) -> None:
             assert res.max_deviation <= cert.x_bar[i], (name, i, res.max_deviation, cert.x_bar[i])
 
 
-def _soundness(seeds) -> int:
+def _soundness(seeds, push: bool = False) -> int:
+    """Certify each loop (with push: at the largest of w, 2w, 4w, 8w that qc certifies, where
+    neurons switch) and attack every state at that level: no attack may leave the bounds."""
     certified = 0
     for seed in seeds:
         problem = random_loop(seed)
         if not prepare(problem).rho_d < 1.0:
             continue
-        cert = qc_certificate(problem)
-        assert cert.status in ("certified", "not_certified", "inconclusive")
-        if cert.certified:
+        best = None
+        for factor in (1.0, 2.0, 4.0, 8.0) if push else (1.0,):
+            level = replace(problem, w_inf=problem.w_inf * factor)
+            cert = qc_certificate(level)
+            assert cert.status in ("certified", "not_certified", "inconclusive")
+            if not cert.certified:
+                break
+            best = (level, cert)
+        if best is not None:
             certified += 1
-            _attacked_inside(problem, cert)
+            _attacked_inside(*best)
     return certified
 
 
@@ -193,4 +209,4 @@ def test_soundness_few_random_loops():
 
 @pytest.mark.slow
 def test_soundness_random_loops_slow():
-    assert _soundness(range(2, 14)) >= 4
+    assert _soundness(range(2, 14), push=True) >= 4

@@ -834,10 +834,17 @@ def verify(ctx: _Context, sol: _Solution, bounds: Bounds) -> tuple[str | None, d
         top = max(abs(Fraction(eq.u_star[i]) + Fraction(u_lo[i])), abs(Fraction(eq.u_star[i]) + Fraction(u_hi[i])))
         if not Fraction(u_bar[i]) >= top + Fraction(loop.delta_bar[i]):
             return f"the absolute bound on u[{i}] failed in exact arithmetic", {}
-    for v in ctx.vertices:
-        vf = exact.fractions(v)
-        if not vf @ Pf @ vf <= 1:
-            return "the initial set inside the ellipsoid failed in exact arithmetic", {}
+    if setup.x0_dev is not None:
+        # The box's exact vertices c +- r (the float ones the SDP used are rounded), scaled.
+        c, r = (exact.fractions(np.asarray(a, dtype=np.float64)) for a in setup.x0_dev)
+        S = exact.fractions(loop.S)
+        free = np.flatnonzero(np.asarray(setup.x0_dev[1]) > 0)
+        for signs in product((-1, 1), repeat=free.size):
+            v = c.copy()
+            v[free] = v[free] + np.array(signs, dtype=object) * r[free]
+            v = v / S
+            if not v @ Pf @ v <= 1:
+                return "the initial set inside the ellipsoid failed in exact arithmetic", {}
     return None, dict(x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, e_bar=e_bar)
 
 

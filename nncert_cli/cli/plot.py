@@ -10,6 +10,7 @@ COLORS = {
     "alg1": "tab:blue",
     "support": "tab:cyan",
     "tight": "tab:green",
+    "qc": "tab:purple",
     "lemma1": "tab:red",
     "lemma1-sampled": "tab:orange",
     "attack": "black",

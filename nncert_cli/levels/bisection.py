@@ -150,7 +150,7 @@ def parse_levels(text: str) -> list[float]:
     return values
 
 
-SOUND_CERTIFIERS = ("alg1", "support", "lemma1", "tight")
+SOUND_CERTIFIERS = ("alg1", "support", "lemma1", "tight", "qc")
 ATTACKS = ("attack", "attack-sign")
 
 

@@ -1,4 +1,6 @@
-"""The invariant-ellipsoid certificate with local quadratic constraints (docs/method.md, "qc").
+"""The invariant-ellipsoid certificate with local quadratic constraints.
+
+docs/method.md, "Quadratic constraints, proved exactly".
 
 The loop in deviation coordinates xi = x - x*, each state scaled by a power of two near its l1
 reachable size at the level (so the scaling is exact), and every bounded input normalised to
@@ -20,7 +22,7 @@ products of rows and free mu on the equalities,
 
 for every zeta (a quadratic form in zeta, so: a positive semidefinite matrix; with P in Schur
 form it is one LMI, linear in P, tau, mu for fixed lambda). The bounds [l, u] must hold over the
-E they certify: a fixed point re-solves until they do (module `_fixed_point`).
+E they certify: a fixed point re-solves until they do (`_fixed_point`).
 
 The solver's answer is only a candidate. `verify` rebuilds every matrix from the rounded floats
 in exact rational arithmetic (exact.py) and proves each claim; a failed claim is named in an
@@ -53,7 +55,7 @@ from nncert_cli.loop.setup import Setup, deviation_bounds, prepare
 from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
-__all__ = ["qc_certificate", "MARGIN"]
+__all__ = ["MARGIN", "qc_certificate", "verify"]
 
 MARGIN = 1e-6  # the LMI >= MARGIN I after scaling: what lets the rounded answer pass exactly
 ROUNDS = 10  # fixed-point rounds on the neuron bounds
@@ -113,10 +115,6 @@ class _Float:
     def zeros(shape):
         return np.zeros(shape)
 
-    @staticmethod
-    def div(a, b):
-        return a / b
-
 
 class _Exact:
     exact = True
@@ -128,10 +126,6 @@ class _Exact:
     @staticmethod
     def zeros(shape):
         return exact.fractions(np.zeros(shape))
-
-    @staticmethod
-    def div(a, b):
-        return Fraction(a) / Fraction(b)
 
 
 # -- neuron bounds and the lifted loop ---------------------------------------------------------

@@ -21,6 +21,7 @@ import io
 import json
 import re
 import struct
+import sys
 import warnings
 import zipfile
 import zlib
@@ -38,7 +39,14 @@ _SAFETENSORS_DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "F16": np
 MAX_HEADER = 100_000_000  # bytes of a safetensors JSON header: far above any policy's
 
 
-def read_policy(path: Path, *, n_in: int, n_out: int, batchnorm_eps: float | list[float] | None = None) -> PolicyFile:
+def read_policy(
+    path: Path,
+    *,
+    n_in: int,
+    n_out: int,
+    batchnorm_eps: float | list[float] | None = None,
+    key: str | None = None,
+) -> PolicyFile:
     """The network in the policy file at `path`, checked to map n_in inputs to n_out outputs.
 
     batchnorm_eps: the eps of the file's BatchNorm layers (one number, or one per BatchNorm
@@ -49,6 +57,8 @@ def read_policy(path: Path, *, n_in: int, n_out: int, batchnorm_eps: float | lis
     if path.stat().st_size == 0:
         raise PolicyError(f"policy file is empty: {path}")
     suffix = path.suffix.lower()
+    if key is not None and (suffix in (".onnx", ".safetensors") or _is_sb3(path)):
+        raise PolicyError(f"policy.key: {path.name} is not a torch checkpoint (the key picks a state dict in a .pt)")
     if suffix == ".onnx":
         from nncert_cli.policy_onnx import read_onnx
 
@@ -57,7 +67,7 @@ def read_policy(path: Path, *, n_in: int, n_out: int, batchnorm_eps: float | lis
         modules = _modules(_safetensors(path), path)
         result = _state_dict_file(modules, path, n_in, n_out, batchnorm_eps, ordered=False)
     else:
-        result = _read_torch_or_zip(path, n_in, n_out, batchnorm_eps)
+        result = _read_torch_or_zip(path, n_in, n_out, batchnorm_eps, key)
     if batchnorm_eps is not None and not result.batchnorm:
         raise PolicyError(f"policy.batchnorm_eps: {path.name} has no BatchNorm layers (remove the key)")
     check_chain(result.layers, path, n_in, n_out)
@@ -69,7 +79,18 @@ def read_layers(path: Path, *, n_in: int, n_out: int) -> list[Layer]:
     return list(read_policy(path, n_in=n_in, n_out=n_out).layers)
 
 
-def _read_torch_or_zip(path: Path, n_in: int, n_out: int, batchnorm_eps=None) -> PolicyFile:
+def _is_sb3(path: Path) -> bool:
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as zf:
+                names = zf.namelist()
+                return "policy.pth" in names or "data" in names
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError):
+        pass
+    return False
+
+
+def _read_torch_or_zip(path: Path, n_in: int, n_out: int, batchnorm_eps=None, key: str | None = None) -> PolicyFile:
     try:
         if zipfile.is_zipfile(path):
             with zipfile.ZipFile(path) as zf:
@@ -85,7 +106,7 @@ def _read_torch_or_zip(path: Path, n_in: int, n_out: int, batchnorm_eps=None) ->
                     )
     except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError) as exc:
         raise PolicyError(f"{path}: corrupt zip archive ({exc})") from None
-    state = _torch_load(path, path.read_bytes())
+    state = _torch_load(path, path.read_bytes(), key)
     return _state_dict_file(_modules(state, path), path, n_in, n_out, batchnorm_eps, ordered=True)
 
 
@@ -94,18 +115,41 @@ def _state_dict_file(modules, path: Path, n_in: int, n_out: int, batchnorm_eps, 
     return PolicyFile(tuple(layers), None, coefficient_error=coef, batchnorm=bn)
 
 
-def _torch_load(path: Path, raw: bytes) -> dict[str, np.ndarray]:
-    """A torch state dict of plain tensors, as float64 numpy arrays in the saved order."""
+def _torch_load(path: Path, raw: bytes, key: str | None = None) -> dict[str, np.ndarray]:
+    """A torch state dict of plain tensors (the entry `key` of a checkpoint, policy.key), as
+    float64 numpy arrays in the saved order: read without torch where policy_torchzip can,
+    else by torch.load(weights_only=True)."""
+    from nncert_cli.policy_torchzip import NEEDS_TORCH, clean, read_torch_zip
+
+    if not (raw[:2] == b"PK" or raw[:1] == b"\x80"):  # neither torch's zip format nor a pickle
+        raise PolicyError(f"{path}: not a torch file (expected a state dict saved with torch.save)")
+    whole = read_torch_zip(path, raw) if raw[:2] == b"PK" else NEEDS_TORCH
+    obj = NEEDS_TORCH
+    if whole is not NEEDS_TORCH:
+        try:
+            obj = select(whole, key, path)
+        except PolicyError:
+            if clean(whole):
+                raise
+        if isinstance(obj, dict) and any(isinstance(v, dict) for v in obj.values()):
+            _refuse_checkpoint(obj, path)  # whatever else it holds: say which entry to pick
+        if not clean(obj):  # something only torch can tell: it accepts or refuses the whole file
+            obj = NEEDS_TORCH
+    if obj is NEEDS_TORCH:
+        obj = select(_torch_object(path, raw), key, path)
+    return _tensors(obj, path)
+
+
+def _torch_object(path: Path, raw: bytes):
+    """torch.load(weights_only=True) of the file, its refusals in nncert's words."""
     import pickle
 
     import torch
 
-    if not (raw[:2] == b"PK" or raw[:1] == b"\x80"):  # neither torch's zip format nor a pickle
-        raise PolicyError(f"{path}: not a torch file (expected a state dict saved with torch.save)")
     try:
         with warnings.catch_warnings():  # torch warns about pickle protocols on stderr
             warnings.simplefilter("ignore")
-            obj = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+            return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         # torch's message advises weights_only=False; say instead what the file wanted.
         text = str(exc)
@@ -122,14 +166,99 @@ def _torch_load(path: Path, raw: bytes) -> dict[str, np.ndarray]:
         ) from None
     except Exception as exc:  # torch raises RuntimeError, EOFError, ... on corrupt files
         raise PolicyError(f"{path}: not a readable torch file ({type(exc).__name__})") from None
+
+
+def _is_tensor(value) -> bool:
+    """A tensor as either reader gives it: a numpy array (policy_torchzip) or a torch.Tensor."""
+    torch = sys.modules.get("torch")
+    return isinstance(value, np.ndarray) or (torch is not None and isinstance(value, torch.Tensor))
+
+
+def _kind(value) -> str:
+    from nncert_cli.policy_torchzip import Foreign
+
+    if isinstance(value, Foreign):  # a class the file names and nncert did not import
+        return type(value).name.rpartition(".")[2]
+    return "Tensor" if _is_tensor(value) else type(value).__name__
+
+
+def select(obj, key: str | None, path: Path):
+    """The entry `key` of a checkpoint (policy.key): dotted for nested dicts ('model',
+    'agent.actor'), a key with dots in it read whole where it exists. A last part that is no
+    key but a prefix of the chosen dict's keys ('state_dict.actor' for 'actor.0.weight', ...)
+    picks those entries with the prefix removed."""
+    if key is None:
+        return obj
+    parts, at, node = key.split("."), [], obj
+    while parts:
+        if not isinstance(node, dict):
+            what = f"entry {'.'.join(at)!r}" if at else "content"
+            raise PolicyError(f"policy.key: {path.name}'s {what} is a {_kind(node)}, not a dict (key {key!r})")
+        for k in range(len(parts), 0, -1):  # the longest run of parts that is one key
+            name = ".".join(parts[:k])
+            if name in node:
+                node, at, parts = node[name], [*at, name], parts[k:]
+                break
+        else:
+            prefix = ".".join(parts) + "."
+            picked = {k[len(prefix) :]: v for k, v in node.items() if isinstance(k, str) and k.startswith(prefix)}
+            if picked:
+                return picked
+            where = f" in {'.'.join(at)!r}" if at else ""
+            raise PolicyError(
+                f"policy.key: {path.name} has no entry {'.'.join(parts)!r}{where} (its keys: {_keys(node)})"
+            )
+    return node
+
+
+def _keys(d: dict, limit: int = 8) -> str:
+    names = [repr(k) if not isinstance(k, str) else k for k in d]
+    return ", ".join(names[:limit]) + (f", ... ({len(names) - limit} more)" if len(names) > limit else "")
+
+
+def _state_dicts(obj, at: str = "", depth: int = 0) -> list[str]:
+    """The dotted keys of the dicts of tensors inside a checkpoint (a candidate policy.key)."""
+    if not isinstance(obj, dict) or depth > 4:
+        return []
+    if obj and all(isinstance(k, str) for k in obj) and all(_is_tensor(v) for v in obj.values()):
+        return [at] if at else []
+    found = []
+    for k, v in obj.items():
+        if isinstance(k, str):
+            found += _state_dicts(v, f"{at}.{k}" if at else k, depth + 1)
+    return found
+
+
+def _refuse_checkpoint(obj: dict, path: Path) -> None:
+    """A training checkpoint ({'model': state dict, 'epoch': 3, ...}): name what it holds and the
+    policy.key that picks its state dict."""
+    found = _state_dicts(obj)
+    hint = (
+        f"; pick the state dict with `key: {found[0]}` under `policy:`"
+        if found
+        else "; pick the state dict with `key: NAME` under `policy:` (dotted for nested dicts)"
+    )
+    items = list(obj.items())
+    listing = ", ".join(f"{k!r:.40} ({_kind(v)})" for k, v in items[:8]) + (", ..." if len(items) > 8 else "")
+    raise PolicyError(f"{path}: a checkpoint, not a state dict: it holds {listing}{hint}")
+
+
+def _tensors(obj, path: Path) -> dict[str, np.ndarray]:
+    """The state dict `obj` checked to be a mapping of names to plain real tensors, as float64."""
     if not isinstance(obj, dict):
-        raise PolicyError(f"{path}: expected a state dict (a mapping of names to tensors), got {type(obj).__name__}")
+        raise PolicyError(f"{path}: expected a state dict (a mapping of names to tensors), got {_kind(obj)}")
+    if any(isinstance(v, dict) for v in obj.values()):
+        _refuse_checkpoint(obj, path)
     out = {}
     for key, value in obj.items():
         if not isinstance(key, str):
             raise PolicyError(f"{path}: expected a state dict, but its keys must be strings (found {key!r:.40})")
-        if not isinstance(value, torch.Tensor):
+        if isinstance(value, np.ndarray):
+            out[key] = value
+            continue
+        if not _is_tensor(value):
             raise PolicyError(f"{path}: entry {key!r} is a {type(value).__name__}, not a tensor")
+        torch = sys.modules["torch"]
         if value.layout != torch.strided or value.is_quantized:
             raise PolicyError(f"{path}: entry {key!r} is a sparse or quantised tensor, expected a plain dense one")
         if value.is_complex():

@@ -54,7 +54,7 @@ TOP_KEYS = (
 )
 _MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
 _PLANT = {"state_names", "continuous", "dt", *_MATRICES}
-_POLICY = {"file", "activation", "batchnorm_eps", "vec_normalize", "input", "output", "K_d"}
+_POLICY = {"file", "key", "activation", "batchnorm_eps", "vec_normalize", "input", "output", "K_d"}
 SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
 _SIMULATOR = re.compile(
     r"^(?:(?P<file>[^:]+\.py)|(?P<module>[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*))"
@@ -518,11 +518,14 @@ def _policy(
     raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | None = None, *, base_dir: Path = Path(".")
 ) -> Policy:
     bn_eps = _batchnorm_eps(raw.get("batchnorm_eps"))
+    key = _checkpoint_key(raw["key"]) if "key" in raw else None
     if network is None:
-        read = read_policy(policy_file, n_in=plant.p, n_out=plant.m, batchnorm_eps=bn_eps)
+        read = read_policy(policy_file, n_in=plant.p, n_out=plant.m, batchnorm_eps=bn_eps, key=key)
     else:  # in memory (the front door): the same checks as a file's
         if bn_eps is not None:
             raise SpecError("policy.batchnorm_eps: an in-memory module records its own BatchNorm eps (remove the key)")
+        if key is not None:
+            raise SpecError("policy.key: the policy is given in memory, not as a checkpoint file (remove the key)")
         check_chain(network.layers, policy_file, plant.p, plant.m)
         read = network
     activations = _activations(raw.get("activation"), read, policy_file)
@@ -777,6 +780,13 @@ def _nonneg(field: str, value) -> float:
     value = _number(field, value)
     if value < 0:
         raise SpecError(f"{field}: expected a nonnegative number, got {value:g}")
+    return value
+
+
+def _checkpoint_key(value) -> str:
+    """policy.key: the entry of a training checkpoint that holds the state dict ('model', 'a.b')."""
+    if not isinstance(value, str) or not value or not value.isprintable() or "" in value.split("."):
+        raise SpecError(f"policy.key: expected the name of a checkpoint entry (model, state_dict), got {value!r:.60}")
     return value
 
 

@@ -454,6 +454,75 @@ state_dict_case(
 )
 
 
+# Training checkpoints (policy.key) and the torch-free reader's checks of the zip's storages.
+def checkpoint_case(id: str, key: str | None, *expect: str, checkpoint: object = None) -> None:
+    """A training checkpoint {'model': state dict, 'epoch': 3, ...} with `policy.key: key`."""
+
+    def build(tmp: Path) -> list[str]:
+        held = checkpoint if checkpoint is not None else {"model": relu_policy(), "epoch": 3, "optimizer": {}}
+        spec = {"policy": {"key": key}} if key is not None else None
+        return [str(write_case(tmp, state_dict=held, spec=spec))]
+
+    CASES.append(Case(id, build, expect))
+
+
+checkpoint_case(
+    "checkpoint without policy.key", None, "a checkpoint, not a state dict", "'model' (OrderedDict)", "`key: model`"
+)
+checkpoint_case("policy.key missing", "weights", "policy.key: case_policy.pt has no entry 'weights'", "model, epoch")
+checkpoint_case("policy.key below a number", "epoch.model", "policy.key: case_policy.pt's entry 'epoch' is a int")
+checkpoint_case("policy.key of a number", "epoch", "expected a state dict", "got int")
+checkpoint_case("policy.key of a list", "steps", "got list", checkpoint={"steps": [relu_policy()], "epoch": 3})
+spec_case("policy.key empty", {"policy": {"key": ""}}, "policy.key: expected the name of a checkpoint entry")
+spec_case("policy.key with an empty part", {"policy": {"key": "a..b"}}, "policy.key: expected the name")
+spec_case("policy.key a number", {"policy": {"key": 3}}, "policy.key: expected the name of a checkpoint entry")
+
+
+@case("policy.key on an ONNX file", "policy.key: p.onnx is not a torch checkpoint")
+def _(tmp):
+    (tmp / "p.onnx").write_bytes(onnx_bytes(_ONNX_LAYERS, _RELU))
+    return [str(write_case(tmp, spec={"policy": {"file": "p.onnx", "key": "model"}}))]
+
+
+def _rezipped(change: Callable[[str, bytes], bytes | None]) -> Callable[[Path], None]:
+    """torch.save(relu_policy()) with each member's bytes replaced by change(name, data) (None drops it)."""
+
+    def write(path: Path) -> None:
+        buf = io.BytesIO()
+        torch.save(relu_policy(), buf)
+        out = io.BytesIO()
+        with zipfile.ZipFile(buf) as src, zipfile.ZipFile(out, "w") as dst:
+            for info in src.infolist():
+                data = change(info.filename, src.read(info))
+                if data is not None:
+                    dst.writestr(info.filename, data)
+        path.write_bytes(out.getvalue())
+
+    return write
+
+
+policy_case(
+    "torch storage shorter than its record",
+    _rezipped(lambda name, data: data[:16] if name.endswith("/data/0") else data),
+    "torch storage data/0 holds 16 bytes, its record says 32 DoubleStorage elements (256 bytes)",
+)
+policy_case(
+    "torch storage longer than its record",
+    _rezipped(lambda name, data: data + bytes(8) if name.endswith("/data/1") else data),
+    "torch storage data/1 holds 72 bytes",
+)
+policy_case(
+    "torch storage missing",
+    _rezipped(lambda name, data: None if name.endswith("/data/2") else data),
+    "torch file without the storage data/2 that its pickle names",
+)
+policy_case(
+    "torch file with an unknown byte order",
+    _rezipped(lambda name, data: b"middle" if name.endswith("/byteorder") else data),
+    "unknown byte order 'middle'",
+)
+
+
 def _torchscript(path: Path) -> None:
     import warnings
 

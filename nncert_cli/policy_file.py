@@ -8,9 +8,10 @@ must declare them: nncert never assumes one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+from nncert_cli import policy_fold
 from nncert_cli.activations import Activation
 from nncert_cli.errors import PolicyError
 from nncert_cli.policy import Layer
@@ -30,6 +31,10 @@ class PolicyFile:
     coefficient_error: per layer (rel, bias), how far the float64 layers may be from the exact
         network the file describes (policy_fold.py: a BatchNorm or a rescaling folded in), or
         None when every layer is read exactly.
+    input_offset: o, subtracted from the input before the first layer (an ONNX graph that starts
+        with `Sub` of a constant, as MATLAB writes a mean): the network is layers(y - o). Kept
+        apart so that make_policy folds it exactly as it folds the spec's `policy.input.offset`
+        (the same network as a state dict with that offset certifies byte for byte the same).
     """
 
     layers: tuple[Layer, ...]
@@ -38,10 +43,21 @@ class PolicyFile:
     kind: str = "torch state dict"
     coefficient_error: tuple[Inexact, ...] | None = None
     batchnorm: tuple[str, ...] = ()  # the BatchNorm layers folded in, by name (for messages)
+    input_offset: Vector | None = None
 
     @property
     def n_hidden(self) -> int:
         return len(self.layers) - 1
+
+    def folded(self) -> PolicyFile:
+        """The same network with input_offset folded into its first layer (policy_fold.before,
+        its rounding bounded), for a spec whose own `policy.input` map applies before it."""
+        if self.input_offset is None:
+            return self
+        (W, b), rest = self.layers[0], self.layers[1:]
+        errors = self.coefficient_error or tuple(policy_fold.exact(layer) for layer in self.layers)
+        first, err = policy_fold.before(policy_fold.shift_by(-self.input_offset), (W, b), errors[0])
+        return replace(self, layers=(first, *rest), coefficient_error=(err, *errors[1:]), input_offset=None)
 
 
 def check_chain(layers: list[Layer] | tuple[Layer, ...], path: Path, n_in: int, n_out: int) -> None:

@@ -76,7 +76,7 @@ def read_policy(
 
 def read_layers(path: Path, *, n_in: int, n_out: int) -> list[Layer]:
     """The affine layers (W, b) of the policy file at `path` (see read_policy)."""
-    return list(read_policy(path, n_in=n_in, n_out=n_out).layers)
+    return list(read_policy(path, n_in=n_in, n_out=n_out).folded().layers)
 
 
 def _is_sb3(path: Path) -> bool:

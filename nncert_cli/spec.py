@@ -530,6 +530,8 @@ def _policy(
         read = network
     activations = _activations(raw.get("activation"), read, policy_file)
     inp = _mapping("policy.input", raw.get("input", {}), {"offset", "scale"})
+    if read.input_offset is not None and (inp or raw.get("vec_normalize") is not None):
+        read = read.folded()  # a map of the spec's applies first: the file's offset goes into its layers
     out = _mapping("policy.output", raw.get("output", {}), {"scale", "clip", "quantise"})
     offset = _vector("policy.input.offset", inp["offset"], plant.p) if "offset" in inp else None
     in_scale = _vector("policy.input.scale", inp["scale"], plant.p) if "scale" in inp else None
@@ -547,6 +549,8 @@ def _policy(
         clip = _with_file_clip(read, out_scale, clip, policy_file)
     quantiser = _quantiser(out["quantise"]) if "quantise" in out else None
     layers, coefficient_error = list(read.layers), read.coefficient_error
+    if read.input_offset is not None:  # the file's own y - o, folded as policy.input.offset is
+        offset = read.input_offset
     vn = _vec_normalize(raw.get("vec_normalize"), base_dir, plant.p)
     if vn is not None:  # SB3's observation normalisation, in front of the network it trained
         layers, coefficient_error, activations = in_front(vn, layers, coefficient_error, activations)

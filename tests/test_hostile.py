@@ -686,8 +686,9 @@ def _branch(model) -> None:
     model.graph.node.insert(2, helper.make_node("Relu", ["z0"], ["side"]))
 
 
-for _op in ("Softmax", "Elu", "Clip", "Dropout", "Conv", "Squeeze"):
+for _op in ("Softmax", "Elu", "Clip", "Dropout", "Shape"):
     file_case(f"ONNX with {_op}", "p.onnx", _onnx(extra_nodes=[(_op, {})]), f"ONNX operator {_op} is not supported")
+file_case("ONNX Conv without weights", "p.onnx", _onnx(extra_nodes=[("Conv", {})]), "ONNX Conv must take the data")
 file_case("ONNX Mul without a constant", "p.onnx", _onnx(extra_nodes=[("Mul", {})]), "ONNX Mul must take the data")
 file_case(
     "ONNX BatchNormalization without statistics",
@@ -695,13 +696,18 @@ file_case(
     _onnx(extra_nodes=[("BatchNormalization", {})]),
     "ONNX BatchNormalization needs the data and constant scale, B, mean and var",
 )
-file_case("ONNX Transpose of the data", "p.onnx", _onnx(extra_nodes=[("Transpose", {})]), "ONNX Transpose of the data")
+file_case(
+    "ONNX Transpose of the data with a bad perm",
+    "p.onnx",
+    _onnx(extra_nodes=[("Transpose", {"perm": [0, 0]})]),
+    "ONNX Transpose with perm [0, 0] on a tensor of rank 2",
+)
 file_case(
     "ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20), "not a readable ONNX model"
 )
 file_case("ONNX oversized tensor", "p.onnx", _onnx_edit(_oversized), "claims 1099511627776 elements")
 file_case("ONNX tensor shorter than its shape", "p.onnx", _onnx_edit(_short_tensor), "holds 16 values or bytes")
-file_case("ONNX external data", "p.onnx", _onnx_edit(_external), "stored in an external file")
+file_case("ONNX external data at an absolute path", "p.onnx", _onnx_edit(_external), "'/etc/passwd', outside")
 file_case("ONNX integer weights", "p.onnx", _onnx_edit(_int_weights), "ONNX Gemm has an input of type INT64")
 file_case("ONNX custom-domain operator", "p.onnx", _onnx_edit(_custom_domain), "ONNX operator com.example.Relu")
 file_case("ONNX branching graph", "p.onnx", _onnx_edit(_branch), "not a single chain")
@@ -709,8 +715,112 @@ file_case(
     "ONNX Gemm with transA",
     "p.onnx",
     _onnx_edit(lambda m: m.graph.node[0].attribute.append(__import__("onnx").helper.make_attribute("transA", 1))),
-    "transA = 1",
+    "ONNX Gemm takes the data of shape 1x4, expected n x 1 (a column)",
 )
+
+
+def onnx_external_case(id: str, edit: Callable[[Path, dict], None], *expect: str) -> None:
+    """A policy whose first weight lives in a side file `p.onnx.data` (as torch.onnx.export writes
+    it), with `edit(tmp, entries)` changing the record {location, offset, length} or the files."""
+
+    def build(tmp: Path) -> list[str]:
+        import onnx
+        from onnx import TensorProto
+
+        model = onnx.load_model_from_string(onnx_bytes(_ONNX_LAYERS, _RELU))
+        w = model.graph.initializer[0]
+        (tmp / "p.onnx.data").write_bytes(w.raw_data)
+        entries = {"location": "p.onnx.data", "offset": "0", "length": str(len(w.raw_data))}
+        edit(tmp, entries)
+        w.ClearField("raw_data")
+        w.data_location = TensorProto.EXTERNAL
+        for key, value in entries.items():
+            entry = w.external_data.add()
+            entry.key, entry.value = key, value
+        (tmp / "p.onnx").write_bytes(model.SerializeToString())
+        return [str(write_case(tmp, spec={"policy": {"file": "p.onnx"}}))]
+
+    CASES.append(Case(id, build, expect))
+
+
+def _outside(tmp: Path, entries: dict) -> None:
+    """The side file moved to the folder above, where the record points: a real file, refused."""
+    outside = tmp.parent / f"{tmp.name}-outside.data"
+    (tmp / "p.onnx.data").rename(outside)
+    entries["location"] = f"../{outside.name}"
+
+
+def _symlink_out(tmp: Path, entries: dict) -> None:
+    outside = tmp.parent / f"{tmp.name}-outside.data"
+    (tmp / "p.onnx.data").rename(outside)
+    (tmp / "p.onnx.data").symlink_to(outside)
+
+
+onnx_external_case("ONNX external data in the folder above", _outside, "outside the model's folder")
+onnx_external_case(
+    "ONNX external data that leaves the folder",
+    lambda tmp, e: e.update(location="../" + tmp.name + "/../x.data"),
+    "outside the model's folder",
+)
+onnx_external_case("ONNX external data through a link outside", _symlink_out, "outside the model's folder")
+onnx_external_case("ONNX external data whose length lies", lambda tmp, e: e.update(length="16"), "claims 16 bytes")
+onnx_external_case(
+    "ONNX external data past the end of its file",
+    lambda tmp, e: e.update(offset="200"),
+    "claims bytes 200 to 456 of 'p.onnx.data', which has 256",
+)
+onnx_external_case(
+    "ONNX external data file missing",
+    lambda tmp, e: (tmp / "p.onnx.data").unlink(),
+    "external data file 'p.onnx.data' is not there",
+)
+onnx_external_case(
+    "ONNX external data offset not a number", lambda tmp, e: e.update(offset="-8"), "offset '-8', not a number"
+)
+onnx_external_case("ONNX external data unknown key", lambda tmp, e: e.update(basepath="/"), "external data key")
+onnx_external_case("ONNX external data at the folder itself", lambda tmp, e: e.update(location="."), "is not there")
+
+
+def _conv_model(**attrs) -> Callable[[Path], None]:
+    """Input N x 4 x 1 x 1, a Conv with a 3x3 kernel (attributes as given), Relu, Flatten, Gemm."""
+
+    def write(path: Path) -> None:
+        from onnx import TensorProto, helper, numpy_helper
+
+        nodes = [
+            helper.make_node("Conv", ["y", "K", "kb"], ["c"], **attrs),
+            helper.make_node("Relu", ["c"], ["h"]),
+            helper.make_node("Flatten", ["h"], ["f"]),
+            helper.make_node("Gemm", ["f", "W", "b"], ["u"], transB=1),
+        ]
+        inits = [
+            numpy_helper.from_array(np.zeros((8, 4, 3, 3)), "K"),
+            numpy_helper.from_array(np.zeros(8), "kb"),
+            numpy_helper.from_array(np.zeros((1, 8)), "W"),
+            numpy_helper.from_array(np.zeros(1), "b"),
+        ]
+        graph = helper.make_graph(
+            nodes,
+            "p",
+            [helper.make_tensor_value_info("y", TensorProto.DOUBLE, ["N", 4, 1, 1])],
+            [helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["N", 1])],
+            initializer=inits,
+        )
+        path.write_bytes(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString())
+
+    return write
+
+
+file_case("ONNX Conv with groups", "p.onnx", _conv_model(pads=[1, 1, 1, 1], group=2), "ONNX Conv with group 2")
+file_case(
+    "ONNX Conv whose pads grow the image",
+    "p.onnx",
+    _conv_model(pads=[2, 2, 2, 2]),
+    "gives an output of size 3 along axis 2",
+    "keep the image 1x1",
+)
+file_case("ONNX Conv kernel_shape that lies", "p.onnx", _conv_model(kernel_shape=[1, 1]), "kernel_shape [1, 1] is not")
+file_case("ONNX Conv with auto_pad nonsense", "p.onnx", _conv_model(auto_pad="ODD"), "auto_pad 'ODD'")
 
 
 def _leaky_alpha(model) -> None:

@@ -39,7 +39,12 @@ def _model(nodes, inits, *, elem=TensorProto.DOUBLE, rank2: bool = True) -> byte
 def _read(tmp_path, raw: bytes, name: str = "p.onnx"):
     (tmp_path / name).write_bytes(raw)
     read = read_policy(tmp_path / name, n_in=P, n_out=M)
-    policy = make_policy(list(read.layers), activation=list(read.activations), coefficient_error=read.coefficient_error)
+    policy = make_policy(
+        list(read.layers),
+        activation=list(read.activations),
+        coefficient_error=read.coefficient_error,
+        input_offset=read.input_offset,
+    )
     return read, policy
 
 
@@ -182,8 +187,8 @@ def test_refusals_name_what_is_not_read(tmp_path):
     _refused(
         tmp_path,
         [helper.make_node("Reshape", ["y", "shape"], ["x"]), gemm],
-        [_init("shape", [P, -1], np.int64), *weights],
-        r"ONNX Reshape to shape \[4, -1\] \(nncert reads a Reshape that keeps each vector of 4\)",
+        [_init("shape", [2, -1], np.int64), *weights],
+        r"ONNX Reshape to \[2, 2\] gives shape 2x2 from 1x4 \(nncert reads shape nodes that keep one vector of 4",
     )
     _refused(
         tmp_path,
@@ -278,7 +283,10 @@ def test_random_graphs_equal_the_reference_evaluator_or_are_refused(tmp_path):
         except PolicyError:
             continue
         policy = make_policy(
-            list(read.layers), activation=list(read.activations), coefficient_error=read.coefficient_error
+            list(read.layers),
+            activation=list(read.activations),
+            coefficient_error=read.coefficient_error,
+            input_offset=read.input_offset,
         )
         y = rng.normal(size=(20, P)) * 2
         with warnings.catch_warnings():

@@ -55,14 +55,19 @@ _ATTRIBUTES = {
     "Unsqueeze": {"axes"},
     "Transpose": {"perm"},
     "Cast": {"to", "saturate"},
+    "Shape": {"start", "end"},
+    "Gather": {"axis"},
+    "Concat": {"axis"},
     "Identity": set(),
     "Constant": {"value"},
 }
-_CONSTANT_ONLY = {"Cast"}  # read on constants (weights), refused on the data
+_CONSTANT_ONLY = {"Cast", "Gather", "Concat"}  # read on constants (weights, shapes), refused on the data
+_INTEGER_OPS = {"Gather", "Concat", "Identity"}  # may move integers (a shape) as well as weights
 _SHAPE_ONLY = {"Flatten", "Reshape", "Squeeze", "Unsqueeze", "Transpose", "Identity"}  # move a vector's axes
 SUPPORTED = (
     "Gemm, MatMul, Conv over a 1x1 image, Add, Sub, Mul, Div, BatchNormalization, Relu, Tanh, Sigmoid, LeakyRelu, "
-    "Flatten, Reshape, Squeeze, Unsqueeze, Transpose, Identity; Cast of constants"
+    "Flatten, Reshape, Squeeze, Unsqueeze, Transpose, Identity; Shape of the data; Cast, Gather and Concat of "
+    "constants"
 )
 
 
@@ -109,9 +114,12 @@ def read_onnx(path: Path) -> PolicyFile:
             consts[node.output[0]] = _array(path, attrs["value"], numpy_helper)
             continue
         data = [i for i in node.input if i and i not in consts]
+        if op == "Shape" and data == [current] and len(node.output) == 1:  # at batch size 1, a constant
+            consts[node.output[0]] = chain.shape_of(attrs)
+            continue
         if not data and node.input and len(node.output) == 1:  # weight preparation: evaluated here
             inputs = [consts[i] for i in node.input if i]
-            if op not in ("Identity", "Reshape", "Squeeze", "Unsqueeze"):
+            if op not in ("Reshape", "Squeeze", "Unsqueeze", *_INTEGER_OPS):
                 _no_integers(path, op, inputs)
             consts[node.output[0]] = _fold_constant(path, op, inputs, attrs)
             continue
@@ -144,7 +152,7 @@ _HINTS = {
     "and flatten with torch.flatten or nn.Flatten",
     "Dropout": "export the model in eval mode: model.eval() before torch.onnx.export",
 }
-for _op in ("Gather", "Concat", "ConstantOfShape", "Expand", "Slice"):
+for _op in ("ConstantOfShape", "Expand", "Slice", "Range"):
     _HINTS.setdefault(_op, _HINTS["Shape"])
 
 
@@ -224,6 +232,24 @@ def _fold_constant(path: Path, op: str, inputs: list[np.ndarray], attrs: dict) -
             return np.expand_dims(x, tuple(int(a) for a in axes)).copy()
         except (ValueError, TypeError, np.exceptions.AxisError):
             raise PolicyError(f"{path}: ONNX {op} of a constant with impossible axes") from None
+    if op == "Gather" and len(inputs) == 2:
+        x, index = inputs
+        axis = int(attrs.get("axis", 0))
+        if index.dtype.kind != "i" or x.ndim == 0 or not -x.ndim <= axis < x.ndim:
+            raise PolicyError(f"{path}: ONNX Gather of a constant with an impossible axis or indices")
+        size = x.shape[axis]
+        if np.any(index < -size) or np.any(index >= size):
+            raise PolicyError(f"{path}: ONNX Gather of a constant with an index out of range")
+        return np.take(x, np.where(index < 0, index + size, index), axis=axis).copy()
+    if op == "Concat" and inputs:
+        axis = int(attrs.get("axis", 0))
+        kinds = {v.dtype.kind for v in inputs}
+        try:
+            if len(kinds) != 1:
+                raise ValueError
+            return np.concatenate(inputs, axis=axis)
+        except (ValueError, np.exceptions.AxisError):
+            raise PolicyError(f"{path}: ONNX Concat of constants of mismatched shapes or types") from None
     if op == "Cast" and len(inputs) == 1:
         kinds = {TensorProto.FLOAT: np.float32, TensorProto.DOUBLE: np.float64, TensorProto.FLOAT16: np.float16}
         to = attrs.get("to")
@@ -394,6 +420,13 @@ class _Chain:
         self.width = n if self.width is None else self.width
         self.rank = len(dims)
         self.axis = wide[0] if wide else (len(dims) - 1 if dims else None)
+
+    def shape_of(self, attrs: dict) -> np.ndarray:
+        """What a Shape node of the data gives at batch size 1 (its start and end attributes)."""
+        self._need_width("a Shape")
+        dims = self._dims()
+        start, end = int(attrs.get("start", 0)), attrs.get("end")
+        return np.asarray(dims[start : None if end is None else int(end)], dtype=np.int64)
 
     def _axes(self, raw, rank: int, op: str) -> list[int]:
         axes = [int(a) + rank if int(a) < 0 else int(a) for a in raw]

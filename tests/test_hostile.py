@@ -686,7 +686,7 @@ def _branch(model) -> None:
     model.graph.node.insert(2, helper.make_node("Relu", ["z0"], ["side"]))
 
 
-for _op in ("Softmax", "Elu", "Clip", "Dropout", "Shape"):
+for _op in ("Softmax", "Elu", "Clip", "Dropout", "Expand"):
     file_case(f"ONNX with {_op}", "p.onnx", _onnx(extra_nodes=[(_op, {})]), f"ONNX operator {_op} is not supported")
 file_case("ONNX Conv without weights", "p.onnx", _onnx(extra_nodes=[("Conv", {})]), "ONNX Conv must take the data")
 file_case("ONNX Mul without a constant", "p.onnx", _onnx(extra_nodes=[("Mul", {})]), "ONNX Mul must take the data")

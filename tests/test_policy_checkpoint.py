@@ -1,4 +1,4 @@
-"""Training checkpoints (policy.key) and torch files read without torch (policy_torchzip).
+"""Training checkpoints (policy.key) and torch files read without torch (readers.torch_zip).
 
 The torch-free reader must give the arrays torch.load gives, bit for bit, for every dtype and
 layout torch.save writes; it must not import torch for a state dict; and a checkpoint picked
@@ -21,8 +21,8 @@ import torch
 from conftest import relu_policy, write_case
 
 from nncert_cli.errors import PolicyError
-from nncert_cli.policy_io import _torch_load
-from nncert_cli.policy_torchzip import NEEDS_TORCH, Foreign, clean, read_torch_zip
+from nncert_cli.policy.readers.files import _torch_load
+from nncert_cli.policy.readers.torch_zip import NEEDS_TORCH, Foreign, clean, read_torch_zip
 
 ROOT = Path(__file__).resolve().parents[1]
 

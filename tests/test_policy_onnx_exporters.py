@@ -20,8 +20,8 @@ onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 from onnx.reference import ReferenceEvaluator  # noqa: E402
 
-from nncert_cli.policy import make_policy  # noqa: E402
-from nncert_cli.policy_io import read_policy  # noqa: E402
+from nncert_cli.policy.network import make_policy  # noqa: E402
+from nncert_cli.policy.readers.files import read_policy  # noqa: E402
 
 P, M, H = 4, 1, 8  # the conftest case: 4 measurements, 1 control, 8 hidden neurons
 SD = relu_policy()  # a ReLU network that certifies on the conftest case

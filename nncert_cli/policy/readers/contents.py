@@ -1,7 +1,7 @@
 """What a policy file says: its affine layers, the activations it records, and its output map.
 
-Each reader (policy_io.py: torch state dicts, safetensors and TorchScript refusals; policy_sb3.py:
-stable-baselines3 zips; policy_onnx.py: ONNX graphs) returns a PolicyFile. A file that does not
+Each reader (files.py: torch state dicts and checkpoints, safetensors and TorchScript refusals;
+sb3.py: stable-baselines3 zips; onnx_graph.py: ONNX graphs) returns a PolicyFile. A file that does not
 record its activations (a state dict, a safetensors file) leaves `activations` None, and the spec
 must declare them: nncert never assumes one.
 """
@@ -29,7 +29,7 @@ class PolicyFile:
         mean action to the action space), or None.
     kind: a short description for messages ('torch state dict', 'SB3 PPO zip', ...).
     coefficient_error: per layer (rel, bias), how far the float64 layers may be from the exact
-        network the file describes (policy_fold.py: a BatchNorm or a rescaling folded in), or
+        network the file describes (policy/folds.py: a BatchNorm or a rescaling folded in), or
         None when every layer is read exactly.
     input_offset: o, subtracted from the input before the first layer (an ONNX graph that starts
         with `Sub` of a constant, as MATLAB writes a mean): the network is layers(y - o). Kept

@@ -1,17 +1,20 @@
-"""Reading policy files into a PolicyFile (policy_file.py), never running code from them.
+"""Reading policy files into a PolicyFile (contents.py), never running code from them.
 
-  torch state dict (.pt, .pth: torch.save(model.state_dict()), loaded with weights_only=True):
-      the Linear layers of any module, applied in the order they were registered (nn.Sequential
-      keys '0.weight', '2.weight', ..., or names such as fc1, fc2, out under any wrapper prefix),
-      accepted when their shapes chain. A state dict does not record activations. A Linear
-      without bias (bias=False) is W x; float16 / bfloat16 tensors become float64 exactly.
-      BatchNorm1d (running statistics) beside a Linear in an nn.Sequential is folded into it
-      (_fold_groups, policy_fold.py), its eps from the spec (a state dict does not record it).
+  torch state dict (.pt, .pth: torch.save(model.state_dict())): read by torch_zip.py without
+      torch where it can, else by torch.load(weights_only=True): the Linear layers of any
+      module, applied in the order they were registered (nn.Sequential keys '0.weight',
+      '2.weight', ..., or names such as fc1, fc2, out under any wrapper prefix), accepted when
+      their shapes chain. A state dict does not record activations. A Linear without bias
+      (bias=False) is W x; float16 / bfloat16 tensors become float64 exactly. BatchNorm1d
+      (running statistics) beside a Linear in an nn.Sequential is folded into it (_fold_groups,
+      policy/folds.py), its eps from the spec (a state dict does not record it).
+  training checkpoint ({'model': state dict, 'epoch': 3, ...}): the entry `key` (policy.key,
+      see select); without it, refused with its entries listed and the key to add.
   .safetensors (read here from its header and raw bytes, no torch needed; F64, F32, F16, BF16):
       the same tensors; the file does not record their order, so it comes from Sequential
       indices or, for other names, from the one order in which the shapes chain.
-  .onnx (policy_onnx.py, the optional onnx package): Gemm / MatMul + Add / activation chains.
-  stable-baselines3 .zip (policy_sb3.py): the deterministic actor, with its recorded activation.
+  .onnx (onnx_graph.py, the optional onnx package): Gemm / MatMul / Conv / activation chains.
+  stable-baselines3 .zip (sb3.py): the deterministic actor, with its recorded activation.
 Refused, with a one-line reason: a pickled module (torch.save(model)), TorchScript, anything else.
 """
 

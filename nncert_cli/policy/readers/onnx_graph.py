@@ -3,22 +3,28 @@
 The graph is parsed as data (protobuf), never run: no ONNX runtime is needed. Accepted nodes,
 in one chain from the single graph input to the single graph output:
 
-  Gemm (transA = 0; alpha, beta, transB folded in), MatMul followed by an optional Add of a
-  constant bias, Relu, Tanh, Sigmoid, LeakyRelu (its alpha, 0.01 when absent as the ONNX
-  operator defines), Flatten and Reshape that keep the vector (on a batch of vectors: the
-  identity), Identity, and Constant nodes holding weights;
+  Gemm (alpha, beta, transA, transB; the data as A, a row, or as B, a column), MatMul (the data
+  on either side) followed by an optional Add of a constant bias, Conv over a 1x1 image (group
+  1; pads, strides and dilations that keep it 1x1: a Linear layer, the one kernel tap that
+  lands on the pixel), Relu, Tanh, Sigmoid, LeakyRelu (its alpha, 0.01 when absent as the ONNX
+  operator defines), Identity, and Constant nodes holding weights;
+  Flatten, Reshape, Squeeze, Unsqueeze and Transpose of the data that keep it one vector (the
+  identity on its values), and Shape of the data (a constant at batch size 1);
   Add, Sub, Mul and Div of the data by a constant (a scalar or one value per element), and
   BatchNormalization (inference mode: its epsilon attribute, its four constant inputs): an
-  elementwise affine map, folded into the layer before it or after it (policy_fold: the
-  rounding of a fold is bounded, never ignored);
-  Identity, Transpose, Reshape and Cast of constants only (an exporter's weight preparation),
-  evaluated here.
+  elementwise affine map, folded into the layer before it or after it (policy/folds.py: the
+  rounding of a fold is bounded, never ignored); a Sub or Add of a constant before anything
+  else is kept as the network's input offset (PolicyFile.input_offset);
+  Identity, Transpose, Reshape, Squeeze, Unsqueeze, Gather, Concat and Cast of constants only
+  (an exporter's weight and shape preparation), evaluated here.
+The input may be a vector, a batch of them, 1 x ... x 1 x n or N x C x 1 x 1 (_input_shape);
+weights may lie in a side file beside the model (_external: checked before it is read).
 Two matrix layers in a row are kept as two layers with an identity activation between (exact);
 two activations in a row get an identity layer between them.
 
 Anything else (another operator, another domain, an attribute nncert does not read, a branch,
-a constant divided by the data, external tensor data, a tensor too large for a policy) is
-refused with a one-line reason naming it.
+a constant divided by the data, a side file outside the model's folder, a tensor too large for
+a policy) is refused with a one-line reason naming it and how to re-export.
 """
 
 from __future__ import annotations

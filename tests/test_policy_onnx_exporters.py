@@ -278,3 +278,59 @@ def test_a_spec_input_map_before_the_files_mean_folds_it(tmp_path):
     for row, got in zip(y, policy(y)):
         expect = reference.run(None, {"y": (row * scale).reshape(1, 1, 1, P)})[0].reshape(-1)
         assert np.all(np.abs(got - expect) <= 2 * policy.float_error(np.abs(row)) + 1e-12 * np.abs(expect))
+
+
+def _conv_graph(rng) -> tuple[bytes, dict]:
+    """One Conv over an N x 4 x 1 x 1 image with random kernel size, pads, strides, dilations
+    and auto_pad, then Flatten: what nncert reads must be what the reference evaluator computes."""
+    k = [int(rng.integers(1, 4)), int(rng.integers(1, 4))]
+    attrs = {"strides": [int(v) for v in rng.integers(1, 3, 2)], "dilations": [int(v) for v in rng.integers(1, 3, 2)]}
+    if rng.random() < 0.3:
+        attrs["auto_pad"] = str(rng.choice(["SAME_UPPER", "SAME_LOWER", "VALID"]))
+    else:
+        attrs["pads"] = [int(v) for v in rng.integers(0, 3, 4)]
+    nodes = [
+        helper.make_node("Conv", ["y", "K", "b"], ["c"], **attrs),
+        helper.make_node("Flatten", ["c"], ["u"]),
+    ]
+    inits = [_init("K", rng.normal(size=(3, P, *k))), _init("b", rng.normal(size=3))]
+    graph = helper.make_graph(
+        nodes, "conv", [helper.make_tensor_value_info("y", TensorProto.DOUBLE, ["N", P, 1, 1])],
+        [helper.make_tensor_value_info("u", TensorProto.DOUBLE, None)], inits,
+    )  # fmt: skip
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString(), attrs
+
+
+def test_conv_attributes_against_the_reference_evaluator(tmp_path):
+    from nncert_cli.errors import PolicyError
+
+    rng = np.random.default_rng(5)
+    read_count = refused = 0
+    for trial in range(120):
+        raw, attrs = _conv_graph(rng)
+        (tmp_path / "c.onnx").write_bytes(raw)
+        y = rng.normal(size=P)
+        try:  # an output of size 0 or less is no graph at all: the evaluator raises
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                expect = ReferenceEvaluator(onnx.load_model_from_string(raw)).run(None, {"y": y.reshape(1, P, 1, 1)})[0]
+        except ValueError:
+            expect = np.zeros(0)
+        try:
+            read = read_policy(tmp_path / "c.onnx", n_in=P, n_out=3)
+        except PolicyError as exc:
+            assert expect.size != 3, (trial, attrs, str(exc))  # refused only where the output is not 1x1
+            refused += 1
+            continue
+        ((W, b),) = read.layers
+        assert expect.shape == (1, 3), (trial, attrs)
+        np.testing.assert_allclose(W @ y + b, expect.reshape(-1), rtol=1e-12, atol=1e-12, err_msg=str(attrs))
+        read_count += 1
+    assert read_count >= 30 and refused >= 10, (read_count, refused)
+
+
+def test_a_files_mean_with_the_specs_input_map_certifies(tmp_path, cli):
+    matlab_gemm(tmp_path / "net.onnx")
+    policy = {"file": "net.onnx", "activation": None, "input": {"scale": [1.0, 1.0, 1.0, 1.0]}}
+    out = _certify_json(cli, tmp_path, "scaled", policy)
+    assert json.loads(out)["status"] == "certified"

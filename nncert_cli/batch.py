@@ -65,12 +65,19 @@ CHUNK_MAX = 16  # entries per task at most: answers stream back at least this of
 # What an entry imports, by command (loaded once per worker, before its first entry).
 MODULES = {
     "certify": (
+        "nncert_cli.api",
         "nncert_cli.spec.loader",
         "nncert_cli.report",
         "nncert_cli.certificates.alg1",
         "nncert_cli.certificates.methods",
     ),
-    "attack": ("nncert_cli.spec.loader", "nncert_cli.report", "nncert_cli.attacks.search", "nncert_cli.spec.targets"),
+    "attack": (
+        "nncert_cli.api",
+        "nncert_cli.spec.loader",
+        "nncert_cli.report",
+        "nncert_cli.attacks.search",
+        "nncert_cli.spec.targets",
+    ),
 }
 
 Entry = dict  # {"spec": str, "policy": str | None, "command": str, "method": str | None, "w": float | None, ...}
@@ -252,36 +259,34 @@ def _read_yaml(path: Path, read: Callable[[Path], object]):
 
 
 def _certify(spec, entry: Entry) -> dict:
-    from nncert_cli.certificates.methods import METHODS
-    from nncert_cli.loop.setup import prepare
+    """`nncert certify` through the front door, so a batch answers with its errors and numbers."""
+    from nncert_cli import api
     from nncert_cli.report import certificate_dict, clean
 
     method = entry.get("method") or "alg1"
-    if method not in METHODS:
-        raise SpecError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    cert = METHODS[method](spec.problem, prepare(spec.problem))
-    doc = certificate_dict(cert, spec)
-    return clean({"name": spec.name, "method": method, **doc})
+    result = api.certify(spec, method=method)
+    return clean({"name": spec.name, "method": method, **certificate_dict(result.certificate, spec)})
 
 
 def _attack(spec, entry: Entry) -> dict:
-    from nncert_cli.attacks.search import T_DEFAULT, attack
+    """`nncert attack` through the front door: every limited component unless the entry names a
+    target; the line reports the worst one, and every limit any target broke."""
+    from nncert_cli import api
+    from nncert_cli.attacks.search import T_DEFAULT
     from nncert_cli.report import clean
-    from nncert_cli.spec.targets import resolve_target
 
     method = entry.get("method") or "sign"
-    target = resolve_target(spec, entry.get("target"))
-    res = attack(spec.problem, target, method, T=int(entry.get("T") or T_DEFAULT))
-    signal, index = target
+    result = api.attack(spec, method=method, target=entry.get("target"), horizon=int(entry.get("T") or T_DEFAULT))
+    signal, index = result.sweep.targets[result.sweep.worst]
     unit = spec.unit_of(signal, index)
     return clean(
         {
             "name": spec.name,
             "method": method,
-            "status": "broken" if res.violates else "holds",
+            "status": "broken" if result.violates else "holds",
             "target": f"{signal}[{index}]",
-            "max_deviation": res.max_deviation / unit,
-            "violations": list(res.violations),
+            "max_deviation": result.sweep.worst_result.max_deviation / unit,
+            "violations": list(result.violations),
         }
     )
 

@@ -1,8 +1,11 @@
-"""The certification methods by name, so every command runs them the same way."""
+"""The certification methods by name: the one registry that every command, plot and help text
+reads (`--method NAME`, `bisect`, `batch`, the front door, the figures)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 
 from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.certificates.lemma1 import lemma1
@@ -10,20 +13,45 @@ from nncert_cli.certificates.support import support_certificate
 from nncert_cli.certificates.tight import tight_certificate
 from nncert_cli.loop.problem import Certificate, Problem
 from nncert_cli.loop.setup import Setup
+from nncert_cli.types import Matrix
+
+__all__ = ["METHODS", "Method", "parse_methods"]
 
 CertifyFn = Callable[[Problem, Setup], Certificate]
 
-METHODS: dict[str, CertifyFn] = {
-    "alg1": lambda problem, setup: algorithm1(problem, setup=setup),
-    "lemma1": lambda problem, setup: lemma1(problem, gamma="certified", setup=setup),
-    "lemma1-sampled": lambda problem, setup: lemma1(problem, gamma="sampled", setup=setup),
-    "support": lambda problem, setup: support_certificate(problem, setup=setup),
+
+@dataclass(frozen=True)
+class Method:
+    """One certifier: `method(problem, setup)` runs it; `method(problem, setup, K)` fixes its linear
+    part K, for the methods that take one (`takes_k`, the K search of `bisect --tune`)."""
+
+    run: Callable[..., Certificate]  # run(problem, setup=..., [K=...])
+    summary: str  # one line for --help
+    takes_k: bool = False
+    colour: str = "tab:gray"  # in the figures
+
+    def __call__(self, problem: Problem, setup: Setup, K: Matrix | None = None) -> Certificate:
+        if K is None:
+            return self.run(problem, setup=setup)
+        if not self.takes_k:
+            raise ValueError("this method has no linear part K to fix")
+        return self.run(problem, setup=setup, K=K)
+
+
+METHODS: dict[str, Method] = {
+    "alg1": Method(algorithm1, "an invariant box (Algorithm 1)", takes_k=True, colour="tab:blue"),
+    "lemma1": Method(partial(lemma1, gamma="certified"), "the Lipschitz baseline (Lemma 1)", colour="tab:red"),
+    "lemma1-sampled": Method(
+        partial(lemma1, gamma="sampled"), "Lemma 1 with a sampled gain (not a proof)", colour="tab:orange"
+    ),
+    "support": Method(support_certificate, "the support function of the reachable set", True, "tab:cyan"),
     # Branch-and-bound residual over the reachable set, K fitted to the network over it.
-    "tight": lambda problem, setup: tight_certificate(problem, setup=setup),
+    "tight": Method(tight_certificate, "support, with the residual bounded tightly over the set", True, "tab:green"),
 }
 
 
 def parse_methods(text: str, allowed: tuple[str, ...]) -> list[str]:
+    """Comma-separated method names, each in `allowed`, without repeats (ValueError otherwise)."""
     names = [m.strip() for m in text.split(",") if m.strip()]
     unknown = [m for m in names if m not in allowed]
     if unknown or not names:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from nncert_cli.attacks.search import METHODS as ATTACKS
+from nncert_cli.certificates.methods import METHODS as CERTIFIERS
 from nncert_cli.cli.app import stderr, stdout
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_INPUT, EXIT_OK
 
@@ -30,7 +32,9 @@ OK_STATUS = {"certified", "holds"}
     help="What to run on each entry (a manifest entry may name its own).",
 )
 @click.option(
-    "--method", default=None, help="certify: alg1 (default), support, lemma1; attack: sign (default), pgd, best."
+    "--method",
+    default=None,
+    help=f"certify: {', '.join(CERTIFIERS)} (default alg1); attack: {', '.join(ATTACKS)} (default sign).",
 )
 @click.option("--w", "w", type=float, default=None, help="Attack level for every entry, in its spec's units.")
 @click.option(

@@ -26,7 +26,7 @@ from nncert_cli.errors import NNCertError
     type=click.Choice(list(METHODS)),
     default="alg1",
     show_default=True,
-    help="alg1: Algorithm 1 (box); support: support-function set; lemma1: Lipschitz baseline.",
+    help="; ".join(f"{name}: {method.summary}" for name, method in METHODS.items()) + ".",
 )
 @output_options
 @click.option(

@@ -6,12 +6,8 @@ from pathlib import Path
 
 from nncert_cli.errors import ArgumentError
 
-COLORS = {
-    "alg1": "tab:blue",
-    "support": "tab:cyan",
-    "tight": "tab:green",
-    "lemma1": "tab:red",
-    "lemma1-sampled": "tab:orange",
+# Certifiers take their colour from the registry; the attacks that break a limit have these.
+BREAKING_COLORS = {
     "attack": "black",
     "attack-sign": "dimgray",
     "montecarlo": "tab:brown",
@@ -58,7 +54,7 @@ def level_plot(
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     top = max((max(v) for _, v in curves.values() if v), default=1.0) * 1.15 or 1.0
     for name, (xs, ys) in curves.items():
-        color = COLORS.get(name.split(":")[0], None)
+        color = _colour(name.split(":")[0])
         style = "--" if name in unsafe else "-"
         (line,) = ax.plot(xs, ys, style, marker="o", ms=3, label=name, color=color)
         if name in unsafe:
@@ -72,3 +68,9 @@ def level_plot(
     ax.grid(alpha=0.3)
     ax.legend()
     save_figure(fig, path)
+
+
+def _colour(name: str) -> str | None:
+    from nncert_cli.certificates.methods import METHODS
+
+    return METHODS[name].colour if name in METHODS else BREAKING_COLORS.get(name)

@@ -9,10 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.certificates.methods import METHODS
-from nncert_cli.certificates.support import support_certificate
-from nncert_cli.certificates.tight import tight_certificate
 from nncert_cli.errors import ArgumentError
 from nncert_cli.levels.bisection import gap_summary, largest_certified
 from nncert_cli.levels.breaking import smallest_breaking_level
@@ -26,11 +23,6 @@ CERTIFY_METHODS = tuple(METHODS)
 # Breaking methods: the smallest level an attack (or random search) finds that breaks the limit.
 BREAKING_METHODS = {"attack": "best", "attack-sign": "sign", "montecarlo": "montecarlo"}
 ALL_METHODS = CERTIFY_METHODS + tuple(BREAKING_METHODS)
-TUNABLE = {
-    "alg1": lambda problem, setup, K: algorithm1(problem, K=K, setup=setup),
-    "support": lambda problem, setup, K: support_certificate(problem, K=K, setup=setup),
-    "tight": lambda problem, setup, K: tight_certificate(problem, K=K, setup=setup),
-}
 
 # progress(method, x_lim, w): called before each evaluation (a certification or an attack at
 # level w, spec units); w is None before a K search, whose evaluations are not reported one by one.
@@ -67,7 +59,7 @@ def level_sweep(
         for name in methods:
             if name in BREAKING_METHODS:
                 entry["methods"][name] = _breaking_entry(name, limited, x_lim, rel_tol, mc_steps, report)
-            elif tune and name in TUNABLE:
+            elif tune and METHODS[name].takes_k:
                 entry["methods"][name] = _tuned_entry(name, limited, setup, rel_tol, report, x_lim)
             else:
                 fn = METHODS[name]
@@ -84,7 +76,7 @@ def level_sweep(
 
 def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelProgress, x_lim: float) -> dict:
     """w* at the K found by the search, re-bisected to the requested tolerance."""
-    fn = TUNABLE[name]
+    fn = METHODS[name]
     report(f"{name} (K search)", x_lim, None)
     search = tune_k(lambda K, w: fn(spec.with_w(w).problem, setup, K), spec.plant, setup.K_d)
 

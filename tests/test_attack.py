@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from nncert_cli.attacks.candidates import evaluate
-from nncert_cli.attacks.loop_gradient import loop_gradient, policy_jacobians
+from nncert_cli.attacks.loop_gradient import loop_gradient
 from nncert_cli.attacks.montecarlo import montecarlo
 from nncert_cli.attacks.optimisers import objective
 from nncert_cli.attacks.search import (
@@ -32,6 +32,7 @@ from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.setup import prepare
 from nncert_cli.loop.simulate import closed_loop
 from nncert_cli.loop.transfer import spectral_radius
+from nncert_cli.policy.jacobians import policy_jacobians
 from nncert_cli.policy.network import Quantiser, make_policy
 from nncert_cli.spec.loader import default_spec_path, load_spec
 from nncert_cli.spec.targets import resolve_target

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nncert_cli.loop.simulate import ClosedLoop, Trajectory, _run
+from nncert_cli.policy.jacobians import policy_jacobians
 from nncert_cli.policy.network import Policy
 
 MAX_STATES = 32  # the powers of A_cl take (T+1) n^2 floats: 20 MB at n = 32, T = 2500
@@ -142,7 +143,6 @@ def _build(loop: ClosedLoop) -> AffinePiece | None:
         activations = [Activation("relu")] * len(hidden)
     if any(a.name not in _PWL for a in activations):
         return None
-    from nncert_cli.attacks.loop_gradient import policy_jacobians
 
     M = loop._np
     C, D_w, A, B, B_w = (M[k].T for k in ("C", "D_w", "A", "B", "B_w"))

@@ -342,7 +342,7 @@ def run_batch(
             todo.append(entry)
     sink = None
     if results is not None:
-        sink = open(results, "a+", encoding="utf-8")  # closed in the finally below
+        sink = open(results, "a+", encoding="utf-8")  # noqa: SIM115 (closed in the finally below)
         if sink.tell() > 0:  # an interruption may have cut the last line: start on a fresh one
             sink.seek(sink.tell() - 1)
             if sink.read(1) != "\n":

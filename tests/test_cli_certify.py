@@ -27,7 +27,7 @@ def certify_json(*args):
 
 def test_certify_json_has_the_documented_keys_and_agrees_with_the_library():
     code, doc = certify_json("--w", "0.5")
-    assert REQUIRED <= doc.keys()
+    assert doc.keys() >= REQUIRED
     assert doc["schema"] == "nncert/certify/v1"
     assert doc["status"] == "certified" and code == 0
     assert set(doc["bounds"]) == {"x", "y", "u"}

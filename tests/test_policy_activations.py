@@ -167,7 +167,7 @@ def test_crown_ibp_jacobian_bounds_contain_samples(names):
     bare = make_policy(list(policy.layers), activation=acts)
     for b in range(4):
         J = bare.jacobian(y[b])
-        assert np.all(J >= J_lo[b] - 1e-12) and np.all(J <= J_hi[b] + 1e-12)
+        assert np.all(J_lo[b] - 1e-12 <= J) and np.all(J_hi[b] + 1e-12 >= J)
 
 
 @pytest.mark.parametrize("names", MIXES, ids=lambda n: "-".join(n))

@@ -54,7 +54,7 @@ def test_jacobian_bounds_contain_sampled_jacobians(seed, depth, width):
     J_lo, J_hi = jacobian_bounds(policy.network, center, radius)
     for y in center + radius * rng.uniform(-1, 1, size=(50, 3)):
         J = policy.jacobian(y)
-        assert np.all(J >= J_lo[0] - 1e-9) and np.all(J <= J_hi[0] + 1e-9)
+        assert np.all(J_lo[0] - 1e-9 <= J) and np.all(J_hi[0] + 1e-9 >= J)
 
 
 @SETTINGS

@@ -57,7 +57,7 @@ def main() -> None:
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
     started = time.perf_counter()
-    for step in range(args.steps):
+    for _ in range(args.steps):
         # Half the batch near the equilibrium, where the certificate lives, half over the box.
         x = rng.uniform(-1, 1, (512, 3)) * BOX * np.where(rng.random((512, 1)) < 0.5, 0.1, 1.0)
         target = torch.from_numpy(x @ K.T)

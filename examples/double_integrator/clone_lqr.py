@@ -25,8 +25,10 @@ B = np.array([[0.5], [1.0]])
 Y_BOX = np.array([10.0, 6.0])  # position, velocity: beyond what the attacks of the spec reach
 
 
-def lqr_gain(Q=np.eye(2), R=np.eye(1)) -> np.ndarray:
-    """u = K x with K = -(R + B'PB)^-1 B'PA: the expert the network imitates."""
+def lqr_gain(Q: np.ndarray | None = None, R: np.ndarray | None = None) -> np.ndarray:
+    """u = K x with K = -(R + B'PB)^-1 B'PA: the expert the network imitates (Q = I, R = I by default)."""
+    Q = np.eye(2) if Q is None else Q
+    R = np.eye(1) if R is None else R
     P = scipy.linalg.solve_discrete_are(A, B, Q, R)
     return -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
 
@@ -52,7 +54,7 @@ def main() -> None:
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
     Kt = torch.tensor(K, dtype=torch.float32)
-    for step in range(args.steps):
+    for _ in range(args.steps):
         y = torch.tensor(rng.uniform(-1, 1, size=(512, 2)) * Y_BOX, dtype=torch.float32)
         loss = ((net(y) - y @ Kt.T) ** 2).mean()
         opt.zero_grad()

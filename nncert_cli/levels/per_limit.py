@@ -64,7 +64,7 @@ def level_sweep(
             else:
                 fn = METHODS[name]
 
-                def certify_at(w: float, fn=fn, name=name) -> Certificate:
+                def certify_at(w: float, fn=fn, name=name, x_lim=x_lim, limited=limited) -> Certificate:
                     report(name, x_lim, w)
                     return fn(limited.with_w(w).problem, setup)
 

@@ -186,7 +186,7 @@ def free_response(
     with np.errstate(over="ignore", invalid="ignore"):
         while True:
             target = max(2 * T, T_MIN)
-            while T < target:
+            while target > T:
                 terms, E, A_T, e_T = next(blocks)
                 abs_terms = np.abs(terms)
                 v_block = (np.abs(terms @ c) + abs_terms @ r).max(axis=0)

@@ -380,7 +380,7 @@ def _loop_response(plant: Plant, K: Matrix) -> LoopResponse:
             if 2 * T > T_MAX:
                 raise TailBoundError(f"rho(|A_cl^T|) >= 1 up to T = {T}")
         target = max(2 * T, T_MIN)
-        while T < target:  # one block: A^(T+j) B_all for j < BLOCK, two matrix products
+        while target > T:  # one block: A^(T+j) B_all for j < BLOCK, two matrix products
             absX = np.abs(X)
             S_A += np.abs(powers_flat @ X).reshape(BLOCK, n, n_in).sum(axis=0)
             if n_gen:

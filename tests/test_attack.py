@@ -1,7 +1,7 @@
 """Attacks: hand-computed sign attacks, tightness against Algorithm 1 on a linear policy, the
 gradient (adjoint = autograd = finite differences), pgd/best never weaker than sign and
-stronger where the network saturates, the breaking-level search, the consistency test of the
-issue (no attack leaves a certified box), and the CLI."""
+stronger where the network saturates, the breaking-level search, the consistency test (no
+attack leaves a certified box), and the CLI."""
 
 from __future__ import annotations
 

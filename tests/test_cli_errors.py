@@ -1,4 +1,4 @@
-"""CLI error paths and exit codes of `nncert certify` (issue 7, items 3, 5 and 6).
+"""CLI error paths and exit codes of `nncert certify`.
 
 Exit codes (nncert_cli/cli/main.py): 0 certified, 1 not certified or inconclusive, 2 bad input
 (one line on stderr), 3 internal error (one line). With --json, stdout is one strict JSON

@@ -1,4 +1,4 @@
-"""Where output goes and how it reads (issue 11): tables on stdout, one JSON document with
+"""Where output goes and how it reads: tables on stdout, one JSON document with
 --json, the same document in -o FILE, nothing on stderr off a terminal; numbers printed with the
 digits that decide a verdict; one message for a bad --xlim everywhere; hidden old spellings."""
 

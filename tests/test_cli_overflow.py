@@ -1,4 +1,4 @@
-"""Overflow on valid input (issue 11): a stable plant with entries of 1e200, and a policy with
+"""Overflow on valid input: a stable plant with entries of 1e200, and a policy with
 weights of 1e200. Each is `inconclusive` with a reason (or exit 2 where nothing can be built on
 it, as the sign attack on an infinite K), never exit 3, and never a numpy warning."""
 

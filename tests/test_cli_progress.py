@@ -1,4 +1,4 @@
-"""Progress (issue 11): every long run reports what it does now (attack stages, each bisection
+"""Progress: every long run reports what it does now (attack stages, each bisection
 evaluation) on stderr when that is a terminal, and nothing anywhere when it is not."""
 
 from __future__ import annotations

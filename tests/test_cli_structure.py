@@ -1,4 +1,4 @@
-"""Structure (issue 16): no import cycle in the package (counting the imports a module runs while
+"""Structure: no import cycle in the package (counting the imports a module runs while
 it is imported: main.py once imported the commands inside `register()`, called at its end, and
 they imported main back), and the numeric core never imports the CLI's tools. On the tree before
 the fix the finder reports ['nncert_cli.cli.main', 'nncert_cli.cli.attack_cmd', 'nncert_cli.cli.main']."""

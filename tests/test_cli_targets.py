@@ -1,5 +1,5 @@
 """One target grammar (spec `watch:` and --target), attacks and Monte Carlo over every limited
-component by default, and the error taxonomy (issue 11 and 16)."""
+component by default, and the error taxonomy."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Hypothesis fuzz of the spec and policy loaders (issue 7, item 3).
+"""Hypothesis fuzz of the spec and policy loaders.
 
 Whatever the input (random YAML-like structures, one-edit mutations of a valid spec, random
 text, random state dicts), loading either succeeds or raises NNCertError (SpecError /

@@ -53,7 +53,7 @@ def test_every_shipped_spec_certifies_soundly_at_its_level(path):
         if cert.certified:
             break
     else:
-        pytest.skip(f"{path.name}: no method certifies it at its own level ({cert.reason})")
+        pytest.fail(f"{path.name}: no method certifies it at its own level any more ({cert.reason})")
     signal, index = spec.watch
     bound = getattr(cert, f"{signal}_bar")[index]
     for how in ("sign", "best"):

@@ -1,4 +1,4 @@
-"""Hostile inputs (issue 7, items 3 and 4): malformed specs and policy files.
+"""Hostile inputs: malformed specs and policy files.
 
 Most cases are one mutation of the valid case from conftest.make_case, run through
 `nncert certify` (with and without --json). Each must give exit code 2, a one-line message on

@@ -214,7 +214,7 @@ def test_eval_allowance_is_far_above_the_observed_error():
             assert rel.max() < EVAL_REL / 16
 
 
-# ------------------------------------------------------------- the Tanh state dict of the issue
+# ------------------------------------- a Tanh state dict, once misread as ReLU
 def tanh_state_dict(seed: int = 0, carry: float = 50.0):
     """Sequential(Linear(4, 32), Tanh, Linear(32, 1)) stabilising the cart-pole: its first neuron
     carries K y as carry * tanh(K y / carry) (near-linear for |K y| << carry), the others are
@@ -247,7 +247,7 @@ def test_tanh_state_dict_with_activation_is_the_torch_network_and_certifies_soun
         ref = net(torch.tensor(y)).numpy()
     np.testing.assert_allclose(spec.policy(y), ref, rtol=1e-12, atol=1e-14)
     relu = load_spec(write_case(tmp_path / "r", spec={"policy": {"activation": "relu"}}, state_dict=net.state_dict()))
-    assert np.abs(relu.policy(y) - ref).max() > 1e-3  # the misreading the issue found is not harmless
+    assert np.abs(relu.policy(y) - ref).max() > 1e-3  # reading it as ReLU would not be harmless
     problem = spec.problem
     for method in (algorithm1, support_certificate, lemma1):
         cert = method(problem)

@@ -26,7 +26,7 @@ from nncert_cli.attacks.search import T_DEFAULT, AttackSettings
 from nncert_cli.attacks.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
 from nncert_cli.certificates.methods import METHODS
 from nncert_cli.errors import ArgumentError, PolicyError
-from nncert_cli.levels.per_limit import LevelProgress, level_sweep
+from nncert_cli.levels.per_limit import MC_STEPS, LevelProgress, level_sweep
 from nncert_cli.loop.problem import Certificate
 from nncert_cli.loop.setup import prepare
 from nncert_cli.loop.simulate import closed_loop
@@ -316,7 +316,7 @@ def bisect(
     methods: Sequence[str] | str = ("alg1", "lemma1"),
     tol: float = 1e-3,
     tune_k: bool = False,
-    mc_steps: int = 200_000,
+    mc_steps: int = MC_STEPS,
     policy=None,
     progress: LevelProgress | None = None,
 ) -> BisectResult:

@@ -22,9 +22,8 @@ from nncert_cli.attacks.affine_piece import simulate_search
 from nncert_cli.loop.plant import Plant
 from nncert_cli.loop.simulate import ClosedLoop, Trajectory, simulate
 from nncert_cli.loop.transfer import closed_loop_matrix
+from nncert_cli.spec.targets import Target
 from nncert_cli.types import Matrix, Vector
-
-Target = tuple[str, int]  # (signal, index), like Spec.watch: ('x', 2) is the pole angle
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,9 @@ from nncert_cli.attacks.affine_piece import AffinePiece, base_piece
 from nncert_cli.errors import ArgumentError
 from nncert_cli.loop.simulate import ClosedLoop, Trajectory, simulate_torch
 from nncert_cli.policy.jacobians import policy_jacobians
+from nncert_cli.spec.targets import Target
 
 GRADIENTS = ("auto", "adjoint", "torch")
-Target = tuple[str, int]  # (signal, index): ('x', 2) is the third state
 
 
 class LoopGradient(NamedTuple):

@@ -11,7 +11,7 @@ from nncert_cli import api
 from nncert_cli.certificates.methods import parse_methods
 from nncert_cli.cli.app import LimitsType, Stopwatch, emit, output_options, resolve_spec, spec_argument, status, stdout
 from nncert_cli.cli.render import fmt, fmt_against
-from nncert_cli.levels.per_limit import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
+from nncert_cli.levels.per_limit import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS, MC_STEPS
 
 
 class MethodsType(click.ParamType):
@@ -55,7 +55,7 @@ class MethodsType(click.ParamType):
 @click.option(
     "--mc-steps",
     type=click.IntRange(min=1),
-    default=200_000,
+    default=MC_STEPS,
     show_default=True,
     help="Monte Carlo steps per level tried (method montecarlo).",
 )

@@ -23,6 +23,7 @@ CERTIFY_METHODS = tuple(METHODS)
 # Breaking methods: the smallest level an attack (or random search) finds that breaks the limit.
 BREAKING_METHODS = {"attack": "best", "attack-sign": "sign", "montecarlo": "montecarlo"}
 ALL_METHODS = CERTIFY_METHODS + tuple(BREAKING_METHODS)
+MC_STEPS = 200_000  # Monte Carlo steps per level tried, when random attacks look for a breaking level
 
 # progress(method, x_lim, w): called before each evaluation (a certification or an attack at
 # level w, spec units); w is None before a K search, whose evaluations are not reported one by one.
@@ -36,7 +37,7 @@ def level_sweep(
     *,
     rel_tol: float = 1e-3,
     tune: bool = False,
-    mc_steps: int = 200_000,
+    mc_steps: int = MC_STEPS,
     progress: LevelProgress | None = None,
 ) -> list[dict]:
     """One entry per limit (spec units): {"x_lim", "methods": {name: entry}, + the gap summary}."""

@@ -31,10 +31,10 @@ from nncert_cli.loop.plant import Plant
 from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.simulators import load_step
 from nncert_cli.policy.network import Policy
+from nncert_cli.spec.targets import SIGNALS
 from nncert_cli.types import Matrix, Vector
 
 PLANTS = ("linear", "nonlinear")
-SIGNALS = ("x", "y", "u")
 
 # x_next = step(x (N, n), u (N, m), w (N, q)); must accept numpy arrays (simulate) and, for
 # gradient attacks, float64 torch tensors (simulate_torch).

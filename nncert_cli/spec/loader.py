@@ -30,12 +30,11 @@ from nncert_cli.policy.readers.contents import PolicyFile, check_chain
 from nncert_cli.policy.readers.files import read_policy
 from nncert_cli.policy.readers.vecnormalize import VecNormalize, in_front, read_vec_normalize
 from nncert_cli.spec.matrices import discretise, read_matrix
-from nncert_cli.spec.targets import label, parse_target, signal_sizes
+from nncert_cli.spec.targets import SIGNALS, label, parse_target, signal_sizes
 from nncert_cli.spec.units import Unit, parse_unit
 from nncert_cli.types import Vector
 
 SCHEMA = 1
-SIGNALS = ("x", "y", "u")
 # The top-level keys, in the order of docs/spec.md (a written spec follows it).
 TOP_KEYS = (
     "nncert",

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import pickle
 import subprocess
 import sys
 import zipfile
@@ -99,7 +100,7 @@ def test_big_endian_files_read_as_torch_reads_them():
 def test_unknown_globals_become_inert_placeholders():
     checkpoint = {"state_dict": relu_policy(), "hyper_parameters": HyperParameters(lr=0.1)}
     raw = _saved(checkpoint)
-    with pytest.raises(Exception):  # torch's own safe loader refuses the whole file
+    with pytest.raises(pickle.UnpicklingError):  # torch's own safe loader refuses the whole file
         torch.load(io.BytesIO(raw), weights_only=True)
     whole = read_torch_zip(Path("t.pt"), raw)
     assert isinstance(whole["hyper_parameters"], Foreign) and not clean(whole)
@@ -189,14 +190,14 @@ def test_the_suggested_key_is_the_one_that_works(tmp_path):
         ("model.fc9", "has no entry 'fc9' in 'model'"),
         ("epoch.x", "entry 'epoch' is a int, not a dict"),
         ("epoch", "expected a state dict (a mapping of names to tensors), got int"),
-        ("optimizer", "entry 'state' is a dict"),
+        ("optimizer", "a checkpoint, not a state dict: it holds 'state' (dict), 'param_groups' (list)"),
     ],
 )
 def test_a_key_that_is_wrong_is_refused_by_name(key, expect):
     checkpoint, _ = _checkpoints()["training loop"]
     with pytest.raises(PolicyError) as err:
         _torch_load(Path("c.pt"), _saved(checkpoint), key)
-    assert expect in str(err.value) or (key == "optimizer" and "a checkpoint, not a state dict" in str(err.value))
+    assert expect in str(err.value), str(err.value)
 
 
 def _imports_torch(spec: Path) -> tuple[int, bool, str]:
@@ -212,16 +213,21 @@ def _imports_torch(spec: Path) -> tuple[int, bool, str]:
     return int(last[2] or 0), last[1] == "True", proc.stdout
 
 
+def test_certify_of_a_state_dict_does_not_import_torch(tmp_path):
+    code, imported, out = _imports_torch(write_case(tmp_path, name="plain"))
+    assert code == 0 and json.loads(out)["status"] == "certified"
+    assert not imported
+
+
 @pytest.mark.slow
-def test_certify_of_a_state_dict_or_checkpoint_does_not_import_torch(tmp_path):
+def test_certify_of_a_checkpoint_does_not_import_torch_and_the_check_can_see_it(tmp_path):
     checkpoint, key = _checkpoints()["lightning"]
-    plain = write_case(tmp_path, name="plain")
     picked = write_case(tmp_path, name="ckpt", state_dict=checkpoint, spec={"policy": {"key": key}})
-    for spec in (plain, picked):
-        code, imported, out = _imports_torch(spec)
-        assert code == 0 and json.loads(out)["status"] == "certified"
-        assert not imported, spec.name
+    code, imported, out = _imports_torch(picked)
+    assert code == 0 and json.loads(out)["status"] == "certified"
+    assert not imported
     # The control: a legacy (non-zip) torch file needs torch, and the check sees it.
+    plain = write_case(tmp_path, name="plain")
     torch.save(relu_policy(), tmp_path / "plain_policy.pt", _use_new_zipfile_serialization=False)
     code, imported, _ = _imports_torch(plain)
     assert code == 0 and imported

@@ -334,3 +334,61 @@ def test_a_files_mean_with_the_specs_input_map_certifies(tmp_path, cli):
     policy = {"file": "net.onnx", "activation": None, "input": {"scale": [1.0, 1.0, 1.0, 1.0]}}
     out = _certify_json(cli, tmp_path, "scaled", policy)
     assert json.loads(out)["status"] == "certified"
+
+
+def _gemm_graph(path: Path, variant: str) -> Path:
+    """The first layer as Gemm with the data as a column: A' = y^T from an n x 1 value with
+    transA, or W y with the data as Gemm's second input (its bias broadcast down the column)."""
+    if variant == "transA":
+        nodes = [
+            helper.make_node("Transpose", ["y"], ["col"], perm=[1, 0]),  # 1 x 4 -> 4 x 1
+            helper.make_node("Gemm", ["col", "W1t", "b1"], ["z"], transA=1, alpha=0.5, beta=2.0),
+        ]
+        inits = [_init("W1t", 2.0 * W1.T), _init("b1", B1 / 2.0)]  # exact halvings: the same layer
+    else:
+        nodes = [
+            helper.make_node("Reshape", ["y", "col_shape"], ["col"]),  # 4 x 1
+            helper.make_node("Gemm", ["W1", "col", "b1"], ["zc"]),  # W1 (8 x 4) @ y (4 x 1) + b1 (8 x 1)
+            helper.make_node("Flatten", ["zc"], ["z"], axis=0),  # 1 x 8
+        ]
+        inits = [_init("col_shape", [P, 1], np.int64), _init("W1", W1), _init("b1", B1.reshape(H, 1))]
+    nodes += [
+        helper.make_node("Relu", ["z"], ["h"]),
+        helper.make_node("Gemm", ["h", "W2", "b2"], ["u"], transB=1),
+    ]
+    return _save(path, nodes, [*inits, _init("W2", W2), _init("b2", B2)], [1, P])
+
+
+@pytest.mark.parametrize("variant", ["transA", "data as B"])
+def test_gemm_with_the_data_as_a_column(variant, tmp_path, cli):
+    path = _gemm_graph(tmp_path / "net.onnx", variant)
+    _check_against_reference(path)
+    onnx_out = _certify_json(cli, tmp_path, "onnx", {"file": "net.onnx", "activation": None})
+    if variant == "data as B":  # exact: the same layers as the state dict
+        assert onnx_out == _certify_json(cli, tmp_path, "sd", {}, state_dict=OrderedDict(SD))
+    assert json.loads(onnx_out)["status"] == "certified"
+
+
+_OPENED: list[str] | None = None
+
+
+def _audit(event: str, args) -> None:
+    if event == "open" and _OPENED is not None and isinstance(args[0], (str, Path)):
+        _OPENED.append(str(Path(args[0]).resolve()))
+
+
+def test_reading_external_data_opens_the_model_and_its_side_file_only(tmp_path):
+    global _OPENED
+    import sys
+
+    path = external_data(tmp_path / "net.onnx")
+    (tmp_path / "other.data").write_bytes(b"\0" * 64)  # a file it must not touch
+    sys.addaudithook(_audit)  # records what the process opens while _OPENED is a list
+    _OPENED = []
+    try:
+        read_policy(path, n_in=P, n_out=M)
+        opened = set(_OPENED)
+    finally:
+        _OPENED = None
+    inside = {p for p in opened if p.startswith(str(tmp_path.resolve()))}
+    assert inside == {str(path.resolve()), str((tmp_path / "net.onnx.data").resolve())}, opened

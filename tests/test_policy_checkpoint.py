@@ -231,3 +231,30 @@ def test_certify_of_a_checkpoint_does_not_import_torch_and_the_check_can_see_it(
     torch.save(relu_policy(), tmp_path / "plain_policy.pt", _use_new_zipfile_serialization=False)
     code, imported, _ = _imports_torch(plain)
     assert code == 0 and imported
+
+
+class _Payload:
+    """Unpickling this runs `func(*args)`: the classic pickle code-execution payload."""
+
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+def test_a_payload_beside_the_picked_state_dict_never_runs(tmp_path, cli):
+    import os
+
+    marker = tmp_path / "MARKER"
+    checkpoint = {"model": relu_policy(), "evil": _Payload(os.system, f"touch {marker}")}
+    spec = write_case(tmp_path, state_dict=checkpoint, spec={"policy": {"key": "model"}})
+    result = cli("certify", spec, "--json")  # the state dict is read; the payload is a stand-in
+    assert result.exit_code == 0, result.stderr
+    assert not marker.exists()
+    spec = write_case(tmp_path, name="whole", state_dict=checkpoint, spec={"policy": {"key": "evil"}})
+    result = cli("certify", spec, "--json")  # picked: torch's safe loader is asked, and refuses
+    assert result.exit_code == 2 and "refused to load: the file asks to import" in result.stderr
+    assert not marker.exists()
+    pickle.loads(pickle.dumps(checkpoint["evil"]))  # the control: the payload is real
+    assert marker.exists()

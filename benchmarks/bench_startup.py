@@ -3,9 +3,9 @@
     python benchmarks/bench_startup.py [--repeat 7] [--tree OLD --tree NEW]
 
 Targets (issue 15): `nncert --help` under 0.3 s; `certify` of a safetensors policy under 0.6 s;
-torch imported only to read .pt/.zip policies or to run torch; scipy.optimize only by the K
-search. Rows: `--help`, `certify` of the shipped cart-pole (a .pt policy: torch is needed to read
-it), the same certificate with the policy's weights in a .safetensors file (no torch), and the
+torch imported only to run torch (a .pt policy is read from its zip without it); scipy.optimize
+only by the K search. Rows: `--help`, `certify` of the shipped cart-pole (a .pt policy), the same
+certificate with the policy's weights in a .safetensors file (no torch), and the
 import of the CLI with which heavy modules it loaded. A row a tree cannot run (no safetensors
 reader) reads nan.
 """

@@ -473,6 +473,12 @@ checkpoint_case("policy.key missing", "weights", "policy.key: case_policy.pt has
 checkpoint_case("policy.key below a number", "epoch.model", "policy.key: case_policy.pt's entry 'epoch' is a int")
 checkpoint_case("policy.key of a number", "epoch", "expected a state dict", "got int")
 checkpoint_case("policy.key of a list", "steps", "got list", checkpoint={"steps": [relu_policy()], "epoch": 3})
+checkpoint_case(
+    "checkpoint keys with control characters",
+    "absent",
+    "has no entry 'absent' (its keys: 'bad\\nkey', epoch)",
+    checkpoint={"bad\nkey": relu_policy(), "epoch": 3},
+)
 spec_case("policy.key empty", {"policy": {"key": ""}}, "policy.key: expected the name of a checkpoint entry")
 spec_case("policy.key with an empty part", {"policy": {"key": "a..b"}}, "policy.key: expected the name")
 spec_case("policy.key a number", {"policy": {"key": 3}}, "policy.key: expected the name of a checkpoint entry")

@@ -9,7 +9,7 @@
       (running statistics) beside a Linear in an nn.Sequential is folded into it (_fold_groups,
       policy/folds.py), its eps from the spec (a state dict does not record it).
   training checkpoint ({'model': state dict, 'epoch': 3, ...}): the entry `key` (policy.key,
-      see select); without it, refused with its entries listed and the key to add.
+      see checkpoint_entry); without it, refused with its entries listed and the key to add.
   .safetensors (read here from its header and raw bytes, no torch needed; F64, F32, F16, BF16):
       the same tensors; the file does not record their order, so it comes from Sequential
       indices or, for other names, from the one order in which the shapes chain.
@@ -130,7 +130,7 @@ def _torch_load(path: Path, raw: bytes, key: str | None = None) -> dict[str, np.
     obj = NEEDS_TORCH
     if whole is not NEEDS_TORCH:
         try:
-            obj = select(whole, key, path)
+            obj = checkpoint_entry(whole, key, path)
         except PolicyError:
             if clean(whole):
                 raise
@@ -139,7 +139,7 @@ def _torch_load(path: Path, raw: bytes, key: str | None = None) -> dict[str, np.
         if not clean(obj):  # something only torch can tell: it accepts or refuses the whole file
             obj = NEEDS_TORCH
     if obj is NEEDS_TORCH:
-        obj = select(_torch_object(path, raw), key, path)
+        obj = checkpoint_entry(_torch_object(path, raw), key, path)
     return _tensors(obj, path)
 
 
@@ -185,7 +185,7 @@ def _kind(value) -> str:
     return "Tensor" if _is_tensor(value) else type(value).__name__
 
 
-def select(obj, key: str | None, path: Path):
+def checkpoint_entry(obj, key: str | None, path: Path):
     """The entry `key` of a checkpoint (policy.key): dotted for nested dicts ('model',
     'agent.actor'), a key with dots in it read whole where it exists. A last part that is no
     key but a prefix of the chosen dict's keys ('state_dict.actor' for 'actor.0.weight', ...)
@@ -214,8 +214,13 @@ def select(obj, key: str | None, path: Path):
     return node
 
 
+def _name(key) -> str:
+    """A checkpoint key for a one-line message: as written when printable, else its repr."""
+    return key if isinstance(key, str) and key.isprintable() else repr(key)[:60]
+
+
 def _keys(d: dict, limit: int = 8) -> str:
-    names = [repr(k) if not isinstance(k, str) else k for k in d]
+    names = [_name(k) for k in d]
     return ", ".join(names[:limit]) + (f", ... ({len(names) - limit} more)" if len(names) > limit else "")
 
 
@@ -235,7 +240,7 @@ def _state_dicts(obj, at: str = "", depth: int = 0) -> list[str]:
 def _refuse_checkpoint(obj: dict, path: Path) -> None:
     """A training checkpoint ({'model': state dict, 'epoch': 3, ...}): name what it holds and the
     policy.key that picks its state dict."""
-    found = _state_dicts(obj)
+    found = [k for k in _state_dicts(obj) if k.isprintable()]
     hint = (
         f"; pick the state dict with `key: {found[0]}` under `policy:`"
         if found

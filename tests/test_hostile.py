@@ -510,17 +510,74 @@ def _rezipped(change: Callable[[str, bytes], bytes | None]) -> Callable[[Path], 
 policy_case(
     "torch storage shorter than its record",
     _rezipped(lambda name, data: data[:16] if name.endswith("/data/0") else data),
-    "torch storage data/0 holds 16 bytes, its record says 32 DoubleStorage elements (256 bytes)",
+    "torch storage data/'0' holds 16 bytes, its record says 32 DoubleStorage elements (256 bytes)",
 )
 policy_case(
     "torch storage longer than its record",
     _rezipped(lambda name, data: data + bytes(8) if name.endswith("/data/1") else data),
-    "torch storage data/1 holds 72 bytes",
+    "torch storage data/'1' holds 72 bytes",
 )
 policy_case(
     "torch storage missing",
     _rezipped(lambda name, data: None if name.endswith("/data/2") else data),
-    "torch file without the storage data/2 that its pickle names",
+    "torch file without the storage data/'2' that its pickle names",
+)
+
+
+class _StorageRecord:
+    """A storage as torch.save's pickle names it: ('storage', torch.FloatStorage, key, 'cpu', numel)."""
+
+    def __init__(self, key: str, numel: int):
+        self.key, self.numel = key, numel
+
+
+class _TensorRecord:
+    """A tensor as torch.save pickles it (torch._utils._rebuild_tensor_v2 of a storage), its size
+    and stride whatever the test says."""
+
+    def __init__(self, storage: _StorageRecord, size: tuple, stride: tuple):
+        self.storage, self.size, self.stride = storage, size, stride
+
+    def __reduce__(self):
+        return torch._utils._rebuild_tensor_v2, (self.storage, 0, self.size, self.stride, False, OrderedDict())
+
+
+def _hand_saved(tensors: dict[str, _TensorRecord]) -> Callable[[Path], None]:
+    """A torch zip written by hand around `tensors` (float32 storages of zeros)."""
+
+    class _Pickler(pickle.Pickler):
+        def persistent_id(self, obj):
+            if isinstance(obj, _StorageRecord):
+                return ("storage", torch.FloatStorage, obj.key, "cpu", obj.numel)
+            return None
+
+    def write(path: Path) -> None:
+        buf = io.BytesIO()
+        _Pickler(buf, protocol=2).dump(OrderedDict(tensors))
+        with zipfile.ZipFile(path, "w") as zf:
+            zf.writestr("archive/data.pkl", buf.getvalue())
+            zf.writestr("archive/byteorder", "little")
+            for record in {t.storage.key: t.storage for t in tensors.values()}.values():
+                zf.writestr(f"archive/data/{record.key}", bytes(4 * record.numel))
+
+    return write
+
+
+_S16 = _StorageRecord("0", 16)
+policy_case(
+    "torch tensor larger than its storage",
+    _hand_saved({"0.weight": _TensorRecord(_S16, (8, 4), (4, 1))}),
+    "a tensor of size [8, 4] reaches element 31 of a storage of 16",
+)
+policy_case(
+    "torch tensor of stride 0 claiming 2^40 elements",
+    _hand_saved({"0.weight": _TensorRecord(_S16, (2**20, 2**20), (0, 0))}),
+    "the torch file's tensors claim over 67108864 elements",
+)
+policy_case(
+    "torch tensor with a negative stride",
+    _hand_saved({"0.weight": _TensorRecord(_S16, (4, 4), (-1, 1))}),
+    "not a readable torch file",
 )
 policy_case(
     "torch file with an unknown byte order",
@@ -1085,3 +1142,17 @@ def test_yaml_python_tag_does_not_run(cli, tmp_path, monkeypatch):
     )
     _check_refused(cli, tmp_path, monkeypatch, [str(spec)], ("malformed YAML",), as_json=True)
     assert not marker.exists()
+
+
+def test_hand_saved_torch_files_are_real_ones(tmp_path):
+    """The control for the hand-written torch zips above: with honest sizes torch.load reads one,
+    and so does nncert, to the same arrays (so the refusals above are of the lies alone)."""
+    from nncert_cli.policy.readers.torch_zip import read_torch_zip
+
+    path = tmp_path / "hand.pt"
+    _hand_saved({"w": _TensorRecord(_S16, (4, 4), (1, 4)), "v": _TensorRecord(_S16, (3,), (5,))})(path)
+    theirs = torch.load(path, weights_only=True)
+    mine = read_torch_zip(path, path.read_bytes())
+    assert set(theirs) == set(mine) == {"w", "v"}
+    for key in theirs:
+        assert theirs[key].shape == mine[key].shape and np.array_equal(theirs[key].double().numpy(), mine[key])

@@ -22,6 +22,7 @@ float64 are exact; integer tensors, such as a BatchNorm's num_batches_tracked, a
 from __future__ import annotations
 
 import io
+import math
 import pickle
 import zipfile
 from collections import OrderedDict
@@ -33,6 +34,7 @@ from nncert_cli.errors import PolicyError
 
 MAX_PICKLE = 64 * 2**20  # bytes of data.pkl: a policy checkpoint's is kilobytes
 MAX_STORAGES = 512 * 2**20  # bytes of all storages together
+MAX_ELEMENTS = 2**26  # elements of all tensors together (a view may repeat a storage's elements)
 NEEDS_TORCH = object()  # read_torch_zip's answer when the file needs torch.load to be read
 
 # torch's legacy storage types: the element type of the raw bytes (torch.serialization writes
@@ -98,15 +100,15 @@ class _Storage:
 
 
 class _Unpickler(pickle.Unpickler):
-    def __init__(self, data: bytes, storages):
+    def __init__(self, path: Path, data: bytes, storages):
         super().__init__(io.BytesIO(data))
-        self._storages = storages
+        self._path, self._storages, self._elements = path, storages, 0
 
     def find_class(self, module: str, name: str):
         if (module, name) == ("collections", "OrderedDict"):
             return OrderedDict
         if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
-            return _rebuild_tensor_v2
+            return self._rebuild_tensor_v2
         if (module, name) == ("torch._utils", "_rebuild_parameter"):
             return _rebuild_parameter
         if module == "torch" and name in _STORAGE_DTYPES:
@@ -123,30 +125,35 @@ class _Unpickler(pickle.Unpickler):
             raise _Unreadable("a malformed storage record")
         return self._storages(key, kind.name, numel)
 
+    def _rebuild_tensor_v2(self, storage, offset, size, stride, requires_grad=False, hooks=None, metadata=None):
+        """The tensor torch would rebuild, as a float64 array (a Foreign one for anything unusual)."""
+        if not isinstance(storage, _Storage) or hooks or metadata:
+            return foreign("torch._utils._rebuild_tensor_v2")()
+        ints = (offset, *size, *stride) if isinstance(size, tuple) and isinstance(stride, tuple) else None
+        if ints is None or not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
+            return foreign("torch._utils._rebuild_tensor_v2")()
+        values = storage.values
+        if len(size) != len(stride) or offset < 0 or any(d < 0 for d in size) or any(s < 0 for s in stride):
+            raise _Unreadable("a tensor with a malformed size or stride")
+        count = math.prod(size)
+        self._elements += count
+        if self._elements > MAX_ELEMENTS:  # a stride of 0 makes a large tensor of a small storage
+            raise PolicyError(f"{self._path}: the torch file's tensors claim over {MAX_ELEMENTS} elements")
+        if count == 0:
+            return np.zeros(size, dtype=np.float64)
+        last = offset + sum((d - 1) * s for d, s in zip(size, stride))
+        if last >= values.size:
+            raise PolicyError(
+                f"{self._path}: a tensor of size {list(size)} reaches element {last} of a storage of {values.size}"
+            )
+        view = np.lib.stride_tricks.as_strided(
+            values[offset:], shape=size, strides=[s * values.itemsize for s in stride], writeable=False
+        )
+        return _as_float64(view)
+
 
 class _Unreadable(Exception):
     """The pickle is not what torch.save writes: torch.load is asked instead."""
-
-
-def _rebuild_tensor_v2(storage, offset, size, stride, requires_grad=False, hooks=None, metadata=None):
-    """The tensor torch would rebuild, as a float64 array (a Foreign one for anything unusual)."""
-    if not isinstance(storage, _Storage) or hooks or metadata:
-        return foreign("torch._utils._rebuild_tensor_v2")()
-    ints = (offset, *size, *stride) if isinstance(size, tuple) and isinstance(stride, tuple) else None
-    if ints is None or not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
-        return foreign("torch._utils._rebuild_tensor_v2")()
-    values = storage.values
-    if len(size) != len(stride) or offset < 0 or any(d < 0 for d in size) or any(s < 0 for s in stride):
-        raise _Unreadable("a tensor with a malformed size or stride")
-    if 0 in size:
-        return np.zeros(size, dtype=np.float64)
-    last = offset + sum((d - 1) * s for d, s in zip(size, stride))
-    if last >= values.size:
-        raise _Unreadable(f"a tensor reaching element {last} of a storage of {values.size}")
-    view = np.lib.stride_tricks.as_strided(
-        values[offset:], shape=size, strides=[s * values.itemsize for s in stride], writeable=False
-    )
-    return _as_float64(view)
 
 
 def _rebuild_parameter(data, requires_grad=False, hooks=None):
@@ -182,7 +189,10 @@ def read_torch_zip(path: Path, raw: bytes):
         if pickles[0].file_size > MAX_PICKLE:
             raise PolicyError(f"{path}: its data.pkl claims {pickles[0].file_size} bytes, more than a policy has")
         order = by_name.get(root + "byteorder")
-        byteorder = zf.read(order).decode("ascii", "replace") if order is not None and order.file_size < 16 else None
+        try:
+            byteorder = zf.read(order).decode("ascii", "replace") if order and order.file_size < 16 else None
+        except Exception:  # a corrupt member (CRC, zlib): torch says what is wrong
+            return NEEDS_TORCH
         if byteorder not in (None, "little", "big"):
             raise PolicyError(f"{path}: torch file with an unknown byte order {byteorder!r:.20}")
         endian = ">" if byteorder == "big" else "<"
@@ -194,13 +204,13 @@ def read_torch_zip(path: Path, raw: bytes):
                 return read[key]
             info = by_name.get(f"{root}data/{key}")
             if info is None:
-                raise PolicyError(f"{path}: torch file without the storage data/{key:.40} that its pickle names")
+                raise PolicyError(f"{path}: torch file without the storage data/{key!r:.40} that its pickle names")
             code = _STORAGE_DTYPES[kind]
             dtype = np.dtype("u2" if code == "bf16" else code).newbyteorder(endian)
             need = numel * dtype.itemsize
             if info.file_size != need:
                 raise PolicyError(
-                    f"{path}: torch storage data/{key:.40} holds {info.file_size} bytes, "
+                    f"{path}: torch storage data/{key!r:.40} holds {info.file_size} bytes, "
                     f"its record says {numel} {kind} elements ({need} bytes)"
                 )
             total[0] += need
@@ -208,13 +218,13 @@ def read_torch_zip(path: Path, raw: bytes):
                 raise PolicyError(f"{path}: the torch file's tensors exceed {MAX_STORAGES} bytes, more than a policy")
             data = zf.read(info)
             if len(data) != need:  # a zip entry whose header lies about its size
-                raise PolicyError(f"{path}: torch storage data/{key:.40} holds {len(data)} bytes, not {need}")
+                raise PolicyError(f"{path}: torch storage data/{key!r:.40} holds {len(data)} bytes, not {need}")
             read[key] = _Storage(np.frombuffer(data, dtype=dtype))
             return read[key]
 
         try:
             text = zf.read(pickles[0])
-            return _Unpickler(text, storage).load()
+            return _Unpickler(path, text, storage).load()
         except PolicyError:
             raise
         except (_Unreadable, pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError):

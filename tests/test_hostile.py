@@ -557,6 +557,7 @@ def _hand_saved(tensors: dict[str, _TensorRecord]) -> Callable[[Path], None]:
         with zipfile.ZipFile(path, "w") as zf:
             zf.writestr("archive/data.pkl", buf.getvalue())
             zf.writestr("archive/byteorder", "little")
+            zf.writestr("archive/version", "3\n")
             for record in {t.storage.key: t.storage for t in tensors.values()}.values():
                 zf.writestr(f"archive/data/{record.key}", bytes(4 * record.numel))
 

@@ -392,3 +392,81 @@ def test_reading_external_data_opens_the_model_and_its_side_file_only(tmp_path):
         _OPENED = None
     inside = {p for p in opened if p.startswith(str(tmp_path.resolve()))}
     assert inside == {str(path.resolve()), str((tmp_path / "net.onnx.data").resolve())}, opened
+
+
+def _shape_chain(rng) -> bytes:
+    """A random input layout, then random Unsqueeze / Squeeze / Transpose / Flatten / Reshape and
+    broadcast Mul / Add nodes that move the vector between shapes, then Reshape [1, -1] and a
+    Gemm. The reference evaluator runs it at batch size 1."""
+    layout = [[P], ["N", P], [1, 1, 1, P], ["N", P, 1, 1], [1, P, 1]][int(rng.integers(5))]
+    dims = [1 if d == "N" else d for d in layout]
+    nodes, inits, cur = [], [], "y"
+    for k in range(int(rng.integers(1, 6))):
+        op, out, name = (
+            str(rng.choice(["Unsqueeze", "Squeeze", "Transpose", "Flatten", "Reshape", "Mul", "Add"])),
+            f"v{k}",
+            f"c{k}",
+        )
+        if op == "Unsqueeze":
+            axis = int(rng.integers(0, len(dims) + 1))
+            inits.append(_init(name, [axis], np.int64))
+            dims.insert(axis, 1)
+            nodes.append(helper.make_node(op, [cur, name], [out]))
+        elif op == "Squeeze":
+            ones = [a for a, d in enumerate(dims) if d == 1]
+            if not ones or len(dims) == 1:
+                continue
+            axis = int(rng.choice(ones))
+            inits.append(_init(name, [axis], np.int64))
+            del dims[axis]
+            nodes.append(helper.make_node(op, [cur, name], [out]))
+        elif op == "Transpose":
+            perm = [int(a) for a in rng.permutation(len(dims))]
+            dims = [dims[a] for a in perm]
+            nodes.append(helper.make_node(op, [cur], [out], perm=perm))
+        elif op == "Flatten":
+            axis = int(rng.integers(0, len(dims) + 1))
+            dims = [int(np.prod(dims[:axis])), int(np.prod(dims[axis:]))]
+            nodes.append(helper.make_node(op, [cur], [out], axis=axis))
+        elif op == "Reshape":
+            rank = int(rng.integers(1, 5))
+            dims = [1] * rank
+            dims[int(rng.integers(rank))] = P
+            target = [-1 if d == P and rng.random() < 0.5 else d for d in dims]
+            inits.append(_init(name, target, np.int64))
+            nodes.append(helper.make_node(op, [cur, name], [out]))
+        else:  # a constant along the vector's axis, with a random number of leading 1s
+            shape = [1] * int(rng.integers(0, 2)) + [d if d == P else 1 for d in dims]
+            inits.append(_init(name, rng.normal(size=shape)))
+            nodes.append(helper.make_node(op, [cur, name], [out]))
+            dims = [1] * (len(shape) - len(dims)) + dims
+        cur = out
+    inits += [_init("flat", [1, -1], np.int64), _init("W", rng.normal(size=(3, P))), _init("b", rng.normal(size=3))]
+    nodes += [
+        helper.make_node("Reshape", [cur, "flat"], ["r"]),
+        helper.make_node("Gemm", ["r", "W", "b"], ["u"], transB=1),
+    ]
+    graph = helper.make_graph(
+        nodes, "shapes", [helper.make_tensor_value_info("y", TensorProto.DOUBLE, layout)],
+        [helper.make_tensor_value_info("u", TensorProto.DOUBLE, None)], inits,
+    )  # fmt: skip
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString()
+
+
+def test_random_shape_chains_equal_the_reference_evaluator(tmp_path):
+    rng = np.random.default_rng(11)
+    for trial in range(150):
+        raw = _shape_chain(rng)
+        (tmp_path / "s.onnx").write_bytes(raw)
+        read = read_policy(tmp_path / "s.onnx", n_in=P, n_out=3)  # every such chain keeps one vector
+        policy = make_policy(
+            list(read.layers), activation=list(read.activations), coefficient_error=read.coefficient_error,
+            input_offset=read.input_offset,
+        )  # fmt: skip
+        model = onnx.load_model_from_string(raw)
+        shape = [d.dim_value if d.dim_value > 0 else 1 for d in model.graph.input[0].type.tensor_type.shape.dim]
+        y = rng.normal(size=P)
+        expect = ReferenceEvaluator(model).run(None, {"y": y.reshape(shape)})[0].reshape(-1)
+        got = policy(y[None, :])[0]
+        bound = 2 * policy.float_error(np.abs(y)) + 1e-12 * np.abs(expect) + 1e-300
+        assert np.all(np.abs(got - expect) <= bound), (trial, [n.op_type for n in model.graph.node])

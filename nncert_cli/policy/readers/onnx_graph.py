@@ -203,7 +203,7 @@ def _no_integers(path: Path, op: str, values: list[np.ndarray]) -> None:
                 f"{path}: ONNX {op} has an input of type INT64, expected FLOAT, DOUBLE, FLOAT16 or BFLOAT16 "
                 "(integers are read only as a Reshape's shape or a Squeeze's axes)"
             )
-        if takes_ints and last and v.dtype.kind != "i" and (op == "Reshape" or len(values) == 2):
+        if takes_ints and last and v.dtype.kind != "i":
             raise PolicyError(f"{path}: ONNX {op} with a shape or axes that are not INT64")
 
 

@@ -156,3 +156,13 @@ def cli():
         return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=True)
 
     return invoke
+
+
+def sampled_seeds(seeds: range, k: int) -> list[int]:
+    """k seeds drawn from the long suite's range, the draw set by NNCERT_SAMPLE (CI passes the
+    commit, so every landing attacks a different sample of the slow soundness tier)."""
+    import os
+    import zlib
+
+    draw = np.random.default_rng(zlib.crc32(os.environ.get("NNCERT_SAMPLE", "0").encode()))
+    return sorted(int(s) for s in draw.choice(np.asarray(seeds), size=min(k, len(seeds)), replace=False))

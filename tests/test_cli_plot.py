@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("matplotlib")
 
 import nncert  # noqa: E402
-from nncert_cli.cli.set_plot import plot_states, projection  # noqa: E402
+from nncert_cli.attacks.projection import plot_states, projection  # noqa: E402
 from nncert_cli.errors import ArgumentError  # noqa: E402
 from nncert_cli.spec.loader import load_spec  # noqa: E402
 

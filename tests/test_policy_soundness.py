@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import sampled_seeds
 from test_soundness import check_instance, random_loop
 
 from nncert_cli.certificates.alg1 import algorithm1
@@ -107,6 +108,13 @@ def test_soundness_with_folded_layers(make):
 def test_soundness_with_folded_layers_long(make):
     stats = _suite(make, range(5, 45))
     assert stats["certified"] >= 10
+
+
+@pytest.mark.sampled
+@pytest.mark.parametrize("make", [batchnorm_loop, vecnormalize_loop, squashed_loop])
+def test_soundness_with_folded_layers_sampled(make):
+    stats = _suite(make, sampled_seeds(range(5, 45), 6))
+    assert stats["certified"] >= 1, stats
 
 
 def test_the_folded_loops_carry_coefficient_errors_and_the_clip_is_inside_some_certificates():

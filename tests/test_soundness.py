@@ -16,6 +16,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.linalg
+from conftest import sampled_seeds
 
 from nncert_cli.attacks.montecarlo import montecarlo
 from nncert_cli.attacks.search import AttackSettings, attack
@@ -134,6 +135,12 @@ def test_soundness_suite_long():
     assert stats["certified"] >= 100
 
 
+@pytest.mark.sampled
+def test_soundness_suite_sampled():
+    stats = run_suite(sampled_seeds(range(1000, 1300), 24))
+    assert stats["certified"] >= 2, stats  # a sample that certifies nothing attacks nothing
+
+
 def test_unstable_plants_are_in_the_sample():
     unstable = sum(np.abs(np.linalg.eigvals(random_loop(s).plant.A)).max() > 1 for s in range(24))
     assert unstable >= 4
@@ -230,6 +237,13 @@ def test_soundness_suite_activations(family):
 def test_soundness_suite_activations_long(family):
     stats = run_suite(range(2000, 2100), lambda seed: activation_loop(seed, family), label=family)
     assert stats["certified"] >= 40
+
+
+@pytest.mark.sampled
+@pytest.mark.parametrize("family", list(ACTIVATION_SETS))
+def test_soundness_suite_activations_sampled(family):
+    stats = run_suite(sampled_seeds(range(2000, 2100), 8), lambda seed: activation_loop(seed, family), label=family)
+    assert stats["certified"] >= 1, stats
 
 
 def test_activation_loops_use_their_activations():
@@ -339,6 +353,12 @@ def test_tight_soundness_quick():
 def test_tight_soundness_long():
     stats = run_tight_suite(range(2000, 2080))
     assert stats["certified"] >= 30
+
+
+@pytest.mark.sampled
+def test_tight_soundness_sampled():
+    stats = run_tight_suite(sampled_seeds(range(2000, 2080), 8))
+    assert stats["certified"] >= 1, stats
 
 
 def test_tight_covers_the_initial_set():

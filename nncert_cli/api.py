@@ -119,8 +119,8 @@ _MODULE_ACTIVATIONS = {"ReLU": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Id
 
 def _module_network(module, nn) -> PolicyFile:
     """nn.Sequential(Linear, activation, ..., Linear), a BatchNorm1d in eval mode allowed directly
-    before or after a Linear (folded into it with its rounding bounded: policy_io._fold_groups)."""
-    from nncert_cli.policy.readers.files import _fold_groups
+    before or after a Linear (folded into it with its rounding bounded: policy/readers/state_dict.fold_groups)."""
+    from nncert_cli.policy.readers.state_dict import fold_groups
 
     children = list(module.children()) if isinstance(module, nn.Sequential) else [module]
     groups: list[list[tuple[str, dict]]] = [[]]
@@ -149,7 +149,7 @@ def _module_network(module, nn) -> PolicyFile:
             )
     if expect_linear:
         raise PolicyError("policy: expected nn.Sequential(Linear, activation, ..., Linear), ending with a Linear layer")
-    layers, coef, bn = _fold_groups(groups, Path("policy"), eps or None)
+    layers, coef, bn = fold_groups(groups, Path("policy"), eps or None)
     return PolicyFile(
         tuple(_checked(layers, "policy")), tuple(activations), kind="torch module", coefficient_error=coef, batchnorm=bn
     )

@@ -1,7 +1,7 @@
-"""Structure: no import cycle in the package (counting the imports a module runs while
-it is imported: main.py once imported the commands inside `register()`, called at its end, and
-they imported main back), and the numeric core never imports the CLI's tools. On the tree before
-the fix the finder reports ['nncert_cli.cli.main', 'nncert_cli.cli.attack_cmd', 'nncert_cli.cli.main']."""
+"""Structure: no import cycle in the package, counting imports inside functions (main.py once
+imported the commands inside `register()` and they imported main back; the ONNX and SB3 readers
+once reached back into the state-dict reader from inside functions), and the numeric core never
+imports the CLI's tools."""
 
 from __future__ import annotations
 
@@ -25,25 +25,15 @@ def _imports(nodes) -> set[str]:
 
 
 def module_imports() -> dict[str, set[str]]:
-    """What each module imports while it is being imported: its module-level imports, and the
-    imports inside any of its functions that it calls at module level (main.py's old
-    `register()`). An import inside a function called later is lazy and cannot make one."""
+    """What each module imports, wherever the import stands: at module level or inside a function
+    (an import inside a function that runs later is lazy, but it still ties the two modules: a
+    cycle through it is a knot in the design even when no import fails)."""
     graph = {}
     for root in PACKAGES:
         for path in root.rglob("*.py"):
             rel = path.relative_to(root.parent).with_suffix("")
             name = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
-            body = ast.parse(path.read_text()).body
-            functions = {n.name: n for n in body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
-            called = {
-                c.func.id
-                for n in body
-                if not isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
-                for c in ast.walk(n)
-                if isinstance(c, ast.Call) and isinstance(c.func, ast.Name) and c.func.id in functions
-            }
-            top = [n for n in body if not isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))]
-            graph[name] = _imports(top) | _imports(functions[f] for f in called)
+            graph[name] = _imports(ast.parse(path.read_text()).body)
     return {k: {d for d in v if d in graph and d != k} for k, v in graph.items()}
 
 

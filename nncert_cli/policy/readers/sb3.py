@@ -83,7 +83,7 @@ def read_sb3(path: Path, zf: zipfile.ZipFile, load_state) -> PolicyFile:
     low, high = _action_box(path, data)
     _check_observation(path, data)
     state = load_state(zf.read("policy.pth"))
-    from nncert_cli.policy.readers.files import sequential_layers, to_layer
+    from nncert_cli.policy.readers.state_dict import sequential_layers, to_layer
 
     def part(prefix: str) -> dict:
         return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}

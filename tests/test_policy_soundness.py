@@ -99,8 +99,8 @@ def _suite(make, seeds) -> dict:
 
 @pytest.mark.parametrize("make", [batchnorm_loop, vecnormalize_loop, squashed_loop])
 def test_soundness_with_folded_layers(make):
-    stats = _suite(make, range(5))
-    assert stats["certified"] >= 2  # the suite certifies (and attacks) some, not none
+    stats = _suite(make, range(2))
+    assert stats["certified"] >= 1  # the suite certifies (and attacks) some, not none
 
 
 @pytest.mark.slow

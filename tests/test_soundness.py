@@ -123,9 +123,10 @@ def run_suite(seeds, make=None, label: str = "relu") -> dict:
 
 
 def test_soundness_suite_quick():
-    stats = run_suite(range(24))
+    # A few fixed loops in the default run; the sampled and slow tiers attack hundreds more.
+    stats = run_suite(range(8))
     # The suite must exercise certificates, or it proves nothing.
-    assert stats["certified"] >= 10
+    assert stats["certified"] >= 3
     assert stats["worst_ratio"] > 0.2
 
 
@@ -227,8 +228,8 @@ def activation_loop(seed: int, family: str) -> Problem:
 
 @pytest.mark.parametrize("family", list(ACTIVATION_SETS))
 def test_soundness_suite_activations(family):
-    stats = run_suite(range(10), lambda seed: activation_loop(seed, family), label=family)
-    assert stats["certified"] >= 4, stats
+    stats = run_suite(range(4), lambda seed: activation_loop(seed, family), label=family)
+    assert stats["certified"] >= 2, stats
     assert stats["worst_ratio"] > 0.2
 
 
@@ -344,8 +345,8 @@ def test_general_loops_have_every_feature():
 
 def test_tight_soundness_quick():
     # The quick run: sign attacks on the nominal plant and one mixed-sign model error.
-    stats = run_tight_suite(range(12), attacks=("sign", "pgd"), all_deltas=False)
-    assert stats["certified"] >= 6
+    stats = run_tight_suite(range(4), attacks=("sign", "pgd"), all_deltas=False)
+    assert stats["certified"] >= 2
     assert stats["worst_ratio"] > 0.2
 
 

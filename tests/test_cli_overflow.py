@@ -76,7 +76,22 @@ def test_sign_attack_on_an_infinite_k_is_an_input_error(tmp_path):
 
 @pytest.mark.parametrize("method", sorted(METHODS))
 @pytest.mark.parametrize("which", ["plant", "policy"])
-def test_cli_certify_json_is_inconclusive_with_nothing_on_stderr(which, method, tmp_path):
+def test_cli_certify_json_is_inconclusive_without_a_warning(which, method, tmp_path, cli):
+    """Every method, in-process with every RuntimeWarning an error (numpy's overflow warnings are)."""
+    case = (huge_plant_case if which == "plant" else huge_policy_case)(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        result = cli("certify", case, "--json", "--method", method)
+    assert result.exit_code == 1, result.output
+    assert result.stderr == ""
+    doc = json.loads(result.stdout)
+    assert doc["status"] == "inconclusive" and "overflow" in doc["reason"]
+
+
+@pytest.mark.parametrize("which", ["plant", "policy"])
+def test_cli_certify_json_is_inconclusive_with_nothing_on_stderr(which, tmp_path):
+    """The same through a real process, where -W error reaches every warning from the start."""
+    method = "alg1"
     case = (huge_plant_case if which == "plant" else huge_policy_case)(tmp_path)
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.run(

@@ -8,6 +8,7 @@ bounds finite and rounded outward, ever gives status 'certified'.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,11 +17,22 @@ from nncert_cli.bounds import crown
 from nncert_cli.equilibrium import Equilibrium, find_equilibrium
 from nncert_cli.initial import FreeResponse, active, free_response
 from nncert_cli.policy import Policy
-from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers, first_violation
+from nncert_cli.problem import (
+    CERTIFIED,
+    INCONCLUSIVE,
+    NOT_CERTIFIED,
+    Certificate,
+    Problem,
+    Sides,
+    answers,
+    first_violation,
+)
 from nncert_cli.transfer import (
+    ROUND_REL,
     LoopResponse,
     TailBoundError,
     closed_loop_matrix,
+    gamma,
     loop_response,
     outward,
     spectral_radius,
@@ -173,6 +185,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
             e_bar=e_ref.copy(),
             a_bar=a_ref.copy(),
             horizon=resp.T,
+            sides=limit_sides(problem, eq, xi_bar, e_bar, net.u_lower, net.u_upper),
         )
         done = verdict(
             problem,
@@ -214,12 +227,55 @@ def deviation_bounds(
 
 def verdict(problem: Problem, last: dict, parts: tuple, invariant: bool, success: str) -> tuple[str, str] | None:
     """(status, reason) once an iterate settles the question, None to iterate on. Certified only
-    when every bound is finite, no limit is violated and the set is invariant."""
+    when every bound is finite, no limit is violated (each side of an interval or combination
+    limit against last['sides']) and the set is invariant."""
     if not all(np.all(np.isfinite(v)) for v in (*parts, last["x_bar"], last["y_bar"], last["u_bar"])):
         return INCONCLUSIVE, "bound not finite"
-    violation = first_violation(problem.limits, last["x_bar"], last["y_bar"], last["u_bar"])
+    violation = first_violation(problem.limits, last["x_bar"], last["y_bar"], last["u_bar"], last.get("sides"))
     if violation is not None:
         return NOT_CERTIFIED, violation
     if invariant:
         return CERTIFIED, success
     return None
+
+
+def limit_sides(
+    problem: Problem,
+    eq: Equilibrium,
+    xi_bar: Vector,
+    e_bar: Vector,
+    u_lower: Vector,
+    u_upper: Vector,
+    h_x: Callable[[Matrix], Vector] | None = None,
+) -> Sides:
+    """Absolute per-side bounds from the deviation bounds: x in x* +- xi_bar, y in y* +- (its
+    rounding + e_bar), u in [u_lower, u_upper] (absolute), and each combination row . x in
+    row . x* +- h(row), h the support function of the set of state deviations (h_x: exact for the
+    support methods, which keep the set; |row| xi_bar, the box's, when None). Every side is
+    rounded outward by ROUND_REL of the magnitudes that entered it (far above the float error of
+    the one sum or dot product that formed it)."""
+    x_star, u_star = eq.x_star, eq.u_star
+    sides = {
+        "x": _interval(x_star, xi_bar),
+        "y": _interval(eq.y_star, eq.y_error + e_bar),
+        "u": (
+            u_lower - ROUND_REL * (2.0 * np.abs(u_star) + np.abs(u_lower)),
+            u_upper + ROUND_REL * (2.0 * np.abs(u_star) + np.abs(u_upper)),
+        ),
+    }
+    rows = np.array([c.row for c in problem.limits.z]).reshape(len(problem.limits.z), x_star.size)
+    if rows.shape[0]:
+        h = outward(np.abs(rows) @ xi_bar) if h_x is None else h_x(rows)
+        centre = rows @ x_star
+        err = gamma(x_star.size) * (np.abs(rows) @ np.abs(x_star))
+        lo, hi = _interval(centre, h + err)
+        sides["z"] = (lo, hi)
+    else:
+        sides["z"] = (np.zeros(0), np.zeros(0))
+    return sides
+
+
+def _interval(centre: Vector, radius: Vector) -> tuple[Vector, Vector]:
+    """[centre - radius, centre + radius], each end rounded outward (radius >= 0)."""
+    margin = ROUND_REL * (np.abs(centre) + radius)
+    return centre - radius - margin, centre + radius + margin

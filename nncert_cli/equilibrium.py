@@ -1,7 +1,8 @@
-"""The nominal closed-loop equilibrium x* = A x* + B pi(C x*) (docs/method.md, "The loop").
+"""The nominal closed-loop equilibrium x* = A x* + B pi(C x*) + c (docs/method.md, "The loop"),
+c the plant's offset (zero unless the model has one).
 
 A trained policy rarely has pi(0) = 0, so the loop rests at x* != 0 and nncert certifies the
-deviations xi = x - x*. Soundness does not need x* exact: the residual r = A x* + B pi(C x*) - x*
+deviations xi = x - x*. Soundness does not need x* exact: the residual r = A x* + B pi(C x*) + c - x*
 enters the deviation dynamics as a constant input and is bounded like any other.
 
 x* is a float vector, exact by definition; y*, r and a* are computed from it in float, so each
@@ -28,10 +29,10 @@ class Equilibrium:
     y_star: Vector  # p, = C x*
     u_star: Vector  # m, = pi(y*)
     a_star: Vector  # na, = C_a x* + D_au u*
-    residual: Vector  # n, = A x* + B u* - x*
+    residual: Vector  # n, = A x* + B u* + c - x*
     converged: bool
     y_error: Vector  # p: |C x* - y_star|, exact against float
-    r_bound: Vector  # n: >= |A x* + B u* - x*| in exact arithmetic
+    r_bound: Vector  # n: >= |A x* + B u* + c - x*| in exact arithmetic
     a_bound: Vector  # na: >= |C_a x* + D_au u*| in exact arithmetic
 
     @property
@@ -41,7 +42,7 @@ class Equilibrium:
 
 
 def find_equilibrium(plant: Plant, policy: Policy, mode: str = "auto") -> Equilibrium:
-    """Newton from 0 on F(x) = A x + B pi_c(C x) - x, with pi_c the continuous part of pi.
+    """Newton from 0 on F(x) = A x + B pi_c(C x) + c - x, with pi_c the continuous part of pi.
 
     mode 'zero' skips the search (x* = 0, the paper's setting); a failed search also falls back
     to x* = 0, which stays sound because the residual is carried along.
@@ -60,7 +61,7 @@ def _newton(plant: Plant, policy: Policy) -> tuple[Vector, bool]:
     eye = np.eye(plant.n)
     best, best_norm = x, _residual_norm(plant, policy, x)
     for _ in range(NEWTON_STEPS):
-        F = plant.A @ x + plant.B @ policy.continuous(plant.C @ x) - x
+        F = plant.A @ x + plant.B @ policy.continuous(plant.C @ x) + plant.offset - x
         J = plant.A + plant.B @ policy.jacobian(plant.C @ x) @ plant.C - eye
         try:
             dx = np.linalg.solve(J, -F)
@@ -78,14 +79,15 @@ def _newton(plant: Plant, policy: Policy) -> tuple[Vector, bool]:
 
 
 def _residual_norm(plant: Plant, policy: Policy, x: Vector) -> float:
-    return float(np.abs(plant.A @ x + plant.B @ policy.continuous(plant.C @ x) - x).max())
+    return float(np.abs(plant.A @ x + plant.B @ policy.continuous(plant.C @ x) + plant.offset - x).max())
 
 
 def _at(plant: Plant, policy: Policy, x: Vector, converged: bool) -> Equilibrium:
     y = plant.C @ x
     u = policy(y)
     a = plant.C_a @ x + plant.D_au @ u
-    r = plant.A @ x + plant.B @ u - x
+    c = plant.offset
+    r = plant.A @ x + plant.B @ u + c - x
     ax, au = np.abs(x), np.abs(u)
     n, m = plant.n, plant.m
     return Equilibrium(
@@ -96,7 +98,7 @@ def _at(plant: Plant, policy: Policy, x: Vector, converged: bool) -> Equilibrium
         residual=r,
         converged=converged,
         y_error=_up((n + 2) * EPS * (np.abs(plant.C) @ ax)),
-        r_bound=_up(np.abs(r) + (n + m + 3) * EPS * (np.abs(plant.A) @ ax + np.abs(plant.B) @ au + ax)),
+        r_bound=_up(np.abs(r) + (n + m + 4) * EPS * (np.abs(plant.A) @ ax + np.abs(plant.B) @ au + np.abs(c) + ax)),
         a_bound=_up(np.abs(a) + (n + m + 2) * EPS * (np.abs(plant.C_a) @ ax + np.abs(plant.D_au) @ au)),
     )
 

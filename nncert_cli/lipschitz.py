@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.bounds import jacobian_bounds
-from nncert_cli.certify import Setup, no_stabilising_k, prepare
+from nncert_cli.certify import Setup, limit_sides, no_stabilising_k, prepare
 from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers, first_violation
 from nncert_cli.transfer import TailBoundError, loop_response, outward
 from nncert_cli.types import Matrix
@@ -89,11 +89,15 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
         # ||u0|| <= gamma_pi ||e|| + float_err: the policy that runs is float64 (as in bounds.py).
         float_err = float(2.0 * setup.pi_tilde.float_error(np.full((1, plant.p), y_inf)).max())
         needed = float(outward(np.array((c + loop_gain * float_err) / (1.0 - beta2))))
-        bounds = _bounds(resp, eq, K0, w_inf, g * y_inf + float_err, y_inf, gamma_D, a_star, norm, beta1)
+        bounds = _bounds(problem, resp, eq, K0, w_inf, g * y_inf + float_err, y_inf, gamma_D, a_star, norm, beta1)
         info["y_inf"] = y_inf
-        violation = first_violation(problem.limits, *bounds)
+        sides = bounds[3]
+        bounds = bounds[:3]
+        violation = first_violation(problem.limits, *bounds, sides)
         if violation is not None:
-            return result(NOT_CERTIFIED, violation, k, x_bar=bounds[0], y_bar=bounds[1], u_bar=bounds[2], extras=info)
+            return result(
+                NOT_CERTIFIED, violation, k, x_bar=bounds[0], y_bar=bounds[1], u_bar=bounds[2], sides=sides, extras=info
+            )
         if needed <= y_inf:
             return result(
                 CERTIFIED,
@@ -103,14 +107,15 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
                 y_bar=bounds[1],
                 u_bar=bounds[2],
                 horizon=resp.T,
+                sides=sides,
                 extras=info,
             )
         y_inf = (1.0 + problem.eps) * needed
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter)
 
 
-def _bounds(resp, eq, K0, w_inf, u0_inf, y_inf, gamma_D, a_star, norm, beta1):
-    """Absolute x, y, u bounds implied by ||e|| <= y_inf, ||u0|| <= u0_inf."""
+def _bounds(problem, resp, eq, K0, w_inf, u0_inf, y_inf, gamma_D, a_star, norm, beta1):
+    """Absolute x, y, u bounds implied by ||e|| <= y_inf, ||u0|| <= u0_inf, and their sides."""
     a_inf = (
         (
             norm("a", "w") * w_inf
@@ -132,5 +137,8 @@ def _bounds(resp, eq, K0, w_inf, u0_inf, y_inf, gamma_D, a_star, norm, beta1):
     )
     x_bar = outward(np.abs(eq.x_star) + xi)
     y_bar = outward(eq.y_bound + y_inf)
-    u_bar = outward(np.abs(eq.u_star) + np.abs(K0).sum(axis=1) * y_inf + u0_inf)
-    return x_bar, y_bar, u_bar
+    u_reach = outward(np.abs(K0).sum(axis=1) * y_inf + u0_inf)
+    u_bar = outward(np.abs(eq.u_star) + u_reach)
+    p = eq.y_star.size
+    sides = limit_sides(problem, eq, outward(xi), np.full(p, y_inf), eq.u_star - u_reach, eq.u_star + u_reach)
+    return x_bar, y_bar, u_bar, sides

@@ -1,6 +1,6 @@
 """The linear plant of Section 2, with its uncertainty block.
 
-x[t+1] = A x + B u + B_w w + B_d d
+x[t+1] = A x + B u + B_w w + B_d d + offset
 y[t]   = C x + D_w w
 a[t]   = C_a x + D_au u + D_aw w
 |d[t]| <= Gamma |a[t]|  (elementwise)
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nncert_cli.errors import SpecError
-from nncert_cli.types import Matrix
+from nncert_cli.types import Matrix, Vector
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,18 @@ class Plant:
     D_au: Matrix  # na x m
     D_aw: Matrix  # na x q
     Gamma: Matrix  # nd x na, nonnegative
+    # n: the constant term of a model linearised away from its own rest point (gravity, friction,
+    # a set point); None is zero. It moves the equilibrium x* only: the deviations from x*
+    # follow the same linear dynamics, so every certificate works on them unchanged.
+    offset: Vector | None = None
+
+    def __post_init__(self) -> None:
+        if self.offset is None:
+            object.__setattr__(self, "offset", np.zeros(self.A.shape[0]))
+
+    @property
+    def has_offset(self) -> bool:
+        return bool(np.any(self.offset))
 
     @property
     def n(self) -> int:
@@ -71,11 +83,13 @@ def make_plant(
     D_au=None,
     D_aw=None,
     Gamma=None,
+    offset=None,
 ) -> Plant:
     """Build a checked Plant; omitted blocks are zero, C defaults to the identity.
 
     Sizes not fixed by A, B, C are taken from the first block that names them
     (q from B_w or D_w, nd from B_d or Gamma, na from C_a, D_au, D_aw or Gamma).
+    offset: the constant term (n,) of the state update (default zero).
     """
     A = as_matrix("A", A)
     n = A.shape[0]
@@ -129,7 +143,16 @@ def make_plant(
     )
     if np.any(built["Gamma"] > 0) and no_channel:
         raise SpecError("Gamma: the uncertainty has no channel into the loop (give B_d and one of C_a, D_au, D_aw)")
-    return Plant(A=A, B=B, C=C, **built)
+    return Plant(A=A, B=B, C=C, **built, offset=None if offset is None else as_vector("offset", offset, n))
+
+
+def as_vector(name: str, value, size: int) -> Vector:
+    """A finite float64 vector of `size` entries (a list, or an n x 1 / 1 x n matrix), or a
+    SpecError naming the field and the length found."""
+    arr = as_matrix(name, value)
+    if 1 not in arr.shape or arr.size != size:
+        raise SpecError(f"{name}: expected {size} entries (one per state), got {arr.shape[0]}x{arr.shape[1]}")
+    return arr.reshape(size)
 
 
 def as_matrix(name: str, value) -> Matrix:

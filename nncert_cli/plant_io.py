@@ -109,13 +109,15 @@ def _pick(field: str, path: Path, arrays: dict[str, np.ndarray], key: str | None
 
 
 def discretise(plant: Plant, dt: float) -> dict[str, Matrix]:
-    """Zero-order-hold discretisation of (A, [B B_w B_d]) by python-control's c2d: the discrete
-    A, B, B_w, B_d (output maps C, D_w, C_a, D_au, D_aw are unchanged by sampling)."""
+    """Zero-order-hold discretisation of (A, [B B_w B_d offset]) by python-control's c2d: the
+    discrete A, B, B_w, B_d and offset (output maps C, D_w, C_a, D_au, D_aw are unchanged by
+    sampling). The offset c of x' = A x + B u + c is a constant input, held like u: its discrete
+    term is int_0^dt e^(A s) ds c, the column of a constant 1."""
     import control
 
     n = plant.n
-    widths = (plant.m, plant.q, plant.nd)
-    B_all = np.hstack([plant.B, plant.B_w, plant.B_d])
+    widths = (plant.m, plant.q, plant.nd, 1)
+    B_all = np.hstack([plant.B, plant.B_w, plant.B_d, plant.offset[:, None]])
     try:
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # overflow in expm is reported below, in one line
@@ -132,4 +134,6 @@ def discretise(plant: Plant, dt: float) -> dict[str, Matrix]:
         out["B_w"] = B_d_all[:, cols[1] : cols[2]]
     if plant.nd and np.any(plant.B_d):
         out["B_d"] = B_d_all[:, cols[2] : cols[3]]
+    if plant.has_offset:
+        out["offset"] = B_d_all[:, cols[3]]
     return out

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -19,16 +19,65 @@ INCONCLUSIVE = "inconclusive"
 
 
 @dataclass(frozen=True)
+class Combination:
+    """A limit on a combination of the states: lo <= row . x <= hi (physical units, absolute x;
+    -inf / inf where a side is free), e.g. a following gap D - 1.4 v >= 10."""
+
+    row: Vector  # (n,)
+    lo: float
+    hi: float
+    name: str
+
+
+@dataclass(frozen=True)
 class Limits:
-    """|x| <= x, |y| <= y, |u| <= u elementwise, in physical units; inf where unconstrained."""
+    """lower <= x <= upper, elementwise for x, y and u, in physical units (absolute values).
+
+    x, y, u are the upper sides; x_lo, y_lo, u_lo the lower ones (default -x, -y, -u: a limit
+    |x_i| <= x_i, the symmetric case). inf / -inf where a side is unconstrained. z: limits on
+    combinations of the states.
+    """
 
     x: Vector
     y: Vector
     u: Vector
+    x_lo: Vector | None = None
+    y_lo: Vector | None = None
+    u_lo: Vector | None = None
+    z: tuple[Combination, ...] = ()
+
+    def __post_init__(self) -> None:
+        for s in SIGNALS:
+            if getattr(self, f"{s}_lo") is None:
+                object.__setattr__(self, f"{s}_lo", -np.asarray(getattr(self, s), dtype=np.float64))
 
     @staticmethod
     def none(plant: Plant) -> Limits:
         return Limits(np.full(plant.n, np.inf), np.full(plant.p, np.inf), np.full(plant.m, np.inf))
+
+    def upper(self, signal: str) -> Vector:
+        return getattr(self, signal)
+
+    def lower(self, signal: str) -> Vector:
+        return getattr(self, f"{signal}_lo")
+
+    def symmetric(self, signal: str) -> np.ndarray:
+        """(size,) True where the limit is |z_i| <= lim (or absent), False for an interval."""
+        return self.lower(signal) == -self.upper(signal)
+
+    def limited(self, signal: str) -> np.ndarray:
+        """(size,) True where some side is finite."""
+        return np.isfinite(self.lower(signal)) | np.isfinite(self.upper(signal))
+
+    def with_symmetric(self, signal: str, index: int, value: float) -> Limits:
+        """The same limits with |signal[index]| <= value (both sides)."""
+        hi, lo = self.upper(signal).copy(), self.lower(signal).copy()
+        hi[index], lo[index] = value, -value
+        return replace(self, **{signal: hi, f"{signal}_lo": lo})
+
+
+SIGNALS = ("x", "y", "u")
+Sides = dict  # {'x': (lo, hi), 'y': ..., 'u': ..., 'z': (lo, hi)}: absolute per-side bounds
 
 
 @dataclass(frozen=True)
@@ -86,7 +135,10 @@ class Certificate:
     a_bar: Vector | None = None
     horizon: int | None = None
     extras: dict = field(default_factory=dict)
-    sound: bool = True  # False for a method whose claim is not a proof (Lemma 1, sampled gain)
+    sound: bool = True
+    # Absolute per-side bounds {'x': (lo, hi), 'y', 'u', 'z': one entry per combination limit}:
+    # lo <= x[t] <= hi for all t (what interval and combination limits are checked against).
+    sides: Sides = field(default_factory=dict)  # False for a method whose claim is not a proof (Lemma 1, sampled gain)
 
     @property
     def claims(self) -> bool:
@@ -99,19 +151,49 @@ class Certificate:
         return self.claims and self.sound
 
 
-def first_violation(limits: Limits, x_bar: Vector, y_bar: Vector, u_bar: Vector) -> str | None:
-    """'x[2] bound exceeds its limit by 6.5%' for the first violated limit, or None. The excess
-    is relative (bound / limit - 1), so it reads the same in every unit."""
-    for name, bound, limit in (("x", x_bar, limits.x), ("y", y_bar, limits.y), ("u", u_bar, limits.u)):
-        over = np.nonzero(~(bound <= limit))[0]
-        if over.size:
-            i = int(over[0])
-            b, lim = float(bound[i]), float(limit[i])
-            if not np.isfinite(b):
-                return f"{name}[{i}] bound exceeds its limit (bound not finite)"
-            if lim > 0:
-                return f"{name}[{i}] bound exceeds its limit by {100.0 * (b / lim - 1.0):.3g}%"
-            return f"{name}[{i}] bound exceeds its limit ({b:.4g} against {lim:g})"
+def first_violation(
+    limits: Limits, x_bar: Vector, y_bar: Vector, u_bar: Vector, sides: Sides | None = None
+) -> str | None:
+    """'x[2] bound exceeds its limit by 6.5%' for the first violated limit, or None.
+
+    A symmetric limit |z_i| <= lim is checked against the magnitude bound (x_bar, ...), with the
+    excess relative (bound / limit - 1), so it reads the same in every unit. An interval limit
+    and a combination are checked side by side against `sides` (absolute lo, hi per signal; the
+    magnitude bound, -bar..bar, where no sides are given; a combination without sides has no
+    bound and fails)."""
+    sides = sides or {}
+    for name, bar in (("x", x_bar), ("y", y_bar), ("u", u_bar)):
+        limit, sym = limits.upper(name), limits.symmetric(name)
+        lo_b, hi_b = sides.get(name, (-bar, bar))
+        for i in range(limit.size):
+            if sym[i]:
+                b, lim = float(bar[i]), float(limit[i])
+                if b <= lim:
+                    continue
+                if not np.isfinite(b):
+                    return f"{name}[{i}] bound exceeds its limit (bound not finite)"
+                if lim > 0:
+                    return f"{name}[{i}] bound exceeds its limit by {100.0 * (b / lim - 1.0):.3g}%"
+                return f"{name}[{i}] bound exceeds its limit ({b:.4g} against {lim:g})"
+            found = _side_violation(f"{name}[{i}]", lo_b[i], hi_b[i], limits.lower(name)[i], limit[i])
+            if found:
+                return found
+    z_lo, z_hi = sides.get("z", (np.full(len(limits.z), -np.inf), np.full(len(limits.z), np.inf)))
+    for k, comb in enumerate(limits.z):
+        found = _side_violation(comb.name, z_lo[k], z_hi[k], comb.lo, comb.hi)
+        if found:
+            return found
+    return None
+
+
+def _side_violation(name: str, lo_b: float, hi_b: float, lo: float, hi: float) -> str | None:
+    """The message for an interval limit lo..hi that the bounds lo_b..hi_b leave, or None."""
+    if not lo_b >= lo:
+        what = "not finite" if not np.isfinite(lo_b) else f"{lo_b:.6g}"
+        return f"{name} lower bound {what} is below its limit {lo:g}"
+    if not hi_b <= hi:
+        what = "not finite" if not np.isfinite(hi_b) else f"{hi_b:.6g}"
+        return f"{name} upper bound {what} is above its limit {hi:g}"
     return None
 
 

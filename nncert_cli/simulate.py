@@ -2,7 +2,7 @@
 
     y[t]   = C x[t] + D_w w[t]
     u[t]   = pi(y[t])                         (saturation and quantisation included)
-    x[t+1] = A x[t] + B u[t] + B_w w[t] (+ B_d d[t])      on the spec's linear plant, or
+    x[t+1] = A x[t] + B u[t] + B_w w[t] (+ B_d d[t]) + c  on the spec's linear plant (c its offset), or
     x[t+1] = f(x[t], u[t]) + B_w w[t]                       on the true nonlinear plant (cart-pole)
 
 Every trajectory starts at the nominal equilibrium x* (docs/method.md, "The loop"), the state the
@@ -45,7 +45,8 @@ StepFn = Callable[[object, object, object], object]
 class ClosedLoop:
     """What to simulate: measurement map, policy, start state and the true state update.
 
-    plant: y = C x + D_w w, and (when `step` is None) x+ = A x + B u + B_w w + B_d Delta a.
+    plant: y = C x + D_w w, and (when `step` is None) x+ = A x + B u + B_w w + B_d Delta a + c
+    (c the plant's offset; a step function is the true plant, offset included if it has one).
     step: the true state update replacing the linear one (e.g. the nonlinear cart-pole).
     Delta: a model-error realisation (nd x na), d = Delta a; None means d = 0.
     """
@@ -71,7 +72,8 @@ class ClosedLoop:
     def _torch(self) -> dict:
         import torch
 
-        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self._np.items()}
+        mats = {**self._np, "offset": self.plant.offset}
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in mats.items()}
 
     def output(self, x, w):
         """y = C x + D_w w for numpy (N, n), (N, q)."""
@@ -82,7 +84,7 @@ class ClosedLoop:
         M = self._np
         if self.step is not None:
             return self.step(x, u, w)
-        return x @ M["A"] + u @ M["B"] + w @ M["B_w"]
+        return x @ M["A"] + u @ M["B"] + w @ M["B_w"] + self.plant.offset
 
 
 @dataclass(frozen=True)
@@ -246,7 +248,7 @@ def _run(
             u[:, t] = ut = pi(yt)
             x[:, t + 1] = xt = step(xt, ut, w[:, t])
         return
-    wB = w @ M["B_w"]
+    wB = w @ M["B_w"] + loop.plant.offset  # the constant term rides with the input term of each step
     for t in range(t0, w.shape[1]):
         y[:, t] = yt = xt @ C + wD[:, t]
         u[:, t] = ut = pi(yt)
@@ -316,7 +318,7 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     # All input terms at once, and fused multiply-adds below: a 2,500-step graph is a long chain
     # of tiny ops, so the number of autograd nodes per step is what sets the run time.
     wD = w @ M["D_w"]
-    wB = w @ M["B_w"] if loop.step is None else None
+    wB = w @ M["B_w"] + M["offset"] if loop.step is None else None
     net = loop.policy.torch_forward
     xs, ys, us = [x], [], []
     for t in range(T):

@@ -53,7 +53,7 @@ TOP_KEYS = (
     "data",
 )
 _MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
-_PLANT = {"state_names", "continuous", "dt", *_MATRICES}
+_PLANT = {"state_names", "continuous", "dt", "offset", *_MATRICES}
 _POLICY = {"file", "activation", "batchnorm_eps", "vec_normalize", "input", "output", "K_d"}
 SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
 _SIMULATOR = re.compile(
@@ -262,6 +262,9 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
     gamma = unc.get("Gamma")
     if isinstance(gamma, dict):
         gamma = read_matrix("uncertainty.Gamma", gamma, Path(base_dir))
+    offset = plant_raw.get("offset")
+    if isinstance(offset, dict):
+        offset = read_matrix("plant.offset", offset, Path(base_dir))
     continuous = None
     if "dt" in plant_raw and not plant_raw.get("continuous", False):
         raise SpecError("plant.dt: only a continuous-time plant (continuous: true) takes a sample time")
@@ -271,10 +274,11 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
         if "dt" not in plant_raw:
             raise SpecError("plant.dt: a continuous-time plant needs the sample time dt (seconds)")
         dt = _positive("plant.dt", plant_raw["dt"])
-        checked = make_plant(**matrices, Gamma=gamma)  # shapes checked on the model as written
-        continuous = {"dt": dt, **{k: getattr(checked, k) for k in ("A", "B", "B_w", "B_d")}}
+        checked = make_plant(**matrices, Gamma=gamma, offset=offset)  # shapes checked on the model as written
+        continuous = {"dt": dt, **{k: getattr(checked, k) for k in ("A", "B", "B_w", "B_d", "offset")}}
         matrices.update(discretise(checked, dt))
-    plant = make_plant(**matrices, Gamma=gamma)
+        offset = matrices.pop("offset", None)
+    plant = make_plant(**matrices, Gamma=gamma, offset=offset)
     state_names = _state_names(plant_raw.get("state_names"), plant.n)
     units = _units(units_raw, plant, state_names, Unit(scale, unit))
     sizes = {"x": plant.n, "y": plant.p, "w": plant.q, "u": plant.m}

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.bounds import SupportSet, crown_over
-from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
+from nncert_cli.certify import Setup, deviation_bounds, limit_sides, no_stabilising_k, prepare, verdict
 from nncert_cli.initial import FreeResponse, free_response
 from nncert_cli.problem import INCONCLUSIVE, Certificate, Problem, answers
 from nncert_cli.transfer import (
@@ -35,11 +35,24 @@ from nncert_cli.types import Matrix, Vector
 def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse | None = None):
     """h_Y for the set of deviations e driven by inputs bounded by `bounds` ([w; u0; d; r]), plus
     the support of the initial set's free response {C A^t xi0} (a union over t) when given."""
-    o = resp.out_slices["y"]
-    D, H, C = resp.D[o], resp.measurement_impulse, resp.C_all[o]
+    return output_support(resp, "y", bounds, free)
+
+
+def state_support(resp: LoopResponse, bounds: Vector, free: FreeResponse | None = None):
+    """h_Xi, the support function of the set of state deviations xi = x - x* (the same sum over
+    the state outputs): exact bounds of combinations row . xi, for limits on them."""
+    return output_support(resp, "x", bounds, free)
+
+
+def output_support(resp: LoopResponse, out: str, bounds: Vector, free: FreeResponse | None = None):
+    """h(L) = sum_t |L Phi_out,.[t]| bounds (+ the tail bound, + the free response's support) for
+    rows L over the outputs `out` ('y' or 'x'); symmetric, h(-L) = h(L)."""
+    o = resp.out_slices[out]
+    H, H_err = resp.output_impulse(out)
+    D, C = resp.D[o], resp.C_all[o]
     # Float error, bounded (transfer.py's docstring): H's own error (H_err), the products with L
     # (gamma_p |L| |M|) and the sum of T nonnegative terms (gamma_T).
-    H_err, H_abs = resp.measurement_impulse_err, np.abs(H).sum(axis=0)
+    H_abs = np.abs(H).sum(axis=0)
     g_p, g_T = gamma(max(C.shape[0], 1)), gamma(H.shape[0] + 1)
     absD, absC = np.abs(D), np.abs(C)
 
@@ -88,9 +101,19 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         xi_bar, e_bar, a_bar = deviation_bounds(resp, w_bar, u0_bar, d_bar, r_abs, free)
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
         y_bar = outward(eq.y_bound + e_bar)
-        u_bar = outward(np.maximum(np.abs(eq.u_star + lb.lower[0]), np.abs(eq.u_star + lb.upper[0])))
+        u_lower, u_upper = eq.u_star + lb.lower[0], eq.u_star + lb.upper[0]
+        u_bar = outward(np.maximum(np.abs(u_lower), np.abs(u_upper)))
+        bounds = np.concatenate([w_bar, u0_bar, d_bar, r_abs])
+        h_x = None if not problem.limits.z else state_support(resp, bounds, free)
         last = dict(
-            x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, u0_bar=u0_bar.copy(), e_bar=e_bar, a_bar=a_ref.copy(), horizon=resp.T
+            x_bar=x_bar,
+            y_bar=y_bar,
+            u_bar=u_bar,
+            u0_bar=u0_bar.copy(),
+            e_bar=e_bar,
+            a_bar=a_ref.copy(),
+            horizon=resp.T,
+            sides=limit_sides(problem, eq, xi_bar, e_bar, u_lower, u_upper, h_x),
         )
         done = verdict(
             problem,

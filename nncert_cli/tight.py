@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
+from nncert_cli.certify import Setup, deviation_bounds, limit_sides, no_stabilising_k, prepare, verdict
 from nncert_cli.initial import free_response
 from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
+from nncert_cli.support import state_support
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
@@ -62,6 +63,11 @@ class _Loop:
 
     def bounds(self, u0_bar: Vector, a_ref: Vector):
         return deviation_bounds(self.resp, self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs, self.free)
+
+    def sides(self, xi_bar: Vector, e_bar: Vector, u_lower: Vector, u_upper: Vector, Y: ReachableSet) -> dict:
+        """limit_sides with the exact support of the state deviations (the set Y belongs to)."""
+        h_x = state_support(self.resp, Y.bounds, self.free) if self.problem.limits.z else None
+        return limit_sides(self.problem, self.setup.equilibrium, xi_bar, e_bar, u_lower, u_upper, h_x)
 
     def estimate(self, iterations: int = 200, rtol: float = 1e-6) -> tuple[Vector, Vector, bool]:
         """The fixed point of u0_bar -> max |u0| at points of Y(u0_bar) (and a_ref -> a_bar):
@@ -163,14 +169,17 @@ def tight_certificate(
         # The estimate is a lower bound of what the proof needs at every u0_bar, so a proof
         # below the limits would have stopped it there (up to sampling): report where it went.
         xi_bar, e_bar, a_bar = loop.bounds(u, a)
+        Y = loop.at(u, a)
+        reach = Y.row_support + u
         last = dict(
             x_bar=outward(np.abs(eq.x_star) + xi_bar),
             y_bar=outward(eq.y_bound + e_bar),
-            u_bar=outward(np.abs(eq.u_star) + loop.at(u, a).row_support + u),
+            u_bar=outward(np.abs(eq.u_star) + reach),
             u0_bar=u,
             e_bar=e_bar,
             a_bar=a,
             horizon=loop.resp.T,
+            sides=loop.sides(xi_bar, e_bar, eq.u_star - reach, eq.u_star + reach, Y),
         )
         done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
         if done is not None:
@@ -198,6 +207,7 @@ def tight_certificate(
             e_bar=e_bar,
             a_bar=a_c,
             horizon=loop.resp.T,
+            sides=loop.sides(xi_bar, e_bar, eq.u_star + u_lo, eq.u_star + u_hi, Y),
         )
         invariant = rb.proves(u_c) and np.all(a_bar <= a_c)
         done = verdict(problem, last, (rb.upper, xi_bar, e_bar, a_bar), invariant, "invariant support set found")

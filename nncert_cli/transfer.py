@@ -206,6 +206,20 @@ class LoopResponse:
         """Bound of sum_t |H_y[t] - exact| for measurement_impulse (see impulse_error)."""
         return self._measurement[1]
 
+    @cached_property
+    def state_impulse(self) -> tuple[np.ndarray, Matrix]:
+        """impulse_error('x'): (T, n, n_in) and its error bound, computed once (the support of
+        the state deviations, for limits on combinations of the states)."""
+        return self.impulse_error("x")
+
+    def output_impulse(self, out: str) -> tuple[np.ndarray, Matrix]:
+        """(H_out, its error bound) for out 'y' or 'x', each computed once."""
+        if out == "y":
+            return self.measurement_impulse, self.measurement_impulse_err
+        if out == "x":
+            return self.state_impulse
+        raise ValueError(f"no cached impulse response for {out!r}")
+
 
 def closed_loop_ss(plant: Plant, K: Matrix, dt: float | bool = True):
     """The closed loop around K as a python-control discrete StateSpace, inputs [w; u0; d; r] and

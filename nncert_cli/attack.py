@@ -30,6 +30,7 @@ import numpy as np
 
 from nncert_cli.affine_piece import base_piece
 from nncert_cli.attack_candidates import (
+    Probe,
     Scored,
     Target,
     evaluate,
@@ -45,10 +46,9 @@ from nncert_cli.attack_optimisers import adjoint_iteration, pgd
 from nncert_cli.certify import prepare
 from nncert_cli.errors import ArgumentError, NumericError
 from nncert_cli.loop_gradient import GRADIENTS, LoopGradient, loop_gradient
-from nncert_cli.plant import Plant
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import ClosedLoop, Trajectory, broken_limits, closed_loop, rest_value
-from nncert_cli.target import signal_sizes
+from nncert_cli.target import parts, signal_sizes
 from nncert_cli.types import Matrix, Vector
 
 __all__ = [
@@ -89,7 +89,9 @@ class AttackSettings:
 class AttackResult:
     """One attack, physical units (the CLI converts): the peak of the target and the sequence.
 
-    max_deviation = max_t |z[t]| (absolute, as the limit bounds it; inf if the loop diverged);
+    max_deviation = max_t |z[t]| (absolute, as the limit bounds it; inf if the loop diverged); for a
+    target pushed one way (target (signal, index, side)) the extreme it reached on that side:
+    max_t z[t] (side +1) or min_t z[t] (side -1);
     max_from_equilibrium = max_t |z[t] - z*|; t_max the step of the peak (index into x[0..T+1]
     for a state target, y[0..T] / u[0..T] otherwise); violates: any limit of the problem broken
     anywhere on the trajectory (violations names them, 'x[2]'); w (T+1, q) the sequence.
@@ -135,7 +137,8 @@ def attack(
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     if settings.gradient not in GRADIENTS:
         raise ArgumentError("gradient", f"expected one of {', '.join(GRADIENTS)}, got {settings.gradient!r}")
-    _check_target(problem.plant, target)
+    _check_target(problem, target)
+    probe = make_probe(problem, target)
     if not isinstance(T, (int, np.integer)) or isinstance(T, bool) or T < 1:
         raise ArgumentError("T", f"expected a positive integer, got {T!r}")
     setup = prepare(problem)
@@ -160,13 +163,13 @@ def attack(
     if setup.x0_dev is not None:  # the attack also picks the start in the initial set
         c, r = setup.x0_dev
         box = (setup.equilibrium.x_star + c, r)
-    run = _Attack(problem, loop, target, K, int(T), settings, box)
+    run = _Attack(problem, loop, probe, K, int(T), settings, box)
     run.progress = progress
     if box is None:
-        pattern = sign_pattern(problem.plant, K, target, int(T))
+        pattern = sign_pattern(problem.plant, K, probe, int(T))
     else:
         pattern, run.x0_sign = worst_start(
-            problem.plant, K, target, int(T), problem.w_bar, box, setup.equilibrium.x_star, run.z_star
+            problem.plant, K, probe, int(T), problem.w_bar, box, setup.equilibrium.x_star, run.z_star
         )
     # The sign candidate is scored by this one evaluation (a batch of one) whatever the method:
     # batched matmuls round differently by batch size and CPU kernel, and pgd and best keep it as
@@ -178,7 +181,13 @@ def attack(
         best = run.replay(sign, [("pgd", run.pgd(sign))])
     else:
         best = run.strongest(sign, pattern)
-    return run.result(method, best)
+    return run.result(method, best, tuple(target))
+
+
+def make_probe(problem: Problem, target) -> Probe:
+    """The Probe of a target (signal, index[, side]): a combination's row from problem.limits."""
+    signal, index, side = parts(target)
+    return Probe(signal, index, side, problem.limits.z[index].row if signal == "z" else None)
 
 
 class _Attack:
@@ -188,7 +197,7 @@ class _Attack:
         self,
         problem: Problem,
         loop: ClosedLoop,
-        target: Target,
+        target: Probe,
         K: Matrix,
         T: int,
         settings: AttackSettings,
@@ -202,7 +211,10 @@ class _Attack:
         self.x0_sign: Vector | None = None  # the sign attack's worst start (set with the box)
         self.log: list[tuple[str, float]] = []
         self.progress: Callable[[str], None] | None = None
-        self.z_star = rest_value(loop, *target)
+        if target.signal == "z":
+            self.z_star = float(loop.x0 @ target.row)
+        else:
+            self.z_star = rest_value(loop, target.signal, target.index)
         method = "adjoint" if settings.gradient == "auto" else settings.gradient
 
         def gradient(scored: Scored, t_star: np.ndarray, sgn: np.ndarray) -> LoopGradient:
@@ -290,20 +302,20 @@ class _Attack:
         found.append(("pgd", self.pgd(chains, s.best_patience)))
         return self.replay(sign, found)
 
-    def result(self, method: str, best: Scored) -> AttackResult:
-        signal, index = self.target
+    def result(self, method: str, best: Scored, target: tuple) -> AttackResult:
         i = best.top()
         traj = Trajectory(best.traj.x[i : i + 1], best.traj.y[i : i + 1], best.traj.u[i : i + 1])
         peaks = {k: v[0] for k, v in traj.peaks().items()}
-        violations = broken_limits(self.problem.limits, peaks)
+        violations = broken_limits(self.problem.limits, peaks, traj.extremes(self.problem.limits))
         dev = np.nan_to_num(np.abs(best.z[i] - self.z_star), nan=np.inf)
+        side = self.target.side
         return AttackResult(
             method=method,
-            target=(signal, index),
+            target=target,
             w_inf=self.w_inf,
             T=self.T,
             plant=self.loop.name,
-            max_deviation=float(best.score[i]),
+            max_deviation=float(best.score[i]) * (side or 1),
             max_from_equilibrium=float(dev.max()),
             t_max=int(best.t_peak[i]),
             equilibrium_value=self.z_star,
@@ -313,18 +325,28 @@ class _Attack:
             trajectory=traj,
             peaks=peaks,
             K=self.K,
-            candidates=tuple(self.log),
+            candidates=tuple((name, v * (side or 1)) for name, v in self.log),
             x0=traj.x[0, 0].copy(),
         )
 
 
-def _check_target(plant: Plant, target: Target) -> None:
-    sizes = signal_sizes(plant)
-    try:
-        signal, index = target
-    except (TypeError, ValueError):
-        raise ArgumentError("target", f"expected (signal, index), got {target!r}") from None
-    if signal not in sizes or not isinstance(index, (int, np.integer)) or not 0 <= index < sizes[signal]:
+def _check_target(problem: Problem, target: Target) -> None:
+    plant = problem.plant
+    sizes = signal_sizes(plant, len(problem.limits.z))
+    if not isinstance(target, tuple) or len(target) not in (2, 3):
+        raise ArgumentError("target", f"expected (signal, index) or (signal, index, side), got {target!r}")
+    signal, index = target[:2]
+    side = target[2] if len(target) == 3 else 0
+    if (
+        signal not in sizes
+        or not isinstance(index, (int, np.integer))
+        or isinstance(index, bool)
+        or not 0 <= index < sizes[signal]
+        or side not in (-1, 0, 1)
+    ):
+        combos = f", z[0..{sizes['z'] - 1}]" if "z" in sizes else ""
         raise ArgumentError(
-            "target", f"expected x[0..{plant.n - 1}], y[0..{plant.p - 1}] or u[0..{plant.m - 1}], got {target!r}"
+            "target",
+            f"expected x[0..{plant.n - 1}], y[0..{plant.p - 1}]{combos} or u[0..{plant.m - 1}] "
+            f"(and a side -1 or +1), got {target!r}",
         )

@@ -24,7 +24,46 @@ from nncert_cli.simulate import ClosedLoop, Trajectory, simulate
 from nncert_cli.transfer import closed_loop_matrix
 from nncert_cli.types import Matrix, Vector
 
-Target = tuple[str, int]  # (signal, index), like Spec.watch: ('x', 2) is the pole angle
+Target = tuple  # (signal, index) or (signal, index, side), like Spec.watch: ('x', 2) is the pole angle
+
+
+@dataclass(frozen=True)
+class Probe:
+    """What an attack scores: the target z along a trajectory and the way it is pushed.
+
+    z is x[index], y[index] or u[index], or row . x for a limit on a combination of the states
+    (signal 'z'; sampled like a state, x[0..T]). side 0: the peak of |z| (a symmetric limit);
+    +1: the largest z; -1: the smallest z (scored as the largest -z)."""
+
+    signal: str
+    index: int
+    side: int = 0
+    row: Vector | None = None
+
+    def values(self, traj: Trajectory) -> np.ndarray:
+        """(N, len) z along each trajectory."""
+        if self.signal == "z":
+            return traj.x @ self.row
+        return traj.signal(self.signal)[:, :, self.index]
+
+    def pushed(self, z: np.ndarray) -> np.ndarray:
+        """What the attack maximises: |z|, z or -z (nan, a diverged loop, scores inf)."""
+        v = np.abs(z) if self.side == 0 else self.side * z
+        return np.nan_to_num(v, nan=np.inf)
+
+    @property
+    def state_like(self) -> bool:
+        """Sampled at x[0..T] (a state or a combination of states), not y, u [0..T-1]."""
+        return self.signal in ("x", "z")
+
+
+def as_probe(target) -> Probe:
+    """A Probe as it is, or one of a (signal, index[, side]) target of x, y or u."""
+    if isinstance(target, Probe):
+        return target
+    if target[0] == "z":
+        raise ValueError("a combination target needs its row: make it with attack.probe(problem, target)")
+    return Probe(target[0], int(target[1]), int(target[2]) if len(target) == 3 else 0)
 
 
 @dataclass(frozen=True)
@@ -37,6 +76,7 @@ class Scored:
     score: np.ndarray  # (N,), inf where the loop diverged
     t_peak: np.ndarray  # (N,)
     z: np.ndarray  # (N, len) the target along each trajectory
+    side: int = 0  # the probe's side: the optimisers ascend side * z (0: sign(z) at the peak)
 
     @property
     def x0(self) -> np.ndarray:
@@ -56,6 +96,7 @@ class Scored:
             self.score[idx],
             self.t_peak[idx],
             self.z[idx],
+            self.side,
         )
 
 
@@ -65,15 +106,15 @@ def evaluate(
     """Simulate the sequences w (N, T+1, q) in one batch, from x0 (N, n) (default loop.x0), and
     score them. search: by the search engine (affine_piece.simulate_search: equal to rounding,
     not bit for bit) instead of `simulate`."""
-    signal, index = target
+    probe = as_probe(target)
     w = np.asarray(w, dtype=np.float64)
     if search:
         traj = simulate_search(loop, w, None if x0 is None else np.asarray(x0, dtype=np.float64))
     else:
         traj = simulate(loop, w) if x0 is None else simulate(loop, w, x0=np.asarray(x0, dtype=np.float64))
-    z = traj.signal(signal)[:, :, index]
-    mag = np.nan_to_num(np.abs(z), nan=np.inf)
-    return Scored(tuple(names), w, traj, mag.max(axis=1), mag.argmax(axis=1), z)
+    z = probe.values(traj)
+    mag = probe.pushed(z)
+    return Scored(tuple(names), w, traj, mag.max(axis=1), mag.argmax(axis=1), z, probe.side)
 
 
 def join(*batches: Scored) -> Scored:
@@ -85,6 +126,7 @@ def join(*batches: Scored) -> Scored:
         np.concatenate([b.score for b in batches]),
         np.concatenate([b.t_peak for b in batches]),
         np.concatenate([b.z for b in batches]),
+        batches[0].side,
     )
 
 
@@ -107,7 +149,8 @@ def sign_pattern(plant: Plant, K: Matrix, target: Target, T: int) -> Matrix:
         scale = np.abs(v).max()
         if scale > 0 and np.isfinite(scale):
             v /= scale
-    return np.sign(phi[::-1])
+    # A target pushed down (side -1) takes the opposite signs: the sign attack on -z.
+    return np.sign(phi[::-1]) * (-1.0 if as_probe(target).side < 0 else 1.0)
 
 
 def worst_start(
@@ -142,6 +185,9 @@ def worst_start(
         spread = np.abs(free) @ r
         scores = np.stack([z_star + offset, -(z_star + offset)]) + spread + reach
     scores = np.where(np.isfinite(scores), scores, -np.inf)
+    side = as_probe(target).side
+    if side:  # a target pushed one way: only that direction counts
+        scores[0 if side < 0 else 1] = -np.inf
     s_index, tau = np.unravel_index(int(np.argmax(scores)), scores.shape)
     s = 1.0 if s_index == 0 else -1.0
     pattern = np.zeros((T + 1, plant.q))
@@ -181,7 +227,10 @@ def square_grid(plant: Plant, K: Matrix, target: Target, T: int, freqs: int, pha
 
 def target_row(plant: Plant, K: Matrix, target: Target) -> tuple[Vector, Vector]:
     """(c, d): z = c x + d w in the loop u = K y (+ u0), so Phi[0] = d, Phi[k] = c A_cl^(k-1) B_cl."""
-    signal, i = target
+    probe = as_probe(target)
+    signal, i = probe.signal, probe.index
+    if signal == "z":
+        return np.asarray(probe.row, dtype=np.float64).copy(), np.zeros(plant.q)
     if signal == "x":
         return np.eye(plant.n)[i], np.zeros(plant.q)
     if signal == "y":

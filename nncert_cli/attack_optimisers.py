@@ -40,6 +40,8 @@ def objective(scored: Scored, T: int, at_final: np.ndarray | None = None) -> tup
     if at_final is not None:
         t[at_final] = T
     z = scored.z[np.arange(t.size), t]
+    if scored.side:  # a target pushed one way: ascend side * z wherever it peaks
+        return t, np.full(t.size, float(scored.side))
     return t, np.where(z >= 0, 1.0, -1.0)
 
 

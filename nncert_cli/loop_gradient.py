@@ -21,12 +21,13 @@ from typing import NamedTuple
 import numpy as np
 
 from nncert_cli.affine_piece import AffinePiece, base_piece
+from nncert_cli.attack_candidates import as_probe
 from nncert_cli.errors import ArgumentError
 from nncert_cli.policy import Policy
 from nncert_cli.simulate import ClosedLoop, Trajectory, simulate_torch
 
 GRADIENTS = ("auto", "adjoint", "torch")
-Target = tuple[str, int]  # (signal, index): ('x', 2) is the third state
+Target = tuple  # (signal, index[, side]) or an attack_candidates.Probe: ('x', 2) is the third state
 
 
 class LoopGradient(NamedTuple):
@@ -158,7 +159,8 @@ def _difference_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
 def _adjoint(
     loop: ClosedLoop, w: np.ndarray, traj: Trajectory, target: Target, t_star: np.ndarray, sgn: np.ndarray
 ) -> np.ndarray:
-    signal, index = target
+    probe = as_probe(target)
+    signal, index = probe.signal, probe.index
     M = loop._np  # transposed (effective) matrices: A^T, B^T, B_w^T, C^T, D_w^T
     C, D_w = M["C"].T, M["D_w"].T
     N, T, q = w.shape
@@ -171,7 +173,9 @@ def _adjoint(
     rows = np.arange(N)
     grad = np.zeros_like(w)
     # Seeds lambda_{t*} = d z / d x[t*], and the direct term of z[t*] on w[t*].
-    if signal == "x":
+    if signal == "z":  # row . x[t*]
+        seed = np.broadcast_to(np.asarray(probe.row, dtype=np.float64), (N, n))
+    elif signal == "x":
         seed = np.broadcast_to(np.eye(n)[index], (N, n))
     elif signal == "y":
         seed = np.broadcast_to(C[index], (N, n))
@@ -295,11 +299,14 @@ def _torch_gradient(
 ) -> LoopGradient:
     import torch
 
-    signal, index = target
+    probe = as_probe(target)
     wt = torch.tensor(w, requires_grad=True)
     xt = torch.tensor(np.ascontiguousarray(x0), requires_grad=True)
     x, y, u = simulate_torch(loop, wt, x0=xt)
-    z = {"x": x, "y": y, "u": u}[signal][:, :, index]
+    if probe.signal == "z":
+        z = x @ torch.from_numpy(np.asarray(probe.row, dtype=np.float64))
+    else:
+        z = {"x": x, "y": y, "u": u}[probe.signal][:, :, probe.index]
     rows = torch.arange(z.shape[0])
     (torch.from_numpy(sgn) * z[rows, torch.from_numpy(t_star)]).sum().backward()
     return LoopGradient(wt.grad.numpy().copy(), xt.grad.numpy().copy())

@@ -9,8 +9,9 @@ scaled by w_inf: the same seed gives the same numbers, and the same random patte
 level (so a bisection on w sees a monotone-looking curve).
 
 Statistics of the watched signal z (physical units), one sample per step of every trajectory
-(x[1..H] for a state, y[0..H-1] / u[0..H-1] otherwise): mean and std of the signed z, and the
-max of |z|, the quantity its limit bounds.
+(x[1..H] for a state or a combination of states, y[0..H-1] / u[0..H-1] otherwise): mean and std
+of the signed z, and the max of |z|, the quantity its limit bounds (for a target pushed one way,
+the largest z, or the smallest, against the side of its interval limit).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from nncert_cli.errors import ArgumentError
 from nncert_cli.initial import active
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import SIGNALS, ClosedLoop, broken_limits, closed_loop, policy_forward, rest_value
-from nncert_cli.target import signal_sizes
+from nncert_cli.target import parts, signal_sizes
 from nncert_cli.types import Vector
 
 DISTS = ("uniform", "sign")
@@ -47,21 +48,22 @@ class MonteCarloResult:
     steps: int
     trajectories: int
     horizon: int  # steps per trajectory (the last one counts only the first steps - (horizon-1) N)
-    target: tuple[str, int]
+    target: tuple
     plant: str
     mean: float
     std: float
-    max_abs: float  # max |z| over every sample (inf if the loop diverged)
+    max_abs: float  # max |z| over every sample (inf if the loop diverged); max z / min z for a side
     t_max: int  # step (within its trajectory) of that maximum
     equilibrium_value: float
     violates: bool
     violations: tuple[str, ...]
     peaks: dict[str, Vector]  # max |x|, |y|, |u| per component over every sample
+    extremes: dict[str, tuple[Vector, Vector]] | None = None  # (min, max) of x, y, u, z per component
 
 
 def montecarlo(
     problem: Problem,
-    target: tuple[str, int],
+    target: tuple,
     *,
     loop: ClosedLoop | None = None,
     steps: int = STEPS_DEFAULT,
@@ -83,10 +85,11 @@ def montecarlo(
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ArgumentError("seed", f"expected a nonnegative integer, got {seed!r}")
     plant = problem.plant
-    signal, index = target
-    sizes = signal_sizes(plant)
-    if signal not in sizes or not 0 <= index < sizes[signal]:
+    signal, index, side = parts(target)
+    sizes = signal_sizes(plant, len(problem.limits.z))
+    if signal not in sizes or not 0 <= index < sizes[signal] or side not in (-1, 0, 1):
         raise ArgumentError("target", f"{signal}[{index}] is not a component of the plant")
+    rows = np.array([c.row for c in problem.limits.z]).reshape(len(problem.limits.z), plant.n)
     if loop is None:
         loop = closed_loop(problem, x0=find_equilibrium(plant, problem.policy, problem.equilibrium).x_star)
     # Up to `trajectories` side by side, but each at least MIN_HORIZON steps long when the budget
@@ -106,9 +109,13 @@ def montecarlo(
         x_star = find_equilibrium(plant, problem.policy, problem.equilibrium).x_star
         c, r = problem.initial.deviation(x_star)
         x = x_star + c + r * np.random.default_rng([seed, 1]).uniform(-1.0, 1.0, (N, plant.n))
-    z_star = rest_value(loop, signal, index)
+    z_star = float(loop.x0 @ rows[index]) if signal == "z" else rest_value(loop, signal, index)
     acc = _Stats(z_star)
     peaks = {s: np.zeros(sizes[s]) for s in SIGNALS}
+    # Sides of every signal and combination: what interval and combination limits are checked on.
+    lows = {s: np.full(n_s, np.inf) for s, n_s in {**sizes, "z": rows.shape[0]}.items()}
+    highs = {s: np.full(n_s, -np.inf) for s, n_s in {**sizes, "z": rows.shape[0]}.items()}
+    sided = bool(problem.limits.z) or not all(np.all(problem.limits.symmetric(s)) for s in SIGNALS)
     policy = policy_forward(loop.policy)  # pi(y) with its lookups done once (bit-identical)
     done = 0
     with np.errstate(over="ignore", invalid="ignore"):
@@ -128,15 +135,23 @@ def montecarlo(
                 u = policy(y)
                 x = loop.advance(x, u, w)
                 sig = {"x": x, "y": y, "u": u}
+                if rows.shape[0]:
+                    sig["z"] = x @ rows.T
                 for s in SIGNALS:
                     np.maximum(peaks[s], np.abs(sig[s][:n_live]).max(axis=0), out=peaks[s])
-                acc.add(sig[signal][:n_live, index], t + 1 if signal == "x" else t)
+                if sided:
+                    for s, v in sig.items():
+                        live = np.nan_to_num(v[:n_live], nan=np.inf)
+                        np.minimum(lows[s], np.nan_to_num(v[:n_live], nan=-np.inf).min(axis=0), out=lows[s])
+                        np.maximum(highs[s], live.max(axis=0), out=highs[s])
+                acc.add(sig[signal][:n_live, index], t + 1 if signal in ("x", "z") else t, side)
             done += count * N
             if progress is not None:
                 progress(min(done, int(steps)), int(steps))
     for s in SIGNALS:  # a diverged run: nan compares false, report it as unbounded
         peaks[s] = np.where(np.isnan(peaks[s]), np.inf, peaks[s])
-    violations = broken_limits(problem.limits, peaks)
+    extremes = {s: (lows[s], highs[s]) for s in lows} if sided else None
+    violations = broken_limits(problem.limits, peaks, extremes)
     mean, std, max_abs, t_max = acc.result()
     return MonteCarloResult(
         dist=dist,
@@ -145,7 +160,7 @@ def montecarlo(
         steps=int(steps),
         trajectories=N,
         horizon=horizon,
-        target=(signal, index),
+        target=tuple(target),
         plant=loop.name,
         mean=mean,
         std=std,
@@ -155,6 +170,7 @@ def montecarlo(
         violates=bool(violations),
         violations=violations,
         peaks=peaks,
+        extremes=extremes,
     )
 
 
@@ -168,18 +184,21 @@ class _Stats:
         self.s2 = 0.0
         self.max_abs = 0.0
         self.t_max = 0
+        self.side = 0
 
-    def add(self, z: np.ndarray, t: int) -> None:
+    def add(self, z: np.ndarray, t: int, side: int = 0) -> None:
+        """One step's samples; side 0 tracks max |z|, +1 max z, -1 min z (as max -z)."""
         dz = z - self.z_star
         self.n += z.size
         self.s1 += float(dz.sum())
         self.s2 += float(dz @ dz)
-        peak = float(np.abs(z).max())
-        if peak > self.max_abs or np.isnan(peak):
+        self.side = side
+        peak = float((np.abs(z) if side == 0 else side * z).max())
+        if peak > self.max_abs or np.isnan(peak) or self.n == z.size:
             self.max_abs = np.inf if np.isnan(peak) else peak
             self.t_max = t
 
     def result(self) -> tuple[float, float, float, int]:
         mean_dev = self.s1 / self.n
         var = max(self.s2 / self.n - mean_dev**2, 0.0)
-        return self.z_star + mean_dev, float(np.sqrt(var)), self.max_abs, self.t_max
+        return self.z_star + mean_dev, float(np.sqrt(var)), self.max_abs * (self.side or 1), self.t_max

@@ -14,8 +14,8 @@ from nncert_cli.initial import active
 from nncert_cli.montecarlo import MonteCarloResult
 from nncert_cli.problem import NOT_CERTIFIED, Certificate
 from nncert_cli.spec import Spec
-from nncert_cli.sweep import Sweep
-from nncert_cli.target import label
+from nncert_cli.sweep import Sweep, limit_ratio
+from nncert_cli.target import component, parts
 
 SCHEMA_PREFIX = "nncert"
 
@@ -59,8 +59,34 @@ def units(spec: Spec) -> dict:
 
 
 def limits_dict(spec: Spec) -> dict:
+    """Per signal, one entry per component in spec units: the number lim of a symmetric limit
+    |z_i| <= lim (null for none), or [lo, hi] for an interval (null for a free side); under 'z'
+    (only where the spec has any) the combination limits {name, row, lo, hi}."""
     lim = spec.problem.limits
-    return {s: np.asarray(getattr(lim, s)) / spec.scales(s) for s in ("x", "y", "u")}
+    doc = {}
+    for s in ("x", "y", "u"):
+        hi, lo, scale = lim.upper(s) / spec.scales(s), lim.lower(s) / spec.scales(s), spec.scales(s)
+        sym = lim.symmetric(s)
+        doc[s] = [hi[i] if sym[i] else [lo[i], hi[i]] for i in range(scale.size)]
+    if lim.z:
+        x_scale = spec.scales("x")
+        doc["z"] = [{"name": c.name, "row": c.row * x_scale, "lo": c.lo, "hi": c.hi} for c in lim.z]
+    return doc
+
+
+def sides_dict(cert: Certificate, spec: Spec) -> dict | None:
+    """The certificate's per-side bounds in spec units ({'x': {'lower', 'upper'}, ..., 'z': one
+    {name, lower, upper} per combination limit}), None where the method gives none."""
+    if not cert.sides:
+        return None
+    doc = {}
+    for s in ("x", "y", "u"):
+        lo, hi = cert.sides[s]
+        doc[s] = {"lower": spec.to_units(s, lo), "upper": spec.to_units(s, hi)}
+    if spec.problem.limits.z:
+        lo, hi = cert.sides["z"]
+        doc["z"] = [{"name": c.name, "lower": lo[k], "upper": hi[k]} for k, c in enumerate(spec.problem.limits.z)]
+    return doc
 
 
 def spec_sections(spec: Spec, x_star) -> dict:
@@ -108,6 +134,14 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
         status, reason = NOT_CERTIFIED, f"{reason}, but with a sampled (lower-bound) gain: not a proof"
     signal, index = spec.watch
     eq = cert.equilibrium
+    sides = sides_dict(cert, spec)
+    limits = limits_dict(spec)
+    if signal == "z":
+        comb = limits["z"][index]
+        watch_bound = None if sides is None else [sides["z"][index]["lower"], sides["z"][index]["upper"]]
+        watch_limit = [comb["lo"], comb["hi"]]
+    else:
+        watch_bound, watch_limit = bounds[signal][index], limits[signal][index]
     doc = {
         "method": cert.method,
         "status": status,
@@ -116,13 +150,13 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
         "w_inf": cert.w_inf / spec.level_unit,
         "iterations": cert.iterations,
         "bounds": bounds,
-        "limits": limits_dict(spec),
+        "limits": limits,
         "watch": {
             "signal": signal,
             "index": index,
             "name": spec.watch_label(),
-            "bound": bounds[signal][index],
-            "limit": limits_dict(spec)[signal][index],
+            "bound": watch_bound,
+            "limit": watch_limit,
         },
         "K": cert.K,
         "rho": cert.rho,
@@ -135,6 +169,8 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
             "residual": float(np.abs(spec.to_units("x", eq.residual)).max()) if eq.residual.size else 0.0,
         },
     }
+    if sides is not None:
+        doc["sides"] = sides
     extras = dict(cert.extras)
     if "y_inf" in extras:  # Lemma 1's measurement radius, like every y quantity, in spec units
         # (with per-component units it is one radius over components of different units: left
@@ -155,28 +191,34 @@ def named_reason(reason: str, spec: Spec) -> str:
     return reason
 
 
-def target_dict(spec: Spec, target: tuple[str, int], equilibrium_value: float) -> dict:
-    """The attacked / watched component in spec units: its name, limit and rest value."""
-    signal, index = target
-    return {
+def target_dict(spec: Spec, target: tuple, equilibrium_value: float) -> dict:
+    """The attacked / watched component in spec units: its name, limit, rest value and, for a
+    target pushed one way, its side."""
+    signal, index, side = parts(target)
+    limits = limits_dict(spec)
+    limit = [limits["z"][index]["lo"], limits["z"][index]["hi"]] if signal == "z" else limits[signal][index]
+    doc = {
         "signal": signal,
         "index": index,
-        "name": label(target, spec.state_names),
-        "limit": limits_dict(spec)[signal][index],
+        "name": spec.label(target),
+        "limit": limit,
         "equilibrium": equilibrium_value / spec.unit_of(signal, index),
     }
+    if side:
+        doc["side"] = "upper" if side > 0 else "lower"
+    return doc
 
 
-def peak_to_limit(spec: Spec, target: tuple[str, int], peak: float) -> float | None:
-    """peak / limit of the target (> 1: broken); None where the target has no limit."""
-    signal, index = target
-    limit = float(getattr(spec.problem.limits, signal)[index])
-    return float(peak) / limit if np.isfinite(limit) else None
+def peak_to_limit(spec: Spec, target: tuple, peak: float, rest: float = 0.0) -> float | None:
+    """peak / limit of the target (> 1: broken; for one side of an interval, the way from the
+    rest value toward that side, sweep.limit_ratio); None where the target has no limit."""
+    ratio = limit_ratio(spec.problem, target, float(peak), float(rest))
+    return None if np.isnan(ratio) else float(ratio)
 
 
 def attack_dict(result: AttackResult, spec: Spec) -> dict:
     """One attack in spec units (u in policy units)."""
-    unit = spec.unit_of(*result.target)
+    unit = spec.unit_of(*component(result.target))
     doc = {
         "method": result.method,
         "plant": result.plant,
@@ -185,7 +227,7 @@ def attack_dict(result: AttackResult, spec: Spec) -> dict:
         "target": target_dict(spec, result.target, result.equilibrium_value),
         "max_deviation": result.max_deviation / unit,
         "max_from_equilibrium": result.max_from_equilibrium / unit,
-        "peak_to_limit": peak_to_limit(spec, result.target, result.max_deviation),
+        "peak_to_limit": peak_to_limit(spec, result.target, result.max_deviation, result.equilibrium_value),
         "t_max": result.t_max,
         "violates": result.violates,
         "violations": list(result.violations),
@@ -202,7 +244,7 @@ def attack_dict(result: AttackResult, spec: Spec) -> dict:
 
 def montecarlo_dict(result: MonteCarloResult, spec: Spec) -> dict:
     """One run in spec units (u in policy units); no timings, so the same seed gives the same JSON."""
-    unit = spec.unit_of(*result.target)
+    unit = spec.unit_of(*component(result.target))
     return {
         "dist": result.dist,
         "plant": result.plant,
@@ -215,7 +257,7 @@ def montecarlo_dict(result: MonteCarloResult, spec: Spec) -> dict:
         "mean": result.mean / unit,
         "std": result.std / unit,
         "max_abs": result.max_abs / unit,
-        "peak_to_limit": peak_to_limit(spec, result.target, result.max_abs),
+        "peak_to_limit": peak_to_limit(spec, result.target, result.max_abs, result.equilibrium_value),
         "t_max": result.t_max,
         "violates": result.violates,
         "violations": list(result.violations),

@@ -106,6 +106,15 @@ class Trajectory:
         """max over time of |x|, |y|, |u| per trajectory: {'x': (N, n), 'y': (N, p), 'u': (N, m)}."""
         return {s: np.abs(self.signal(s)).max(axis=1) for s in SIGNALS}
 
+    def extremes(self, limits: Limits | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """(min, max) over time per trajectory of x, y, u ({'x': ((N, n), (N, n)), ...}) and, with
+        limits, of each combination row . x ('z': ((N, k), (N, k))). nan (a diverged loop) stays nan."""
+        out = {s: (self.signal(s).min(axis=1), self.signal(s).max(axis=1)) for s in SIGNALS}
+        if limits is not None:
+            z = combination_values(limits, self.x)
+            out["z"] = (z.min(axis=1), z.max(axis=1))
+        return out
+
 
 def closed_loop(
     problem: Problem,
@@ -334,17 +343,41 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     return torch.stack(xs, 1), torch.stack(ys, 1), torch.stack(us, 1)
 
 
-def broken_limits(limits: Limits, peaks: dict[str, np.ndarray]) -> tuple[str, ...]:
-    """Names 'x[2]', 'u[0]', ... of the limits that some peak (max |.| over time) exceeds.
+def combination_values(limits: Limits, x: np.ndarray) -> np.ndarray:
+    """row . x of every combination limit: x (..., n) -> (..., k)."""
+    rows = np.array([c.row for c in limits.z]).reshape(len(limits.z), x.shape[-1])
+    return x @ rows.T
 
-    peaks: {'x': (..., n), 'y': (..., p), 'u': (..., m)}, reduced over any leading axes.
+
+def broken_limits(
+    limits: Limits, peaks: dict[str, np.ndarray], extremes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+) -> tuple[str, ...]:
+    """Names 'x[2]', 'u[0]', 'safe_gap', ... of the limits that some run breaks.
+
+    peaks: {'x': (..., n), 'y': (..., p), 'u': (..., m)} max |.| over time, reduced over any
+    leading axes, for the symmetric limits; extremes: (min, max) over time in the same shapes
+    (and 'z' for the combinations), for interval and combination limits (needed where the
+    limits have any: without them those are not checked).
     """
     broken = []
     for s in SIGNALS:
-        peak = np.asarray(peaks[s], dtype=np.float64).reshape(-1, getattr(limits, s).size).max(axis=0, initial=0.0)
+        size = getattr(limits, s).size
+        peak = np.asarray(peaks[s], dtype=np.float64).reshape(-1, size).max(axis=0, initial=0.0)
         peak = np.nan_to_num(peak, nan=np.inf)  # a diverged simulation breaks every finite limit
-        over = np.nonzero(peak > getattr(limits, s))[0]
-        broken.extend(f"{s}[{int(i)}]" for i in over)
+        sym = limits.symmetric(s)
+        over = sym & (peak > getattr(limits, s))
+        if extremes is not None and not np.all(sym):
+            low, high = (np.asarray(v, dtype=np.float64).reshape(-1, size) for v in extremes[s])
+            low = np.nan_to_num(low, nan=-np.inf).min(axis=0, initial=np.inf)
+            high = np.nan_to_num(high, nan=np.inf).max(axis=0, initial=-np.inf)
+            over |= ~sym & ((low < limits.lower(s)) | (high > limits.upper(s)))
+        broken.extend(f"{s}[{int(i)}]" for i in np.nonzero(over)[0])
+    if extremes is not None and limits.z:
+        k = len(limits.z)
+        low, high = (np.asarray(v, dtype=np.float64).reshape(-1, k) for v in extremes["z"])
+        low = np.nan_to_num(low, nan=-np.inf).min(axis=0, initial=np.inf)
+        high = np.nan_to_num(high, nan=np.inf).max(axis=0, initial=-np.inf)
+        broken.extend(c.name for j, c in enumerate(limits.z) if low[j] < c.lo or high[j] > c.hi)
     return tuple(broken)
 
 

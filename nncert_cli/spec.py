@@ -29,7 +29,7 @@ from nncert_cli.policy import Policy, Quantiser, make_policy
 from nncert_cli.policy_file import PolicyFile, check_chain
 from nncert_cli.policy_io import read_policy
 from nncert_cli.policy_vecnorm import VecNormalize, in_front, read_vec_normalize
-from nncert_cli.problem import Limits, Problem
+from nncert_cli.problem import Combination, Limits, Problem
 from nncert_cli.target import label, parse_target, signal_sizes
 from nncert_cli.types import Vector
 from nncert_cli.units import Unit, parse_unit
@@ -106,13 +106,18 @@ class Spec:
         return self.units is None
 
     def scales(self, signal: str) -> Vector:
-        """Physical value of one spec unit of each component of signal ('x', 'y', 'w', 'u')."""
+        """Physical value of one spec unit of each component of signal ('x', 'y', 'w', 'u'; 'z',
+        the combination limits, are in spec units already: their rows carry the states' units)."""
+        if signal == "z":
+            return np.ones(len(self.problem.limits.z))
         if self.units is None:
             size = {"x": self.plant.n, "y": self.plant.p, "w": self.plant.q, "u": self.plant.m}[signal]
             return np.full(size, 1.0 if signal == "u" else self.scale)
         return np.array([u.scale for u in self.units[signal]])
 
     def unit_names(self, signal: str) -> list[str]:
+        if signal == "z":
+            return ["spec units"] * len(self.problem.limits.z)
         if self.units is None:
             size = {"x": self.plant.n, "y": self.plant.p, "w": self.plant.q, "u": self.plant.m}[signal]
             return ["policy units" if signal == "u" else self.unit] * size
@@ -122,7 +127,18 @@ class Spec:
     def watch_unit(self) -> str:
         """The unit name of the watched component (limits and bounds on it are in this unit)."""
         signal, index = self.watch
+        if signal == "z":
+            return "spec units"
         return self.unit if self.units is None else self.units[signal][index].name
+
+    @property
+    def combination_names(self) -> list[str]:
+        """The names of the limits on combinations of the states (targets 'z')."""
+        return [c.name for c in self.problem.limits.z]
+
+    def label(self, target) -> str:
+        """A target's name: a state's, x[i], y[i], u[i] or a combination limit's (target.label)."""
+        return label(target, self.state_names, self.combination_names)
 
     @property
     def level_name(self) -> str:
@@ -154,14 +170,15 @@ class Spec:
     def with_limit(self, value: float, watch: tuple[str, int] | None = None) -> Spec:
         """The same spec with the limit on the watched component set to `value` (spec units)."""
         signal, index = watch or self.watch
+        if signal == "z":
+            raise ArgumentError("x_lim", "a limit on a combination is set in the spec (limits.z), not by --xlim")
         limits = self.problem.limits
-        arr = getattr(limits, signal).copy()
         level = _argument("x_lim", _positive, value, f" (the limit on {signal}[{index}])")
-        arr[index] = _physical("x_lim", level, self.unit_of(signal, index), True)
-        return replace(self, problem=replace(self.problem, limits=replace(limits, **{signal: arr})))
+        physical = _physical("x_lim", level, self.unit_of(signal, index), True)
+        return replace(self, problem=replace(self.problem, limits=limits.with_symmetric(signal, index, physical)))
 
     def watch_label(self) -> str:
-        return label(self.watch, self.state_names)
+        return self.label(self.watch)
 
 
 def default_spec_path() -> Path:
@@ -480,7 +497,8 @@ def _initial(raw, plant: Plant, names: tuple[str, ...], x_scale: Vector, limits:
             i = int(np.flatnonzero(box < 0)[0])
             raise SpecError(f"initial.box[{i}]: expected a nonnegative half-width, got {box[i]:g}")
         radius = physical(box)
-        over = np.flatnonzero(radius > limits.x)
+        # A box around x* wider than its limit's range cannot lie inside it, wherever x* is.
+        over = np.flatnonzero(radius > np.where(limits.symmetric("x"), limits.x, (limits.x - limits.x_lo) / 2.0))
         if over.size:
             i = int(over[0])
             raise SpecError(f"initial.box: {names[i]} is outside its limit (half-width above the limit on x[{i}])")
@@ -492,7 +510,7 @@ def _initial(raw, plant: Plant, names: tuple[str, ...], x_scale: Vector, limits:
     if np.any(lower > upper):
         i = int(np.flatnonzero(lower > upper)[0])
         raise SpecError(f"initial: lower[{i}] is above upper[{i}]")
-    outside = np.flatnonzero(np.maximum(np.abs(lower), np.abs(upper)) > limits.x)
+    outside = np.flatnonzero((lower < limits.x_lo) | (upper > limits.x))
     if outside.size:
         i = int(outside[0])
         raise SpecError(f"initial: {names[i]} is outside its limit (the box reaches beyond the limit on x[{i}])")
@@ -664,14 +682,17 @@ def _quantiser(raw) -> Quantiser:
 
 
 def _limits(raw, plant: Plant, names: tuple[str, ...], scales: dict[str, Vector]) -> Limits:
-    lim = _mapping("limits", raw, set(SIGNALS))
+    """limits: per signal a mapping (component -> limit) or a full list with null entries; a
+    number is |z_i| <= lim, a pair [lo, hi] the interval lo <= z_i <= hi (absolute values, null
+    for a free side); z: a list of {row, lo, hi, name} limits on combinations of the states."""
+    lim = _mapping("limits", raw, {*SIGNALS, "z"})
     sizes = signal_sizes(plant)
     out = {}
     for signal in SIGNALS:
-        arr = np.full(sizes[signal], np.inf)
+        hi, lo = np.full(sizes[signal], np.inf), np.full(sizes[signal], -np.inf)
         value = lim.get(signal)
         if value is None:
-            out[signal] = arr
+            out[signal], out[f"{signal}_lo"] = hi, lo
             continue
         if isinstance(value, list):
             if len(value) != sizes[signal]:
@@ -683,26 +704,104 @@ def _limits(raw, plant: Plant, names: tuple[str, ...], scales: dict[str, Vector]
                 for k, v in value.items()
             ]
         else:
-            raise SpecError(f"limits.{signal}: expected a mapping like {{theta: 50}} or a list with null entries")
+            raise SpecError(
+                f"limits.{signal}: expected a mapping like {{theta: 50}} or {{D: [400, 440]}}, "
+                "or a list with null entries"
+            )
+        given = set()
         for i, v in items:
-            if np.isfinite(arr[i]):
+            if i in given:
                 raise SpecError(f"limits.{signal}: component {i} is given twice")
-            arr[i] = _physical(f"limits.{signal}[{i}]", _positive(f"limits.{signal}[{i}]", v), float(scales[signal][i]))
-        out[signal] = arr
-    return Limits(**out)
+            given.add(i)
+            field, unit = f"limits.{signal}[{i}]", float(scales[signal][i])
+            if isinstance(v, list):
+                lo[i], hi[i] = _interval_limit(field, v, unit)
+            else:
+                hi[i] = _physical(field, _positive(field, v), unit)
+                lo[i] = -hi[i]
+        out[signal], out[f"{signal}_lo"] = hi, lo
+    z = _combinations(lim.get("z"), plant, names, scales["x"])
+    return Limits(**out, z=z)
+
+
+def _interval_limit(field: str, value: list, unit: float) -> tuple[float, float]:
+    """[lo, hi] (absolute, spec units; null for a free side) -> physical (lo, hi)."""
+    if len(value) != 2:
+        raise SpecError(f"{field}: expected a limit (a number) or an interval [lo, hi], got a list of {len(value)}")
+    if value[0] is None and value[1] is None:
+        raise SpecError(f"{field}: an interval needs at least one side (got [null, null])")
+    lo = -np.inf if value[0] is None else _physical(field, _number(f"{field}.lo", value[0]), unit)
+    hi = np.inf if value[1] is None else _physical(field, _number(f"{field}.hi", value[1]), unit)
+    if not lo < hi:
+        raise SpecError(f"{field}: the interval is empty (lo {value[0]:g} is not below hi {value[1]:g})")
+    return float(lo), float(hi)
+
+
+def _combinations(raw, plant: Plant, names: tuple[str, ...], x_scale: Vector) -> tuple[Combination, ...]:
+    """limits.z: [{row, lo, hi, name}]: lo <= row . x <= hi, x in its spec units (so the row's
+    coefficients and lo, hi are in the units the spec writes the states in); row a list of n
+    numbers or a mapping {state: coefficient}. Stored physical: row / scale, lo and hi as given."""
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
+        raise SpecError("limits.z: expected a list of {row, lo, hi, name} (a limit lo <= row . x <= hi)")
+    n = plant.n
+    out = []
+    for k, item in enumerate(raw):
+        field = f"limits.z[{k}]"
+        entry = _mapping(field, item, {"row", "lo", "hi", "name"}, required={"row"})
+        row_raw = entry["row"]
+        if isinstance(row_raw, dict):
+            row = np.zeros(n)
+            for key, v in row_raw.items():
+                row[_component(f"{field}.row", key, n, names)] = _number(f"{field}.row.{key}", v)
+        elif isinstance(row_raw, list):
+            if len(row_raw) != n:
+                raise SpecError(f"{field}.row: expected {n} coefficients (one per state), got {len(row_raw)}")
+            row = np.array([_number(f"{field}.row[{i}]", v) for i, v in enumerate(row_raw)])
+        else:
+            raise SpecError(f"{field}.row: expected a list of {n} coefficients or a mapping {{state: coefficient}}")
+        if not np.any(row):
+            raise SpecError(f"{field}.row: every coefficient is zero")
+        if "lo" not in entry and "hi" not in entry:
+            raise SpecError(f"{field}: give lo, hi or both (the limit lo <= row . x <= hi)")
+        lo = _number(f"{field}.lo", entry["lo"]) if entry.get("lo") is not None else -np.inf
+        hi = _number(f"{field}.hi", entry["hi"]) if entry.get("hi") is not None else np.inf
+        if not lo < hi:
+            raise SpecError(f"{field}: the interval is empty (lo {lo:g} is not below hi {hi:g})")
+        name = entry.get("name", f"z[{k}]")
+        if not isinstance(name, str) or not name.isidentifier():
+            raise SpecError(f"{field}.name: expected a name (letters, digits, _), got {name!r:.40}")
+        if name in names or name in {c.name for c in out}:
+            raise SpecError(f"{field}.name: {name!r} is already the name of a state or another limit")
+        with np.errstate(over="ignore"):
+            physical_row = row / x_scale
+        if not np.all(np.isfinite(physical_row)):
+            raise SpecError(f"{field}.row: a coefficient overflows float64 in physical units")
+        out.append(Combination(row=physical_row, lo=float(lo), hi=float(hi), name=name))
+    return tuple(out)
 
 
 def _watch(raw, limits: Limits, names: tuple[str, ...], plant: Plant) -> tuple[str, int]:
     if raw is None:
         for signal in SIGNALS:
-            finite = np.nonzero(np.isfinite(getattr(limits, signal)))[0]
+            finite = np.nonzero(limits.limited(signal))[0]
             if finite.size:
                 return signal, int(finite[0])
-        return "x", 0
+        return ("z", 0) if limits.z else ("x", 0)
     if not isinstance(raw, str):
         raise SpecError(f"watch: expected a state name ({', '.join(names)}) or x[i], y[i], u[i], got {raw!r}")
     try:
-        return parse_target(raw, sizes=signal_sizes(plant), names=names, argument="watch")
+        found = parse_target(
+            raw,
+            sizes=signal_sizes(plant, len(limits.z)),
+            names=names,
+            argument="watch",
+            combinations=[c.name for c in limits.z],
+        )
+        if len(found) == 3:
+            raise ArgumentError("watch", "names a component, without :upper / :lower")
+        return found
     except ArgumentError as exc:
         raise SpecError(str(exc)) from None
 

@@ -17,7 +17,7 @@ from nncert_cli.attack import T_DEFAULT, AttackResult, AttackSettings, attack
 from nncert_cli.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT, MonteCarloResult, montecarlo
 from nncert_cli.problem import Problem
 from nncert_cli.simulate import ClosedLoop
-from nncert_cli.target import Target, limited_targets
+from nncert_cli.target import Target, limited_targets, parts
 from nncert_cli.types import Matrix
 
 Result = AttackResult | MonteCarloResult
@@ -53,19 +53,45 @@ def default_targets(problem: Problem, watch: Target) -> list[Target]:
 
 
 def peak(result: Result) -> float:
-    """max_t |z[t]| of the run's target (physical; inf where the loop diverged)."""
+    """max_t |z[t]| of the run's target (physical; inf where the loop diverged); for a target
+    pushed one way, the extreme it reached on that side (max z, or min z)."""
     return result.max_deviation if isinstance(result, AttackResult) else result.max_abs
+
+
+def limit_ratio(problem: Problem, target: Target, value: float, rest: float) -> float:
+    """How far the run went toward its limit (> 1: past it); nan where the target has none.
+
+    A symmetric limit: peak / limit. One side of an interval (or combination) limit: the way
+    from the rest value z* to the reached extreme over the way from z* to that side, so 1 is
+    the side itself whatever the interval's position (inf where z* already lies beyond it)."""
+    signal, index, side = parts(target)
+    limits = problem.limits
+    if signal == "z":
+        comb = limits.z[index]
+        lo, hi = comb.lo, comb.hi
+    else:
+        lo, hi = float(limits.lower(signal)[index]), float(limits.upper(signal)[index])
+    if side == 0:
+        if lo == -hi:
+            return value / hi if np.isfinite(hi) else np.nan
+        # an interval limit scored by its magnitude: the nearer of the two sides decides
+        side = 1 if value >= 0 else -1
+    bound = hi if side > 0 else lo
+    if not np.isfinite(bound):
+        return np.nan
+    room = side * (bound - rest)
+    reached = side * (value - rest) if np.isfinite(value) else np.inf
+    if room <= 0:
+        return np.inf
+    return reached / room
 
 
 def worst_index(problem: Problem, results: Sequence[Result]) -> int:
     """The run whose peak is largest against its own limit (the first on ties); where no target
     has a limit, the largest peak."""
-    ratios = []
-    for r in results:
-        signal, index = r.target
-        limit = float(getattr(problem.limits, signal)[index])
-        ratios.append(peak(r) / limit if np.isfinite(limit) else np.nan)
-    ratios = np.asarray(ratios, dtype=np.float64)
+    ratios = np.asarray(
+        [limit_ratio(problem, r.target, peak(r), r.equilibrium_value) for r in results], dtype=np.float64
+    )
     ratios = np.where(np.isnan(ratios) & np.isinf([peak(r) for r in results]), np.inf, ratios)
     if np.all(np.isnan(ratios)):
         return int(np.argmax([peak(r) for r in results]))

@@ -26,7 +26,13 @@ def fmt(value, digits: int = DIGITS) -> str:
 
 def fmt_limit(value) -> str:
     """A limit as the user wrote it (the shortest text that reads back as the same float);
-    '-' where there is none (inf or None)."""
+    '-' where there is none (inf or None); an interval [lo, hi] as '[lo, hi]', or '>= lo' /
+    '<= hi' with one side free."""
+    if isinstance(value, (list, tuple)):
+        lo, hi = (fmt_limit(v) for v in value)
+        if lo == "-":
+            return f"<= {hi}"
+        return f">= {lo}" if hi == "-" else f"[{lo}, {hi}]"
     if value is None or not np.isfinite(float(value)):
         return "-"
     text = repr(float(value))
@@ -39,6 +45,11 @@ def fmt_against(value, limit) -> str:
     printed exactly (fmt_limit)."""
     if value is None or limit is None:
         return fmt(value)
+    if isinstance(limit, (list, tuple)):  # an interval: the side the value is nearer decides
+        sides = [float(b) for b in limit if b is not None and np.isfinite(float(b))]
+        if not sides:
+            return fmt(value)
+        limit = min(sides, key=lambda b: abs(float(value) - b))
     v, lim = float(value), float(limit)
     if not (np.isfinite(v) and np.isfinite(lim)):
         return fmt(v)
@@ -59,18 +70,43 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
     table.add_column("limit", justify="right")
     table.add_column("equilibrium", justify="right")
     eq_x = doc["equilibrium"]["x"]
+    sides = doc.get("sides")
     for signal in ("x", "y", "u"):
         for i, (b, lim) in enumerate(zip(doc["bounds"][signal], doc["limits"][signal])):
             name = spec.state_names[i] if signal == "x" else f"{signal}[{i}]"
             if not spec.uniform_units:
                 name = f"{name} ({spec.unit_names(signal)[i]})"
             star = fmt(eq_x[i]) if signal == "x" else (fmt(doc["equilibrium"]["u"][i]) if signal == "u" else "")
+            if isinstance(lim, list):  # an interval: both sides of the bound against it
+                lo, hi = (None, None) if sides is None else (sides[signal]["lower"][i], sides[signal]["upper"][i])
+                table.add_row(name, _range_cell(lo, hi, lim, proved), fmt_limit(lim), star)
+                continue
             limited = lim is not None and np.isfinite(lim)
             over = limited and b is not None and b > lim
             style = "red" if over else ("green" if limited and proved else "")
             text = fmt_against(b, lim) if limited else fmt(b)
             table.add_row(name, f"[{style}]{text}[/]" if style else text, fmt_limit(lim), star)
+    for k, comb in enumerate(doc["limits"].get("z", [])):
+        lo, hi = (None, None) if sides is None else (sides["z"][k]["lower"], sides["z"][k]["upper"])
+        row = " ".join(f"{c:+g} {n}" for c, n in zip(comb["row"], spec.state_names) if c)
+        table.add_row(
+            f"{comb['name']} = {row.lstrip('+')}",
+            _range_cell(lo, hi, [comb["lo"], comb["hi"]], proved),
+            fmt_limit([comb["lo"], comb["hi"]]),
+            "",
+        )
     return table
+
+
+def _range_cell(lo, hi, limit: list, proved: bool) -> str:
+    """'lo .. hi' of a bound against an interval limit, red where a side is past its limit."""
+    if lo is None or hi is None:
+        return "-"
+    l_lim, h_lim = (None if v is None else float(v) for v in limit)
+    over = (l_lim is not None and lo < l_lim) or (h_lim is not None and hi > h_lim)
+    text = f"{fmt_against(lo, l_lim)} .. {fmt_against(hi, h_lim)}"
+    style = "red" if over else ("green" if proved else "")
+    return f"[{style}]{text}[/]" if style else text
 
 
 def certificate_summary(doc: dict, spec: Spec) -> str:
@@ -91,6 +127,6 @@ def certificate_summary(doc: dict, spec: Spec) -> str:
         )
     if status != "certified":
         lines.append("no bound holds: the numbers are the last iterate's, not a certificate")
-    if not any(v is not None for s in ("x", "y", "u") for v in doc["limits"][s]):
+    if not doc["limits"].get("z") and not any(v is not None for s in ("x", "y", "u") for v in doc["limits"][s]):
         lines.append("no limits in the spec: this certifies the bounds above, nothing more")
     return "\n".join(lines)

@@ -53,7 +53,7 @@ class Setup:
 
 @np.errstate(over="ignore", invalid="ignore")  # a policy that overflows float64 gives a non-finite K_d
 def prepare(problem: Problem) -> Setup:
-    eq = find_equilibrium(problem.plant, problem.policy, problem.equilibrium)
+    eq = find_equilibrium(problem.plant, problem.policy, problem.equilibrium, problem.equilibrium_start)
     K_d = problem.K_d if problem.K_d is not None else problem.policy.jacobian(eq.y_star)
     x0_dev = problem.initial.deviation(eq.x_star) if active(problem.initial) else None
     return Setup(

@@ -41,23 +41,26 @@ class Equilibrium:
         return _up(np.abs(self.y_star) + self.y_error)
 
 
-def find_equilibrium(plant: Plant, policy: Policy, mode: str = "auto") -> Equilibrium:
-    """Newton from 0 on F(x) = A x + B pi_c(C x) + c - x, with pi_c the continuous part of pi.
+def find_equilibrium(plant: Plant, policy: Policy, mode: str = "auto", start: Vector | None = None) -> Equilibrium:
+    """Newton from `start` (default 0) on F(x) = A x + B pi_c(C x) + c - x, with pi_c the
+    continuous part of pi. A start near x* matters where the policy saturates at 0 (a plant
+    written in absolute coordinates, its rest point far from the origin: no slope to follow).
 
-    mode 'zero' skips the search (x* = 0, the paper's setting); a failed search also falls back
-    to x* = 0, which stays sound because the residual is carried along.
+    mode 'zero' skips the search (x* = 0, the paper's setting); a failed search falls back to
+    the start (x* = 0 without one), which stays sound because the residual is carried along.
     """
+    x0 = np.zeros(plant.n) if start is None else np.asarray(start, dtype=np.float64)
     x = np.zeros(plant.n)
     converged = mode == "zero"
     if mode == "auto":
-        x, converged = _newton(plant, policy)
+        x, converged = _newton(plant, policy, x0)
         if not converged:
-            x = np.zeros(plant.n)
+            x = x0
     return _at(plant, policy, x, converged)
 
 
-def _newton(plant: Plant, policy: Policy) -> tuple[Vector, bool]:
-    x = np.zeros(plant.n)
+def _newton(plant: Plant, policy: Policy, x0: Vector) -> tuple[Vector, bool]:
+    x = x0.copy()
     eye = np.eye(plant.n)
     best, best_norm = x, _residual_norm(plant, policy, x)
     for _ in range(NEWTON_STEPS):

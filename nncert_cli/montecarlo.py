@@ -91,7 +91,9 @@ def montecarlo(
         raise ArgumentError("target", f"{signal}[{index}] is not a component of the plant")
     rows = np.array([c.row for c in problem.limits.z]).reshape(len(problem.limits.z), plant.n)
     if loop is None:
-        loop = closed_loop(problem, x0=find_equilibrium(plant, problem.policy, problem.equilibrium).x_star)
+        loop = closed_loop(
+            problem, x0=find_equilibrium(plant, problem.policy, problem.equilibrium, problem.equilibrium_start).x_star
+        )
     # Up to `trajectories` side by side, but each at least MIN_HORIZON steps long when the budget
     # allows: one-step trajectories from x* would say nothing about the loop.
     N = int(max(1, min(trajectories, steps // MIN_HORIZON)))
@@ -106,7 +108,7 @@ def montecarlo(
     if active(problem.initial):
         # Every trajectory starts at its own point of the initial set, drawn uniformly by a second
         # stream of the seed, so the attack samples stay those of the same seed without the set.
-        x_star = find_equilibrium(plant, problem.policy, problem.equilibrium).x_star
+        x_star = find_equilibrium(plant, problem.policy, problem.equilibrium, problem.equilibrium_start).x_star
         c, r = problem.initial.deviation(x_star)
         x = x_star + c + r * np.random.default_rng([seed, 1]).uniform(-1.0, 1.0, (N, plant.n))
     z_star = float(loop.x0 @ rows[index]) if signal == "z" else rest_value(loop, signal, index)

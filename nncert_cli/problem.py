@@ -92,6 +92,7 @@ class Problem:
     max_iter: int = 200
     eps: float = 1e-6
     equilibrium: str = "auto"  # 'auto' (Newton) or 'zero'
+    equilibrium_start: Vector | None = None  # where Newton starts (physical x); None: 0
     initial: InitialSet | None = None  # where x[0] may lie; None: at the equilibrium x*
     # Per-channel attack bounds: |w_j| <= w_inf * w_dir[j] + w_fixed[j]. w_dir (default all 1)
     # scales the attack level per channel (its unit), w_fixed is a sensor-noise bound that the

@@ -137,7 +137,7 @@ def closed_loop(
         raise ArgumentError("plant", f"expected one of {', '.join(PLANTS)}, got {plant!r}")
     nominal = problem.plant
     if x0 is None:
-        x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium).x_star
+        x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium, problem.equilibrium_start).x_star
     x0 = np.asarray(x0, dtype=np.float64)
     if x0.shape != (nominal.n,):
         raise SpecError(f"x0: expected {nominal.n} entries, got shape {x0.shape}")

@@ -331,7 +331,7 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
             )
             raise SpecError(f"policy.K_d: expected {plant.m}x{plant.p}, got {K_d.shape[0]}x{K_d.shape[1]}{hint}")
 
-    cert = _mapping("certify", raw.get("certify", {}), {"max_iter", "eps", "equilibrium"})
+    cert = _mapping("certify", raw.get("certify", {}), {"max_iter", "eps", "equilibrium", "start"})
     max_iter = cert.get("max_iter", 200)
     if not isinstance(max_iter, int) or isinstance(max_iter, bool) or max_iter < 1:
         raise SpecError(f"certify.max_iter: expected a positive integer, got {max_iter!r}")
@@ -339,6 +339,17 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
     mode = cert.get("equilibrium", "auto")
     if mode not in ("auto", "zero"):
         raise SpecError(f"certify.equilibrium: expected 'auto' or 'zero', got {mode!r}")
+    start = None
+    if "start" in cert:  # where the equilibrium search starts: {state: value} or a full list, spec units
+        value = cert["start"]
+        if isinstance(value, dict):
+            start = np.zeros(plant.n)
+            for k, v in value.items():
+                i = _component("certify.start", k, plant.n, state_names)
+                start[i] = _number(f"certify.start.{k}", v)
+        else:
+            start = _vector("certify.start", value, plant.n)
+        start = start * scales["x"]
     simulator = _simulator(raw.get("simulator"), base_dir)
     if "data" in raw and not isinstance(raw["data"], dict):
         raise SpecError("data: expected a mapping (a summary of the data a model was learned from)")
@@ -352,6 +363,7 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
         max_iter=max_iter,
         eps=eps,
         equilibrium=mode,
+        equilibrium_start=start,
         initial=initial,
         w_dir=w_dir,
         w_fixed=w_fixed,

@@ -27,7 +27,7 @@ from nncert_cli.cli.app import (
     w_option,
 )
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
-from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
+from nncert_cli.cli.render import fmt, fmt_against, fmt_limit, peak_name
 from nncert_cli.errors import NNCertError
 from nncert_cli.plot import pyplot, save_figure
 from nncert_cli.spec import Spec
@@ -133,7 +133,7 @@ def attack_table(doc: dict) -> Table:
     if len(doc["targets"]) == 1:
         tgt = doc["target"]
         table.add_column("attack")
-        table.add_column(f"max |{tgt['name']}|", justify="right")
+        table.add_column(peak_name(tgt), justify="right")
         table.add_column("limit", justify="right")
         for cand in [c for c in doc["candidates"] if c["name"] != doc["method"]]:
             table.add_row(cand["name"], fmt_against(cand["max_deviation"], tgt["limit"]), "")
@@ -141,7 +141,7 @@ def attack_table(doc: dict) -> Table:
         peak = fmt_against(doc["max_deviation"], tgt["limit"])
         table.add_row(f"[bold]{doc['method']}[/]", f"[{style}]{peak}[/]", fmt_limit(tgt["limit"]))
         return table
-    for col in ("target", "max |.|", "limit", "peak / limit", "at step", "breaks"):
+    for col in ("target", "peak", "limit", "peak / limit", "at step", "breaks"):
         table.add_column(col, justify="left" if col in ("target", "breaks") else "right")
     for entry in doc["targets"]:
         tgt = entry["target"]
@@ -165,7 +165,7 @@ def attack_summary(doc: dict) -> str:
     worst = f"worst of {len(doc['targets'])} targets: " if len(doc["targets"]) > 1 else ""
     return (
         f"w_inf {fmt(doc['w_inf'])} ({doc['units']['name']}), T {doc['T']}, {doc['plant']} plant; {worst}"
-        f"peak of |{tgt['name']}| {fmt_against(doc['max_deviation'], tgt['limit'])} at step {doc['t_max']}, "
+        f"{peak_name(tgt)} {fmt_against(doc['max_deviation'], tgt['limit'])} at step {doc['t_max']}, "
         f"limit {fmt_limit(tgt['limit'])}, equilibrium {fmt(tgt['equilibrium'])}: [{style}]{verdict}[/]"
     )
 

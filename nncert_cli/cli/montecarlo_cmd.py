@@ -99,7 +99,7 @@ def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, ou
 
 def montecarlo_table(doc: dict) -> Table:
     table = Table(title=escape(f"nncert montecarlo [{doc['dist']}] {doc['spec']}"), title_justify="left")
-    for col in ("signal", "mean", "std", "max |.|", "limit", "steps"):
+    for col in ("signal", "mean", "std", "peak", "limit", "steps"):
         table.add_column(col, justify="right")
     for entry in doc["targets"]:
         tgt = entry["target"]

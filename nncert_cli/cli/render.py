@@ -88,9 +88,8 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
             table.add_row(name, f"[{style}]{text}[/]" if style else text, fmt_limit(lim), star)
     for k, comb in enumerate(doc["limits"].get("z", [])):
         lo, hi = (None, None) if sides is None else (sides["z"][k]["lower"], sides["z"][k]["upper"])
-        row = " ".join(f"{c:+g} {n}" for c, n in zip(comb["row"], spec.state_names) if c)
         table.add_row(
-            f"{comb['name']} = {row.lstrip('+')}",
+            f"{comb['name']} = {fmt_row(comb['row'], spec.state_names)}",
             _range_cell(lo, hi, [comb["lo"], comb["hi"]], proved),
             fmt_limit([comb["lo"], comb["hi"]]),
             "",
@@ -130,3 +129,21 @@ def certificate_summary(doc: dict, spec: Spec) -> str:
     if not doc["limits"].get("z") and not any(v is not None for s in ("x", "y", "u") for v in doc["limits"][s]):
         lines.append("no limits in the spec: this certifies the bounds above, nothing more")
     return "\n".join(lines)
+
+
+def fmt_row(row, names) -> str:
+    """A combination row . x as 'D - 1.4 v'."""
+    text = ""
+    for c, name in zip(row, names):
+        if not c:
+            continue
+        mag = "" if abs(c) == 1 else f"{abs(c):g} "
+        text += (" - " if c < 0 else " + ") if text else ("-" if c < 0 else "")
+        text += f"{mag}{name}"
+    return text
+
+
+def peak_name(target: dict) -> str:
+    """What a run's peak is, by its target: 'max |theta|', 'max D' or 'min safe_gap'."""
+    name = target["name"].rsplit(":", 1)[0] if "side" in target else target["name"]
+    return {"upper": f"max {name}", "lower": f"min {name}"}.get(target.get("side"), f"max |{name}|")

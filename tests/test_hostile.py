@@ -236,8 +236,46 @@ spec_case("unknown key: top level", {"colour": "red"}, "spec: unknown key 'colou
 spec_case("unknown key: units", {"units": {"colour": 1}}, "units: unknown key 'colour'")
 plant_case("unknown key: plant", {"E": [[1.0]]}, "plant: unknown key 'E'")
 spec_case("unknown key: uncertainty", {"uncertainty": {"Delta": 1}}, "uncertainty: unknown key 'Delta'")
-spec_case("unknown key: limits", {"limits": {"z": {"theta": 1}}}, "limits: unknown key 'z'")
+spec_case("unknown key: limits", {"limits": {"w": {"theta": 1}}}, "limits: unknown key 'w'")
 spec_case("unknown component: limits.x", {"limits": {"x": {"phi": 5}}}, "limits.x: unknown component 'phi'")
+# Interval and combination limits, the plant's offset.
+spec_case("interval lo > hi", {"limits": {"x": {"theta": [40, 10]}}}, "limits.x[2]: the interval is empty")
+spec_case("interval lo = hi", {"limits": {"x": {"theta": [10, 10]}}}, "limits.x[2]: the interval is empty")
+spec_case("interval nan", {"limits": {"x": {"theta": [float("nan"), 10]}}}, "limits.x[2].lo: expected a finite")
+spec_case("interval of three", {"limits": {"x": {"theta": [1, 2, 3]}}}, "limits.x[2]: expected a limit")
+spec_case("interval no side", {"limits": {"x": {"theta": [None, None]}}}, "limits.x[2]: an interval needs")
+spec_case("interval text", {"limits": {"x": {"theta": ["a", 3]}}}, "limits.x[2].lo: expected a number")
+spec_case(
+    "combination unknown state",
+    {"limits": {"z": [{"row": {"phi": 1}, "lo": 0}]}},
+    "limits.z[0].row: unknown component 'phi'",
+)
+spec_case(
+    "combination short row", {"limits": {"z": [{"row": [1, 2], "lo": 0}]}}, "limits.z[0].row: expected 4 coefficients"
+)
+spec_case(
+    "combination lo > hi",
+    {"limits": {"z": [{"row": [1, 0, 0, 0], "lo": 3, "hi": 1}]}},
+    "limits.z[0]: the interval is empty",
+)
+spec_case("combination no side", {"limits": {"z": [{"row": [1, 0, 0, 0]}]}}, "limits.z[0]: give lo, hi or both")
+spec_case("combination zero row", {"limits": {"z": [{"row": [0, 0, 0, 0], "lo": 1}]}}, "every coefficient is zero")
+spec_case(
+    "combination nan", {"limits": {"z": [{"row": [1, 0, 0, 0], "hi": float("nan")}]}}, "limits.z[0].hi: expected a"
+)
+spec_case("combination not a list", {"limits": {"z": {"row": [1, 0, 0, 0]}}}, "limits.z: expected a list")
+spec_case(
+    "combination name taken",
+    {"limits": {"z": [{"row": [1, 0, 0, 0], "lo": -1, "name": "theta"}]}},
+    "limits.z[0].name: 'theta' is already the name",
+)
+spec_case(
+    "combination unknown key", {"limits": {"z": [{"row": [1, 0, 0, 0], "low": 1}]}}, "limits.z[0]: unknown key 'low'"
+)
+plant_case("offset too short", {"offset": [1.0, 2.0]}, "offset: expected 4 entries (one per state), got 2x1")
+plant_case("offset nan", {"offset": [float("nan")] * 4}, "offset: entries must be finite numbers")
+plant_case("offset text", {"offset": "up"}, "offset: expected a matrix")
+spec_case("equilibrium start short", {"certify": {"start": [1.0, 2.0]}}, "certify.start: expected a number or a list")
 spec_case("unknown key: attack", {"attack": {"w_max": 1}}, "attack: unknown key 'w_max'")
 spec_case("unknown key: certify", {"certify": {"iters": 3}}, "certify: unknown key 'iters'")
 spec_case("unknown key: policy", {"policy": {"path": "p.pt"}}, "policy: unknown key 'path'")

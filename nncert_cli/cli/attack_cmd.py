@@ -165,7 +165,7 @@ def attack_summary(doc: dict) -> str:
     worst = f"worst of {len(doc['targets'])} targets: " if len(doc["targets"]) > 1 else ""
     return (
         f"w_inf {fmt(doc['w_inf'])} ({doc['units']['name']}), T {doc['T']}, {doc['plant']} plant; {worst}"
-        f"{peak_name(tgt)} {fmt_against(doc['max_deviation'], tgt['limit'])} at step {doc['t_max']}, "
+        f"{peak_name(tgt) if 'side' in tgt else 'peak of |' + tgt['name'] + '|'} {fmt_against(doc['max_deviation'], tgt['limit'])} at step {doc['t_max']}, "
         f"limit {fmt_limit(tgt['limit'])}, equilibrium {fmt(tgt['equilibrium'])}: [{style}]{verdict}[/]"
     )
 

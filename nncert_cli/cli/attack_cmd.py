@@ -163,9 +163,10 @@ def attack_summary(doc: dict) -> str:
     style = "bold red" if doc["violates"] else "bold green"
     verdict = "limit broken: " + ", ".join(doc["violations"]) if doc["violates"] else "no limit broken"
     worst = f"worst of {len(doc['targets'])} targets: " if len(doc["targets"]) > 1 else ""
+    what = peak_name(tgt) if "side" in tgt else f"peak of |{tgt['name']}|"
     return (
         f"w_inf {fmt(doc['w_inf'])} ({doc['units']['name']}), T {doc['T']}, {doc['plant']} plant; {worst}"
-        f"{peak_name(tgt) if 'side' in tgt else 'peak of |' + tgt['name'] + '|'} {fmt_against(doc['max_deviation'], tgt['limit'])} at step {doc['t_max']}, "
+        f"{what} {fmt_against(doc['max_deviation'], tgt['limit'])} at step {doc['t_max']}, "
         f"limit {fmt_limit(tgt['limit'])}, equilibrium {fmt(tgt['equilibrium'])}: [{style}]{verdict}[/]"
     )
 

@@ -1,0 +1,255 @@
+"""Interval limits (lo <= x_i <= hi, absolute) and limits on combinations (lo <= row . x <= hi):
+hand-derived bounds, every certifier's per-side check, the support function's exact bound of a
+combination, attacks and Monte Carlo runs on each side, and the attacks' soundness against the
+certified sides."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nncert_cli.attacks.montecarlo import montecarlo
+from nncert_cli.attacks.search import AttackSettings, attack
+from nncert_cli.attacks.sweep import attack_targets, default_targets, limit_ratio
+from nncert_cli.certificates.methods import METHODS
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import Combination, Limits, Problem, first_violation
+from nncert_cli.loop.setup import prepare
+from nncert_cli.loop.simulate import Trajectory, broken_limits, closed_loop, simulate
+from nncert_cli.policy.network import make_policy
+from nncert_cli.spec.loader import load_spec, spec_from_dict
+from nncert_cli.spec.targets import label, limited_targets, parse_target
+
+ROOT = Path(__file__).resolve().parents[1]
+INF = np.array([np.inf])
+
+
+def affine_policy(K, u0=0.0):
+    """pi(y) = K y + u0 exactly while |K y| < 100: one always-active neuron, so CROWN is exact."""
+    K = np.atleast_2d(np.asarray(K, dtype=np.float64))
+    return make_policy([(K, np.array([100.0])), (np.array([[1.0]]), np.array([-100.0 + u0]))])
+
+
+def scalar_problem(lo: float, hi: float, w: float = 0.35) -> Problem:
+    """x+ = 0.5 x + u + 2, y = x + w, u = -0.2 y + 0.1: a_cl = 0.3, x* = 2.1 / 0.7 = 3 and
+    |x - x*| <= 0.2 w / 0.7 (0.1 at w = 0.35): x stays in [2.9, 3.1]."""
+    plant = make_plant([[0.5]], [[1.0]], D_w=[[1.0]], offset=[2.0])
+    limits = Limits(np.array([hi]), INF, INF, x_lo=np.array([lo]))
+    return Problem(plant, affine_policy([[-0.2]], 0.1), limits, w)
+
+
+SOUND = ("alg1", "support", "tight", "lemma1")
+
+
+@pytest.mark.parametrize("method", SOUND)
+def test_interval_is_checked_side_by_side_in_absolute_coordinates(method):
+    problem = scalar_problem(2.85, 3.2)
+    cert = METHODS[method](problem, prepare(problem))
+    assert cert.status == "certified", cert.reason
+    lo, hi = cert.sides["x"]
+    assert cert.equilibrium.x_star[0] == pytest.approx(3.0)
+    assert lo[0] == pytest.approx(2.9, rel=1e-6) and lo[0] <= 2.9  # outward: never inside the exact set
+    assert hi[0] == pytest.approx(3.1, rel=1e-6) and hi[0] >= 3.1
+    # The lower side inside the reachable set: refused on that side, whatever |x| does (3.1 < 3.2).
+    tight = scalar_problem(2.95, 3.2)
+    cert = METHODS[method](tight, prepare(tight))
+    assert cert.status == "not_certified"
+    assert cert.reason.startswith("x[0] lower bound 2.9") and "below its limit 2.95" in cert.reason
+
+
+def test_interval_upper_side_and_a_one_sided_interval():
+    cert = METHODS["alg1"](problem := scalar_problem(2.0, 3.05), prepare(problem))
+    assert cert.status == "not_certified" and "x[0] upper bound 3.1" in cert.reason
+    cert = METHODS["alg1"](problem := scalar_problem(-np.inf, 3.15), prepare(problem))
+    assert cert.certified  # no lower side at all
+
+
+def test_symmetric_limit_keeps_its_message():
+    limits = Limits(np.array([3.0]), INF, INF)
+    assert first_violation(limits, np.array([3.3]), np.zeros(1), np.zeros(1)) == "x[0] bound exceeds its limit by 10%"
+
+
+# ------------------------------------------------------------------------------ combinations
+def two_state(row, lo=-np.inf, hi=np.inf, w=0.2):
+    """A 2-state loop with a linear policy and an offset (x* != 0); the attack on the state."""
+    A = np.array([[0.9, 0.2], [0.0, 0.7]])
+    plant = make_plant(A, [[0.0], [1.0]], B_w=[[1.0], [0.5]], offset=[0.1, 0.05])
+    comb = Combination(row=np.asarray(row, dtype=np.float64), lo=lo, hi=hi, name="gap")
+    limits = Limits(np.full(2, np.inf), np.full(2, np.inf), INF, z=(comb,))
+    return Problem(plant, affine_policy([[-0.1, -0.3]]), limits, w)
+
+
+def exact_support(problem: Problem, row: np.ndarray, K: np.ndarray, steps: int = 4000) -> float:
+    """sum_t |row A_cl^t B_w| w: the exact sup of row . (x - x*) over every attack (long sum; the
+    loop's rho is 0.8, so the tail past 4000 steps is below 1e-300)."""
+    P = problem.plant
+    A_cl = P.A + P.B @ K @ P.C
+    v, total = np.asarray(row, dtype=np.float64), 0.0
+    for _ in range(steps):
+        total += float(np.abs(v @ P.B_w).sum())
+        v = v @ A_cl
+    return total * problem.w_inf
+
+
+def test_combination_from_the_exact_support_function():
+    row = np.array([1.0, -1.4])
+    problem = two_state(row)
+    setup = prepare(problem)
+    exact = exact_support(problem, row, setup.K_d)
+    centre = float(row @ setup.equilibrium.x_star)
+    support = METHODS["support"](problem, setup)
+    lo, hi = support.sides["z"]
+    assert hi[0] - centre >= exact and centre - lo[0] >= exact  # sound on both sides
+    assert hi[0] - centre == pytest.approx(exact, rel=1e-6)  # and exact: the set is kept, not its box
+    box = METHODS["alg1"](problem, setup).sides["z"]
+    assert box[1][0] - centre >= hi[0] - centre  # the box's |row| xi_bar is never tighter
+    assert box[1][0] - centre > 1.05 * exact  # and here strictly looser (the states move together)
+
+
+def test_combination_limit_certified_by_support_refused_by_the_box():
+    row = np.array([1.0, -1.4])
+    probe = two_state(row)
+    setup = prepare(probe)
+    centre, exact = float(row @ setup.equilibrium.x_star), exact_support(probe, row, setup.K_d)
+    box = METHODS["alg1"](probe, setup).sides["z"][1][0] - centre
+    problem = two_state(row, lo=centre - (exact + box) / 2.0)  # between the two bounds
+    assert METHODS["support"](problem, prepare(problem)).certified
+    cert = METHODS["alg1"](problem, prepare(problem))
+    assert cert.status == "not_certified" and cert.reason.startswith("gap lower bound")
+
+
+def test_attacks_on_each_side_of_a_combination_stay_inside_its_certified_sides():
+    """Soundness at the certified level: the sign attack (and pgd from it) on each side of the
+    combination reaches close to the exact bound and never past the certified side."""
+    row = np.array([1.0, -1.4])
+    problem = two_state(row, lo=-5.0, hi=5.0)
+    cert = METHODS["support"](problem, prepare(problem))
+    assert cert.certified
+    lo, hi = cert.sides["z"]
+    centre = float(row @ cert.equilibrium.x_star)
+    settings = AttackSettings(pgd_steps=5)
+    up = attack(problem, ("z", 0, 1), "pgd", T=400, settings=settings)
+    down = attack(problem, ("z", 0, -1), "pgd", T=400, settings=settings)
+    assert up.max_deviation <= hi[0] and down.max_deviation >= lo[0]
+    assert up.max_deviation - centre >= 0.95 * (hi[0] - centre)  # the bound is nearly reached
+    assert centre - down.max_deviation >= 0.95 * (centre - lo[0])
+    # The trajectory the attack returns is the real loop's: its z is row . x.
+    z = up.trajectory.x[0] @ row
+    assert float(z.max()) == pytest.approx(up.max_deviation)
+
+
+def test_sided_attacks_push_opposite_ways_and_monte_carlo_reports_the_side():
+    problem = scalar_problem(2.5, 3.5, w=0.35)
+    up = attack(problem, ("x", 0, 1), "sign", T=200)
+    down = attack(problem, ("x", 0, -1), "sign", T=200)
+    assert up.max_deviation == pytest.approx(3.1, rel=1e-6)  # the linear loop: the bound is reached
+    assert down.max_deviation == pytest.approx(2.9, rel=1e-6)
+    assert up.target == ("x", 0, 1) and down.target == ("x", 0, -1)
+    mc_up = montecarlo(problem, ("x", 0, 1), steps=4000, trajectories=4)
+    mc_down = montecarlo(problem, ("x", 0, -1), steps=4000, trajectories=4)
+    assert 3.0 < mc_up.max_abs <= 3.1 + 1e-9 and 2.9 - 1e-9 <= mc_down.max_abs < 3.0
+    assert not mc_up.violates
+
+
+def test_runs_break_an_interval_on_its_lower_side():
+    problem = scalar_problem(2.95, 3.5, w=0.35)  # |x| <= 3.1 < 3.5: only the lower side breaks
+    res = attack(problem, ("x", 0, -1), "sign", T=200)
+    assert res.violates and res.violations == ("x[0]",)
+    mc = montecarlo(problem, ("x", 0, -1), steps=20000, trajectories=10, dist="sign")
+    assert mc.violates and mc.violations == ("x[0]",)
+    assert limit_ratio(problem, ("x", 0, -1), res.max_deviation, 3.0) > 1.0
+
+
+def test_broken_limits_checks_sides_and_combinations():
+    x = np.array([[[3.0, 0.0], [2.0, 1.0], [4.0, 0.5]]])  # (1, 3, 2)
+    traj = Trajectory(x, np.zeros((1, 2, 2)), np.zeros((1, 2, 1)))
+    comb = Combination(row=np.array([1.0, -1.0]), lo=1.5, hi=np.inf, name="gap")
+    limits = Limits(np.array([4.5, np.inf]), np.full(2, np.inf), INF, x_lo=np.array([2.5, -np.inf]), z=(comb,))
+    # x[0] reaches 2.0 < 2.5 (its |x| peak 4 is inside 4.5); row . x reaches 1.0 < 1.5.
+    assert broken_limits(limits, {k: v[0] for k, v in traj.peaks().items()}, traj.extremes(limits)) == (
+        "x[0]",
+        "gap",
+    )
+
+
+def test_every_side_is_a_target():
+    comb = Combination(row=np.array([1.0, 0.0]), lo=-1.0, hi=np.inf, name="gap")
+    limits = Limits(np.array([3.0, 2.0]), np.full(2, np.inf), np.array([1.0]), x_lo=np.array([-3.0, 0.5]), z=(comb,))
+    assert limited_targets(limits) == [("x", 0), ("x", 1, 1), ("x", 1, -1), ("u", 0), ("z", 0, -1)]
+    assert label(("x", 1, -1), ("p", "v")) == "v:lower" and label(("z", 0, -1), (), ["gap"]) == "gap:lower"
+    sizes = {"x": 2, "y": 2, "u": 1, "z": 1}
+    assert parse_target("v:upper", sizes=sizes, names=("p", "v")) == ("x", 1, 1)
+    assert parse_target("gap", sizes=sizes, combinations=["gap"]) == ("z", 0)
+
+
+# ------------------------------------------------------------------------------ the spec
+def spec_dict(limits: dict) -> dict:
+    return {
+        "plant": {"state_names": ["D", "v"], "A": [[0.9, 0.0], [0.0, 0.5]], "B": [1.0, 0.0]},
+        "units": {"x": ["m", "km"]},  # km: one spec unit of v is 1000 physical
+        "limits": limits,
+        "policy": {"file": "unused.pt"},
+    }
+
+
+def test_spec_reads_intervals_in_each_components_unit_and_combinations_over_spec_units():
+    from nncert_cli.policy.readers.contents import PolicyFile
+
+    network = PolicyFile(layers=[(np.zeros((1, 2)), np.zeros(1))], activations=(), kind="state dict")
+    raw = spec_dict({"x": {"D": [400, 440], "v": 2}, "z": [{"row": {"D": 1, "v": -1.4}, "lo": 10, "name": "safe"}]})
+    spec = spec_from_dict(raw, base_dir=Path("."), network=network)
+    lim = spec.problem.limits
+    assert (lim.x_lo[0], lim.x[0]) == (400.0, 440.0) and (lim.x_lo[1], lim.x[1]) == (-2000.0, 2000.0)
+    assert lim.symmetric("x").tolist() == [False, True]
+    (comb,) = lim.z
+    # row . x in spec units: D (m) - 1.4 v (km); v physical is in units of 1/1000 km.
+    assert comb.row.tolist() == pytest.approx([1.0, -1.4e-3]) and comb.lo == 10.0 and comb.hi == np.inf
+    assert spec.label(("z", 0, -1)) == "safe:lower"
+
+
+@pytest.mark.slow
+def test_gallery_specs_certify_and_report_sides(cli):
+    result = cli("certify", str(ROOT / "specs" / "acc-following.yaml"), "--method", "support", "--json")
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc["limits"]["x"][0] == [37.0, 45.0] and doc["watch"]["limit"] == [37.0, 45.0]
+    lower, upper = doc["sides"]["x"]["lower"][0], doc["sides"]["x"]["upper"][0]
+    assert 37.0 < lower < 40.0 < upper < 45.0
+    result = cli("certify", str(ROOT / "specs" / "acc-safe-gap.yaml"), "--json")
+    doc = json.loads(result.stdout)
+    assert result.exit_code == 0 and doc["limits"]["z"][0]["name"] == "safe_gap"
+    assert doc["watch"]["name"] == "safe_gap" and doc["watch"]["bound"][0] > 10.0
+    table = cli("certify", str(ROOT / "specs" / "acc-safe-gap.yaml")).stdout
+    assert "safe_gap = D - 1.4 v" in table and ">= 10" in table
+
+
+def test_attack_cli_targets_each_side(cli):
+    result = cli("attack", str(ROOT / "specs" / "acc-following.yaml"), "--w", "1", "--horizon", "300", "--json")
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    names = [t["target"]["name"] for t in doc["targets"]]
+    assert names == ["D:upper", "D:lower"]
+    up, down = (t["max_deviation"] for t in doc["targets"])
+    assert up > 40.0 > down
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, w", [("acc-following", 0.7), ("acc-safe-gap", 0.7)])
+def test_gallery_attacks_at_a_certified_level_stay_inside_the_certified_sides(name, w):
+    """Soundness on the gallery's loops: at a level `support` certifies, the strongest attack on
+    each side of the interval or combination never passes the certified side."""
+    spec = load_spec(ROOT / "specs" / f"{name}.yaml").with_w(w)
+    problem = spec.problem
+    cert = METHODS["support"](problem, prepare(problem))
+    assert cert.certified, cert.reason
+    sweep = attack_targets(problem, default_targets(problem, spec.watch), "best", T=600)
+    for target, res in zip(sweep.targets, sweep.results):
+        signal, index, side = target
+        lo, hi = cert.sides[signal]
+        assert (res.max_deviation <= hi[index]) if side > 0 else (res.max_deviation >= lo[index]), target
+    assert not sweep.violates
+    traj = simulate(closed_loop(problem), sweep.worst_result.w)  # the reported peak is the real loop's
+    assert np.allclose(traj.x, sweep.worst_result.trajectory.x)

@@ -19,6 +19,7 @@ from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.certificates.support import support_certificate
 from nncert_cli.loop.simulate import closed_loop, simulate
 from nncert_cli.spec.loader import load_spec
+from nncert_cli.spec.targets import limited_targets, parts
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = sorted((ROOT / "specs").glob("*.yaml"))
@@ -54,11 +55,17 @@ def test_every_shipped_spec_certifies_soundly_at_its_level(path):
             break
     else:
         pytest.skip(f"{path.name}: no method certifies it at its own level ({cert.reason})")
-    signal, index = spec.watch
-    bound = getattr(cert, f"{signal}_bar")[index]
-    for how in ("sign", "best"):
-        res = attack(spec.problem, spec.watch, how, T=400)
-        assert res.max_deviation <= bound, (how, res.max_deviation, bound)
+    # Each limit (each side of an interval or combination limit) against its certified bound.
+    for target in limited_targets(spec.problem.limits) or [spec.watch]:
+        signal, index, side = parts(target)
+        for how in ("sign", "best"):
+            res = attack(spec.problem, target, how, T=400)
+            if side == 0:
+                bound = getattr(cert, f"{signal}_bar")[index]
+                assert res.max_deviation <= bound, (target, how, res.max_deviation, bound)
+            else:
+                lo, hi = cert.sides[signal]
+                assert lo[index] <= res.max_deviation <= hi[index], (target, how, res.max_deviation)
     if spec.simulator is not None:  # the nonlinear simulator runs on the spec's loop
         loop = closed_loop(spec.problem, plant="nonlinear", simulator=spec.simulator)
         traj = simulate(loop, np.zeros((50, spec.plant.q)))

@@ -38,6 +38,19 @@ GALLERY = (
         "lane-keeping.yaml",
         "LQR clone (24-24 ReLU); matrices from a .mat file, continuous-time, own simulator, initial set",
     ),
+    (
+        "acc-following.yaml",
+        "acc's loop in absolute coordinates (gap, speed), the lead's speed as plant.offset; an interval limit "
+        "37 m <= D <= 45 m, not symmetric about D* = 40 m",
+    ),
+    (
+        "acc-safe-gap.yaml",
+        "the same loop with a limit on a combination of the states, the safe distance D - 1.4 v >= 10",
+    ),
+    (
+        "double-integrator-gravity.yaml",
+        "the double integrator on a slope: a constant push as plant.offset, held by the same LQR clone off the origin",
+    ),
 )
 # The sound certifiers, in this order, with any further ones registered in nncert_cli.certificates.methods.
 CERTIFIERS = tuple(dict.fromkeys(("alg1", "support", "lemma1", *(n for n in METHODS if n != "lemma1-sampled"))))
@@ -64,31 +77,80 @@ def run_system(spec: Spec, tol: float) -> dict:
 
 
 def figure(spec: Spec, row: dict, path: Path) -> None:
-    """The watched signal under the strongest attack at the best certified level."""
+    """The watched signal under the strongest attack at the best certified level, against the
+    certified bound and the limit (each side of an interval or combination limit, each side
+    attacked on its own); time in seconds for a continuous-time spec."""
     best = max(CERTIFIERS, key=lambda n: row["methods"][n]["w_star"])
     cert = row["methods"][best]["certificate"]
     if cert is None or row["methods"][best]["w_star"] <= 0:
         return
     signal, index = spec.watch
     at = spec.with_w(row["methods"][best]["w_star"])
-    res = attack(at.problem, spec.watch, "best", T=600, settings=AttackSettings(pgd_steps=20))
+    limits = spec.problem.limits
+    sided = signal == "z" or not limits.symmetric(signal)[index]
     unit = spec.unit_of(signal, index)
-    z = res.trajectory.signal(signal)[0, :, index] / unit
-    bound = getattr(cert, f"{signal}_bar")[index] / unit
-    limit = float(getattr(spec.problem.limits, signal)[index]) / unit
+    dt = spec.continuous["dt"] if spec.continuous is not None else None
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
-    ax.plot(np.arange(z.size), z, lw=0.8, color="tab:red", label="strongest attack")
-    for sgn in (1, -1):
-        ax.axhline(sgn * bound, color="tab:green", lw=1.0, label=f"certified bound ({best})" if sgn > 0 else None)
-        if np.isfinite(limit):
-            ax.axhline(sgn * limit, color="k", ls="--", lw=0.8, label="limit" if sgn > 0 else None)
-    ax.set_xlabel("step t")
+    settings = AttackSettings(pgd_steps=20)
+    for k, side in enumerate((1, -1) if sided else (0,)):
+        target = (signal, index, side) if side else spec.watch
+        res = attack(at.problem, target, "best", T=600, settings=settings)
+        if signal == "z":
+            z = res.trajectory.x[0] @ limits.z[index].row
+        else:
+            z = res.trajectory.signal(signal)[0, :, index] / unit
+        t = np.arange(z.size) * (dt or 1.0)
+        name = "strongest attack" + {1: " (up)", -1: " (down)", 0: ""}[side]
+        ax.plot(t, z, lw=0.8, color="tab:red" if side >= 0 else "tab:purple", label=name)
+    if sided:
+        lo, hi = (v[index] for v in cert.sides[signal])
+        bounds = (hi / unit, lo / unit)
+        if signal == "z":
+            lim = (limits.z[index].hi, limits.z[index].lo)
+        else:
+            lim = (limits.upper(signal)[index] / unit, limits.lower(signal)[index] / unit)
+    else:
+        b = getattr(cert, f"{signal}_bar")[index] / unit
+        lim_v = float(limits.upper(signal)[index]) / unit
+        bounds, lim = (b, -b), (lim_v, -lim_v)
+    for k in range(2):
+        ax.axhline(bounds[k], color="tab:green", lw=1.0, label=f"certified bound ({best})" if k == 0 else None)
+        if np.isfinite(lim[k]):
+            first = k == 0 or not np.isfinite(lim[0])
+            ax.axhline(lim[k], color="k", ls="--", lw=0.8, label="limit" if first else None)
+    ax.set_xlabel("time (s)" if dt else "step t")
     ax.set_ylabel(f"{spec.watch_label()} ({spec.watch_unit})")
-    ax.set_title(f"{spec.name}: level {row['methods'][best]['w_star']:.3g} {spec.level_name}")
+    ax.set_title(f"{spec.name}: level {row['methods'][best]['w_star']:.3g} ({spec.level_name})")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper right")
     save_figure(fig, path)
+
+
+def limit_text(spec: Spec) -> str:
+    """The watched component's limit as the table shows it: 'theta <= 50 0.014 deg',
+    '37 <= D <= 45 m', 'D - 1.4 v >= 10'."""
+    signal, index = spec.watch
+    limits = spec.problem.limits
+    if signal == "z":
+        comb = limits.z[index]
+        terms = " ".join(
+            f"{'-' if c < 0 else '+'} {'' if abs(c) == 1 else f'{abs(c):g} '}{n}"
+            for c, n in zip(comb.row * spec.scales("x"), spec.state_names)
+            if c
+        ).removeprefix("+ ")
+        sides = [
+            f"{comb.lo:g} <=" if np.isfinite(comb.lo) else "",
+            terms,
+            f"<= {comb.hi:g}" if np.isfinite(comb.hi) else "",
+        ]
+        return " ".join(p for p in sides if p)
+    unit = spec.unit_of(signal, index)
+    hi, lo = float(limits.upper(signal)[index]) / unit, float(limits.lower(signal)[index]) / unit
+    if lo == -hi:
+        return f"{spec.watch_label()} <= {hi:g} {spec.watch_unit}"
+    parts = [f"{lo:g} <=" if np.isfinite(lo) else "", spec.watch_label(), f"<= {hi:g}" if np.isfinite(hi) else ""]
+    return " ".join(p for p in parts if p) + f" {spec.watch_unit}"
 
 
 def fmt(v) -> str:
@@ -129,11 +191,9 @@ def main() -> None:
         row = run_system(spec, args.tol)
         fig_path = ROOT / "docs" / "figures" / f"gallery-{path.stem}.png"
         figure(spec, row, fig_path)
-        signal, index = spec.watch
-        limit = float(getattr(spec.problem.limits, signal)[index]) / spec.unit_of(signal, index)
         m, s = row["methods"], row["seconds"]
         rows.append(
-            f"| [{spec.name}](#{spec.name}) | {spec.watch_label()} <= {limit:g} {spec.watch_unit} "
+            f"| [{spec.name}](#{spec.name}) | {limit_text(spec)} "
             f"| {spec.level_name} | "
             + " | ".join("n/a" if "initial set" in m[n]["reason"] else fmt(m[n]["w_star"]) for n in CERTIFIERS)
             + " | "

@@ -14,10 +14,12 @@ import numpy as np
 
 from nncert_cli.attacks.montecarlo import STEPS_DEFAULT, MonteCarloResult, montecarlo
 from nncert_cli.attacks.search import METHODS, T_DEFAULT, AttackResult, AttackSettings, Target, attack
+from nncert_cli.attacks.sweep import limit_ratio, peak
 from nncert_cli.errors import ArgumentError
 from nncert_cli.levels.bisection import find_edge
 from nncert_cli.loop.simulate import closed_loop
 from nncert_cli.spec.loader import Spec
+from nncert_cli.spec.targets import parts
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,20 @@ def smallest_breaking_level(
     if method not in (*METHODS, "montecarlo"):
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)} or montecarlo, got {method!r}")
     target = spec.watch if target is None else target
-    signal, index = target
+    signal, index, side = parts(target)
+    limits = spec.problem.limits
+    sided = signal == "z" or side != 0 or not limits.symmetric(signal)[index]
+    if sided:  # an interval or combination limit: each side is its own target
+        if x_lim is not None:
+            raise ArgumentError(
+                "x_lim", f"{spec.label(target)} has an interval or combination limit (set it in the spec)"
+            )
+        sides = [
+            (signal, index, s) for s in ((side,) if side else (1, -1)) if np.isfinite(_bound(limits, signal, index, s))
+        ]
+        return _sided_breaking(
+            spec, sides, method, T, plant, settings, rel_tol, w_max, mc_steps, mc_dist, seed, progress
+        )
     unit = spec.unit_of(signal, index)
     lim = float(getattr(spec.problem.limits, signal)[index]) / unit if x_lim is None else float(x_lim)
     if not (np.isfinite(lim) and lim > 0):
@@ -91,4 +106,49 @@ def smallest_breaking_level(
     w = (lim - rest) / gain if gain > 0 and np.isfinite(gain) and lim > rest else 1.0
     w = float(min(max(w, 1e-9), w_max))
     edge = find_edge(holds, w, rel_tol=rel_tol, w_max=w_max, w_min=1e-9 * max(w, 1.0))
+    return BreakingLevel(lim, method, edge.bad, edge.good, edge.bad_result, edge.evaluations + 1, rel_tol)
+
+
+def _bound(limits, signal: str, index: int, side: int) -> float:
+    """The side `side` (+1 upper, -1 lower) of the target's limit."""
+    if signal == "z":
+        comb = limits.z[index]
+        return comb.hi if side > 0 else comb.lo
+    return float((limits.upper(signal) if side > 0 else limits.lower(signal))[index])
+
+
+def _sided_breaking(
+    spec: Spec, sides, method, T, plant, settings, rel_tol, w_max, mc_steps, mc_dist, seed, progress
+) -> BreakingLevel:
+    """The smallest level at which an attack on some side of an interval or combination limit
+    pushes past that side (each side attacked on its own, the first that breaks reported)."""
+    if not (0 < rel_tol < 1):
+        raise ArgumentError("rel_tol", f"expected a number in (0, 1), got {rel_tol:g}")
+    limits = spec.problem.limits
+    loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
+
+    def run(w: float, target):
+        problem = spec.with_w(w).problem
+        if method == "montecarlo":
+            return montecarlo(problem, target, loop=loop, steps=mc_steps, dist=mc_dist, seed=seed)
+        return attack(problem, target, method, T=T, loop=loop, settings=settings)
+
+    def holds(w: float) -> tuple[bool, AttackResult | MonteCarloResult]:
+        if progress is not None:
+            progress(w)
+        worst, worst_ratio = None, -np.inf
+        for target in sides:
+            res = run(w, target)
+            ratio = limit_ratio(spec.problem, target, peak(res), res.equilibrium_value)
+            if ratio > worst_ratio or worst is None:
+                worst, worst_ratio = res, ratio
+        return not worst_ratio > 1.0, worst
+
+    # A first guess: the deviation grows about linearly with w, so the ratio at one unit says.
+    _, probe = holds(1.0)
+    ratio = limit_ratio(spec.problem, probe.target, peak(probe), probe.equilibrium_value)
+    w = 1.0 / ratio if ratio > 0 and np.isfinite(ratio) else 1.0
+    w = float(min(max(w, 1e-9), w_max))
+    edge = find_edge(holds, w, rel_tol=rel_tol, w_max=w_max, w_min=1e-9 * max(w, 1.0))
+    lim = _bound(limits, *probe.target)
     return BreakingLevel(lim, method, edge.bad, edge.good, edge.bad_result, edge.evaluations + 1, rel_tol)

@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # (spec files in specs/ (a glob), what they show). Patterns with no file are listed as missing.
 GALLERY = (
     ("cartpole.yaml", "PPO policy (16-16 ReLU), saturated force; the paper's case study"),
-    ("double-integrator*.yaml", "the double integrator of the closed-loop reachability literature"),
+    ("double-integrator.yaml", "the double integrator of the closed-loop reachability literature"),
     ("quadrotor*.yaml", "the 6-state quadrotor of the same literature, 3 outputs"),
     ("acc.yaml", "LQR clone (32-32 ReLU), saturated at +-3 m/s^2; continuous-time, noise channel, initial set"),
     (

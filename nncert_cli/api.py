@@ -27,12 +27,21 @@ from nncert_cli.attacks.sweep import Sweep, TargetProgress, attack_targets, defa
 from nncert_cli.certificates.methods import METHODS
 from nncert_cli.errors import ArgumentError, PolicyError
 from nncert_cli.levels.per_limit import LevelProgress, level_sweep
-from nncert_cli.loop.problem import Certificate
-from nncert_cli.loop.setup import prepare
+from nncert_cli.loop.problem import INCONCLUSIVE, Certificate
+from nncert_cli.loop.setup import prepare, unstable_at_equilibrium
 from nncert_cli.loop.simulate import closed_loop
 from nncert_cli.policy.activations import parse_activation
 from nncert_cli.policy.readers.contents import PolicyFile
-from nncert_cli.report import attack_dict, certificate_dict, clean, montecarlo_dict, schema, sweep_dict, units
+from nncert_cli.report import (
+    attack_dict,
+    certificate_dict,
+    clean,
+    montecarlo_dict,
+    observed_dict,
+    schema,
+    sweep_dict,
+    units,
+)
 from nncert_cli.spec.loader import Spec, default_spec_path, read_spec_yaml, spec_from_dict
 from nncert_cli.spec.targets import Target, resolve_target
 
@@ -213,9 +222,14 @@ class CertifyResult:
 
     spec: Spec
     certificate: Certificate
+    # Where the policy's linearisation at x* is unstable: what a sign attack and a Monte Carlo run
+    # on the watched component show instead ((AttackResult, MonteCarloResult)); None otherwise.
+    observed: tuple | None = None
 
     def to_dict(self) -> dict:
         doc = certificate_dict(self.certificate, self.spec)
+        if self.observed is not None:
+            doc["observed"] = observed_dict(*self.observed, self.spec)
         return clean({"schema": schema("certify"), "spec": self.spec.name, **doc})
 
     @property
@@ -306,7 +320,30 @@ def certify(
     if method not in METHODS:
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     loaded = load(spec, policy=policy, w=w, xlim=xlim)
-    return CertifyResult(loaded, METHODS[method](loaded.problem, prepare(loaded.problem)))
+    setup = prepare(loaded.problem)
+    cert = METHODS[method](loaded.problem, setup)
+    observed = None
+    if cert.status == INCONCLUSIVE and unstable_at_equilibrium(setup):
+        observed = observe(loaded)
+    return CertifyResult(loaded, cert, observed)
+
+
+OBSERVE_STEPS = 100_000  # Monte Carlo steps of `observe`
+
+
+def observe(spec: Spec) -> tuple:
+    """What the loop does where no certificate around x* exists: the sign attack (T_DEFAULT
+    steps) and i.i.d. uniform attacks (OBSERVE_STEPS steps) on the watched component, each with
+    the range of every signal it reached (a bounded oscillation, or a divergence)."""
+    from nncert_cli.attacks.montecarlo import montecarlo as run_montecarlo
+    from nncert_cli.attacks.search import attack as run_attack
+
+    loop = closed_loop(spec.problem, simulator=spec.simulator)
+    target = spec.watch
+    return (
+        run_attack(spec.problem, target, "sign", loop=loop),
+        run_montecarlo(spec.problem, target, loop=loop, steps=OBSERVE_STEPS, ranges=True),
+    )
 
 
 def bisect(

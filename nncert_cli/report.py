@@ -183,6 +183,35 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
     return doc
 
 
+def observed_dict(attack: AttackResult, montecarlo: MonteCarloResult, spec: Spec) -> dict:
+    """What a sign attack and a Monte Carlo run show where nothing is certified around x*: per
+    signal the range [min, max] each reached (spec units) and the limits they broke."""
+
+    def ranges(extremes) -> dict:
+        return {
+            s: {
+                "lower": spec.to_units(s, np.ravel(extremes[s][0])),
+                "upper": spec.to_units(s, np.ravel(extremes[s][1])),
+            }
+            for s in ("x", "y", "u")
+        }
+
+    return {
+        "note": "no certificate around x*: what attacks reach instead (not a bound)",
+        "sign_attack": {
+            "T": attack.T,
+            "range": ranges(attack.trajectory.extremes()),
+            "violations": list(attack.violations),
+        },
+        "montecarlo": {
+            "steps": montecarlo.steps,
+            "dist": montecarlo.dist,
+            "range": ranges(montecarlo.extremes),
+            "violations": list(montecarlo.violations),
+        },
+    }
+
+
 def named_reason(reason: str, spec: Spec) -> str:
     """'x[2] bound exceeds its limit' -> 'x[2] (theta) bound exceeds its limit'."""
     match = re.match(r"^x\[(\d+)\]", reason)

@@ -130,7 +130,7 @@ def test_unstabilisable_loop_is_never_certified(method, w, cli, make_case, tmp_p
     assert result.exit_code == 1, result.stderr
     doc = strict_json(result.stdout)
     assert doc["status"] == "inconclusive", doc
-    assert doc["reason"] == "no stabilising K"
+    assert doc["reason"].startswith("no stabilising K")
     assert doc["rho"] is None or doc["rho"] >= 1.0
 
 

@@ -81,4 +81,4 @@ def test_unstabilisable_loop_is_never_certified_by_any_method():
     problem = Problem(plant, linear_relu_policy(0.0), Limits.none(plant), 0.0)
     for method in (algorithm1, support_certificate, lemma1):
         cert = method(problem)
-        assert cert.status == "inconclusive" and cert.reason == "no stabilising K"
+        assert cert.status == "inconclusive" and cert.reason.startswith("no stabilising K")

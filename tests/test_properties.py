@@ -124,5 +124,5 @@ def test_unstable_loop_is_never_certified():
     from nncert_cli.loop.problem import Limits, Problem
 
     cert = algorithm1(Problem(plant, make_policy(layers), Limits.none(plant), 0.1))
-    assert cert.status == "inconclusive" and cert.reason == "no stabilising K"
+    assert cert.status == "inconclusive" and cert.reason.startswith("no stabilising K")
     assert spectral_radius(plant.A) > 1

@@ -90,7 +90,7 @@ def test_no_stabilising_k_is_never_certified():
     assert cert.status == CERTIFIED  # A = 0.5 is stable: K = 0 is a valid linear part
     unstable = make_plant([[1.5]], [[1.0]], B_w=[[1.0]], D_w=[[1.0]])
     cert = tight_certificate(Problem(unstable, policy, Limits.none(unstable), 0.1), K=np.array([[0.0]]))
-    assert cert.status == INCONCLUSIVE and cert.reason == "no stabilising K"
+    assert cert.status == INCONCLUSIVE and cert.reason.startswith("no stabilising K")
 
 
 def test_scalar_certificate_matches_the_hand_derived_bound():

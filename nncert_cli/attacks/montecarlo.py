@@ -71,11 +71,13 @@ def montecarlo(
     seed: int = 0,
     trajectories: int = TRAJECTORIES_DEFAULT,
     progress: Progress | None = None,
+    ranges: bool = False,
 ) -> MonteCarloResult:
     """i.i.d. attacks at level problem.w_inf on `loop` (default: the problem's linear plant).
 
     Runs min(trajectories, steps // MIN_HORIZON) (at least 1) trajectories of ceil(steps / N)
     steps; the last step counts only as many trajectories as make exactly `steps` samples.
+    ranges: keep (min, max) of every component (`extremes`) even where no limit needs them.
     """
     if dist not in DISTS:
         raise ArgumentError("dist", f"expected one of {', '.join(DISTS)}, got {dist!r}")
@@ -117,7 +119,7 @@ def montecarlo(
     # Sides of every signal and combination: what interval and combination limits are checked on.
     lows = {s: np.full(n_s, np.inf) for s, n_s in {**sizes, "z": rows.shape[0]}.items()}
     highs = {s: np.full(n_s, -np.inf) for s, n_s in {**sizes, "z": rows.shape[0]}.items()}
-    sided = bool(problem.limits.z) or not all(np.all(problem.limits.symmetric(s)) for s in SIGNALS)
+    sided = ranges or bool(problem.limits.z) or not all(np.all(problem.limits.symmetric(s)) for s in SIGNALS)
     policy = policy_forward(loop.policy)  # pi(y) with its lookups done once (bit-identical)
     done = 0
     with np.errstate(over="ignore", invalid="ignore"):

@@ -69,6 +69,10 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
     table.add_column("bound" if proved else "last iterate", justify="right")
     table.add_column("limit", justify="right")
     table.add_column("equilibrium", justify="right")
+    observed = doc.get("observed")
+    if observed is not None:  # no certificate around x*: what the attacks reached instead
+        table.add_column("sign attack reaches", justify="right")
+        table.add_column("Monte Carlo reaches", justify="right")
     eq_x = doc["equilibrium"]["x"]
     sides = doc.get("sides")
     for signal in ("x", "y", "u"):
@@ -77,15 +81,20 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
             if not spec.uniform_units:
                 name = f"{name} ({spec.unit_names(signal)[i]})"
             star = fmt(eq_x[i]) if signal == "x" else (fmt(doc["equilibrium"]["u"][i]) if signal == "u" else "")
+            seen = (
+                ()
+                if observed is None
+                else tuple(_reached(observed[k], signal, i) for k in ("sign_attack", "montecarlo"))
+            )
             if isinstance(lim, list):  # an interval: both sides of the bound against it
                 lo, hi = (None, None) if sides is None else (sides[signal]["lower"][i], sides[signal]["upper"][i])
-                table.add_row(name, _range_cell(lo, hi, lim, proved), fmt_limit(lim), star)
+                table.add_row(name, _range_cell(lo, hi, lim, proved), fmt_limit(lim), star, *seen)
                 continue
             limited = lim is not None and np.isfinite(lim)
             over = limited and b is not None and b > lim
             style = "red" if over else ("green" if limited and proved else "")
             text = fmt_against(b, lim) if limited else fmt(b)
-            table.add_row(name, f"[{style}]{text}[/]" if style else text, fmt_limit(lim), star)
+            table.add_row(name, f"[{style}]{text}[/]" if style else text, fmt_limit(lim), star, *seen)
     for k, comb in enumerate(doc["limits"].get("z", [])):
         lo, hi = (None, None) if sides is None else (sides["z"][k]["lower"], sides["z"][k]["upper"])
         table.add_row(
@@ -93,8 +102,15 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
             _range_cell(lo, hi, [comb["lo"], comb["hi"]], proved),
             fmt_limit([comb["lo"], comb["hi"]]),
             "",
+            *(() if observed is None else ("", "")),
         )
     return table
+
+
+def _reached(run: dict, signal: str, i: int) -> str:
+    """'min .. max' a run reached on signal[i] (an observation, not a bound)."""
+    lo, hi = run["range"][signal]["lower"][i], run["range"][signal]["upper"][i]
+    return f"{fmt(lo)} .. {fmt(hi)}"
 
 
 def _range_cell(lo, hi, limit: list, proved: bool) -> str:
@@ -126,6 +142,15 @@ def certificate_summary(doc: dict, spec: Spec) -> str:
         )
     if status != "certified":
         lines.append("no bound holds: the numbers are the last iterate's, not a certificate")
+    if "observed" in doc:
+        obs = doc["observed"]
+        broken = sorted(set(obs["sign_attack"]["violations"]) | set(obs["montecarlo"]["violations"]))
+        sign_t, mc = obs["sign_attack"]["T"], obs["montecarlo"]
+        tail = f"; limits broken: {', '.join(broken)}" if broken else "; no limit broken"
+        lines.append(
+            f"the last columns: what the sign attack (T = {sign_t}) and {mc['steps']:,} steps of {mc['dist']} "
+            f"Monte Carlo reach at this level (observations, not bounds){tail}"
+        )
     if not doc["limits"].get("z") and not any(v is not None for s in ("x", "y", "u") for v in doc["limits"][s]):
         lines.append("no limits in the spec: this certifies the bounds above, nothing more")
     return "\n".join(lines)

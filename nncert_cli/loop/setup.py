@@ -30,6 +30,7 @@ class Setup:
     K_d: Matrix
     rho_d: float
     x0_dev: tuple[Vector, Vector] | None = None  # (c, r): xi[0] in c +/- r; None: xi[0] = 0
+    K_d_given: bool = False  # K_d from the spec (policy.K_d), not the policy's Jacobian at x*
 
 
 @np.errstate(over="ignore", invalid="ignore")  # a policy that overflows float64 gives a non-finite K_d
@@ -43,14 +44,29 @@ def prepare(problem: Problem) -> Setup:
         K_d,
         spectral_radius(closed_loop_matrix(problem.plant, K_d)),
         x0_dev,
+        problem.K_d is not None,
     )
 
 
 def no_stabilising_k(setup: Setup) -> str:
-    """The reason when no stabilising K is available, saying so when K_d itself overflowed."""
-    if np.all(np.isfinite(setup.K_d)):
-        return "no stabilising K"
-    return "no stabilising K (the policy's Jacobian at the equilibrium overflows float64)"
+    """The reason when no stabilising K is available: why, where it can be said. A policy whose
+    own linearisation at x* is unstable (rho >= 1) has no invariant set around x* for any method
+    here to find: every one works on deviations from x*, through a K that must stabilise them."""
+    if not np.all(np.isfinite(setup.K_d)):
+        return "no stabilising K (the policy's Jacobian at the equilibrium overflows float64)"
+    if setup.rho_d >= 1.0 and not setup.K_d_given:
+        return (
+            f"no stabilising K: the policy's linearisation at x* is unstable (rho {setup.rho_d:.3g}); "
+            "no certificate around x*"
+        )
+    if setup.rho_d >= 1.0:
+        return f"no stabilising K: policy.K_d does not stabilise the loop (rho {setup.rho_d:.3g})"
+    return "no stabilising K"
+
+
+def unstable_at_equilibrium(setup: Setup) -> bool:
+    """True when the policy's own linearisation at x* does not stabilise the loop."""
+    return not setup.rho_d < 1.0 and not setup.K_d_given
 
 
 def deviation_bounds(

@@ -23,6 +23,21 @@ METHODS: dict[str, CertifyFn] = {
 }
 
 
+# One line per method, for every help text and table that lists them (the same keys as METHODS).
+DESCRIPTIONS: dict[str, str] = {
+    "alg1": "Algorithm 1 (an invariant box)",
+    "lemma1": "Lemma 1, the Lipschitz small-gain baseline (certified gain)",
+    "lemma1-sampled": "Lemma 1 with a sampled gain, as in the paper (not a proof)",
+    "support": "the support function of the reachable set",
+    "tight": "branch-and-bound residual over the reachable set, K fitted to it",
+}
+
+
+def method_help() -> str:
+    """'alg1: Algorithm 1 (an invariant box); lemma1: ...', every registered method."""
+    return "; ".join(f"{name}: {DESCRIPTIONS.get(name, name)}" for name in METHODS)
+
+
 def parse_methods(text: str, allowed: tuple[str, ...]) -> list[str]:
     names = [m.strip() for m in text.split(",") if m.strip()]
     unknown = [m for m in names if m not in allowed]

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import click
 import numpy as np
-from rich.markup import escape
 from rich.table import Table
 
 from nncert_cli import api
@@ -28,7 +27,7 @@ from nncert_cli.cli.app import (
 )
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.plot import pyplot, save_figure
-from nncert_cli.cli.render import fmt, fmt_against, fmt_limit, peak_name
+from nncert_cli.cli.render import fmt, fmt_against, fmt_limit, peak_name, titled_table
 from nncert_cli.errors import NNCertError
 from nncert_cli.spec.loader import Spec
 from nncert_cli.spec.targets import label
@@ -129,7 +128,7 @@ def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output,
 
 def attack_table(doc: dict) -> Table:
     """One row per target (the strongest attack on it); for one target, one row per attack tried."""
-    table = Table(title=escape(f"nncert attack [{doc['method']}] {doc['spec']}"), title_justify="left")
+    table = titled_table(f"nncert attack [{doc['method']}] {doc['spec']}")
     if len(doc["targets"]) == 1:
         tgt = doc["target"]
         table.add_column("attack")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from nncert_cli.attacks.search import METHODS as ATTACKS
+from nncert_cli.certificates.methods import METHODS as CERTIFIERS
 from nncert_cli.cli.app import stderr, stdout
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_INPUT, EXIT_OK
 
@@ -30,7 +32,9 @@ OK_STATUS = {"certified", "holds"}
     help="What to run on each entry (a manifest entry may name its own).",
 )
 @click.option(
-    "--method", default=None, help="certify: alg1 (default), support, lemma1; attack: sign (default), pgd, best."
+    "--method",
+    default=None,
+    help=f"certify: {', '.join(CERTIFIERS)} (default alg1); attack: {', '.join(ATTACKS)} (default sign).",
 )
 @click.option("--w", "w", type=float, default=None, help="Attack level for every entry, in its spec's units.")
 @click.option(
@@ -82,10 +86,10 @@ def command(paths, base, command, method, w, workers, scheduler, results, as_jso
 
 
 def _summary_table(answers, summ, workers, scheduler):
-    from rich.table import Table
+    from nncert_cli.cli.render import titled_table
 
-    table = Table(
-        title=f"nncert batch: {summ['entries']} entries on "
+    table = titled_table(
+        f"nncert batch: {summ['entries']} entries on "
         + (f"the cluster at {scheduler}" if scheduler else f"{workers} worker(s)")
     )
     table.add_column("status")

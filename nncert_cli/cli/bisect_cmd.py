@@ -10,7 +10,7 @@ from rich.table import Table
 from nncert_cli import api
 from nncert_cli.certificates.methods import parse_methods
 from nncert_cli.cli.app import LimitsType, Stopwatch, emit, output_options, resolve_spec, spec_argument, status, stdout
-from nncert_cli.cli.render import fmt, fmt_against
+from nncert_cli.cli.render import fmt, fmt_against, titled_table
 from nncert_cli.levels.per_limit import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
 
 
@@ -123,7 +123,7 @@ def bisect_plot(doc: dict, names: list[str], spec, path: Path) -> None:
 
 
 def bisect_table(doc: dict, names: list[str]) -> Table:
-    table = Table(title=f"{doc['spec']}: w* per limit on {doc['watch']}", title_justify="left")
+    table = titled_table(f"{doc['spec']}: w* per limit on {doc['watch']}")
     table.add_column("limit", justify="right")
     for name in names:
         table.add_column(f"{name} {'breaks' if name in BREAKING_METHODS else 'w*'}", justify="right")

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from nncert_cli import api
-from nncert_cli.certificates.methods import METHODS
+from nncert_cli.certificates.methods import METHODS, method_help
 from nncert_cli.cli.app import LimitsType, emit, output_options, resolve_spec, spec_argument, status, stdout, w_option
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.render import certificate_summary, certificate_table
@@ -26,7 +26,7 @@ from nncert_cli.errors import NNCertError
     type=click.Choice(list(METHODS)),
     default="alg1",
     show_default=True,
-    help="alg1: Algorithm 1 (box); support: support-function set; lemma1: Lipschitz baseline.",
+    help=method_help() + ".",
 )
 @output_options
 @click.option(

@@ -2,10 +2,12 @@
 error into one line and a code, kept apart from cli/app.py so that `nncert --help` loads no more.
 
 Exit codes: 0 certified / no limit broken, 1 not certified, inconclusive or a limit broken,
-2 bad input (one `Error:` line on stderr, never a traceback), 3 an internal error (a bug).
+2 bad input (one `Error:` line on stderr, never a traceback), 3 an internal error (a bug),
+130 interrupted (Ctrl-C: 128 + SIGINT, as shells report it).
 """
 
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+EXIT_INTERRUPTED = 130
 
 # Library argument -> the command's parameter that sets it, where their names differ: the CLI
 # reports an ArgumentError under the option the user typed (errors.py).

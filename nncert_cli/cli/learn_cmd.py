@@ -10,7 +10,7 @@ from click.core import ParameterSource
 from rich.table import Table
 
 from nncert_cli.cli.app import AliasedOption, emit, status, stdout
-from nncert_cli.cli.render import fmt
+from nncert_cli.cli.render import fmt, titled_table
 from nncert_cli.errors import NNCertError
 from nncert_cli.learn import (
     BOOTSTRAP,
@@ -147,7 +147,7 @@ def command(ctx, episodes, steps, control, control_scale, x0_range, seed, bootst
 
 
 def learn_table(doc: dict) -> Table:
-    table = Table(title=f"nncert learn: {doc['spec']} -> {doc['output']}", title_justify="left")
+    table = titled_table(f"nncert learn: {doc['spec']} -> {doc['output']}")
     table.add_column("quantity")
     table.add_column("value", justify="right")
     rows = [

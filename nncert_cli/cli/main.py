@@ -14,7 +14,7 @@ import sys
 import click
 
 from nncert_cli import __version__
-from nncert_cli.cli.exits import EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL, PARAMETER_OF
+from nncert_cli.cli.exits import EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, PARAMETER_OF
 from nncert_cli.errors import ArgumentError, NNCertError
 
 # name -> (module defining `command`, the line `nncert --help` shows for it). The line is set on
@@ -54,7 +54,14 @@ class NNCertGroup(click.Group):
         # click prints usage errors over several lines; nncert promises one.
         try:
             return super().main(*args, standalone_mode=False, **kwargs) or 0
-        except click.exceptions.Abort:
+        except KeyboardInterrupt:  # outside click's own catch (e.g. while an error is reported)
+            click.echo("Error: interrupted", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        except click.exceptions.Abort as exc:
+            # click turns Ctrl-C into Abort; an interrupted run exits 130, like any interrupted program.
+            if isinstance(exc.__context__, KeyboardInterrupt) or isinstance(exc.__cause__, KeyboardInterrupt):
+                click.echo("Error: interrupted", err=True)
+                sys.exit(EXIT_INTERRUPTED)
             click.echo("Error: aborted", err=True)
             sys.exit(EXIT_FAIL)
         except click.ClickException as exc:

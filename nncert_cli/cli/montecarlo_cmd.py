@@ -6,7 +6,6 @@ from __future__ import annotations
 import sys
 
 import click
-from rich.markup import escape
 from rich.table import Table
 
 from nncert_cli import api
@@ -24,7 +23,7 @@ from nncert_cli.cli.app import (
     w_option,
 )
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
-from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
+from nncert_cli.cli.render import fmt, fmt_against, fmt_limit, titled_table
 from nncert_cli.spec.targets import label
 
 
@@ -98,7 +97,7 @@ def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, ou
 
 
 def montecarlo_table(doc: dict) -> Table:
-    table = Table(title=escape(f"nncert montecarlo [{doc['dist']}] {doc['spec']}"), title_justify="left")
+    table = titled_table(f"nncert montecarlo [{doc['dist']}] {doc['spec']}")
     for col in ("signal", "mean", "std", "peak", "limit", "steps"):
         table.add_column(col, justify="right")
     for entry in doc["targets"]:

@@ -15,6 +15,18 @@ STATUS_STYLE = {"certified": "bold green", "not_certified": "bold red", "inconcl
 DIGITS = 4  # significant digits of a number that decides nothing
 
 
+TITLE_WIDTH = 110  # the width stdout has off a terminal (cli/app.py)
+
+
+def titled_table(title: str) -> Table:
+    """A table with its title above it, at least as wide as the title: rich wraps a title to its
+    table's width, mid-word where one word is longer than a narrow table (a spec name in a
+    two-column table read from a pipe)."""
+    from rich.markup import escape
+
+    return Table(title=escape(title), title_justify="left", min_width=min(len(title), TITLE_WIDTH))
+
+
 def fmt(value, digits: int = DIGITS) -> str:
     if value is None:
         return "-"

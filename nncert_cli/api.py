@@ -364,7 +364,10 @@ def bisect(
     loaded = load(spec, policy=policy)
     if xlim is None:
         signal, index = loaded.watch
-        limits = [float(getattr(loaded.problem.limits, signal)[index]) / loaded.unit_of(signal, index)]
+        if signal == "z" or not loaded.problem.limits.symmetric(signal)[index]:
+            limits = [None]  # an interval or a combination: the spec's own, as written
+        else:
+            limits = [float(getattr(loaded.problem.limits, signal)[index]) / loaded.unit_of(signal, index)]
     elif isinstance(xlim, str):
         try:
             limits = parse_levels(xlim)

@@ -253,3 +253,17 @@ def test_gallery_attacks_at_a_certified_level_stay_inside_the_certified_sides(na
     assert not sweep.violates
     traj = simulate(closed_loop(problem), sweep.worst_result.w)  # the reported peak is the real loop's
     assert np.allclose(traj.x, sweep.worst_result.trajectory.x)
+
+
+def test_bisect_keeps_an_interval_or_combination_limit_as_written():
+    """Without --xlim, bisect certifies against the spec's own combination limit (a number would
+    replace it by a symmetric one); the bound at w* lies inside it, the level above breaks it."""
+    from nncert_cli import api
+
+    doc = api.bisect(str(ROOT / "specs" / "acc-safe-gap.yaml"), methods="alg1", tol=0.1).to_dict()
+    (entry,) = doc["results"]
+    assert entry["x_lim"] is None
+    alg1 = entry["methods"]["alg1"]
+    lo, hi = alg1["bound_at_w_star"]
+    assert 10.0 <= lo < 12.0 < hi
+    assert alg1["reason_at_w_fail"].startswith("safe_gap lower bound")

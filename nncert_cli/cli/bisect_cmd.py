@@ -31,8 +31,9 @@ class MethodsType(click.ParamType):
 @click.option(
     "--xlim",
     type=LimitsType(),
-    required=True,
-    help="Limit(s) on the watched component: 50, 10,20,50 or 10:100:10 (spec units).",
+    default=None,
+    help="Limit(s) on the watched component: 50, 10,20,50 or 10:100:10 (spec units); default the spec's own "
+    "(an interval or a combination limit as written).",
 )
 @click.option(
     "--method",
@@ -68,7 +69,7 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
     spec = resolve_spec(spec)
     names = methods
     clock = Stopwatch()
-    with status("bisect", total=len(xlim) * len(names)) as bar:
+    with status("bisect", total=(len(xlim) if xlim else 1) * len(names)) as bar:
         seen = set()
 
         def progress(name, x_lim, w):
@@ -77,7 +78,7 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
                     bar.update(advance=1)
                 seen.add((name.split(" ")[0], x_lim))
             level = "" if w is None else f" at w = {fmt(w)}"
-            bar.update(f"{name}, limit {fmt(x_lim)}{level}")
+            bar.update(f"{name}, limit {fmt(x_lim) if x_lim is not None else 'as in the spec'}{level}")
 
         doc = api.bisect(
             spec, xlim, methods=names, tol=tol, tune_k=tune_k, mc_steps=mc_steps, progress=progress
@@ -96,7 +97,7 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
                 else ""
             )
             + "\n"
-            f"[dim]{len(xlim)} limit(s) x {len(names)} method(s) in {clock.seconds:.2f} s[/]"
+            f"[dim]{len(doc['results'])} limit(s) x {len(names)} method(s) in {clock.seconds:.2f} s[/]"
         )
 
     emit(doc, as_json=as_json, output=output, render=render)
@@ -108,7 +109,11 @@ def bisect_plot(doc: dict, names: list[str], spec, path: Path) -> None:
     curves = {}
     for n in names:
         key = "w_break" if n in BREAKING_METHODS else "w_star"
-        pts = [(r["x_lim"], r["methods"][n][key]) for r in doc["results"] if r["methods"][n][key] is not None]
+        pts = [
+            (r["x_lim"], r["methods"][n][key])
+            for r in doc["results"]
+            if r["methods"][n][key] is not None and r["x_lim"] is not None
+        ]
         curves[n] = ([p[0] for p in pts], [p[1] for p in pts])
     level_plot(
         curves,
@@ -133,5 +138,5 @@ def bisect_table(doc: dict, names: list[str]) -> Table:
         cells = [fmt(r["methods"][n]["w_break" if n in BREAKING_METHODS else "w_star"]) for n in names]
         if "gap_ratio" in r:  # below 1 would mean an unsound certificate: the digits that say so
             cells.append(fmt_against(r["gap_ratio"], 1.0))
-        table.add_row(fmt(r["x_lim"]), *cells)
+        table.add_row(fmt(r["x_lim"]) if r["x_lim"] is not None else "the spec's", *cells)
     return table

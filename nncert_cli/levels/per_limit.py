@@ -47,7 +47,10 @@ def level_sweep(
     mc_steps: int = 200_000,
     progress: LevelProgress | None = None,
 ) -> list[dict]:
-    """One entry per limit (spec units): {"x_lim", "methods": {name: entry}, + the gap summary}."""
+    """One entry per limit (spec units): {"x_lim", "methods": {name: entry}, + the gap summary}.
+
+    A limit None stands for the spec's own limits as written (an interval or a combination
+    limit on the watched component, which a single number cannot give)."""
     unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown or not methods:
         raise ArgumentError(
@@ -56,13 +59,15 @@ def level_sweep(
     if not (0 < rel_tol < 1):
         raise ArgumentError("rel_tol", f"expected a number in (0, 1), got {rel_tol:g}")
     for x_lim in limits:
+        if x_lim is None:
+            continue
         if not (x_lim > 0 and x_lim != float("inf")):
             raise ArgumentError("x_lim", f"limits must be positive finite numbers, got {x_lim!r}")
     setup = prepare(spec.problem)
     report = progress or (lambda name, x_lim, w: None)
     results = []
     for x_lim in limits:
-        limited = spec.with_limit(x_lim)
+        limited = spec if x_lim is None else spec.with_limit(x_lim)
         entry = {"x_lim": x_lim, "methods": {}}
         for name in methods:
             if name in BREAKING_METHODS:
@@ -125,7 +130,11 @@ def method_entry(found, spec: Spec) -> dict:
     cert = found.certificate
     if cert is not None:
         signal, index = spec.watch
-        entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal, index)
+        if signal == "z" or not spec.problem.limits.symmetric(signal)[index]:  # both sides
+            lo, hi = (float(v[index]) / spec.unit_of(signal, index) for v in cert.sides[signal])
+            entry["bound_at_w_star"] = [lo, hi]
+        else:
+            entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal, index)
         entry["iterations"] = cert.iterations
         # Methods with a gain kind (Lemma 1) say whether their claim is a proof.
         extras = {**cert.extras, "sound": cert.sound} if "gamma_kind" in cert.extras else cert.extras

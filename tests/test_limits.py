@@ -255,6 +255,7 @@ def test_gallery_attacks_at_a_certified_level_stay_inside_the_certified_sides(na
     assert np.allclose(traj.x, sweep.worst_result.trajectory.x)
 
 
+@pytest.mark.slow
 def test_bisect_keeps_an_interval_or_combination_limit_as_written():
     """Without --xlim, bisect certifies against the spec's own combination limit (a number would
     replace it by a symmetric one); the bound at w* lies inside it, the level above breaks it."""

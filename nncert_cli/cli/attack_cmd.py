@@ -30,7 +30,7 @@ from nncert_cli.cli.plot import pyplot, save_figure
 from nncert_cli.cli.render import fmt, fmt_against, fmt_limit, peak_name, titled_table
 from nncert_cli.errors import NNCertError
 from nncert_cli.spec.loader import Spec
-from nncert_cli.spec.targets import label
+from nncert_cli.spec.targets import parts
 
 # attack.py's progress names its batches by their first candidate.
 STAGES = {"sign": "sign attack", "sign-": "both signs and square waves", "adjoint": "adjoint iteration"}
@@ -90,7 +90,7 @@ def command(spec, w, horizon, method, target, plant, pgd_steps, as_json, output,
         where = {"target": "", "stage": "", "count": 0}
 
         def progress(tgt, k, count):
-            where["target"] = f"{label(tgt, spec.state_names)}" + (f" ({k + 1}/{count})" if count > 1 else "")
+            where["target"] = f"{spec.label(tgt)}" + (f" ({k + 1}/{count})" if count > 1 else "")
 
         def stage(name):
             # One call per batch of simulations: pgd and the adjoint iteration call once a step.
@@ -183,22 +183,37 @@ def write_sequence(path: Path, w: np.ndarray) -> None:
 
 
 def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:
-    """Two panels over time: the attack sequence and the target, with its limit."""
+    """Two panels over time (seconds for a continuous-time spec): the attack sequence and the
+    target against its limit (each side of an interval or combination limit), units in the
+    labels and the title."""
     plt = pyplot()
-    signal, index = result.target
+    signal, index, _ = parts(result.target)
+    limits = spec.problem.limits
     unit = spec.unit_of(signal, index)
-    z = result.trajectory.signal(signal)[0, :, index] / unit
-    limit = float(getattr(spec.problem.limits, signal)[index]) / unit
+    if signal == "z":
+        z = result.trajectory.x[0] @ limits.z[index].row
+        sides = (limits.z[index].lo, limits.z[index].hi)
+    else:
+        z = result.trajectory.signal(signal)[0, :, index] / unit
+        sides = (float(limits.lower(signal)[index]) / unit, float(limits.upper(signal)[index]) / unit)
+    dt = spec.continuous["dt"] if spec.continuous is not None else None
+    step = dt or 1.0
+    z_unit = spec.unit_names(signal)[index]
     fig, (ax_w, ax_z) = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True)
-    ax_w.plot(np.arange(result.w.shape[0]), spec.to_units("w", result.w), lw=0.6)
+    ax_w.plot(np.arange(result.w.shape[0]) * step, spec.to_units("w", result.w), lw=0.6)
     ax_w.set_ylabel(f"w ({', '.join(dict.fromkeys(spec.unit_names('w')))})")
-    ax_w.set_title(f"{spec.name}: {result.method} attack at w_inf = {result.w_inf / spec.level_unit:g}")
-    ax_z.plot(np.arange(z.size), z, lw=0.8, color="tab:red")
-    if np.isfinite(limit):
-        for sgn in (1, -1):
-            ax_z.axhline(sgn * limit, color="k", ls="--", lw=0.8)
-    ax_z.set_ylabel(f"{label(result.target, spec.state_names)} ({spec.unit_names(signal)[index]})")
-    ax_z.set_xlabel("step t")
+    ax_w.set_title(
+        f"{spec.name}: {result.method} attack at w_inf = {result.w_inf / spec.level_unit:g} ({spec.level_name})"
+    )
+    ax_z.plot(np.arange(z.size) * step, z, lw=0.8, color="tab:red", label=spec.label(result.target))
+    named = False
+    for bound in sides:
+        if np.isfinite(bound):
+            ax_z.axhline(bound, color="k", ls="--", lw=0.8, label=None if named else f"limit ({z_unit})")
+            named = True
+    ax_z.set_ylabel(f"{spec.label(result.target[:2])} ({z_unit})")
+    ax_z.set_xlabel("time (s)" if dt else "step t")
+    ax_z.legend(fontsize=8, loc="best")
     for ax in (ax_w, ax_z):
         ax.grid(alpha=0.3)
     save_figure(fig, path)

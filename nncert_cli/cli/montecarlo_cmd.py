@@ -24,7 +24,6 @@ from nncert_cli.cli.app import (
 )
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.render import fmt, fmt_against, fmt_limit, titled_table
-from nncert_cli.spec.targets import label
 
 
 @click.command(name="montecarlo")
@@ -65,7 +64,7 @@ def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, ou
     with status("montecarlo", total=steps) as bar:
 
         def on_target(tgt, k, count):
-            bar.update(f"montecarlo on {label(tgt, spec.state_names)} ({k + 1}/{count})", total=steps, completed=0)
+            bar.update(f"montecarlo on {spec.label(tgt)} ({k + 1}/{count})", total=steps, completed=0)
 
         def on_steps(n, total):
             bar.update(completed=n)

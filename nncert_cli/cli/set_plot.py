@@ -21,7 +21,7 @@ from nncert_cli.errors import ArgumentError
 from nncert_cli.loop.problem import Certificate
 from nncert_cli.loop.simulate import closed_loop, simulate
 from nncert_cli.spec.loader import Spec
-from nncert_cli.spec.targets import label, parse_target, signal_sizes
+from nncert_cli.spec.targets import parse_target, signal_sizes
 
 ATTACK_HORIZON = 2500
 
@@ -77,7 +77,7 @@ def projection(cert: Certificate, spec: Spec, states: str | None = None, horizon
     trajectories = []
     for target in default_targets(problem, spec.watch):
         result = attack(problem, target, "sign", T=horizon, loop=loop)
-        name = f"sign attack on {label(target, spec.state_names)}"
+        name = f"sign attack on {spec.label(target)}"
         trajectories.append((name, spec.to_units("x", result.trajectory.x[0])))
         mirrored = simulate(loop, -result.w, x0=result.x0).x[0]
         trajectories.append((f"{name} (mirrored)", spec.to_units("x", mirrored)))
@@ -104,18 +104,27 @@ def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | 
                 label="certified set (box around x*)" if view.proved else "last iterate (no bound holds)",
             )
         )
+    limits, named = spec.problem.limits, False
     for k, axline in ((i, ax.axvline), (j, ax.axhline)):
-        limit = float(spec.problem.limits.x[k]) / spec.unit_of("x", k)
-        if np.isfinite(limit):
-            for sgn in (1, -1):
-                axline(sgn * limit, color="tab:red", ls=":", lw=1.0)
+        for bound in (limits.lower("x")[k], limits.upper("x")[k]):  # each side, absolute
+            if np.isfinite(bound):
+                axline(
+                    float(bound) / spec.unit_of("x", k),
+                    color="tab:red",
+                    ls=":",
+                    lw=1.0,
+                    label=None if named else "limit",
+                )
+                named = True
     for name, x in view.trajectories:
         ax.plot(x[:, i], x[:, j], "--" if name.endswith("(mirrored)") else "-", lw=0.6, label=name)
     ax.plot([view.x_star[i]], [view.x_star[j]], "k+", ms=10, label="equilibrium x*")
     ax.set_xlabel(f"{spec.state_names[i]} ({spec.unit_names('x')[i]})")
     ax.set_ylabel(f"{spec.state_names[j]} ({spec.unit_names('x')[j]})")
     verdict = "certified" if view.proved else "not certified: no bound holds"
-    ax.set_title(f"{spec.name}: {cert.method} at w_inf = {cert.w_inf / spec.level_unit:g} ({verdict})")
+    ax.set_title(
+        f"{spec.name}: {cert.method} at w_inf = {cert.w_inf / spec.level_unit:g} {spec.level_name} ({verdict})"
+    )
     ax.autoscale_view()
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")

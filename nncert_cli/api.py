@@ -50,8 +50,29 @@ Layers = list[tuple[np.ndarray, np.ndarray]]
 
 
 def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: float | None = None) -> Spec:
-    """A checked Spec from a path, a Spec or a dict (None: the shipped cart-pole); `policy` in
-    memory replaces the spec's policy file; w and xlim (spec units) override the YAML."""
+    """A checked Spec, as every command loads it.
+
+    Parameters
+    ----------
+    spec : str, Path, Spec, dict or None
+        A spec file, a loaded Spec or parsed YAML (a dict; its files resolve against the working
+        directory); None is the shipped cart-pole.
+    policy : nn.Sequential or list of (W, b), optional
+        The policy in memory, replacing the spec's policy file (see `policy_network`).
+    w : float, optional
+        The attack level, spec units (overrides `attack.w_inf`).
+    xlim : float, optional
+        A symmetric limit on the watched component, spec units.
+
+    Returns
+    -------
+    Spec
+
+    Raises
+    ------
+    SpecError, PolicyError, ArgumentError
+        One line naming the field, the file or the argument at fault.
+    """
     if spec is None:
         spec = default_spec_path()
     given = None  # a Spec whose policy is replaced: re-read from its file, keeping its level and limits
@@ -89,12 +110,25 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
 
 
 def policy_network(policy) -> PolicyFile:
-    """The network of an in-memory policy, as a file reader would return it:
-      an nn.Sequential of Linear layers and activations (ReLU, Tanh, Sigmoid, LeakyReLU, Identity),
-        with BatchNorm1d in eval mode beside a Linear (folded in, its own eps);
-      a list of (W, b) pairs, optionally with activation names between them,
-        [(W1, b1), "tanh", (W2, b2)]; without names the spec's `policy.activation` declares them.
-    PolicyError names what does not fit."""
+    """The network of an in-memory policy, as a file reader would return it.
+
+    Parameters
+    ----------
+    policy : nn.Sequential or list
+        An nn.Sequential of Linear layers and activations (ReLU, Tanh, Sigmoid, LeakyReLU,
+        Identity), with BatchNorm1d in eval mode beside a Linear (folded in, its own eps); or a
+        list of (W, b) pairs, optionally with activation names between them,
+        [(W1, b1), "tanh", (W2, b2)] (without names the spec's `policy.activation` declares them).
+
+    Returns
+    -------
+    PolicyFile
+
+    Raises
+    ------
+    PolicyError
+        Naming what does not fit.
+    """
     try:
         import torch.nn as nn
     except ImportError:  # pragma: no cover - torch is a core dependency
@@ -226,6 +260,13 @@ class CertifyResult:
     # on the watched component show instead ((AttackResult, MonteCarloResult)); None otherwise.
     observed: tuple | None = None
 
+    def __repr__(self) -> str:
+        cert = self.certificate
+        return (
+            f"<CertifyResult {self.spec.name}: {cert.method} at w_inf = {self.w_inf:g} {self.spec.level_name}, "
+            f"{self.status} ({self.reason})>"
+        )
+
     def to_dict(self) -> dict:
         doc = certificate_dict(self.certificate, self.spec)
         if self.observed is not None:
@@ -263,6 +304,10 @@ class BisectResult:
     rel_tol: float
     results: list[dict]
 
+    def __repr__(self) -> str:
+        methods = ", ".join(dict.fromkeys(n for r in self.results for n in r["methods"]))
+        return f"<BisectResult {self.spec.name}: {len(self.results)} limit(s) on {self.spec.watch_label()}, {methods}>"
+
     def to_dict(self) -> dict:
         return clean(
             {
@@ -288,6 +333,14 @@ class SweepResult:
     spec: Spec
     sweep: Sweep
     kind: str  # 'attack' or 'montecarlo'
+
+    def __repr__(self) -> str:
+        worst = self.spec.label(self.sweep.targets[self.sweep.worst])
+        verdict = "limits broken: " + ", ".join(self.violations) if self.violates else "no limit broken"
+        return (
+            f"<SweepResult {self.spec.name} {self.kind}: {len(self.sweep.targets)} target(s), worst {worst} "
+            f"(peak {self.peak:.4g}), {verdict}>"
+        )
 
     def to_dict(self) -> dict:
         one = attack_dict if self.kind == "attack" else montecarlo_dict
@@ -316,7 +369,29 @@ class SweepResult:
 def certify(
     spec: SpecLike = None, *, w: float | None = None, method: str = "alg1", xlim: float | None = None, policy=None
 ) -> CertifyResult:
-    """`nncert certify`: one certificate at attack level w (spec units; default the spec's)."""
+    """`nncert certify`: one certificate at one attack level.
+
+    Parameters
+    ----------
+    spec : str, Path, Spec, dict or None
+        The spec (see `load`); None is the shipped cart-pole.
+    w : float, optional
+        The attack level, spec units (default the spec's `attack.w_inf`).
+    method : str
+        A certifier of the registry (`nncert_cli.certificates.methods.METHODS`): alg1, support,
+        tight, lemma1, lemma1-sampled.
+    xlim : float, optional
+        A symmetric limit on the watched component, spec units.
+    policy : nn.Sequential or list of (W, b), optional
+        The policy in memory instead of the spec's file.
+
+    Returns
+    -------
+    CertifyResult
+        `.status`, `.reason`, `.bounds` (spec units), `.certified` (a proof), `.to_dict()` (what
+        `--json` prints). Where the policy's linearisation at x* is unstable, `.observed` holds
+        what a sign attack and a Monte Carlo run reach instead.
+    """
     if method not in METHODS:
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     loaded = load(spec, policy=policy, w=w, xlim=xlim)
@@ -332,9 +407,20 @@ OBSERVE_STEPS = 100_000  # Monte Carlo steps of `observe`
 
 
 def observe(spec: Spec) -> tuple:
-    """What the loop does where no certificate around x* exists: the sign attack (T_DEFAULT
-    steps) and i.i.d. uniform attacks (OBSERVE_STEPS steps) on the watched component, each with
-    the range of every signal it reached (a bounded oscillation, or a divergence)."""
+    """What the loop does where no certificate around x* exists.
+
+    Parameters
+    ----------
+    spec : Spec
+        The loaded spec, at its attack level.
+
+    Returns
+    -------
+    (AttackResult, MonteCarloResult)
+        The sign attack (T_DEFAULT steps) and i.i.d. uniform attacks (OBSERVE_STEPS steps) on the
+        watched component, each with the range of every signal it reached (a bounded
+        oscillation, or a divergence). Observations, not bounds.
+    """
     from nncert_cli.attacks.montecarlo import montecarlo as run_montecarlo
     from nncert_cli.attacks.search import attack as run_attack
 
@@ -357,8 +443,34 @@ def bisect(
     policy=None,
     progress: LevelProgress | None = None,
 ) -> BisectResult:
-    """`nncert bisect`: for each limit (spec units; '10:100:10' too; default the spec's own),
-    the largest level each certifier certifies and the smallest each attack breaks."""
+    """`nncert bisect`: per limit, the largest level each certifier certifies and the smallest
+    level each attack breaks.
+
+    Parameters
+    ----------
+    spec : str, Path, Spec, dict or None
+        The spec (see `load`).
+    xlim : float, sequence of float or str, optional
+        Symmetric limits on the watched component, spec units ('10:100:10' and '10,20,50' too);
+        default the spec's own, an interval or a combination limit as written.
+    methods : sequence of str or str
+        Certifiers of the registry and breakers (attack, attack-sign, montecarlo).
+    tol : float
+        Relative tolerance of the bisection.
+    tune_k : bool
+        Search the linear part K per limit (alg1, support, tight).
+    mc_steps : int
+        Monte Carlo steps per level tried (method montecarlo).
+    policy : nn.Sequential or list of (W, b), optional
+        The policy in memory instead of the spec's file.
+    progress : callable, optional
+        progress(method, x_lim, w) before each evaluation.
+
+    Returns
+    -------
+    BisectResult
+        `.w_star(method)` per limit, `.to_dict()` (what `--json` prints).
+    """
     from nncert_cli.levels.bisection import parse_levels
 
     loaded = load(spec, policy=policy)
@@ -400,8 +512,37 @@ def attack(
     progress: TargetProgress | None = None,
     stage: Callable[[str], None] | None = None,
 ) -> SweepResult:
-    """`nncert attack`: the attack on each limited component (or on `target`), at level w.
-    progress(target, k, count) before each target; stage(name) before each batch of simulations."""
+    """`nncert attack`: a designed attack on each limit (each side of an interval or combination
+    limit on its own) or on `target`, at one level.
+
+    Parameters
+    ----------
+    spec : str, Path, Spec, dict or None
+        The spec (see `load`).
+    w : float, optional
+        The attack level, spec units.
+    method : str
+        sign, pgd or best.
+    target : str, int or tuple, optional
+        One component: 'theta', 'x[2]', 'D:lower', a combination limit's name, an index of the
+        watched signal, or (signal, index[, side]); default every limited component.
+    horizon : int
+        The attack sequence w[0..horizon].
+    plant : str
+        'linear' (the spec's model) or 'nonlinear' (its simulator).
+    pgd_steps : int
+        Steps of the gradient attack (pgd, best).
+    policy : nn.Sequential or list of (W, b), optional
+        The policy in memory instead of the spec's file.
+    progress, stage : callable, optional
+        progress(target, k, count) before each target; stage(name) before each batch of
+        simulations.
+
+    Returns
+    -------
+    SweepResult
+        `.violates`, `.violations`, `.worst`, `.peak` (spec units), `.to_dict()`.
+    """
     loaded = load(spec, policy=policy, w=w)
     loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
     sweep = attack_targets(
@@ -431,7 +572,35 @@ def montecarlo(
     progress: TargetProgress | None = None,
     step_progress: Callable[[int, int], None] | None = None,
 ) -> SweepResult:
-    """`nncert montecarlo`: i.i.d. random attacks, statistics of each limited component."""
+    """`nncert montecarlo`: i.i.d. random attacks, statistics of each limit's component.
+
+    Parameters
+    ----------
+    spec : str, Path, Spec, dict or None
+        The spec (see `load`).
+    w : float, optional
+        The attack level, spec units.
+    steps : int
+        Samples over all trajectories.
+    dist : str
+        'uniform' in [-w, w] or 'sign' (+-w).
+    seed : int
+        The generator's seed: the same seed gives the same document.
+    trajectories : int
+        At most this many trajectories side by side.
+    target : str, int or tuple, optional
+        As for `attack`; default every limited component (each side of an interval on its own).
+    plant : str
+        'linear' or 'nonlinear'.
+    policy : nn.Sequential or list of (W, b), optional
+        The policy in memory instead of the spec's file.
+    progress, step_progress : callable, optional
+        progress(target, k, count) before each target; step_progress(done, total) per chunk.
+
+    Returns
+    -------
+    SweepResult
+    """
     loaded = load(spec, policy=policy, w=w)
     loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
     sweep = montecarlo_targets(

@@ -60,3 +60,14 @@ def test_certify_table_shows_the_observations(cli, tmp_path):
     assert "observations, not bounds" in result.stdout
     doc = json.loads(cli("certify", str(write_spec(tmp_path, -2.5)), "--json").stdout)
     assert "observed" in doc
+
+
+def test_front_door_results_have_a_short_repr(tmp_path):
+    spec = write_spec(tmp_path, -0.5)
+    text = repr(api.certify(spec))
+    assert text == "<CertifyResult s: alg1 at w_inf = 0.05 physical units, certified (invariant box found)>"
+    sweep = repr(api.attack(spec, horizon=50))
+    assert sweep.startswith("<SweepResult s attack: 1 target(s), worst x0 (peak ") and sweep.endswith(
+        "no limit broken>"
+    )
+    assert len(repr(api.bisect(spec, 3.0, methods="alg1", tol=0.1))) < 100

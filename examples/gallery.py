@@ -93,7 +93,7 @@ def figure(spec: Spec, row: dict, path: Path) -> None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
     settings = AttackSettings(pgd_steps=20)
-    for k, side in enumerate((1, -1) if sided else (0,)):
+    for side in (1, -1) if sided else (0,):
         target = (signal, index, side) if side else spec.watch
         res = attack(at.problem, target, "best", T=600, settings=settings)
         if signal == "z":

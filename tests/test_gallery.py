@@ -54,7 +54,7 @@ def test_every_shipped_spec_certifies_soundly_at_its_level(path):
         if cert.certified:
             break
     else:
-        pytest.skip(f"{path.name}: no method certifies it at its own level ({cert.reason})")
+        pytest.fail(f"{path.name}: no method certifies it at its own level any more ({cert.reason})")
     # Each limit (each side of an interval or combination limit) against its certified bound.
     for target in limited_targets(spec.problem.limits) or [spec.watch]:
         signal, index, side = parts(target)

@@ -30,12 +30,11 @@ from nncert_cli.policy.readers.contents import PolicyFile, check_chain
 from nncert_cli.policy.readers.files import read_policy
 from nncert_cli.policy.readers.vecnormalize import VecNormalize, in_front, read_vec_normalize
 from nncert_cli.spec.matrices import discretise, read_matrix
-from nncert_cli.spec.targets import label, parse_target, signal_sizes
+from nncert_cli.spec.targets import SIGNALS, label, parse_target, signal_sizes
 from nncert_cli.spec.units import Unit, parse_unit
 from nncert_cli.types import Vector
 
 SCHEMA = 1
-SIGNALS = ("x", "y", "u")
 # The top-level keys, in the order of docs/spec.md (a written spec follows it).
 TOP_KEYS = (
     "nncert",
@@ -54,7 +53,7 @@ TOP_KEYS = (
 )
 _MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
 _PLANT = {"state_names", "continuous", "dt", "offset", *_MATRICES}
-_POLICY = {"file", "activation", "batchnorm_eps", "vec_normalize", "input", "output", "K_d"}
+_POLICY = {"file", "key", "activation", "batchnorm_eps", "vec_normalize", "input", "output", "K_d"}
 SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
 _SIMULATOR = re.compile(
     r"^(?:(?P<file>[^:]+\.py)|(?P<module>[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*))"
@@ -552,15 +551,20 @@ def _policy(
     raw: dict, policy_file: Path, plant: Plant, network: PolicyFile | None = None, *, base_dir: Path = Path(".")
 ) -> Policy:
     bn_eps = _batchnorm_eps(raw.get("batchnorm_eps"))
+    key = _checkpoint_key(raw["key"]) if "key" in raw else None
     if network is None:
-        read = read_policy(policy_file, n_in=plant.p, n_out=plant.m, batchnorm_eps=bn_eps)
+        read = read_policy(policy_file, n_in=plant.p, n_out=plant.m, batchnorm_eps=bn_eps, key=key)
     else:  # in memory (the front door): the same checks as a file's
         if bn_eps is not None:
             raise SpecError("policy.batchnorm_eps: an in-memory module records its own BatchNorm eps (remove the key)")
+        if key is not None:
+            raise SpecError("policy.key: the policy is given in memory, not as a checkpoint file (remove the key)")
         check_chain(network.layers, policy_file, plant.p, plant.m)
         read = network
     activations = _activations(raw.get("activation"), read, policy_file)
     inp = _mapping("policy.input", raw.get("input", {}), {"offset", "scale"})
+    if read.input_offset is not None and (inp or raw.get("vec_normalize") is not None):
+        read = read.folded()  # a map of the spec's applies first: the file's offset goes into its layers
     out = _mapping("policy.output", raw.get("output", {}), {"scale", "clip", "quantise"})
     offset = _vector("policy.input.offset", inp["offset"], plant.p) if "offset" in inp else None
     in_scale = _vector("policy.input.scale", inp["scale"], plant.p) if "scale" in inp else None
@@ -578,6 +582,8 @@ def _policy(
         clip = _with_file_clip(read, out_scale, clip, policy_file)
     quantiser = _quantiser(out["quantise"]) if "quantise" in out else None
     layers, coefficient_error = list(read.layers), read.coefficient_error
+    if read.input_offset is not None:  # the file's own y - o, folded as policy.input.offset is
+        offset = read.input_offset
     vn = _vec_normalize(raw.get("vec_normalize"), base_dir, plant.p)
     if vn is not None:  # SB3's observation normalisation, in front of the network it trained
         layers, coefficient_error, activations = in_front(vn, layers, coefficient_error, activations)
@@ -892,6 +898,13 @@ def _nonneg(field: str, value) -> float:
     value = _number(field, value)
     if value < 0:
         raise SpecError(f"{field}: expected a nonnegative number, got {value:g}")
+    return value
+
+
+def _checkpoint_key(value) -> str:
+    """policy.key: the entry of a training checkpoint that holds the state dict ('model', 'a.b')."""
+    if not isinstance(value, str) or not value or not value.isprintable() or "" in value.split("."):
+        raise SpecError(f"policy.key: expected the name of a checkpoint entry (model, state_dict), got {value!r:.60}")
     return value
 
 

@@ -35,18 +35,27 @@ def certified_set_plot(cert: Certificate, spec: Spec, path: Path, states: str | 
                 label="certified set (box around x*)" if view.proved else "last iterate (no bound holds)",
             )
         )
+    limits, named = spec.problem.limits, False
     for k, axline in ((i, ax.axvline), (j, ax.axhline)):
-        limit = float(spec.problem.limits.x[k]) / spec.unit_of("x", k)
-        if np.isfinite(limit):
-            for sgn in (1, -1):
-                axline(sgn * limit, color="tab:red", ls=":", lw=1.0)
+        for bound in (limits.lower("x")[k], limits.upper("x")[k]):  # each side, absolute
+            if np.isfinite(bound):
+                axline(
+                    float(bound) / spec.unit_of("x", k),
+                    color="tab:red",
+                    ls=":",
+                    lw=1.0,
+                    label=None if named else "limit",
+                )
+                named = True
     for name, x in view.trajectories:
         ax.plot(x[:, i], x[:, j], "--" if name.endswith("(mirrored)") else "-", lw=0.6, label=name)
     ax.plot([view.x_star[i]], [view.x_star[j]], "k+", ms=10, label="equilibrium x*")
     ax.set_xlabel(f"{spec.state_names[i]} ({spec.unit_names('x')[i]})")
     ax.set_ylabel(f"{spec.state_names[j]} ({spec.unit_names('x')[j]})")
     verdict = "certified" if view.proved else "not certified: no bound holds"
-    ax.set_title(f"{spec.name}: {cert.method} at w_inf = {cert.w_inf / spec.level_unit:g} ({verdict})")
+    ax.set_title(
+        f"{spec.name}: {cert.method} at w_inf = {cert.w_inf / spec.level_unit:g} {spec.level_name} ({verdict})"
+    )
     ax.autoscale_view()
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")

@@ -2,7 +2,7 @@
 
     y[t]   = C x[t] + D_w w[t]
     u[t]   = pi(y[t])                         (saturation and quantisation included)
-    x[t+1] = A x[t] + B u[t] + B_w w[t] (+ B_d d[t])      on the spec's linear plant, or
+    x[t+1] = A x[t] + B u[t] + B_w w[t] (+ B_d d[t]) + c  on the spec's linear plant (c its offset), or
     x[t+1] = f(x[t], u[t]) + B_w w[t]                       on the true nonlinear plant (cart-pole)
 
 Every trajectory starts at the nominal equilibrium x* (docs/method.md, "The loop"), the state the
@@ -45,7 +45,8 @@ StepFn = Callable[[object, object, object], object]
 class ClosedLoop:
     """What to simulate: measurement map, policy, start state and the true state update.
 
-    plant: y = C x + D_w w, and (when `step` is None) x+ = A x + B u + B_w w + B_d Delta a.
+    plant: y = C x + D_w w, and (when `step` is None) x+ = A x + B u + B_w w + B_d Delta a + c
+    (c the plant's offset; a step function is the true plant, offset included if it has one).
     step: the true state update replacing the linear one (e.g. the nonlinear cart-pole).
     Delta: a model-error realisation (nd x na), d = Delta a; None means d = 0.
     """
@@ -71,7 +72,8 @@ class ClosedLoop:
     def _torch(self) -> dict:
         import torch
 
-        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self._np.items()}
+        mats = {**self._np, "offset": self.plant.offset}
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in mats.items()}
 
     def output(self, x, w):
         """y = C x + D_w w for numpy (N, n), (N, q)."""
@@ -82,7 +84,7 @@ class ClosedLoop:
         M = self._np
         if self.step is not None:
             return self.step(x, u, w)
-        return x @ M["A"] + u @ M["B"] + w @ M["B_w"]
+        return x @ M["A"] + u @ M["B"] + w @ M["B_w"] + self.plant.offset
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,15 @@ class Trajectory:
     def peaks(self) -> dict[str, np.ndarray]:
         """max over time of |x|, |y|, |u| per trajectory: {'x': (N, n), 'y': (N, p), 'u': (N, m)}."""
         return {s: np.abs(self.signal(s)).max(axis=1) for s in SIGNALS}
+
+    def extremes(self, limits: Limits | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """(min, max) over time per trajectory of x, y, u ({'x': ((N, n), (N, n)), ...}) and, with
+        limits, of each combination row . x ('z': ((N, k), (N, k))). nan (a diverged loop) stays nan."""
+        out = {s: (self.signal(s).min(axis=1), self.signal(s).max(axis=1)) for s in SIGNALS}
+        if limits is not None:
+            z = combination_values(limits, self.x)
+            out["z"] = (z.min(axis=1), z.max(axis=1))
+        return out
 
 
 def closed_loop(
@@ -126,7 +137,7 @@ def closed_loop(
         raise ArgumentError("plant", f"expected one of {', '.join(PLANTS)}, got {plant!r}")
     nominal = problem.plant
     if x0 is None:
-        x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium).x_star
+        x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium, problem.equilibrium_start).x_star
     x0 = np.asarray(x0, dtype=np.float64)
     if x0.shape != (nominal.n,):
         raise SpecError(f"x0: expected {nominal.n} entries, got shape {x0.shape}")
@@ -246,7 +257,7 @@ def _run(
             u[:, t] = ut = pi(yt)
             x[:, t + 1] = xt = step(xt, ut, w[:, t])
         return
-    wB = w @ M["B_w"]
+    wB = w @ M["B_w"] + loop.plant.offset  # the constant term rides with the input term of each step
     for t in range(t0, w.shape[1]):
         y[:, t] = yt = xt @ C + wD[:, t]
         u[:, t] = ut = pi(yt)
@@ -316,7 +327,7 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     # All input terms at once, and fused multiply-adds below: a 2,500-step graph is a long chain
     # of tiny ops, so the number of autograd nodes per step is what sets the run time.
     wD = w @ M["D_w"]
-    wB = w @ M["B_w"] if loop.step is None else None
+    wB = w @ M["B_w"] + M["offset"] if loop.step is None else None
     net = loop.policy.torch_forward
     xs, ys, us = [x], [], []
     for t in range(T):
@@ -332,17 +343,41 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     return torch.stack(xs, 1), torch.stack(ys, 1), torch.stack(us, 1)
 
 
-def broken_limits(limits: Limits, peaks: dict[str, np.ndarray]) -> tuple[str, ...]:
-    """Names 'x[2]', 'u[0]', ... of the limits that some peak (max |.| over time) exceeds.
+def combination_values(limits: Limits, x: np.ndarray) -> np.ndarray:
+    """row . x of every combination limit: x (..., n) -> (..., k)."""
+    rows = np.array([c.row for c in limits.z]).reshape(len(limits.z), x.shape[-1])
+    return x @ rows.T
 
-    peaks: {'x': (..., n), 'y': (..., p), 'u': (..., m)}, reduced over any leading axes.
+
+def broken_limits(
+    limits: Limits, peaks: dict[str, np.ndarray], extremes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+) -> tuple[str, ...]:
+    """Names 'x[2]', 'u[0]', 'safe_gap', ... of the limits that some run breaks.
+
+    peaks: {'x': (..., n), 'y': (..., p), 'u': (..., m)} max |.| over time, reduced over any
+    leading axes, for the symmetric limits; extremes: (min, max) over time in the same shapes
+    (and 'z' for the combinations), for interval and combination limits (needed where the
+    limits have any: without them those are not checked).
     """
     broken = []
     for s in SIGNALS:
-        peak = np.asarray(peaks[s], dtype=np.float64).reshape(-1, getattr(limits, s).size).max(axis=0, initial=0.0)
+        size = getattr(limits, s).size
+        peak = np.asarray(peaks[s], dtype=np.float64).reshape(-1, size).max(axis=0, initial=0.0)
         peak = np.nan_to_num(peak, nan=np.inf)  # a diverged simulation breaks every finite limit
-        over = np.nonzero(peak > getattr(limits, s))[0]
-        broken.extend(f"{s}[{int(i)}]" for i in over)
+        sym = limits.symmetric(s)
+        over = sym & (peak > getattr(limits, s))
+        if extremes is not None and not np.all(sym):
+            low, high = (np.asarray(v, dtype=np.float64).reshape(-1, size) for v in extremes[s])
+            low = np.nan_to_num(low, nan=-np.inf).min(axis=0, initial=np.inf)
+            high = np.nan_to_num(high, nan=np.inf).max(axis=0, initial=-np.inf)
+            over |= ~sym & ((low < limits.lower(s)) | (high > limits.upper(s)))
+        broken.extend(f"{s}[{int(i)}]" for i in np.nonzero(over)[0])
+    if extremes is not None and limits.z:
+        k = len(limits.z)
+        low, high = (np.asarray(v, dtype=np.float64).reshape(-1, k) for v in extremes["z"])
+        low = np.nan_to_num(low, nan=-np.inf).min(axis=0, initial=np.inf)
+        high = np.nan_to_num(high, nan=np.inf).max(axis=0, initial=-np.inf)
+        broken.extend(c.name for j, c in enumerate(limits.z) if low[j] < c.lo or high[j] > c.hi)
     return tuple(broken)
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from nncert_cli.activations import Activation, parse_activation
+from nncert_cli.dynamics import Dynamics, parse_dynamics
 from nncert_cli.errors import ArgumentError, SpecError, require_file
 from nncert_cli.initial import InitialSet
 from nncert_cli.plant import Plant, as_matrix, make_plant
@@ -53,7 +54,7 @@ TOP_KEYS = (
     "data",
 )
 _MATRICES = ("A", "B", "B_w", "B_d", "C", "D_w", "C_a", "D_au", "D_aw")
-_PLANT = {"state_names", "continuous", "dt", *_MATRICES}
+_PLANT = {"state_names", "continuous", "dt", "dynamics", *_MATRICES}
 _POLICY = {"file", "activation", "batchnorm_eps", "vec_normalize", "input", "output", "K_d"}
 SIMULATORS = ("cartpole",)  # built in; any other simulator is `package.module:function` or `file.py:function`
 _SIMULATOR = re.compile(
@@ -81,6 +82,7 @@ class Spec:
     w_ref: float | None = None  # physical value of one unit of the attack level (default: scale)
     noise_channels: tuple[int, ...] = ()  # channels of w with a fixed noise bound (not scaled by w_inf)
     continuous: dict | None = None  # {'dt': ..., 'A': ..., ...} the continuous-time model, when given so
+    dynamics: Dynamics | None = None  # the true nonlinear plant as expressions (`plant.dynamics`)
 
     @property
     def plant(self) -> Plant:
@@ -252,13 +254,23 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
     scale = _positive("units.scale", units_raw.get("scale", 1.0))
     unit = str(units_raw.get("name", "physical units" if scale == 1.0 else f"x {scale:g}"))
 
-    plant_raw = _mapping("plant", raw["plant"], _PLANT, required={"A", "B"})
+    plant_raw = _mapping("plant", raw["plant"], _PLANT, required=set() if "dynamics" in raw["plant"] else {"A", "B"})
     unc = _mapping("uncertainty", raw.get("uncertainty", {}), {"Gamma"})
     matrices = {
         k: read_matrix(f"plant.{k}" if isinstance(v, dict) else k, v, Path(base_dir))
         for k, v in plant_raw.items()
         if k in _MATRICES
     }
+    dynamics = None
+    if "dynamics" in plant_raw:
+        dynamics = _dynamics(plant_raw, matrices)
+        if "A" not in matrices or "B" not in matrices:
+            # The linear model defaults to the Jacobian of the dynamics at the origin.
+            A0, B0 = dynamics.jacobian(np.zeros(dynamics.n), np.zeros(dynamics.m))
+            if not (np.all(np.isfinite(A0)) and np.all(np.isfinite(B0))):
+                raise SpecError("plant.dynamics: the Jacobian at the origin is not finite: give A and B")
+            matrices.setdefault("A", A0)
+            matrices.setdefault("B", B0)
     gamma = unc.get("Gamma")
     if isinstance(gamma, dict):
         gamma = read_matrix("uncertainty.Gamma", gamma, Path(base_dir))
@@ -349,7 +361,46 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
         w_ref=w_ref,
         noise_channels=tuple(sorted(noise)),
         continuous=continuous,
+        dynamics=dynamics,
     )
+
+
+def _dynamics(plant_raw: dict, matrices: dict) -> Dynamics:
+    """`plant.dynamics` against the state names and the number of controls (from B, or `controls`)."""
+    raw = plant_raw["dynamics"]
+    names = plant_raw.get("state_names")
+    if "A" in matrices:
+        n = as_matrix("A", matrices["A"]).shape[0]
+    elif isinstance(names, list):
+        n = len(names)
+    else:
+        raise SpecError("plant.dynamics: without A, give plant.state_names (the dynamics' variable names)")
+    state_names = _state_names(names, n)
+    if "B" in matrices:
+        m = as_matrix("B", matrices["B"]).shape[1]
+    else:
+        m = _controls(raw)
+    continuous = plant_raw.get("continuous", False) is True
+    raw = {k: v for k, v in raw.items() if k != "controls"} if isinstance(raw, dict) else raw
+    return parse_dynamics(raw, state_names, m, continuous=continuous, dt=plant_raw.get("dt"))
+
+
+def _controls(raw) -> int:
+    """The number of controls m of dynamics given without B: `controls`, else the u names used."""
+    if isinstance(raw, dict) and "controls" in raw:
+        m = raw["controls"]
+        if not isinstance(m, int) or isinstance(m, bool) or m < 1:
+            raise SpecError(f"plant.dynamics.controls: expected a positive integer, got {m!r:.40}")
+        return m
+    texts = []
+    if isinstance(raw, dict):
+        for key in ("x_next", "dx"):
+            if isinstance(raw.get(key), list):
+                texts += [t for t in raw[key] if isinstance(t, str)]
+    used = [int(k) for t in texts for k in re.findall(r"\bu([0-9]+)\b", t)]
+    if not used:
+        raise SpecError("plant.dynamics: without B, give plant.dynamics.controls (the number of controls)")
+    return max(used) + 1
 
 
 _UNIT_SIGNALS = ("x", "y", "w", "u")

@@ -16,6 +16,17 @@ plant:
     - [0.0, 0.0, 0.3155121951219513, 1.0]      # 3 (M + m) g tau / ((4M + m) l)
   B: [0.0, 0.019512195121951223, 0.0, -0.02926829268292683]   # 4 tau/(4M+m), -3 tau/((4M+m) l)
   D_w: [0.0, 0.0, 1.0, 0.0]    # y = x + D_w w: the angle measurement is attacked
+  # The true plant: the nonlinear Euler model of Appendix B (u0 is the force, N), the same as
+  # `simulator: cartpole`; `certify --plant nonlinear` certifies it.
+  dynamics:
+    x_next:
+      - "eta + tau*eta_dot"
+      - "eta_dot + tau*(4/3*m*l**2*theta_dot**2*sin(theta) - m*g*l*sin(theta)*cos(theta) + 4/3*l*u0)
+         / (4/3*(M + m)*l - m*l*cos(theta)**2)"
+      - "theta + tau*theta_dot"
+      - "theta_dot + tau*(-m*l*theta_dot**2*sin(theta)*cos(theta) + (M + m)*g*sin(theta) - cos(theta)*u0)
+         / (4/3*(M + m)*l - m*l*cos(theta)**2)"
+    params: {g: 9.8, M: 1.0, m: 0.1, l: 0.5, tau: 0.02}
 limits:
   x: {theta: 50}
 attack:

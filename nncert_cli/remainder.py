@@ -1,0 +1,224 @@
+"""Certificates for the true nonlinear plant x+ = f(x, u) + B_w w + B_d d (docs/method.md,
+"The nonlinear plant").
+
+Around the nonlinear equilibrium z* = (x*, u*), f(x*, u*) = x* (Newton on the loop), with
+A = df/dx and B = df/du at z*,
+
+    x+ - x* = [f(z*) - x*] + A (x - x*) + B (u - u*) + r(x, u) + B_w w + B_d d,
+    r(x, u) = f(x, u) - f(z*) - A (x - x*) - B (u - u*).
+
+The first bracket is the equilibrium residual the methods already carry as a bounded state input
+(`Equilibrium.r_bound`); the remainder r is one more bounded state input, |r| <= r_bar, where
+r_bar must hold over the set the certificate proves. By the mean-value theorem (Clarke's, for
+abs), r_i(z) = (J_i(xi) - [A B]_i) (z - z*) for a point xi of the segment [z*, z], so over a box Z
+containing z*,
+
+    |r_i| <= mag( sum_k ([J_ik](Z) - M_ik) [Z_k - z*_k] ),
+
+evaluated in outward-rounded interval arithmetic with the symbolic Jacobian (dynamics.py): the
+bound shrinks quadratically with the box, since [J](Z) - M does linearly.
+
+The fixed point: certify with r_bar (0 at first), take the box Z the certificate proves (states
+x* +- (x_bar - |x*|), controls |u| <= u_bar), bound r over it; if that bound is within r_bar, the
+certificate holds for the nonlinear plant, otherwise grow r_bar and certify again. Why it is a
+proof: let t0 be the first time with |r(x[t0], u[t0])| > r_bar. Up to t0 the true trajectory is
+one of the linear loop under an admissible input sequence (r[t] for t < t0, anything later), so
+the certificate puts x[t0], u[t0] in Z, where |r| <= r_bar: no such t0 exists.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from nncert_cli.certify import Setup
+from nncert_cli.dynamics import INTERVAL, ZERO, Const, Dynamics
+from nncert_cli.equilibrium import NEWTON_STEPS, Equilibrium, _at, find_equilibrium
+from nncert_cli.initial import active
+from nncert_cli.interval import Interval, IntervalDomainError, point
+from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, Certificate, Problem, answers
+from nncert_cli.transfer import closed_loop_matrix, spectral_radius
+from nncert_cli.types import Matrix, Vector
+
+__all__ = ["NonlinearLoop", "certify_nonlinear", "nonlinear_equilibrium", "nonlinear_loop", "remainder_bound"]
+
+MAX_ROUNDS = 30
+GROWTH = 0.02  # r_bar grows to (1 + GROWTH) times the bound it must cover: the check then closes
+
+
+@dataclass(frozen=True)
+class NonlinearLoop:
+    """What every nonlinear certificate of one spec shares, whatever the level and limits.
+
+    plant: the spec's plant with A, B replaced by the Jacobian of f at z*; setup: the methods'
+    setup at the nonlinear equilibrium (its r_bound bounds |f(z*) - x*| only); refusal: why no
+    nonlinear certificate can be had (then everything else may be None).
+    """
+
+    dynamics: Dynamics
+    plant: object | None
+    setup: Setup | None
+    x_star_linear: Vector | None
+    refusal: str | None = None
+
+    def problem(self, problem: Problem) -> Problem:
+        """`problem` (its level, limits, settings) on the plant linearised at z*."""
+        return replace(problem, plant=self.plant)
+
+
+def nonlinear_equilibrium(dynamics: Dynamics, problem: Problem) -> tuple[Vector, bool]:
+    """x* with f(x*, pi_c(C x*)) = x*, by Newton from 0 (pi_c: the policy without quantisation).
+
+    Returns (x*, converged); a failed search returns the best iterate found (soundness does not
+    need x* exact: the residual f(z*) - x* is carried as a bounded input)."""
+    plant, policy = problem.plant, problem.policy
+    x = np.zeros(plant.n)
+    eye = np.eye(plant.n)
+
+    def residual(x: Vector) -> Vector:
+        u = policy.continuous(plant.C @ x)
+        return dynamics(x[None], u[None])[0] - x
+
+    with np.errstate(all="ignore"):
+        F = residual(x)
+        best, best_norm = x, float(np.abs(F).max())
+        for _ in range(NEWTON_STEPS):
+            y = plant.C @ x
+            A, B = dynamics.jacobian(x, policy.continuous(y))
+            J = A + B @ policy.jacobian(y) @ plant.C - eye
+            try:
+                dx = np.linalg.solve(J, -F)
+            except np.linalg.LinAlgError:
+                return best, False
+            if not np.all(np.isfinite(dx)):
+                return best, False
+            x = x + dx
+            F = residual(x)
+            norm = float(np.abs(F).max())
+            if norm < best_norm:
+                best, best_norm = x, norm
+            if norm <= 1e-13 * (1.0 + np.abs(x).max()):
+                return x, True
+    return best, False
+
+
+def nonlinear_loop(dynamics: Dynamics, problem: Problem) -> NonlinearLoop:
+    """The plant linearised at the nonlinear equilibrium, and the setup the methods start from."""
+    if dynamics.continuous:
+        return NonlinearLoop(
+            dynamics,
+            None,
+            None,
+            None,
+            refusal="continuous-time dynamics (dx): no validated enclosure of the sampled map is computed, "
+            "so no nonlinear certificate (simulate it, or give the sampled map as x_next)",
+        )
+    linear = find_equilibrium(problem.plant, problem.policy, problem.equilibrium).x_star
+    if problem.equilibrium == "zero":
+        x_star, converged = np.zeros(problem.plant.n), True
+    else:
+        x_star, converged = nonlinear_equilibrium(dynamics, problem)
+    u_star = problem.policy(problem.plant.C @ x_star)
+    A, B = dynamics.jacobian(x_star, u_star)
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        return NonlinearLoop(dynamics, None, None, linear, refusal="the Jacobian of the dynamics at x* is not finite")
+    plant = replace(problem.plant, A=A, B=B)
+    eq = _at(plant, problem.policy, x_star, converged)  # y*, u*, a* and their float-error bounds
+    z_star = [point(v) for v in (*x_star, *eq.u_star)]
+    try:
+        f_star = dynamics.interval(z_star)
+    except IntervalDomainError as exc:
+        return NonlinearLoop(dynamics, None, None, linear, refusal=f"the dynamics are not defined at x* ({exc})")
+    residual = np.array([float(v.lo + v.hi) / 2.0 for v in f_star]) - x_star
+    r_bound = np.array([(fi - xi).mag for fi, xi in zip(f_star, x_star)], dtype=np.float64).reshape(-1)
+    eq = replace(eq, residual=residual, r_bound=r_bound)
+    K_d = problem.K_d if problem.K_d is not None else problem.policy.jacobian(eq.y_star)
+    x0_dev = problem.initial.deviation(x_star) if active(problem.initial) else None
+    setup = Setup(
+        eq,
+        problem.policy.shifted(eq.y_star, eq.y_error),
+        K_d,
+        spectral_radius(closed_loop_matrix(plant, K_d)),
+        x0_dev,
+    )
+    return NonlinearLoop(dynamics, plant, setup, linear)
+
+
+def remainder_bound(dynamics: Dynamics, M: Matrix, z_star: Vector, lo: Vector, hi: Vector) -> Vector:
+    """r_bar >= |f(z) - f(z*) - M (z - z*)| for every z in the box [lo, hi] (which holds z*).
+
+    M: n x (n + m), [A B]; z = [x, u]. Raises IntervalDomainError where the box leaves the domain
+    of the expressions or of their derivatives."""
+    Z = [Interval(np.float64(a), np.float64(b)) for a, b in zip(lo, hi)]
+    delta = [Zk - point(zk) for Zk, zk in zip(Z, z_star)]  # contains z_k - z*_k, outward
+    out = np.empty(dynamics.n)
+    for i, row in enumerate(dynamics.jacobian_exprs):
+        acc = point(0.0)
+        for k, d in enumerate(row):
+            if isinstance(d, Const) and d.value == M[i, k]:
+                continue  # (J_ik - M_ik) is exactly 0 everywhere: no term (also where the box is unbounded)
+            J = d.eval(Z, INTERVAL) if d != ZERO else point(0.0)
+            acc = acc + (J - M[i, k]) * delta[k]
+        out[i] = float(acc.mag)
+    return out
+
+
+def _up(v: Vector) -> Vector:
+    return np.nextafter(v, np.inf)
+
+
+def certify_nonlinear(problem: Problem, loop: NonlinearLoop, method, name: str) -> Certificate:
+    """The certificate of `method` (a METHODS entry: (problem, setup) -> Certificate) for the
+    nonlinear plant: the remainder's fixed point (module docstring). Certified only when the
+    remainder bound over the certified set is within the bound the certificate assumed."""
+    if loop.refusal is not None:
+        eq = loop.setup.equilibrium if loop.setup is not None else _fallback_equilibrium(problem)
+        return answers(name, problem, eq)(INCONCLUSIVE, loop.refusal, 0, extras={"plant": "nonlinear"})
+    nl_problem = loop.problem(problem)
+    eq0 = loop.setup.equilibrium
+    x_star, u_star = eq0.x_star, eq0.u_star
+    z_star = np.concatenate([x_star, u_star])
+    M = np.hstack([loop.plant.A, loop.plant.B])
+    r_bar = np.zeros(loop.plant.n)
+    base = {"plant": "nonlinear", "x_star_linear": loop.x_star_linear}
+    cert = None
+    for k in range(1, MAX_ROUNDS + 1):
+        eq = replace(eq0, r_bound=_up(eq0.r_bound + r_bar))
+        cert = method(nl_problem, replace(loop.setup, equilibrium=eq))
+        info = {**base, "remainder_bar": r_bar.copy(), "remainder_rounds": k}
+        if cert.status != CERTIFIED:
+            return replace(cert, extras={**cert.extras, **info})
+        xi = _up(cert.x_bar - np.abs(x_star))
+        u_bar = cert.u_bar
+        # The box must hold z* (the mean-value segments start there): it does, and min/max say so.
+        lo = np.minimum(np.concatenate([np.nextafter(x_star - xi, -np.inf), -u_bar]), z_star)
+        hi = np.maximum(np.concatenate([_up(x_star + xi), u_bar]), z_star)
+        try:
+            need = remainder_bound(loop.dynamics, M, z_star, lo, hi)
+        except IntervalDomainError as exc:
+            return replace(
+                cert,
+                status=INCONCLUSIVE,
+                reason=f"the certified set leaves the domain of the dynamics ({exc})",
+                extras={**cert.extras, **info},
+            )
+        info["remainder_needed"] = need
+        if not np.all(np.isfinite(need)):
+            return replace(
+                cert, status=INCONCLUSIVE, reason="remainder bound not finite", extras={**cert.extras, **info}
+            )
+        if np.all(need <= r_bar):
+            reason = f"{cert.reason}; nonlinear remainder covered (round {k})"
+            return replace(cert, reason=reason, extras={**cert.extras, **info})
+        r_bar = np.maximum(r_bar, need * (1.0 + GROWTH))
+    return replace(
+        cert,
+        status=INCONCLUSIVE,
+        reason=f"nonlinear remainder fixed point did not close in {MAX_ROUNDS} rounds",
+        extras={**cert.extras, **base, "remainder_bar": r_bar},
+    )
+
+
+def _fallback_equilibrium(problem: Problem) -> Equilibrium:
+    return find_equilibrium(problem.plant, problem.policy, problem.equilibrium)

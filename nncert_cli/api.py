@@ -23,10 +23,9 @@ import numpy as np
 
 from nncert_cli.activations import parse_activation
 from nncert_cli.attack import T_DEFAULT, AttackSettings
-from nncert_cli.certify import prepare
 from nncert_cli.errors import ArgumentError, PolicyError
 from nncert_cli.levels import LevelProgress, level_sweep
-from nncert_cli.methods import METHODS
+from nncert_cli.methods import METHODS, certifier
 from nncert_cli.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
 from nncert_cli.policy_file import PolicyFile
 from nncert_cli.problem import Certificate
@@ -300,13 +299,20 @@ class SweepResult:
 
 # ---------------------------------------------------------------------------------- commands
 def certify(
-    spec: SpecLike = None, *, w: float | None = None, method: str = "alg1", xlim: float | None = None, policy=None
+    spec: SpecLike = None,
+    *,
+    w: float | None = None,
+    method: str = "alg1",
+    xlim: float | None = None,
+    plant: str = "linear",
+    policy=None,
 ) -> CertifyResult:
-    """`nncert certify`: one certificate at attack level w (spec units; default the spec's)."""
+    """`nncert certify`: one certificate at attack level w (spec units; default the spec's), for
+    the linear model or (plant 'nonlinear') the spec's `plant.dynamics`."""
     if method not in METHODS:
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     loaded = load(spec, policy=policy, w=w, xlim=xlim)
-    return CertifyResult(loaded, METHODS[method](loaded.problem, prepare(loaded.problem)))
+    return CertifyResult(loaded, certifier(loaded, method, plant)(loaded.problem))
 
 
 def bisect(
@@ -317,6 +323,7 @@ def bisect(
     tol: float = 1e-3,
     tune_k: bool = False,
     mc_steps: int = 200_000,
+    plant: str = "linear",
     policy=None,
     progress: LevelProgress | None = None,
 ) -> BisectResult:
@@ -337,7 +344,9 @@ def bisect(
         limits = [float(v) for v in np.atleast_1d(np.asarray(xlim, dtype=np.float64))]
     names = [m.strip() for m in methods.split(",")] if isinstance(methods, str) else list(methods)
     names = list(dict.fromkeys(n for n in names if n))
-    results = level_sweep(loaded, limits, names, rel_tol=tol, tune=tune_k, mc_steps=mc_steps, progress=progress)
+    results = level_sweep(
+        loaded, limits, names, rel_tol=tol, tune=tune_k, mc_steps=mc_steps, plant=plant, progress=progress
+    )
     return BisectResult(loaded, tol, results)
 
 
@@ -363,7 +372,7 @@ def attack(
     """`nncert attack`: the attack on each limited component (or on `target`), at level w.
     progress(target, k, count) before each target; stage(name) before each batch of simulations."""
     loaded = load(spec, policy=policy, w=w)
-    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
+    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator, dynamics=loaded.dynamics)
     sweep = attack_targets(
         loaded.problem,
         _targets(loaded, target),
@@ -393,7 +402,7 @@ def montecarlo(
 ) -> SweepResult:
     """`nncert montecarlo`: i.i.d. random attacks, statistics of each limited component."""
     loaded = load(spec, policy=policy, w=w)
-    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
+    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator, dynamics=loaded.dynamics)
     sweep = montecarlo_targets(
         loaded.problem,
         _targets(loaded, target),

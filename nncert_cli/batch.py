@@ -60,7 +60,7 @@ from nncert_cli.errors import ArgumentError, NNCertError, SpecError
 POLICY_SUFFIXES = (".pt", ".zip", ".safetensors", ".npz", ".onnx")
 SPEC_SUFFIXES = (".yaml", ".yml")
 COMMANDS = ("certify", "attack")
-ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target"}
+ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target", "plant"}
 CHUNK_MAX = 16  # entries per task at most: answers stream back at least this often per worker
 # What an entry imports, by command (loaded once per worker, before its first entry).
 MODULES = {
@@ -74,8 +74,8 @@ Entry = dict  # {"spec": str, "policy": str | None, "command": str, "method": st
 def key(entry: Entry) -> str:
     """The identity of an entry in a results file: what it runs on and what it runs."""
     parts = [entry["command"], entry["spec"], entry.get("policy") or "", entry.get("method") or ""]
-    for opt in ("w", "T", "target"):
-        if entry.get(opt) is not None:
+    for opt in ("w", "T", "target", "plant"):
+        if entry.get(opt) is not None and not (opt == "plant" and entry[opt] == "linear"):
             parts.append(f"{opt}={entry[opt]}")
     return "|".join(str(p) for p in parts)
 
@@ -190,7 +190,7 @@ def run_entry(entry: Entry) -> dict:
     """Run one entry and answer a plain dict (JSON-ready): the entry, its key, the result, or
     status 'error' with a one-line reason when its input is bad. Runs in a worker process."""
     t0 = time.perf_counter()
-    out = {"key": key(entry), **{k: entry.get(k) for k in ("command", "spec", "policy", "method", "w")}}
+    out = {"key": key(entry), **{k: entry.get(k) for k in ("command", "spec", "policy", "method", "w", "plant")}}
     try:
         spec = _load(entry)
         if entry["command"] == "certify":
@@ -247,26 +247,36 @@ def _read_yaml(path: Path, read: Callable[[Path], object]):
 
 
 def _certify(spec, entry: Entry) -> dict:
-    from nncert_cli.certify import prepare
-    from nncert_cli.methods import METHODS
+    from nncert_cli.methods import METHODS, certifier
     from nncert_cli.report import certificate_dict, clean
 
     method = entry.get("method") or "alg1"
     if method not in METHODS:
         raise SpecError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    cert = METHODS[method](spec.problem, prepare(spec.problem))
+    cert = certifier(spec, method, _plant(entry))(spec.problem)
     doc = certificate_dict(cert, spec)
     return clean({"name": spec.name, "method": method, **doc})
+
+
+def _plant(entry: Entry) -> str:
+    from nncert_cli.methods import PLANTS
+
+    plant = entry.get("plant") or "linear"
+    if plant not in PLANTS:
+        raise SpecError(f"plant: expected one of {', '.join(PLANTS)}, got {plant!r:.40}")
+    return plant
 
 
 def _attack(spec, entry: Entry) -> dict:
     from nncert_cli.attack import T_DEFAULT, attack
     from nncert_cli.report import clean
+    from nncert_cli.simulate import closed_loop
     from nncert_cli.target import resolve_target
 
     method = entry.get("method") or "sign"
     target = resolve_target(spec, entry.get("target"))
-    res = attack(spec.problem, target, method, T=int(entry.get("T") or T_DEFAULT))
+    loop = closed_loop(spec.problem, plant=_plant(entry), simulator=spec.simulator, dynamics=spec.dynamics)
+    res = attack(spec.problem, target, method, T=int(entry.get("T") or T_DEFAULT), loop=loop)
     signal, index = target
     unit = spec.unit_of(signal, index)
     return clean(

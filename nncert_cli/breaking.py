@@ -71,7 +71,7 @@ def smallest_breaking_level(
         raise ArgumentError("x_lim", f"expected a positive finite limit on {signal}[{index}], got {lim:g}")
     if not (0 < rel_tol < 1):
         raise ArgumentError("rel_tol", f"expected a number in (0, 1), got {rel_tol:g}")
-    loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator)
+    loop = closed_loop(spec.problem, plant=plant, simulator=spec.simulator, dynamics=spec.dynamics)
 
     def holds(w: float) -> tuple[bool, AttackResult | MonteCarloResult]:
         if progress is not None:

@@ -37,6 +37,7 @@ __all__ = ["FUNCTIONS", "Dynamics", "Expr", "parse_dynamics", "parse_expression"
 
 FUNCTIONS = ("sin", "cos", "tan", "exp", "log", "sqrt", "tanh", "abs")
 MAX_LENGTH = 10_000  # characters per expression
+SUBSTEPS = 10  # RK4 steps per sample when simulating continuous-time dynamics
 MAX_POWER = 64  # |n| in x**n: far beyond any plant, and it keeps the symbolic derivative small
 
 
@@ -392,6 +393,20 @@ class Dynamics:
         z = [x[..., i] for i in range(self.n)] + [u[..., j] for j in range(self.m)]
         zero = x[..., 0] * 0.0
         return xp.stack([e.eval(z, xp) + zero for e in self.exprs], -1)
+
+    def sampled(self, x, u):
+        """The state after one sample: f itself (discrete), or dx = f(x, u) over dt with u held,
+        by RK4 in SUBSTEPS steps (a simulation, never a proof: certificates refuse dx)."""
+        if not self.continuous:
+            return self(x, u)
+        h = self.dt / SUBSTEPS
+        for _ in range(SUBSTEPS):
+            k1 = self(x, u)
+            k2 = self(x + 0.5 * h * k1, u)
+            k3 = self(x + 0.5 * h * k2, u)
+            k4 = self(x + h * k3, u)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x
 
     def interval(self, z: list[Interval]) -> list[Interval]:
         """An enclosure of f over the box z (n + m Intervals), outward rounded."""

@@ -14,7 +14,7 @@ from nncert_cli.breaking import smallest_breaking_level
 from nncert_cli.certify import Setup, algorithm1, prepare
 from nncert_cli.errors import ArgumentError
 from nncert_cli.ksearch import tune_k
-from nncert_cli.methods import METHODS
+from nncert_cli.methods import METHODS, certifier
 from nncert_cli.problem import Certificate
 from nncert_cli.report import named_reason
 from nncert_cli.spec import Spec
@@ -44,9 +44,11 @@ def level_sweep(
     rel_tol: float = 1e-3,
     tune: bool = False,
     mc_steps: int = 200_000,
+    plant: str = "linear",
     progress: LevelProgress | None = None,
 ) -> list[dict]:
-    """One entry per limit (spec units): {"x_lim", "methods": {name: entry}, + the gap summary}."""
+    """One entry per limit (spec units): {"x_lim", "methods": {name: entry}, + the gap summary}.
+    plant 'nonlinear': certifiers and attacks on the spec's `plant.dynamics`."""
     unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown or not methods:
         raise ArgumentError(
@@ -57,7 +59,10 @@ def level_sweep(
     for x_lim in limits:
         if not (x_lim > 0 and x_lim != float("inf")):
             raise ArgumentError("x_lim", f"limits must be positive finite numbers, got {x_lim!r}")
+    if plant == "nonlinear" and tune:
+        raise ArgumentError("tune_k", "the K search runs on the linear plant only")
     setup = prepare(spec.problem)
+    certifiers = {name: certifier(spec, name, plant) for name in methods if name in METHODS}
     report = progress or (lambda name, x_lim, w: None)
     results = []
     for x_lim in limits:
@@ -65,15 +70,15 @@ def level_sweep(
         entry = {"x_lim": x_lim, "methods": {}}
         for name in methods:
             if name in BREAKING_METHODS:
-                entry["methods"][name] = _breaking_entry(name, limited, x_lim, rel_tol, mc_steps, report)
+                entry["methods"][name] = _breaking_entry(name, limited, x_lim, rel_tol, mc_steps, report, plant)
             elif tune and name in TUNABLE:
                 entry["methods"][name] = _tuned_entry(name, limited, setup, rel_tol, report, x_lim)
             else:
-                fn = METHODS[name]
+                fn = certifiers[name]
 
                 def certify_at(w: float, fn=fn, name=name) -> Certificate:
                     report(name, x_lim, w)
-                    return fn(limited.with_w(w).problem, setup)
+                    return fn(limited.with_w(w).problem)
 
                 entry["methods"][name] = method_entry(largest_certified(certify_at, rel_tol=rel_tol), limited)
         entry.update(gap_summary(entry["methods"]))
@@ -103,13 +108,21 @@ def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelP
     return entry
 
 
-def _breaking_entry(name: str, spec: Spec, x_lim: float, tol: float, mc_steps: int, report: LevelProgress) -> dict:
+def _breaking_entry(
+    name: str, spec: Spec, x_lim: float, tol: float, mc_steps: int, report: LevelProgress, plant: str = "linear"
+) -> dict:
     """The smallest level found to break the limit on the watched component."""
     method = BREAKING_METHODS[name]
     # Monte Carlo maxima are noisy in w: a percent is as fine as its bisection can honestly go.
     rel_tol = max(tol, 1e-2) if method == "montecarlo" else tol
     found = smallest_breaking_level(
-        spec, x_lim, method=method, rel_tol=rel_tol, mc_steps=mc_steps, progress=lambda w: report(name, x_lim, w)
+        spec,
+        x_lim,
+        method=method,
+        plant=plant,
+        rel_tol=rel_tol,
+        mc_steps=mc_steps,
+        progress=lambda w: report(name, x_lim, w),
     )
     return {"w_break": found.w_break, "w_hold": found.w_hold, "evaluations": found.evaluations, "attack": method}
 

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-from nncert_cli.certify import Setup, algorithm1
+from nncert_cli.certify import Setup, algorithm1, prepare
+from nncert_cli.errors import ArgumentError
 from nncert_cli.lipschitz import lemma1
 from nncert_cli.problem import Certificate, Problem
 from nncert_cli.support import support_certificate
 from nncert_cli.tight import tight_certificate
+
+if TYPE_CHECKING:
+    from nncert_cli.spec import Spec
 
 CertifyFn = Callable[[Problem, Setup], Certificate]
 
@@ -20,6 +25,33 @@ METHODS: dict[str, CertifyFn] = {
     # Branch-and-bound residual over the reachable set, K fitted to the network over it.
     "tight": lambda problem, setup: tight_certificate(problem, setup=setup),
 }
+
+
+PLANTS = ("linear", "nonlinear")
+
+
+def certifier(spec: Spec, method: str, plant: str = "linear") -> Callable[[Problem], Certificate]:
+    """problem -> the certificate of `method` for one level and limits of `spec`, on the linear
+    model or (plant 'nonlinear') on the spec's `plant.dynamics` (remainder.py). What does not
+    depend on the level (the equilibrium, the setup) is computed once."""
+    if method not in METHODS:
+        raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
+    if plant not in PLANTS:
+        raise ArgumentError("plant", f"expected one of {', '.join(PLANTS)}, got {plant!r}")
+    fn = METHODS[method]
+    if plant == "linear":
+        setup = prepare(spec.problem)
+        return lambda problem: fn(problem, setup)
+    if spec.dynamics is None:
+        raise ArgumentError(
+            "plant",
+            "'nonlinear' certificates need the dynamics as expressions (plant.dynamics in the spec); "
+            "a `simulator:` can be attacked, not certified",
+        )
+    from nncert_cli.remainder import certify_nonlinear, nonlinear_loop
+
+    loop = nonlinear_loop(spec.dynamics, spec.problem)
+    return lambda problem: certify_nonlinear(problem, loop, fn, method)
 
 
 def parse_methods(text: str, allowed: tuple[str, ...]) -> list[str]:

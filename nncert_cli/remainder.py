@@ -68,7 +68,8 @@ class NonlinearLoop:
 
 
 def nonlinear_equilibrium(dynamics: Dynamics, problem: Problem) -> tuple[Vector, bool]:
-    """x* with f(x*, pi_c(C x*)) = x*, by Newton from 0 (pi_c: the policy without quantisation).
+    """x* with f(x*, pi_c(C x*)) = x* (= 0 for dx), by Newton from 0 (pi_c: the policy without
+    quantisation).
 
     Returns (x*, converged); a failed search returns the best iterate found (soundness does not
     need x* exact: the residual f(z*) - x* is carried as a bounded input)."""
@@ -76,9 +77,12 @@ def nonlinear_equilibrium(dynamics: Dynamics, problem: Problem) -> tuple[Vector,
     x = np.zeros(plant.n)
     eye = np.eye(plant.n)
 
+    # A continuous-time plant rests where dx = f(x*, u*) = 0 (with u* held, the sampled map too).
+    shift = 0.0 if dynamics.continuous else 1.0
+
     def residual(x: Vector) -> Vector:
         u = policy.continuous(plant.C @ x)
-        return dynamics(x[None], u[None])[0] - x
+        return dynamics(x[None], u[None])[0] - shift * x
 
     with np.errstate(all="ignore"):
         F = residual(x)
@@ -86,7 +90,7 @@ def nonlinear_equilibrium(dynamics: Dynamics, problem: Problem) -> tuple[Vector,
         for _ in range(NEWTON_STEPS):
             y = plant.C @ x
             A, B = dynamics.jacobian(x, policy.continuous(y))
-            J = A + B @ policy.jacobian(y) @ plant.C - eye
+            J = A + B @ policy.jacobian(y) @ plant.C - shift * eye
             try:
                 dx = np.linalg.solve(J, -F)
             except np.linalg.LinAlgError:

@@ -25,6 +25,7 @@ from functools import cached_property
 import numpy as np
 
 from nncert_cli import cartpole
+from nncert_cli.dynamics import Dynamics
 from nncert_cli.equilibrium import find_equilibrium
 from nncert_cli.errors import ArgumentError, SpecError
 from nncert_cli.plant import Plant
@@ -110,6 +111,7 @@ def closed_loop(
     *,
     plant: str = "linear",
     simulator: str | None = None,
+    dynamics: Dynamics | None = None,
     true_plant: Plant | None = None,
     step: StepFn | None = None,
     Delta: Matrix | None = None,
@@ -118,13 +120,19 @@ def closed_loop(
     """The loop of `problem` (policy and measurement of its plant), started at its equilibrium.
 
     plant 'linear': the spec's linear model, or `true_plant` (e.g. a sampled model, same sizes)
-    or `step`; 'nonlinear': the spec's `simulator` ('cartpole' or the user's own step, see
+    or `step`; 'nonlinear': the spec's `plant.dynamics` when given (dynamics.py, started at the
+    nonlinear equilibrium), else its `simulator` ('cartpole' or the user's own step, see
     simulator.py), x+ = f(x, u) + B_w w.
     Delta: model-error realisation d = Delta a on the linear update. x0 overrides the start.
     """
     if plant not in PLANTS:
         raise ArgumentError("plant", f"expected one of {', '.join(PLANTS)}, got {plant!r}")
     nominal = problem.plant
+    expressions = plant == "nonlinear" and dynamics is not None
+    if x0 is None and expressions:
+        from nncert_cli.remainder import nonlinear_equilibrium
+
+        x0 = nonlinear_equilibrium(dynamics, problem)[0] if problem.equilibrium == "auto" else np.zeros(nominal.n)
     if x0 is None:
         x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium).x_star
     x0 = np.asarray(x0, dtype=np.float64)
@@ -146,12 +154,17 @@ def closed_loop(
                 f"Delta: expected {sim_plant.nd}x{sim_plant.na} (nd x na), got {'x'.join(map(str, Delta.shape))}"
             )
         name = "perturbed"
-    if plant == "nonlinear":
+    if expressions:
+        if step is not None or true_plant is not None or Delta is not None:
+            raise ArgumentError("plant", "'nonlinear' cannot be combined with a true plant, step or Delta")
+        step = dynamics_step(dynamics, nominal.B_w)
+        name = "nonlinear"
+    elif plant == "nonlinear":
         if simulator is None:
             raise ArgumentError(
                 "plant",
-                "'nonlinear' needs a simulator, and the spec names none "
-                "(add `simulator: cartpole` or `simulator: package.module:function`)",
+                "'nonlinear' needs the true plant, and the spec gives none "
+                "(add plant.dynamics, or `simulator: cartpole` or `simulator: package.module:function`)",
             )
         if step is not None or true_plant is not None or Delta is not None:
             raise ArgumentError("plant", "'nonlinear' cannot be combined with a true plant, step or Delta")
@@ -177,6 +190,25 @@ def cartpole_step(B_w: Matrix) -> StepFn:
         x_next = cartpole.step(x, u[..., 0])
         if not direct:
             return x_next
+        if isinstance(x, np.ndarray):
+            return x_next + w @ B_wT
+        if "t" not in cache:
+            import torch
+
+            cache["t"] = torch.from_numpy(B_wT)
+        return x_next + w @ cache["t"]
+
+    return step
+
+
+def dynamics_step(dynamics: Dynamics, B_w: Matrix) -> StepFn:
+    """The spec's expressions x+ = f(x, u) (the sampled map of dx = f(x, u) for a continuous-time
+    plant) plus the direct input B_w w, on numpy arrays and torch tensors alike."""
+    B_wT = np.ascontiguousarray(B_w.T)
+    cache: dict = {}
+
+    def step(x, u, w):
+        x_next = dynamics.sampled(x, u)
         if isinstance(x, np.ndarray):
             return x_next + w @ B_wT
         if "t" not in cache:

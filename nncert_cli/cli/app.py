@@ -70,16 +70,22 @@ def target_option(verb: str):
     )
 
 
-def plant_option(f):
+def plant_option(
+    f=None, *, help: str = "Simulate the spec's linear plant or its nonlinear one (plant.dynamics or simulator)."
+):
+    """--plant linear|nonlinear; plant_option(help=...) for another help text."""
     from nncert_cli.simulate import PLANTS
 
-    return click.option(
-        "--plant",
-        type=click.Choice(PLANTS),
-        default="linear",
-        show_default=True,
-        help="Simulate the spec's linear plant or its nonlinear simulator.",
-    )(f)
+    def decorate(f):
+        return click.option("--plant", type=click.Choice(PLANTS), default="linear", show_default=True, help=help)(f)
+
+    return decorate if f is None else decorate(f)
+
+
+CERTIFY_PLANT_HELP = (
+    "Certify the spec's linear model, or its true nonlinear plant (plant.dynamics; the remainder "
+    "of the linearisation is bounded over the certified set)."
+)
 
 
 def output_options(f):

@@ -52,8 +52,14 @@ OK_STATUS = {"certified", "holds"}
     default=None,
     help="Append every result to this JSON-lines file; a rerun skips the entries already in it.",
 )
+@click.option(
+    "--plant",
+    type=click.Choice(["linear", "nonlinear"]),
+    default=None,
+    help="linear (default) or nonlinear: each spec's plant.dynamics (a manifest entry may name its own).",
+)
 @click.option("--json", "as_json", is_flag=True, help="One JSON line per result on stdout.")
-def command(paths, base, command, method, w, workers, scheduler, results, as_json):
+def command(paths, base, command, method, w, plant, workers, scheduler, results, as_json):
     """Certify (or attack) many specs or policies: PATHS are specs, policy files (with --spec),
     folders, glob patterns or manifests ({batch: [{spec:, policy:, command:, method:, w:}]}).
 
@@ -63,7 +69,7 @@ def command(paths, base, command, method, w, workers, scheduler, results, as_jso
     """
     from nncert_cli.batch import collect, json_line, run_batch, summary
 
-    entries = collect(paths, base=base, command=command, method=method, w=w)
+    entries = collect(paths, base=base, command=command, method=method, w=w, plant=plant)
 
     def show(answer: dict) -> None:
         if as_json:

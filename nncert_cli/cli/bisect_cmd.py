@@ -8,7 +8,18 @@ import click
 from rich.table import Table
 
 from nncert_cli import api
-from nncert_cli.cli.app import LimitsType, Stopwatch, emit, output_options, resolve_spec, spec_argument, status, stdout
+from nncert_cli.cli.app import (
+    CERTIFY_PLANT_HELP,
+    LimitsType,
+    Stopwatch,
+    emit,
+    output_options,
+    plant_option,
+    resolve_spec,
+    spec_argument,
+    status,
+    stdout,
+)
 from nncert_cli.cli.render import fmt, fmt_against
 from nncert_cli.levels import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
 from nncert_cli.methods import parse_methods
@@ -59,11 +70,12 @@ class MethodsType(click.ParamType):
     show_default=True,
     help="Monte Carlo steps per level tried (method montecarlo).",
 )
+@plant_option(help=CERTIFY_PLANT_HELP + " Attacks then run on it too.")
 @output_options
 @click.option(
     "--plot", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Write the figure (PNG/PDF/SVG)."
 )
-def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
+def command(spec, xlim, methods, tol, tune_k, mc_steps, plant, as_json, output, plot):
     """For each limit, the largest attack level w* each method certifies (Figure 3a)."""
     spec = resolve_spec(spec)
     names = methods
@@ -80,7 +92,7 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
             bar.update(f"{name}, limit {fmt(x_lim)}{level}")
 
         doc = api.bisect(
-            spec, xlim, methods=names, tol=tol, tune_k=tune_k, mc_steps=mc_steps, progress=progress
+            spec, xlim, methods=names, tol=tol, tune_k=tune_k, mc_steps=mc_steps, plant=plant, progress=progress
         ).to_dict()
     if plot is not None:
         bisect_plot(doc, names, spec, plot)

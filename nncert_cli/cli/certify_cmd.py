@@ -8,7 +8,18 @@ from pathlib import Path
 import click
 
 from nncert_cli import api
-from nncert_cli.cli.app import LimitsType, emit, output_options, resolve_spec, spec_argument, status, stdout, w_option
+from nncert_cli.cli.app import (
+    CERTIFY_PLANT_HELP,
+    LimitsType,
+    emit,
+    output_options,
+    plant_option,
+    resolve_spec,
+    spec_argument,
+    status,
+    stdout,
+    w_option,
+)
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.render import certificate_summary, certificate_table
 from nncert_cli.errors import NNCertError
@@ -28,6 +39,7 @@ from nncert_cli.methods import METHODS
     show_default=True,
     help="alg1: Algorithm 1 (box); support: support-function set; lemma1: Lipschitz baseline.",
 )
+@plant_option(help=CERTIFY_PLANT_HELP)
 @output_options
 @click.option(
     "--plot",
@@ -40,7 +52,7 @@ from nncert_cli.methods import METHODS
     default=None,
     help="The two states of --plot, e.g. theta,theta_dot or 2,3 (default: the watched state and the next).",
 )
-def command(spec, w, xlim, method, as_json, output, plot, plot_states):
+def command(spec, w, xlim, method, plant, as_json, output, plot, plot_states):
     """Certify SPEC (default: the shipped cart-pole) at one attack level.
 
     Exit code 0 when certified, 1 when not certified or inconclusive, 2 on bad input.
@@ -48,7 +60,7 @@ def command(spec, w, xlim, method, as_json, output, plot, plot_states):
     if plot_states is not None and plot is None:
         raise NNCertError("--plot-states: chooses the states of --plot FILE, which is missing")
     with status(f"{method} certificate"):  # a spinner and the time taken, on a terminal only
-        result = api.certify(resolve_spec(spec, w), method=method, xlim=xlim)
+        result = api.certify(resolve_spec(spec, w), method=method, xlim=xlim, plant=plant)
     spec, doc = result.spec, result.to_dict()
     if plot is not None:
         from nncert_cli.cli.set_plot import certified_set_plot

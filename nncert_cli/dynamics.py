@@ -191,6 +191,8 @@ class Call(Expr):
         a = self.a.eval(z, xp)
         if xp is INTERVAL:
             return abs(a) if self.fn == "abs" else getattr(a, self.fn)()
+        if isinstance(a, (float, np.floating)) and getattr(xp, "__name__", "") == "torch":
+            return float(getattr(np, self.fn)(a))  # a constant argument, beside torch tensors
         return getattr(xp, self.fn)(a)
 
     def diff(self, k):

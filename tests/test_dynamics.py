@@ -18,10 +18,11 @@ import pytest
 import torch
 import yaml
 
-from nncert_cli import api, cartpole
-from nncert_cli.dynamics import INTERVAL, parse_dynamics
+from nncert_cli import api
+from nncert_cli.bounds.interval import Interval
 from nncert_cli.errors import SpecError
-from nncert_cli.interval import Interval
+from nncert_cli.loop import cartpole
+from nncert_cli.loop.dynamics import INTERVAL, parse_dynamics
 
 ROOT = Path(__file__).resolve().parents[1]
 mpmath.mp.dps = 60

@@ -11,7 +11,7 @@ import mpmath
 import numpy as np
 import pytest
 
-from nncert_cli.interval import Interval, IntervalDomainError, point
+from nncert_cli.bounds.interval import Interval, IntervalDomainError, point
 
 mpmath.mp.dps = 60
 

@@ -8,6 +8,7 @@ import click
 from rich.table import Table
 
 from nncert_cli import api
+from nncert_cli.certificates.methods import parse_methods
 from nncert_cli.cli.app import (
     CERTIFY_PLANT_HELP,
     LimitsType,
@@ -21,8 +22,7 @@ from nncert_cli.cli.app import (
     stdout,
 )
 from nncert_cli.cli.render import fmt, fmt_against
-from nncert_cli.levels import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
-from nncert_cli.methods import parse_methods
+from nncert_cli.levels.per_limit import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
 
 
 class MethodsType(click.ParamType):
@@ -115,7 +115,7 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, plant, as_json, output, 
 
 
 def bisect_plot(doc: dict, names: list[str], spec, path: Path) -> None:
-    from nncert_cli.plot import level_plot
+    from nncert_cli.cli.plot import level_plot
 
     curves = {}
     for n in names:

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from nncert_cli import api
+from nncert_cli.certificates.methods import METHODS
 from nncert_cli.cli.app import (
     CERTIFY_PLANT_HELP,
     LimitsType,
@@ -23,7 +24,6 @@ from nncert_cli.cli.app import (
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
 from nncert_cli.cli.render import certificate_summary, certificate_table
 from nncert_cli.errors import NNCertError
-from nncert_cli.methods import METHODS
 
 
 @click.command(name="certify")

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["LIBM_ULPS", "Interval", "IntervalDomainError", "point"]
+__all__ = ["LIBM_ULPS", "Interval", "IntervalDomainError", "IntervalOverflow", "point"]
 
 LIBM_ULPS = 4  # widening of libm results, in ulps of the result (glibc's documented bound is <= 2)
 _TWO_PI = 2.0 * np.pi
@@ -33,6 +33,10 @@ _PERIOD_MARGIN = 1e-12
 
 class IntervalDomainError(ArithmeticError):
     """An operation's argument interval reaches outside its domain (a pole, a negative log)."""
+
+
+class IntervalOverflow(IntervalDomainError):
+    """A bound overflowed float64 and met 0 (inf * 0): the arguments are too large to bound."""
 
 
 def _down(v):
@@ -64,7 +68,7 @@ class Interval:
         lo = np.asarray(self.lo, dtype=np.float64)
         hi = np.asarray(self.hi, dtype=np.float64)
         if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
-            raise IntervalDomainError("an interval bound is NaN (an infinite value met zero)")
+            raise IntervalOverflow("an interval bound is NaN (an infinite value met zero)")
         object.__setattr__(self, "lo", lo)
         object.__setattr__(self, "hi", hi)
 
@@ -91,23 +95,25 @@ class Interval:
 
     def __add__(self, other) -> Interval:
         o = Interval.of(other)
-        return Interval(_down(self.lo + o.lo), _up(self.hi + o.hi))
+        with np.errstate(over="ignore", invalid="ignore"):
+            return Interval(_down(self.lo + o.lo), _up(self.hi + o.hi))
 
     __radd__ = __add__
 
     def __sub__(self, other) -> Interval:
         o = Interval.of(other)
-        return Interval(_down(self.lo - o.hi), _up(self.hi - o.lo))
+        with np.errstate(over="ignore", invalid="ignore"):
+            return Interval(_down(self.lo - o.hi), _up(self.hi - o.lo))
 
     def __rsub__(self, other) -> Interval:
         return Interval.of(other) - self
 
     def __mul__(self, other) -> Interval:
         o = Interval.of(other)
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore", over="ignore"):
             products = [self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi]
         if any(np.any(np.isnan(p)) for p in products):
-            raise IntervalDomainError("an unbounded interval times an interval containing 0")
+            raise IntervalOverflow("an unbounded interval times an interval containing 0")
         return Interval(_down(np.minimum.reduce(products)), _up(np.maximum.reduce(products)))
 
     __rmul__ = __mul__
@@ -116,10 +122,10 @@ class Interval:
         o = Interval.of(other)
         if np.any((o.lo <= 0.0) & (o.hi >= 0.0)):
             raise IntervalDomainError("division by an interval containing 0")
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore", over="ignore"):
             quotients = [self.lo / o.lo, self.lo / o.hi, self.hi / o.lo, self.hi / o.hi]
         if any(np.any(np.isnan(q)) for q in quotients):
-            raise IntervalDomainError("an unbounded interval divided by an unbounded one")
+            raise IntervalOverflow("an unbounded interval divided by an unbounded one")
         return Interval(_down(np.minimum.reduce(quotients)), _up(np.maximum.reduce(quotients)))
 
     def __rtruediv__(self, other) -> Interval:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from nncert_cli.bounds.interval import Interval, IntervalDomainError, point
+from nncert_cli.bounds.interval import Interval, IntervalDomainError, IntervalOverflow, point
 from nncert_cli.loop.dynamics import INTERVAL, ZERO, Const, Dynamics
 from nncert_cli.loop.equilibrium import NEWTON_STEPS, Equilibrium, _at, find_equilibrium
 from nncert_cli.loop.initial import active
@@ -44,6 +44,7 @@ from nncert_cli.types import Matrix, Vector
 __all__ = ["NonlinearLoop", "certify_nonlinear", "nonlinear_equilibrium", "nonlinear_loop", "remainder_bound"]
 
 MAX_ROUNDS = 30
+DIVERGED = 1e100  # a remainder bound this large means the iteration runs away (it would overflow next)
 GROWTH = 0.02  # r_bar grows to (1 + GROWTH) times the bound it must cover: the check then closes
 
 
@@ -155,6 +156,7 @@ def remainder_bound(dynamics: Dynamics, M: Matrix, z_star: Vector, lo: Vector, h
     M: n x (n + m), [A B]; z = [x, u]. Raises IntervalDomainError where the box leaves the domain
     of the expressions or of their derivatives."""
     Z = [Interval(np.float64(a), np.float64(b)) for a, b in zip(lo, hi)]
+    names = dynamics.names
     delta = [Zk - point(zk) for Zk, zk in zip(Z, z_star)]  # contains z_k - z*_k, outward
     out = np.empty(dynamics.n)
     for i, row in enumerate(dynamics.jacobian_exprs):
@@ -162,7 +164,12 @@ def remainder_bound(dynamics: Dynamics, M: Matrix, z_star: Vector, lo: Vector, h
         for k, d in enumerate(row):
             if isinstance(d, Const) and d.value == M[i, k]:
                 continue  # (J_ik - M_ik) is exactly 0 everywhere: no term (also where the box is unbounded)
-            J = d.eval(Z, INTERVAL) if d != ZERO else point(0.0)
+            try:
+                J = d.eval(Z, INTERVAL) if d != ZERO else point(0.0)
+            except IntervalOverflow:
+                raise
+            except IntervalDomainError as exc:
+                raise IntervalDomainError(f"{exc}, in the derivative of {dynamics.field(i)} by {names[k]}") from None
             acc = acc + (J - M[i, k]) * delta[k]
         out[i] = float(acc.mag)
     return out
@@ -178,7 +185,9 @@ def certify_nonlinear(problem: Problem, loop: NonlinearLoop, method, name: str) 
     remainder bound over the certified set is within the bound the certificate assumed."""
     if loop.refusal is not None:
         eq = loop.setup.equilibrium if loop.setup is not None else _fallback_equilibrium(problem)
-        return answers(name, problem, eq)(INCONCLUSIVE, loop.refusal, 0, extras={"plant": "nonlinear"})
+        return answers(name, problem, eq, K=None, rho=None)(
+            INCONCLUSIVE, loop.refusal, 0, extras={"plant": "nonlinear"}
+        )
     nl_problem = loop.problem(problem)
     eq0 = loop.setup.equilibrium
     x_star, u_star = eq0.x_star, eq0.u_star
@@ -200,6 +209,8 @@ def certify_nonlinear(problem: Problem, loop: NonlinearLoop, method, name: str) 
         hi = np.maximum(np.concatenate([_up(x_star + xi), u_bar]), z_star)
         try:
             need = remainder_bound(loop.dynamics, M, z_star, lo, hi)
+        except IntervalOverflow:
+            need = np.full(loop.plant.n, np.inf)
         except IntervalDomainError as exc:
             return replace(
                 cert,
@@ -208,10 +219,9 @@ def certify_nonlinear(problem: Problem, loop: NonlinearLoop, method, name: str) 
                 extras={**cert.extras, **info},
             )
         info["remainder_needed"] = need
-        if not np.all(np.isfinite(need)):
-            return replace(
-                cert, status=INCONCLUSIVE, reason="remainder bound not finite", extras={**cert.extras, **info}
-            )
+        if not (np.all(np.isfinite(need)) and np.all(need < DIVERGED)):
+            reason = "the nonlinear remainder fixed point diverges (the remainder outgrows the set it must cover)"
+            return replace(cert, status=INCONCLUSIVE, reason=reason, extras={**cert.extras, **info})
         if np.all(need <= r_bar):
             reason = f"{cert.reason}; nonlinear remainder covered (round {k})"
             return replace(cert, reason=reason, extras={**cert.extras, **info})

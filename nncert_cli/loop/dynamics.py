@@ -388,6 +388,11 @@ class Dynamics:
     m: int
     continuous: bool = False
     dt: float | None = None
+    names: tuple[str, ...] = ()  # of z = [x, u]: the state names, then u0..u{m-1}
+
+    def field(self, i: int) -> str:
+        """The spec field of expression i: 'plant.dynamics.x_next[i]'."""
+        return f"plant.dynamics.{'dx' if self.continuous else 'x_next'}[{i}]"
 
     def __call__(self, x, u):
         """f for a batch: x (..., n), u (..., m) numpy arrays or torch tensors -> (..., n)."""
@@ -466,7 +471,7 @@ def parse_dynamics(raw, state_names: tuple[str, ...], m: int, *, continuous: boo
     exprs = tuple(
         parse_expression(text, names, params, f"plant.dynamics.{key}[{i}]") for i, text in enumerate(exprs_raw)
     )
-    return Dynamics(exprs=exprs, texts=tuple(exprs_raw), n=n, m=m, continuous=continuous, dt=dt)
+    return Dynamics(exprs=exprs, texts=tuple(exprs_raw), n=n, m=m, continuous=continuous, dt=dt, names=tuple(names))
 
 
 def _params(raw, names: dict[str, int]) -> dict[str, float]:

@@ -140,6 +140,9 @@ def certificate_dict(cert: Certificate, spec: Spec) -> dict:
         # (with per-component units it is one radius over components of different units: left
         # in plant coordinates)
         extras["y_inf"] = extras["y_inf"] / spec.scale if spec.uniform_units else extras["y_inf"]
+    for key in ("x_star_linear", "remainder_bar", "remainder_needed"):  # state quantities (--plant nonlinear)
+        if extras.get(key) is not None:
+            extras[key] = spec.to_units("x", np.asarray(extras[key]))
     if cert.claims and not cert.sound:
         extras["claim"] = cert.status
     doc.update(extras)

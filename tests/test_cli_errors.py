@@ -146,7 +146,7 @@ def test_unstabilisable_loop_table_says_why(cli, make_case, tmp_path):
 
 # ---------------------------------------------------------------------------- internal errors
 def test_internal_error_is_one_line_exit_3(cli, case, monkeypatch):
-    import nncert_cli.api as certify_cmd  # certify_cmd calls api.certify, which calls prepare
+    import nncert_cli.certificates.methods as certify_cmd  # api.certify's certifier calls prepare
 
     def broken(problem):
         raise ZeroDivisionError("a bug of ours")
@@ -163,7 +163,7 @@ def test_internal_error_is_one_line_exit_3(cli, case, monkeypatch):
 
 
 def test_internal_error_with_debug_reraises(cli, case, monkeypatch):
-    import nncert_cli.api as certify_cmd  # certify_cmd calls api.certify, which calls prepare
+    import nncert_cli.certificates.methods as certify_cmd  # api.certify's certifier calls prepare
 
     def broken(problem):
         raise ZeroDivisionError("a bug of ours")

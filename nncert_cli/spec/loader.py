@@ -254,7 +254,8 @@ def spec_from_dict(raw, *, base_dir: Path, path: Path | None = None, network: Po
     scale = _positive("units.scale", units_raw.get("scale", 1.0))
     unit = str(units_raw.get("name", "physical units" if scale == 1.0 else f"x {scale:g}"))
 
-    plant_raw = _mapping("plant", raw["plant"], _PLANT, required=set() if "dynamics" in raw["plant"] else {"A", "B"})
+    with_dynamics = isinstance(raw["plant"], dict) and "dynamics" in raw["plant"]
+    plant_raw = _mapping("plant", raw["plant"], _PLANT, required=set() if with_dynamics else {"A", "B"})
     unc = _mapping("uncertainty", raw.get("uncertainty", {}), {"Gamma"})
     matrices = {
         k: read_matrix(f"plant.{k}" if isinstance(v, dict) else k, v, Path(base_dir))

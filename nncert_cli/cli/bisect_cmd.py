@@ -22,7 +22,7 @@ from nncert_cli.cli.app import (
     stdout,
 )
 from nncert_cli.cli.render import fmt, fmt_against
-from nncert_cli.levels.per_limit import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS
+from nncert_cli.levels.per_limit import ALL_METHODS, BREAKING_METHODS, CERTIFY_METHODS, MC_STEPS
 
 
 class MethodsType(click.ParamType):
@@ -66,7 +66,7 @@ class MethodsType(click.ParamType):
 @click.option(
     "--mc-steps",
     type=click.IntRange(min=1),
-    default=200_000,
+    default=MC_STEPS,
     show_default=True,
     help="Monte Carlo steps per level tried (method montecarlo).",
 )

@@ -37,7 +37,7 @@ from nncert_cli.errors import NNCertError
     type=click.Choice(list(METHODS)),
     default="alg1",
     show_default=True,
-    help="alg1: Algorithm 1 (box); support: support-function set; lemma1: Lipschitz baseline.",
+    help="; ".join(f"{name}: {method.summary}" for name, method in METHODS.items()) + ".",
 )
 @plant_option(help=CERTIFY_PLANT_HELP)
 @output_options

@@ -28,10 +28,12 @@ the certificate puts x[t0], u[t0] in Z, where |r| <= r_bar: no such t0 exists.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, replace
 
 import numpy as np
 
+from nncert_cli.bounds.flow import flow_enclosure
 from nncert_cli.bounds.interval import Interval, IntervalDomainError, IntervalOverflow, point
 from nncert_cli.loop.dynamics import INTERVAL, ZERO, Const, Dynamics
 from nncert_cli.loop.equilibrium import NEWTON_STEPS, Equilibrium, _at, find_equilibrium
@@ -111,30 +113,31 @@ def nonlinear_equilibrium(dynamics: Dynamics, problem: Problem) -> tuple[Vector,
 def nonlinear_loop(dynamics: Dynamics, problem: Problem) -> NonlinearLoop:
     """The plant linearised at the nonlinear equilibrium, and the setup the methods start from."""
     if dynamics.continuous:
-        return NonlinearLoop(
-            dynamics,
-            None,
-            None,
-            None,
-            refusal="continuous-time dynamics (dx): no validated enclosure of the sampled map is computed, "
-            "so no nonlinear certificate (simulate it, or give the sampled map as x_next)",
-        )
+        why = _continuous_refusal(dynamics, problem)
+        if why is not None:
+            return NonlinearLoop(dynamics, None, None, None, refusal=why)
     linear = find_equilibrium(problem.plant, problem.policy, problem.equilibrium).x_star
     if problem.equilibrium == "zero":
         x_star, converged = np.zeros(problem.plant.n), True
     else:
         x_star, converged = nonlinear_equilibrium(dynamics, problem)
     u_star = problem.policy(problem.plant.C @ x_star)
-    A, B = dynamics.jacobian(x_star, u_star)
+    z_star = [point(v) for v in (*x_star, *u_star)]
+    try:
+        if dynamics.continuous:
+            # The sampled map's value and Jacobian at z*, enclosed; A, B are the midpoints.
+            f_star, W = flow_enclosure(dynamics, z_star, dynamics.dt)
+            J = np.array([[(float(w.lo) + float(w.hi)) / 2.0 for w in row] for row in W])
+            A, B = J[:, : dynamics.n], J[:, dynamics.n :]
+        else:
+            f_star = dynamics.interval(z_star)
+            A, B = dynamics.jacobian(x_star, u_star)
+    except IntervalDomainError as exc:
+        return NonlinearLoop(dynamics, None, None, linear, refusal=f"the dynamics are not defined at x* ({exc})")
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
         return NonlinearLoop(dynamics, None, None, linear, refusal="the Jacobian of the dynamics at x* is not finite")
     plant = replace(problem.plant, A=A, B=B)
     eq = _at(plant, problem.policy, x_star, converged)  # y*, u*, a* and their float-error bounds
-    z_star = [point(v) for v in (*x_star, *eq.u_star)]
-    try:
-        f_star = dynamics.interval(z_star)
-    except IntervalDomainError as exc:
-        return NonlinearLoop(dynamics, None, None, linear, refusal=f"the dynamics are not defined at x* ({exc})")
     residual = np.array([float(v.lo + v.hi) / 2.0 for v in f_star]) - x_star
     r_bound = np.array([(fi - xi).mag for fi, xi in zip(f_star, x_star)], dtype=np.float64).reshape(-1)
     eq = replace(eq, residual=residual, r_bound=r_bound)
@@ -156,6 +159,8 @@ def remainder_bound(dynamics: Dynamics, M: Matrix, z_star: Vector, lo: Vector, h
     M: n x (n + m), [A B]; z = [x, u]. Raises IntervalDomainError where the box leaves the domain
     of the expressions or of their derivatives."""
     Z = [Interval(np.float64(a), np.float64(b)) for a, b in zip(lo, hi)]
+    if dynamics.continuous:
+        return _sampled_remainder(dynamics, M, z_star, Z)
     names = dynamics.names
     delta = [Zk - point(zk) for Zk, zk in zip(Z, z_star)]  # contains z_k - z*_k, outward
     out = np.empty(dynamics.n)
@@ -173,6 +178,34 @@ def remainder_bound(dynamics: Dynamics, M: Matrix, z_star: Vector, lo: Vector, h
             acc = acc + (J - M[i, k]) * delta[k]
         out[i] = float(acc.mag)
     return out
+
+
+def _sampled_remainder(dynamics: Dynamics, M: Matrix, z_star: Vector, Z: list[Interval]) -> Vector:
+    """The mean-value remainder of the sampled map over Z, with its Jacobian enclosed by the
+    variational equation (bounds/flow.py) instead of the symbolic derivative."""
+    _, W = flow_enclosure(dynamics, Z, dynamics.dt)
+    delta = [Zk - point(zk) for Zk, zk in zip(Z, z_star)]
+    out = np.empty(dynamics.n)
+    for i, row in enumerate(W):
+        acc = point(0.0)
+        for k, Wik in enumerate(row):
+            acc = acc + (Wik - M[i, k]) * delta[k]
+        out[i] = float(acc.mag)
+    return out
+
+
+def _continuous_refusal(dynamics: Dynamics, problem: Problem) -> str | None:
+    """Why a continuous-time plant cannot be certified here, or None."""
+    plant = problem.plant
+    if np.any(plant.B_w) or (plant.has_uncertainty and np.any(plant.B_d)):
+        # With the attack (or d) held inside the flow, the sampled map depends on it nonlinearly.
+        return (
+            "continuous-time dynamics with an attack or uncertainty on the state (B_w, B_d): the sampled "
+            "map is enclosed for attacks on the measurement only"
+        )
+    if any(re.search(r"\babs\s*\(", text) for text in dynamics.texts):
+        return "continuous-time dynamics with abs(): the flow is not differentiable, its Jacobian is not enclosed"
+    return None
 
 
 def _up(v: Vector) -> Vector:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import mpmath
@@ -229,32 +230,85 @@ def test_remainder_over_a_pole_raises():
         remainder_bound(dyn, np.zeros((2, 3)), np.zeros(3), -2 * np.ones(3), 2 * np.ones(3))
 
 
-def test_continuous_time_dynamics_are_refused():
-    spec = api.load(pendulum_raw())
-    dx = parse_dynamics({"dx": ["omega", "9.81*sin(theta) + u0"]}, spec.state_names, 1, continuous=True, dt=0.05)
-    cert = certify_nonlinear(spec.problem, nonlinear_loop(dx, spec.problem), METHODS["alg1"], "alg1")
-    assert cert.status == "inconclusive" and "continuous-time" in cert.reason and not cert.certified
+def continuous_pendulum_raw() -> dict:
+    raw = yaml.safe_load((ROOT / "specs/pendulum-continuous.yaml").read_text())
+    raw["policy"]["file"] = str(ROOT / "examples/pendulum/lqr_clone.pt")
+    return raw
+
+
+def _flow(z: np.ndarray, dt: float = 0.05) -> np.ndarray:
+    """The pendulum's sampled map by scipy's adaptive integrator at tight tolerances (a reference)."""
+    from scipy.integrate import solve_ivp
+
+    sol = solve_ivp(
+        lambda t, x: [x[1], 9.81 * np.sin(x[0]) - 0.1 * x[1] + z[2]], (0.0, dt), z[:2], rtol=1e-12, atol=1e-14
+    )
+    return sol.y[:, -1]
+
+
+PENDULUM_DX = {"dx": ["omega", "9.81*sin(theta) - 0.1*omega + u0"]}
+
+
+def test_flow_enclosure_contains_the_sampled_map_quick():
+    from nncert_cli.bounds.flow import flow_enclosure
+    from nncert_cli.bounds.interval import Interval
+
+    dyn = parse_dynamics(PENDULUM_DX, ("theta", "omega"), 1, continuous=True, dt=0.05)
+    c, r = np.array([0.2, -0.3, 0.5]), np.array([0.05, 0.1, 0.2])
+    X, W = flow_enclosure(dyn, [Interval(np.float64(a - b), np.float64(a + b)) for a, b in zip(c, r)], 0.05, 8)
+    for z in np.random.default_rng(1).uniform(c - r, c + r, size=(4, 3)):
+        x = _flow(z)
+        assert all(X[i].lo <= x[i] <= X[i].hi for i in range(2))
+        dk = (_flow(z + [0, 0, 1e-6]) - _flow(z - [0, 0, 1e-6])) / 2e-6
+        assert all(W[i][2].lo - 1e-7 <= dk[i] <= W[i][2].hi + 1e-7 for i in range(2))
 
 
 @pytest.mark.slow
-def test_continuous_time_spec_is_refused_for_certificates_and_simulated():
-    raw = pendulum_raw()
-    raw["plant"]["continuous"] = True
-    raw["plant"]["dt"] = 0.05
-    raw["plant"]["dynamics"] = {
-        "dx": ["omega", "g_l*sin(theta) - c*omega + u0"],
-        "params": {"g_l": 9.81, "c": 0.1},
-    }
-    spec = api.load(raw)
-    cert = api.certify(spec, plant="nonlinear")
-    assert cert.status == "inconclusive" and "continuous-time" in cert.reason
-    loop = closed_loop(spec.with_w(0.01).problem, plant="nonlinear", dynamics=spec.dynamics)
-    assert loop.name == "nonlinear"
-    # The loop rests at f(x*, u*) = 0; the sampled map (RK4, input held) keeps it there.
-    traj = simulate(loop, np.zeros((1, 50, spec.plant.q)))
-    np.testing.assert_allclose(traj.x[0, -1], loop.x0, atol=1e-12)
-    w = 0.01 * np.random.default_rng(0).choice([-1.0, 1.0], size=(1, 200, spec.plant.q))
-    assert np.all(np.isfinite(simulate(loop, w).x))
+def test_flow_enclosure_contains_the_sampled_map_and_its_jacobian():
+    from nncert_cli.bounds.flow import flow_enclosure
+    from nncert_cli.bounds.interval import Interval
+
+    dyn = parse_dynamics(PENDULUM_DX, ("theta", "omega"), 1, continuous=True, dt=0.05)
+    rng = np.random.default_rng(0)
+    for c, r in (([0.2, -0.3, 0.5], [0.05, 0.1, 0.2]), ([0.0, 0.0, 0.0], [0.3, 0.5, 1.0])):
+        c, r = np.array(c), np.array(r)
+        X, W = flow_enclosure(dyn, [Interval(np.float64(a - b), np.float64(a + b)) for a, b in zip(c, r)], 0.05)
+        for _ in range(15):
+            z = rng.uniform(c - r, c + r)
+            x = _flow(z)
+            assert all(X[i].lo <= x[i] <= X[i].hi for i in range(2))
+            for k in range(3):
+                e = np.zeros(3)
+                e[k] = 1e-6
+                dk = (_flow(z + e) - _flow(z - e)) / 2e-6  # central difference: error ~1e-9
+                assert all(W[i][k].lo - 1e-7 <= dk[i] <= W[i][k].hi + 1e-7 for i in range(2)), k
+    # Shrinks with the box: a point start gives a Jacobian enclosure 1e-3 wide at most.
+    _, W = flow_enclosure(dyn, [Interval(np.float64(v), np.float64(v)) for v in (0.1, 0.0, 0.0)], 0.05)
+    assert max(float(w.hi - w.lo) for row in W for w in row) < 1e-3
+
+
+@pytest.mark.slow
+def test_continuous_time_pendulum_certified_and_attacked_on_its_flow():
+    spec = api.load(continuous_pendulum_raw())
+    nl = api.certify(spec, w=0.03, method="support", plant="nonlinear")
+    lin = api.certify(spec, w=0.03, method="support")
+    assert nl.certified and lin.certified
+    assert lin.bounds["x"][0] <= nl.bounds["x"][0] <= 1.2 * lin.bounds["x"][0]
+    x_peak, u_peak = attacked_peaks(spec, 0.03, T=200)  # RK4 with 10 steps per sample: a simulation
+    assert np.all(x_peak <= nl.certificate.x_bar) and np.all(u_peak <= nl.certificate.u_bar)
+
+
+def test_continuous_time_refusals_say_why():
+    spec = api.load(pendulum_raw())
+    with_abs = parse_dynamics(
+        {"dx": ["omega", "9.81*sin(theta) - abs(omega) + u0"]}, spec.state_names, 1, continuous=True, dt=0.05
+    )
+    cert = certify_nonlinear(spec.problem, nonlinear_loop(with_abs, spec.problem), METHODS["alg1"], "alg1")
+    assert cert.status == "inconclusive" and "abs()" in cert.reason and not cert.certified
+    problem = replace(spec.problem, plant=replace(spec.problem.plant, B_w=np.ones((2, 1))))
+    plain = parse_dynamics({"dx": ["omega", "9.81*sin(theta) + u0"]}, spec.state_names, 1, continuous=True, dt=0.05)
+    cert = certify_nonlinear(problem, nonlinear_loop(plain, problem), METHODS["alg1"], "alg1")
+    assert cert.status == "inconclusive" and "B_w" in cert.reason
 
 
 def linear_pendulum_raw() -> dict:

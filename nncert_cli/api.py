@@ -24,7 +24,7 @@ import numpy as np
 from nncert_cli.attacks.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
 from nncert_cli.attacks.search import T_DEFAULT, AttackSettings
 from nncert_cli.attacks.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
-from nncert_cli.certificates.methods import METHODS
+from nncert_cli.certificates.methods import METHODS, certifier
 from nncert_cli.errors import ArgumentError, PolicyError
 from nncert_cli.levels.per_limit import MC_STEPS, LevelProgress, level_sweep
 from nncert_cli.loop.problem import INCONCLUSIVE, Certificate
@@ -367,7 +367,13 @@ class SweepResult:
 
 # ---------------------------------------------------------------------------------- commands
 def certify(
-    spec: SpecLike = None, *, w: float | None = None, method: str = "alg1", xlim: float | None = None, policy=None
+    spec: SpecLike = None,
+    *,
+    w: float | None = None,
+    method: str = "alg1",
+    xlim: float | None = None,
+    plant: str = "linear",
+    policy=None,
 ) -> CertifyResult:
     """`nncert certify`: one certificate at one attack level.
 
@@ -382,6 +388,8 @@ def certify(
         tight, lemma1, lemma1-sampled.
     xlim : float, optional
         A symmetric limit on the watched component, spec units.
+    plant : str
+        'linear' (the model x+ = A x + B u) or 'nonlinear' (the spec's `plant.dynamics`).
     policy : nn.Sequential or list of (W, b), optional
         The policy in memory instead of the spec's file.
 
@@ -395,10 +403,9 @@ def certify(
     if method not in METHODS:
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     loaded = load(spec, policy=policy, w=w, xlim=xlim)
-    setup = prepare(loaded.problem)
-    cert = METHODS[method](loaded.problem, setup)
+    cert = certifier(loaded, method, plant)(loaded.problem)
     observed = None
-    if cert.status == INCONCLUSIVE and unstable_at_equilibrium(setup):
+    if cert.status == INCONCLUSIVE and unstable_at_equilibrium(prepare(loaded.problem)):
         observed = observe(loaded)
     return CertifyResult(loaded, cert, observed)
 
@@ -440,6 +447,7 @@ def bisect(
     tol: float = 1e-3,
     tune_k: bool = False,
     mc_steps: int = MC_STEPS,
+    plant: str = "linear",
     policy=None,
     progress: LevelProgress | None = None,
 ) -> BisectResult:
@@ -489,7 +497,9 @@ def bisect(
         limits = [float(v) for v in np.atleast_1d(np.asarray(xlim, dtype=np.float64))]
     names = [m.strip() for m in methods.split(",")] if isinstance(methods, str) else list(methods)
     names = list(dict.fromkeys(n for n in names if n))
-    results = level_sweep(loaded, limits, names, rel_tol=tol, tune=tune_k, mc_steps=mc_steps, progress=progress)
+    results = level_sweep(
+        loaded, limits, names, rel_tol=tol, tune=tune_k, mc_steps=mc_steps, plant=plant, progress=progress
+    )
     return BisectResult(loaded, tol, results)
 
 
@@ -544,7 +554,7 @@ def attack(
         `.violates`, `.violations`, `.worst`, `.peak` (spec units), `.to_dict()`.
     """
     loaded = load(spec, policy=policy, w=w)
-    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
+    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator, dynamics=loaded.dynamics)
     sweep = attack_targets(
         loaded.problem,
         _targets(loaded, target),
@@ -602,7 +612,7 @@ def montecarlo(
     SweepResult
     """
     loaded = load(spec, policy=policy, w=w)
-    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
+    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator, dynamics=loaded.dynamics)
     sweep = montecarlo_targets(
         loaded.problem,
         _targets(loaded, target),

@@ -60,7 +60,7 @@ from nncert_cli.errors import ArgumentError, NNCertError, SpecError
 POLICY_SUFFIXES = (".pt", ".zip", ".safetensors", ".npz", ".onnx")
 SPEC_SUFFIXES = (".yaml", ".yml")
 COMMANDS = ("certify", "attack")
-ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target"}
+ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target", "plant"}
 CHUNK_MAX = 16  # entries per task at most: answers stream back at least this often per worker
 # What an entry imports, by command (loaded once per worker, before its first entry).
 MODULES = {
@@ -86,8 +86,8 @@ Entry = dict  # {"spec": str, "policy": str | None, "command": str, "method": st
 def key(entry: Entry) -> str:
     """The identity of an entry in a results file: what it runs on and what it runs."""
     parts = [entry["command"], entry["spec"], entry.get("policy") or "", entry.get("method") or ""]
-    for opt in ("w", "T", "target"):
-        if entry.get(opt) is not None:
+    for opt in ("w", "T", "target", "plant"):
+        if entry.get(opt) is not None and not (opt == "plant" and entry[opt] == "linear"):
             parts.append(f"{opt}={entry[opt]}")
     return "|".join(str(p) for p in parts)
 
@@ -202,7 +202,7 @@ def run_entry(entry: Entry) -> dict:
     """Run one entry and answer a plain dict (JSON-ready): the entry, its key, the result, or
     status 'error' with a one-line reason when its input is bad. Runs in a worker process."""
     t0 = time.perf_counter()
-    out = {"key": key(entry), **{k: entry.get(k) for k in ("command", "spec", "policy", "method", "w")}}
+    out = {"key": key(entry), **{k: entry.get(k) for k in ("command", "spec", "policy", "method", "w", "plant")}}
     try:
         spec = _load(entry)
         if entry["command"] == "certify":
@@ -264,8 +264,17 @@ def _certify(spec, entry: Entry) -> dict:
     from nncert_cli.report import certificate_dict, clean
 
     method = entry.get("method") or "alg1"
-    result = api.certify(spec, method=method)
+    result = api.certify(spec, method=method, plant=_plant(entry))
     return clean({"name": spec.name, "method": method, **certificate_dict(result.certificate, spec)})
+
+
+def _plant(entry: Entry) -> str:
+    from nncert_cli.certificates.methods import PLANTS
+
+    plant = entry.get("plant") or "linear"
+    if plant not in PLANTS:
+        raise SpecError(f"plant: expected one of {', '.join(PLANTS)}, got {plant!r:.40}")
+    return plant
 
 
 def _attack(spec, entry: Entry) -> dict:
@@ -276,7 +285,9 @@ def _attack(spec, entry: Entry) -> dict:
     from nncert_cli.report import clean
 
     method = entry.get("method") or "sign"
-    result = api.attack(spec, method=method, target=entry.get("target"), horizon=int(entry.get("T") or T_DEFAULT))
+    result = api.attack(
+        spec, method=method, target=entry.get("target"), horizon=int(entry.get("T") or T_DEFAULT), plant=_plant(entry)
+    )
     signal, index = result.sweep.targets[result.sweep.worst]
     unit = spec.unit_of(signal, index)
     return clean(

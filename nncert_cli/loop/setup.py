@@ -65,8 +65,9 @@ def no_stabilising_k(setup: Setup) -> str:
 
 
 def unstable_at_equilibrium(setup: Setup) -> bool:
-    """True when the policy's own linearisation at x* does not stabilise the loop."""
-    return not setup.rho_d < 1.0 and not setup.K_d_given
+    """True when the policy's own linearisation at x* does not stabilise the loop (False where
+    K_d overflows float64: there is no linearisation to speak of, and nothing to simulate)."""
+    return bool(np.all(np.isfinite(setup.K_d))) and not setup.rho_d < 1.0 and not setup.K_d_given
 
 
 def deviation_bounds(

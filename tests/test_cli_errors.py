@@ -1,4 +1,4 @@
-"""CLI error paths and exit codes of `nncert certify` (issue 7, items 3, 5 and 6).
+"""CLI error paths and exit codes of `nncert certify`.
 
 Exit codes (nncert_cli/cli/main.py): 0 certified, 1 not certified or inconclusive, 2 bad input
 (one line on stderr), 3 internal error (one line). With --json, stdout is one strict JSON
@@ -130,7 +130,7 @@ def test_unstabilisable_loop_is_never_certified(method, w, cli, make_case, tmp_p
     assert result.exit_code == 1, result.stderr
     doc = strict_json(result.stdout)
     assert doc["status"] == "inconclusive", doc
-    assert doc["reason"] == "no stabilising K"
+    assert doc["reason"].startswith("no stabilising K")
     assert doc["rho"] is None or doc["rho"] >= 1.0
 
 
@@ -146,7 +146,7 @@ def test_unstabilisable_loop_table_says_why(cli, make_case, tmp_path):
 
 # ---------------------------------------------------------------------------- internal errors
 def test_internal_error_is_one_line_exit_3(cli, case, monkeypatch):
-    import nncert_cli.api as certify_cmd  # certify_cmd calls api.certify, which calls prepare
+    import nncert_cli.certificates.methods as certify_cmd  # api.certify's certifier calls prepare
 
     def broken(problem):
         raise ZeroDivisionError("a bug of ours")
@@ -163,7 +163,7 @@ def test_internal_error_is_one_line_exit_3(cli, case, monkeypatch):
 
 
 def test_internal_error_with_debug_reraises(cli, case, monkeypatch):
-    import nncert_cli.api as certify_cmd  # certify_cmd calls api.certify, which calls prepare
+    import nncert_cli.certificates.methods as certify_cmd  # api.certify's certifier calls prepare
 
     def broken(problem):
         raise ZeroDivisionError("a bug of ours")

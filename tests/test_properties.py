@@ -54,7 +54,7 @@ def test_jacobian_bounds_contain_sampled_jacobians(seed, depth, width):
     J_lo, J_hi = jacobian_bounds(policy.network, center, radius)
     for y in center + radius * rng.uniform(-1, 1, size=(50, 3)):
         J = policy.jacobian(y)
-        assert np.all(J >= J_lo[0] - 1e-9) and np.all(J <= J_hi[0] + 1e-9)
+        assert np.all(J_lo[0] - 1e-9 <= J) and np.all(J_hi[0] + 1e-9 >= J)
 
 
 @SETTINGS
@@ -124,5 +124,5 @@ def test_unstable_loop_is_never_certified():
     from nncert_cli.loop.problem import Limits, Problem
 
     cert = algorithm1(Problem(plant, make_policy(layers), Limits.none(plant), 0.1))
-    assert cert.status == "inconclusive" and cert.reason == "no stabilising K"
+    assert cert.status == "inconclusive" and cert.reason.startswith("no stabilising K")
     assert spectral_radius(plant.A) > 1

@@ -673,15 +673,18 @@ def _objective(problem: Problem, setup: Setup, loop: _Loop) -> tuple[list[tuple[
     the limit); without such a limit, every state's scaled size. A reason when the equilibrium
     alone exhausts a limit."""
     eq, lim, n = setup.equilibrium, problem.limits, problem.plant.n
+    # qc bounds magnitudes: an interval limit is held by the nearer of its sides (sound, and
+    # exact for the symmetric case)
+    cap = {s: np.minimum(np.abs(lim.upper(s)), np.abs(lim.lower(s))) for s in ("x", "y")}
     out = []
-    for i in np.flatnonzero(np.isfinite(lim.x)):
-        room = (lim.x[i] - abs(eq.x_star[i])) / loop.S[i]
+    for i in np.flatnonzero(np.isfinite(cap["x"])):
+        room = (cap["x"][i] - abs(eq.x_star[i])) / loop.S[i]
         if not room > 0:
             return [], f"x[{i}]: the equilibrium alone reaches the limit"
         out.append((np.eye(n)[i], float(room) ** 2))
     noise = np.abs(loop.to_e) @ loop.bound
-    for i in np.flatnonzero(np.isfinite(lim.y)):
-        room = lim.y[i] - eq.y_bound[i] - noise[i]
+    for i in np.flatnonzero(np.isfinite(cap["y"])):
+        room = cap["y"][i] - eq.y_bound[i] - noise[i]
         if not room > 0:
             return [], f"y[{i}]: the equilibrium and the noise alone reach the limit"
         out.append((loop.C[i] * loop.S, float(room) ** 2))
@@ -865,6 +868,8 @@ def _unsupported(problem: Problem, setup: Setup) -> str | None:
             f"qc models every Tanh / Sigmoid neuron as a constraint: {smooth} here, more than the "
             f"{MAX_NONLINEAR} it can solve for; use support or tight"
         )
+    if problem.limits.z:
+        return "qc does not yet bound combinations of the states (a `combination` limit); use alg1, support or tight"
     if problem.plant.has_uncertainty:
         return "qc does not yet support an uncertainty block (Gamma); use alg1, support or tight"
     if setup.x0_dev is not None and _vertices(setup, np.ones(problem.plant.n)) is None:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from nncert_cli.attacks.search import METHODS as ATTACKS
+from nncert_cli.certificates.methods import METHODS as CERTIFIERS
 from nncert_cli.cli.app import stderr, stdout
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_INPUT, EXIT_OK
 
@@ -30,7 +32,9 @@ OK_STATUS = {"certified", "holds"}
     help="What to run on each entry (a manifest entry may name its own).",
 )
 @click.option(
-    "--method", default=None, help="certify: alg1 (default), support, lemma1; attack: sign (default), pgd, best."
+    "--method",
+    default=None,
+    help=f"certify: {', '.join(CERTIFIERS)} (default alg1); attack: {', '.join(ATTACKS)} (default sign).",
 )
 @click.option("--w", "w", type=float, default=None, help="Attack level for every entry, in its spec's units.")
 @click.option(
@@ -52,8 +56,14 @@ OK_STATUS = {"certified", "holds"}
     default=None,
     help="Append every result to this JSON-lines file; a rerun skips the entries already in it.",
 )
+@click.option(
+    "--plant",
+    type=click.Choice(["linear", "nonlinear"]),
+    default=None,
+    help="linear (default) or nonlinear: each spec's plant.dynamics (a manifest entry may name its own).",
+)
 @click.option("--json", "as_json", is_flag=True, help="One JSON line per result on stdout.")
-def command(paths, base, command, method, w, workers, scheduler, results, as_json):
+def command(paths, base, command, method, w, plant, workers, scheduler, results, as_json):
     """Certify (or attack) many specs or policies: PATHS are specs, policy files (with --spec),
     folders, glob patterns or manifests ({batch: [{spec:, policy:, command:, method:, w:}]}).
 
@@ -63,7 +73,7 @@ def command(paths, base, command, method, w, workers, scheduler, results, as_jso
     """
     from nncert_cli.batch import collect, json_line, run_batch, summary
 
-    entries = collect(paths, base=base, command=command, method=method, w=w)
+    entries = collect(paths, base=base, command=command, method=method, w=w, plant=plant)
 
     def show(answer: dict) -> None:
         if as_json:
@@ -82,10 +92,10 @@ def command(paths, base, command, method, w, workers, scheduler, results, as_jso
 
 
 def _summary_table(answers, summ, workers, scheduler):
-    from rich.table import Table
+    from nncert_cli.cli.render import titled_table
 
-    table = Table(
-        title=f"nncert batch: {summ['entries']} entries on "
+    table = titled_table(
+        f"nncert batch: {summ['entries']} entries on "
         + (f"the cluster at {scheduler}" if scheduler else f"{workers} worker(s)")
     )
     table.add_column("status")

@@ -9,10 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from nncert_cli.certificates.alg1 import algorithm1
-from nncert_cli.certificates.methods import METHODS
-from nncert_cli.certificates.support import support_certificate
-from nncert_cli.certificates.tight import tight_certificate
+from nncert_cli.certificates.methods import METHODS, certifier
 from nncert_cli.errors import ArgumentError
 from nncert_cli.levels.bisection import gap_summary, largest_certified
 from nncert_cli.levels.breaking import smallest_breaking_level
@@ -26,11 +23,7 @@ CERTIFY_METHODS = tuple(METHODS)
 # Breaking methods: the smallest level an attack (or random search) finds that breaks the limit.
 BREAKING_METHODS = {"attack": "best", "attack-sign": "sign", "montecarlo": "montecarlo"}
 ALL_METHODS = CERTIFY_METHODS + tuple(BREAKING_METHODS)
-TUNABLE = {
-    "alg1": lambda problem, setup, K: algorithm1(problem, K=K, setup=setup),
-    "support": lambda problem, setup, K: support_certificate(problem, K=K, setup=setup),
-    "tight": lambda problem, setup, K: tight_certificate(problem, K=K, setup=setup),
-}
+MC_STEPS = 200_000  # Monte Carlo steps per level tried, when random attacks look for a breaking level
 
 # progress(method, x_lim, w): called before each evaluation (a certification or an attack at
 # level w, spec units); w is None before a K search, whose evaluations are not reported one by one.
@@ -44,10 +37,16 @@ def level_sweep(
     *,
     rel_tol: float = 1e-3,
     tune: bool = False,
-    mc_steps: int = 200_000,
+    mc_steps: int = MC_STEPS,
+    plant: str = "linear",
     progress: LevelProgress | None = None,
 ) -> list[dict]:
-    """One entry per limit (spec units): {"x_lim", "methods": {name: entry}, + the gap summary}."""
+    """One entry per limit (spec units): {"x_lim", "methods": {name: entry}, + the gap summary}.
+
+    A limit None stands for the spec's own limits as written (an interval or a combination
+    limit on the watched component, which a single number cannot give).
+
+    plant 'nonlinear': certifiers and attacks on the spec's `plant.dynamics`."""
     unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown or not methods:
         raise ArgumentError(
@@ -56,25 +55,30 @@ def level_sweep(
     if not (0 < rel_tol < 1):
         raise ArgumentError("rel_tol", f"expected a number in (0, 1), got {rel_tol:g}")
     for x_lim in limits:
+        if x_lim is None:
+            continue
         if not (x_lim > 0 and x_lim != float("inf")):
             raise ArgumentError("x_lim", f"limits must be positive finite numbers, got {x_lim!r}")
+    if plant == "nonlinear" and tune:
+        raise ArgumentError("tune_k", "the K search runs on the linear plant only")
     setup = prepare(spec.problem)
+    certifiers = {name: certifier(spec, name, plant) for name in methods if name in METHODS}
     report = progress or (lambda name, x_lim, w: None)
     results = []
     for x_lim in limits:
-        limited = spec.with_limit(x_lim)
+        limited = spec if x_lim is None else spec.with_limit(x_lim)
         entry = {"x_lim": x_lim, "methods": {}}
         for name in methods:
             if name in BREAKING_METHODS:
-                entry["methods"][name] = _breaking_entry(name, limited, x_lim, rel_tol, mc_steps, report)
-            elif tune and name in TUNABLE:
+                entry["methods"][name] = _breaking_entry(name, limited, x_lim, rel_tol, mc_steps, report, plant)
+            elif tune and METHODS[name].takes_k:
                 entry["methods"][name] = _tuned_entry(name, limited, setup, rel_tol, report, x_lim)
             else:
-                fn = METHODS[name]
+                fn = certifiers[name]
 
-                def certify_at(w: float, fn=fn, name=name) -> Certificate:
+                def certify_at(w: float, fn=fn, name=name, x_lim=x_lim, limited=limited) -> Certificate:
                     report(name, x_lim, w)
-                    return fn(limited.with_w(w).problem, setup)
+                    return fn(limited.with_w(w).problem)
 
                 entry["methods"][name] = method_entry(largest_certified(certify_at, rel_tol=rel_tol), limited)
         entry.update(gap_summary(entry["methods"]))
@@ -84,7 +88,7 @@ def level_sweep(
 
 def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelProgress, x_lim: float) -> dict:
     """w* at the K found by the search, re-bisected to the requested tolerance."""
-    fn = TUNABLE[name]
+    fn = METHODS[name]
     report(f"{name} (K search)", x_lim, None)
     search = tune_k(lambda K, w: fn(spec.with_w(w).problem, setup, K), spec.plant, setup.K_d)
 
@@ -104,13 +108,21 @@ def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelP
     return entry
 
 
-def _breaking_entry(name: str, spec: Spec, x_lim: float, tol: float, mc_steps: int, report: LevelProgress) -> dict:
+def _breaking_entry(
+    name: str, spec: Spec, x_lim: float, tol: float, mc_steps: int, report: LevelProgress, plant: str = "linear"
+) -> dict:
     """The smallest level found to break the limit on the watched component."""
     method = BREAKING_METHODS[name]
     # Monte Carlo maxima are noisy in w: a percent is as fine as its bisection can honestly go.
     rel_tol = max(tol, 1e-2) if method == "montecarlo" else tol
     found = smallest_breaking_level(
-        spec, x_lim, method=method, rel_tol=rel_tol, mc_steps=mc_steps, progress=lambda w: report(name, x_lim, w)
+        spec,
+        x_lim,
+        method=method,
+        plant=plant,
+        rel_tol=rel_tol,
+        mc_steps=mc_steps,
+        progress=lambda w: report(name, x_lim, w),
     )
     return {"w_break": found.w_break, "w_hold": found.w_hold, "evaluations": found.evaluations, "attack": method}
 
@@ -125,7 +137,11 @@ def method_entry(found, spec: Spec) -> dict:
     cert = found.certificate
     if cert is not None:
         signal, index = spec.watch
-        entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal, index)
+        if signal == "z" or not spec.problem.limits.symmetric(signal)[index]:  # both sides
+            lo, hi = (float(v[index]) / spec.unit_of(signal, index) for v in cert.sides[signal])
+            entry["bound_at_w_star"] = [lo, hi]
+        else:
+            entry["bound_at_w_star"] = getattr(cert, f"{signal}_bar")[index] / spec.unit_of(signal, index)
         entry["iterations"] = cert.iterations
         # Methods with a gain kind (Lemma 1) say whether their claim is a proof.
         extras = {**cert.extras, "sound": cert.sound} if "gamma_kind" in cert.extras else cert.extras

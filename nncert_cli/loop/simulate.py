@@ -2,7 +2,7 @@
 
     y[t]   = C x[t] + D_w w[t]
     u[t]   = pi(y[t])                         (saturation and quantisation included)
-    x[t+1] = A x[t] + B u[t] + B_w w[t] (+ B_d d[t])      on the spec's linear plant, or
+    x[t+1] = A x[t] + B u[t] + B_w w[t] (+ B_d d[t]) + c  on the spec's linear plant (c its offset), or
     x[t+1] = f(x[t], u[t]) + B_w w[t]                       on the true nonlinear plant (cart-pole)
 
 Every trajectory starts at the nominal equilibrium x* (docs/method.md, "The loop"), the state the
@@ -26,15 +26,16 @@ import numpy as np
 
 from nncert_cli.errors import ArgumentError, SpecError
 from nncert_cli.loop import cartpole
+from nncert_cli.loop.dynamics import Dynamics
 from nncert_cli.loop.equilibrium import find_equilibrium
 from nncert_cli.loop.plant import Plant
 from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.simulators import load_step
 from nncert_cli.policy.network import Policy
+from nncert_cli.spec.targets import SIGNALS
 from nncert_cli.types import Matrix, Vector
 
 PLANTS = ("linear", "nonlinear")
-SIGNALS = ("x", "y", "u")
 
 # x_next = step(x (N, n), u (N, m), w (N, q)); must accept numpy arrays (simulate) and, for
 # gradient attacks, float64 torch tensors (simulate_torch).
@@ -45,7 +46,8 @@ StepFn = Callable[[object, object, object], object]
 class ClosedLoop:
     """What to simulate: measurement map, policy, start state and the true state update.
 
-    plant: y = C x + D_w w, and (when `step` is None) x+ = A x + B u + B_w w + B_d Delta a.
+    plant: y = C x + D_w w, and (when `step` is None) x+ = A x + B u + B_w w + B_d Delta a + c
+    (c the plant's offset; a step function is the true plant, offset included if it has one).
     step: the true state update replacing the linear one (e.g. the nonlinear cart-pole).
     Delta: a model-error realisation (nd x na), d = Delta a; None means d = 0.
     """
@@ -71,7 +73,8 @@ class ClosedLoop:
     def _torch(self) -> dict:
         import torch
 
-        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self._np.items()}
+        mats = {**self._np, "offset": self.plant.offset}
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in mats.items()}
 
     def output(self, x, w):
         """y = C x + D_w w for numpy (N, n), (N, q)."""
@@ -82,7 +85,7 @@ class ClosedLoop:
         M = self._np
         if self.step is not None:
             return self.step(x, u, w)
-        return x @ M["A"] + u @ M["B"] + w @ M["B_w"]
+        return x @ M["A"] + u @ M["B"] + w @ M["B_w"] + self.plant.offset
 
 
 @dataclass(frozen=True)
@@ -104,12 +107,22 @@ class Trajectory:
         """max over time of |x|, |y|, |u| per trajectory: {'x': (N, n), 'y': (N, p), 'u': (N, m)}."""
         return {s: np.abs(self.signal(s)).max(axis=1) for s in SIGNALS}
 
+    def extremes(self, limits: Limits | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """(min, max) over time per trajectory of x, y, u ({'x': ((N, n), (N, n)), ...}) and, with
+        limits, of each combination row . x ('z': ((N, k), (N, k))). nan (a diverged loop) stays nan."""
+        out = {s: (self.signal(s).min(axis=1), self.signal(s).max(axis=1)) for s in SIGNALS}
+        if limits is not None:
+            z = combination_values(limits, self.x)
+            out["z"] = (z.min(axis=1), z.max(axis=1))
+        return out
+
 
 def closed_loop(
     problem: Problem,
     *,
     plant: str = "linear",
     simulator: str | None = None,
+    dynamics: Dynamics | None = None,
     true_plant: Plant | None = None,
     step: StepFn | None = None,
     Delta: Matrix | None = None,
@@ -118,15 +131,21 @@ def closed_loop(
     """The loop of `problem` (policy and measurement of its plant), started at its equilibrium.
 
     plant 'linear': the spec's linear model, or `true_plant` (e.g. a sampled model, same sizes)
-    or `step`; 'nonlinear': the spec's `simulator` ('cartpole' or the user's own step, see
+    or `step`; 'nonlinear': the spec's `plant.dynamics` when given (dynamics.py, started at the
+    nonlinear equilibrium), else its `simulator` ('cartpole' or the user's own step, see
     simulator.py), x+ = f(x, u) + B_w w.
     Delta: model-error realisation d = Delta a on the linear update. x0 overrides the start.
     """
     if plant not in PLANTS:
         raise ArgumentError("plant", f"expected one of {', '.join(PLANTS)}, got {plant!r}")
     nominal = problem.plant
+    expressions = plant == "nonlinear" and dynamics is not None
+    if x0 is None and expressions:
+        from nncert_cli.certificates.remainder import nonlinear_equilibrium
+
+        x0 = nonlinear_equilibrium(dynamics, problem)[0] if problem.equilibrium == "auto" else np.zeros(nominal.n)
     if x0 is None:
-        x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium).x_star
+        x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium, problem.equilibrium_start).x_star
     x0 = np.asarray(x0, dtype=np.float64)
     if x0.shape != (nominal.n,):
         raise SpecError(f"x0: expected {nominal.n} entries, got shape {x0.shape}")
@@ -146,12 +165,17 @@ def closed_loop(
                 f"Delta: expected {sim_plant.nd}x{sim_plant.na} (nd x na), got {'x'.join(map(str, Delta.shape))}"
             )
         name = "perturbed"
-    if plant == "nonlinear":
+    if expressions:
+        if step is not None or true_plant is not None or Delta is not None:
+            raise ArgumentError("plant", "'nonlinear' cannot be combined with a true plant, step or Delta")
+        step = dynamics_step(dynamics, nominal.B_w)
+        name = "nonlinear"
+    elif plant == "nonlinear":
         if simulator is None:
             raise ArgumentError(
                 "plant",
-                "'nonlinear' needs a simulator, and the spec names none "
-                "(add `simulator: cartpole` or `simulator: package.module:function`)",
+                "'nonlinear' needs the true plant, and the spec gives none "
+                "(add plant.dynamics, or `simulator: cartpole` or `simulator: package.module:function`)",
             )
         if step is not None or true_plant is not None or Delta is not None:
             raise ArgumentError("plant", "'nonlinear' cannot be combined with a true plant, step or Delta")
@@ -177,6 +201,25 @@ def cartpole_step(B_w: Matrix) -> StepFn:
         x_next = cartpole.step(x, u[..., 0])
         if not direct:
             return x_next
+        if isinstance(x, np.ndarray):
+            return x_next + w @ B_wT
+        if "t" not in cache:
+            import torch
+
+            cache["t"] = torch.from_numpy(B_wT)
+        return x_next + w @ cache["t"]
+
+    return step
+
+
+def dynamics_step(dynamics: Dynamics, B_w: Matrix) -> StepFn:
+    """The spec's expressions x+ = f(x, u) (the sampled map of dx = f(x, u) for a continuous-time
+    plant) plus the direct input B_w w, on numpy arrays and torch tensors alike."""
+    B_wT = np.ascontiguousarray(B_w.T)
+    cache: dict = {}
+
+    def step(x, u, w):
+        x_next = dynamics.sampled(x, u)
         if isinstance(x, np.ndarray):
             return x_next + w @ B_wT
         if "t" not in cache:
@@ -246,7 +289,7 @@ def _run(
             u[:, t] = ut = pi(yt)
             x[:, t + 1] = xt = step(xt, ut, w[:, t])
         return
-    wB = w @ M["B_w"]
+    wB = w @ M["B_w"] + loop.plant.offset  # the constant term rides with the input term of each step
     for t in range(t0, w.shape[1]):
         y[:, t] = yt = xt @ C + wD[:, t]
         u[:, t] = ut = pi(yt)
@@ -316,7 +359,7 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     # All input terms at once, and fused multiply-adds below: a 2,500-step graph is a long chain
     # of tiny ops, so the number of autograd nodes per step is what sets the run time.
     wD = w @ M["D_w"]
-    wB = w @ M["B_w"] if loop.step is None else None
+    wB = w @ M["B_w"] + M["offset"] if loop.step is None else None
     net = loop.policy.torch_forward
     xs, ys, us = [x], [], []
     for t in range(T):
@@ -332,17 +375,41 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     return torch.stack(xs, 1), torch.stack(ys, 1), torch.stack(us, 1)
 
 
-def broken_limits(limits: Limits, peaks: dict[str, np.ndarray]) -> tuple[str, ...]:
-    """Names 'x[2]', 'u[0]', ... of the limits that some peak (max |.| over time) exceeds.
+def combination_values(limits: Limits, x: np.ndarray) -> np.ndarray:
+    """row . x of every combination limit: x (..., n) -> (..., k)."""
+    rows = np.array([c.row for c in limits.z]).reshape(len(limits.z), x.shape[-1])
+    return x @ rows.T
 
-    peaks: {'x': (..., n), 'y': (..., p), 'u': (..., m)}, reduced over any leading axes.
+
+def broken_limits(
+    limits: Limits, peaks: dict[str, np.ndarray], extremes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+) -> tuple[str, ...]:
+    """Names 'x[2]', 'u[0]', 'safe_gap', ... of the limits that some run breaks.
+
+    peaks: {'x': (..., n), 'y': (..., p), 'u': (..., m)} max |.| over time, reduced over any
+    leading axes, for the symmetric limits; extremes: (min, max) over time in the same shapes
+    (and 'z' for the combinations), for interval and combination limits (needed where the
+    limits have any: without them those are not checked).
     """
     broken = []
     for s in SIGNALS:
-        peak = np.asarray(peaks[s], dtype=np.float64).reshape(-1, getattr(limits, s).size).max(axis=0, initial=0.0)
+        size = getattr(limits, s).size
+        peak = np.asarray(peaks[s], dtype=np.float64).reshape(-1, size).max(axis=0, initial=0.0)
         peak = np.nan_to_num(peak, nan=np.inf)  # a diverged simulation breaks every finite limit
-        over = np.nonzero(peak > getattr(limits, s))[0]
-        broken.extend(f"{s}[{int(i)}]" for i in over)
+        sym = limits.symmetric(s)
+        over = sym & (peak > getattr(limits, s))
+        if extremes is not None and not np.all(sym):
+            low, high = (np.asarray(v, dtype=np.float64).reshape(-1, size) for v in extremes[s])
+            low = np.nan_to_num(low, nan=-np.inf).min(axis=0, initial=np.inf)
+            high = np.nan_to_num(high, nan=np.inf).max(axis=0, initial=-np.inf)
+            over |= ~sym & ((low < limits.lower(s)) | (high > limits.upper(s)))
+        broken.extend(f"{s}[{int(i)}]" for i in np.nonzero(over)[0])
+    if extremes is not None and limits.z:
+        k = len(limits.z)
+        low, high = (np.asarray(v, dtype=np.float64).reshape(-1, k) for v in extremes["z"])
+        low = np.nan_to_num(low, nan=-np.inf).min(axis=0, initial=np.inf)
+        high = np.nan_to_num(high, nan=np.inf).max(axis=0, initial=-np.inf)
+        broken.extend(c.name for j, c in enumerate(limits.z) if low[j] < c.lo or high[j] > c.hi)
     return tuple(broken)
 
 

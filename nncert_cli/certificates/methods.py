@@ -54,7 +54,7 @@ METHODS: dict[str, Method] = {
     # Branch-and-bound residual over the reachable set, K fitted to the network over it.
     "tight": Method(tight_certificate, "support, with the residual bounded tightly over the set", True, "tab:green"),
     # An invariant ellipsoid with local quadratic constraints, its solver answer proved exactly.
-    "qc": Method(qc_certificate, "an invariant ellipsoid with quadratic constraints, proved exactly", colour="tab:purple"),
+    "qc": Method(qc_certificate, "an ellipsoid with quadratic constraints, proved exactly", colour="tab:purple"),
 }
 
 

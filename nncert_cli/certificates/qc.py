@@ -444,7 +444,7 @@ def _rows(lf: _Lifted, pair_all: int = PAIR_ALL) -> _Rows:
                 Fa[cols[i]], Fb[cols[i + m]] = 1, 1
                 Q.append(_sym(Fa, Fb))
     R = len(rows)
-    many = R > pair_all
+    many = pair_all < R
     pairs = [(0, 0)]
     for a, b in combinations(range(R), 2):
         oa, ob = owner[a], owner[b]
@@ -751,98 +751,128 @@ def _claim(v: Vector) -> Vector:
     return v + 1e-9 * np.abs(v) + 1e-12
 
 
+class _Failed(Exception):
+    """A claim of the certificate that the exact check did not prove (its message names it)."""
+
+
 def verify(ctx: _Context, sol: _Solution, bounds: Bounds) -> tuple[str | None, dict]:
     """Prove the rounded answer exactly. (None, bounds) when every claim holds, else (the first
     claim that failed, {}). The bounds are absolute: x_bar, y_bar, u_bar, and e_bar (deviation)."""
-    problem, setup, loop, net = ctx.problem, ctx.setup, ctx.loop, ctx.net
-    eq, n, k = setup.equilibrium, problem.plant.n, loop.bound.size
+    try:
+        Pf, lf = _prove_invariance(ctx, sol, bounds)
+        Pinv = exact.inverse(Pf)
+        _prove_neurons(ctx, lf, bounds, Pinv)
+        bars = _prove_bounds(ctx, sol, bounds, lf, Pinv)
+        _prove_initial(ctx, Pf)
+    except _Failed as exc:
+        return str(exc), {}
+    return None, bars
+
+
+def _prove_invariance(ctx: _Context, sol: _Solution, bounds: Bounds):
+    """0 < lambda < 1, P > 0 and the S-procedure's matrix R - M'PM > 0, exactly: (P, lifted)."""
+    n, k = ctx.problem.plant.n, ctx.loop.bound.size
     P = (sol.P + sol.P.T) / 2.0
     lam = float(sol.lam)
     tau = np.where(sol.tau > 1e-12, sol.tau, 0.0)
     mu = np.where(np.abs(sol.mu) > 1e-12, sol.mu, 0.0)
     if not (0.0 < lam < 1.0):
-        return "lambda outside (0, 1)", {}
+        raise _Failed("lambda outside (0, 1)")
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(tau)) and np.all(np.isfinite(mu))):
-        return "the solver's answer is not finite", {}
+        raise _Failed("the solver's answer is not finite")
     Pf = exact.fractions(P)
     if not exact.is_positive_definite(Pf)[0]:
-        return "P > 0 failed in exact arithmetic", {}
-    lf = _lift(net, loop.input_rows(_Exact), _Exact, n, k, bounds)
-    rows = _rows(lf)
-    M, prods, eqs = _lmi_parts(lf, loop, rows)
+        raise _Failed("P > 0 failed in exact arithmetic")
+    lf = _lift(ctx.net, ctx.loop.input_rows(_Exact), _Exact, n, k, bounds)
+    M, prods, eqs = _lmi_parts(lf, ctx.loop, _rows(lf))
     if len(prods) != tau.size or len(eqs) != mu.size:
-        return "the constraint rows do not match the solver's multipliers", {}
+        raise _Failed("the constraint rows do not match the solver's multipliers")
     R = _residual_form(lf, M, prods, eqs, Pf, Fraction(lam), exact.fractions(tau), exact.fractions(mu))
     ok, pivot = exact.is_positive_definite(R)
     if not ok:
-        return f"the invariance LMI > 0 failed in exact arithmetic (pivot {pivot})", {}
-    Pinv = exact.inverse(Pf)
-    for li, layer in enumerate(net.layers):
+        raise _Failed(f"the invariance LMI > 0 failed in exact arithmetic (pivot {pivot})")
+    return Pf, lf
+
+
+def _prove_neurons(ctx: _Context, lf: _Lifted, bounds: Bounds, Pinv) -> None:
+    """Every neuron's claim over E, layer by layer (each uses the lines of the layers below)."""
+    for li in range(len(ctx.net.layers)):
         Z = lf.pad(lf.Z[li])
         kinds, lo, hi = bounds.kinds[li], bounds.lo[li], bounds.hi[li]
         need_hi = (kinds == "switch") | (kinds == "smooth") | (kinds == "off")
         need_lo = (kinds == "switch") | (kinds == "smooth") | (kinds == "on")
         claim_hi = np.where(kinds == "off", 0.0, hi)
         claim_lo = np.where(kinds == "on", 0.0, lo)
-        for sel, rows_, claim in ((need_hi, Z, claim_hi), (need_lo, -Z, -claim_lo)):
+        for sel, rows, claim in ((need_hi, Z, claim_hi), (need_lo, -Z, -claim_lo)):
             idx = np.flatnonzero(sel)
             if idx.size:
-                good = _proves_at_most(lf, rows_[idx], claim[idx], Pinv)
+                good = _proves_at_most(lf, rows[idx], claim[idx], Pinv)
                 if not np.all(good):
                     i = int(idx[np.flatnonzero(~good)[0]])
-                    return f"layer {li} neuron {i}: its {kinds[i]} bounds do not hold over the ellipsoid", {}
-    Pinv_f = np.linalg.inv(P)
-    lf_float = _lift(net, loop.input_rows(_Float), _Float, n, k, bounds)
-    Ein_x, Ein_f = loop.input_rows(_Exact), loop.input_rows(_Float)
-    e_lo, e_hi = _ranges(lf_float, Ein_f, Pinv_f)
+                    raise _Failed(f"layer {li} neuron {i}: its {kinds[i]} bounds do not hold over the ellipsoid")
+
+
+def _prove_bounds(ctx: _Context, sol: _Solution, bounds: Bounds, lf: _Lifted, Pinv) -> dict:
+    """Float claims for |e|, |xi|, |u| over E, each proved exactly; the absolute bounds."""
+    problem, loop = ctx.problem, ctx.loop
+    eq, n, k = ctx.setup.equilibrium, problem.plant.n, loop.bound.size
+    Pinv_f = np.linalg.inv((sol.P + sol.P.T) / 2.0)
+    lf_float = _lift(ctx.net, loop.input_rows(_Float), _Float, n, k, bounds)
+    Ein_x = loop.input_rows(_Exact)
+    e_lo, e_hi = _ranges(lf_float, loop.input_rows(_Float), Pinv_f)
     e_bar = _claim(np.maximum(-e_lo, e_hi))
     if not np.all(e_bar <= loop.e_mag):
-        return "the measurement left the range the float error bound assumed", {}
-    for rows_, name in ((Ein_x, "e upper"), (-Ein_x, "e lower")):
-        if not np.all(_proves_at_most(lf, rows_, e_bar, Pinv)):
-            return f"the bound on |e| ({name}) failed in exact arithmetic", {}
-    # |xi_i| <= S_i sqrt((P^-1)_ii)
-    xi_s = _claim(np.sqrt(np.maximum(np.diag(Pinv_f), 0.0)))
+        raise _Failed("the measurement left the range the float error bound assumed")
+    for rows, name in ((Ein_x, "e upper"), (-Ein_x, "e lower")):
+        if not np.all(_proves_at_most(lf, rows, e_bar, Pinv)):
+            raise _Failed(f"the bound on |e| ({name}) failed in exact arithmetic")
+    xi_s = _claim(np.sqrt(np.maximum(np.diag(Pinv_f), 0.0)))  # |xi_i| <= S_i sqrt((P^-1)_ii)
     for i in range(n):
         if not exact.quadratic_at_most(exact.fractions(np.eye(n)[i]), Pinv, Fraction(xi_s[i])):
-            return f"the bound on xi[{i}] failed in exact arithmetic", {}
+            raise _Failed(f"the bound on xi[{i}] failed in exact arithmetic")
     xi_bar = xi_s * loop.S  # exact: S is a power of two
-    x_bar = outward(np.abs(eq.x_star) + xi_bar)
-    y_bar = outward(eq.y_bound + e_bar)
     u_lo, u_hi = _ranges(lf_float, lf_float.U, Pinv_f)
     u_lo, u_hi = -_claim(-u_lo), _claim(u_hi)
-    for rows_, claim, name in ((lf.U, u_hi, "upper"), (-lf.U, -u_lo, "lower")):
-        if not np.all(_proves_at_most(lf, rows_, claim, Pinv)):
-            return f"the {name} bound on the control failed in exact arithmetic", {}
+    for rows, claim, name in ((lf.U, u_hi, "upper"), (-lf.U, -u_lo, "lower")):
+        if not np.all(_proves_at_most(lf, rows, claim, Pinv)):
+            raise _Failed(f"the {name} bound on the control failed in exact arithmetic")
+    bars = dict(x_bar=outward(np.abs(eq.x_star) + xi_bar), y_bar=outward(eq.y_bound + e_bar), e_bar=e_bar)
+    for name, parts in (("x", (np.abs(eq.x_star), xi_bar)), ("y", (eq.y_bound, e_bar))):
+        big = bars[f"{name}_bar"]
+        if not all(Fraction(big[i]) >= Fraction(parts[0][i]) + Fraction(parts[1][i]) for i in range(big.size)):
+            raise _Failed(f"the absolute bound on {name} failed in exact arithmetic")
+    bars["u_bar"] = _u_bar(problem, eq, loop, u_lo, u_hi)
+    return bars
+
+
+def _u_bar(problem: Problem, eq, loop: _Loop, u_lo: Vector, u_hi: Vector) -> Vector:
+    """|u| <= max |u* + [u_lo, u_hi]| + the float error, or the clip's levels where smaller."""
     u_bar = outward(np.maximum(np.abs(eq.u_star + u_lo), np.abs(eq.u_star + u_hi)) + loop.delta_bar)
     levels = _output_range(problem.policy)
     if levels is not None:  # the running u = q(clip(v)) lies in [q(lo), q(hi)] exactly
         u_bar = np.minimum(u_bar, levels)
-    for name, big, parts in (
-        ("x", x_bar, (np.abs(eq.x_star), xi_bar)),
-        ("y", y_bar, (eq.y_bound, e_bar)),
-    ):
-        for i in range(big.size):
-            if not Fraction(big[i]) >= Fraction(parts[0][i]) + Fraction(parts[1][i]):
-                return f"the absolute bound on {name}[{i}] failed in exact arithmetic", {}
     for i in range(u_bar.size):
         if levels is not None and u_bar[i] == levels[i]:
             continue
         top = max(abs(Fraction(eq.u_star[i]) + Fraction(u_lo[i])), abs(Fraction(eq.u_star[i]) + Fraction(u_hi[i])))
         if not Fraction(u_bar[i]) >= top + Fraction(loop.delta_bar[i]):
-            return f"the absolute bound on u[{i}] failed in exact arithmetic", {}
-    if setup.x0_dev is not None:
-        # The box's exact vertices c +- r (the float ones the SDP used are rounded), scaled.
-        c, r = (exact.fractions(np.asarray(a, dtype=np.float64)) for a in setup.x0_dev)
-        S = exact.fractions(loop.S)
-        free = np.flatnonzero(np.asarray(setup.x0_dev[1]) > 0)
-        for signs in product((-1, 1), repeat=free.size):
-            v = c.copy()
-            v[free] = v[free] + np.array(signs, dtype=object) * r[free]
-            v = v / S
-            if not v @ Pf @ v <= 1:
-                return "the initial set inside the ellipsoid failed in exact arithmetic", {}
-    return None, dict(x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, e_bar=e_bar)
+            raise _Failed(f"the absolute bound on u[{i}] failed in exact arithmetic")
+    return u_bar
+
+
+def _prove_initial(ctx: _Context, Pf) -> None:
+    """The initial box's exact vertices c +- r (the SDP used rounded ones), scaled, inside E."""
+    if ctx.setup.x0_dev is None:
+        return
+    c, r = (exact.fractions(np.asarray(a, dtype=np.float64)) for a in ctx.setup.x0_dev)
+    S = exact.fractions(ctx.loop.S)
+    free = np.flatnonzero(np.asarray(ctx.setup.x0_dev[1]) > 0)
+    for signs in product((-1, 1), repeat=free.size):
+        v = c.copy()
+        v[free] = v[free] + np.array(signs, dtype=object) * r[free]
+        v = v / S
+        if not v @ Pf @ v <= 1:
+            raise _Failed("the initial set inside the ellipsoid failed in exact arithmetic")
 
 
 def _output_range(policy) -> Vector | None:

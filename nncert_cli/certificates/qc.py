@@ -51,7 +51,7 @@ from nncert_cli.loop.problem import (
     answers,
     first_violation,
 )
-from nncert_cli.loop.setup import Setup, deviation_bounds, prepare
+from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare
 from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
@@ -924,7 +924,7 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
     # The scaling: each state's l1 reachable size in the network's linear piece at x*.
     K = setup.K_d
     if not (np.all(np.isfinite(K)) and spectral_radius(closed_loop_matrix(plant, K)) < 1.0):
-        return result(INCONCLUSIVE, "the network's linear piece at the equilibrium does not stabilise the loop", 0)
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     try:
         resp = loop_response(plant, K)
     except TailBoundError as exc:

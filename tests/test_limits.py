@@ -41,7 +41,7 @@ def scalar_problem(lo: float, hi: float, w: float = 0.35) -> Problem:
     return Problem(plant, affine_policy([[-0.2]], 0.1), limits, w)
 
 
-SOUND = ("alg1", "support", "tight", "lemma1")
+SOUND = ("alg1", "support", "tight", "lemma1", "qc")
 
 
 @pytest.mark.parametrize("method", SOUND)

@@ -673,18 +673,20 @@ def _objective(problem: Problem, setup: Setup, loop: _Loop) -> tuple[list[tuple[
     the limit); without such a limit, every state's scaled size. A reason when the equilibrium
     alone exhausts a limit."""
     eq, lim, n = setup.equilibrium, problem.limits, problem.plant.n
-    # qc bounds magnitudes: an interval limit is held by the nearer of its sides (sound, and
-    # exact for the symmetric case)
-    cap = {s: np.minimum(np.abs(lim.upper(s)), np.abs(lim.lower(s))) for s in ("x", "y")}
+
+    def room_of(signal: str, centre: Vector) -> Vector:  # the nearer side from the equilibrium
+        return np.minimum(lim.upper(signal) - centre, centre - lim.lower(signal))
+
+    room_x, room_y = room_of("x", eq.x_star), room_of("y", eq.y_star) - eq.y_error
     out = []
-    for i in np.flatnonzero(np.isfinite(cap["x"])):
-        room = (cap["x"][i] - abs(eq.x_star[i])) / loop.S[i]
+    for i in np.flatnonzero(lim.limited("x")):
+        room = room_x[i] / loop.S[i]
         if not room > 0:
             return [], f"x[{i}]: the equilibrium alone reaches the limit"
         out.append((np.eye(n)[i], float(room) ** 2))
     noise = np.abs(loop.to_e) @ loop.bound
-    for i in np.flatnonzero(np.isfinite(cap["y"])):
-        room = cap["y"][i] - eq.y_bound[i] - noise[i]
+    for i in np.flatnonzero(lim.limited("y")):
+        room = room_y[i] - noise[i]
         if not room > 0:
             return [], f"y[{i}]: the equilibrium and the noise alone reach the limit"
         out.append((loop.C[i] * loop.S, float(room) ** 2))
@@ -842,7 +844,39 @@ def _prove_bounds(ctx: _Context, sol: _Solution, bounds: Bounds, lf: _Lifted, Pi
         if not all(Fraction(big[i]) >= Fraction(parts[0][i]) + Fraction(parts[1][i]) for i in range(big.size)):
             raise _Failed(f"the absolute bound on {name} failed in exact arithmetic")
     bars["u_bar"] = _u_bar(problem, eq, loop, u_lo, u_hi)
+    bars["sides"] = _sides(problem, eq, loop, xi_bar, e_bar, u_lo, u_hi)
     return bars
+
+
+def _sides(problem: Problem, eq, loop: _Loop, xi_bar: Vector, e_bar: Vector, u_lo: Vector, u_hi: Vector) -> dict:
+    """Absolute per-side bounds (what interval limits are checked against), each proved exactly:
+    x* -+ xi_bar, y* -+ (its rounding + e_bar), u* + [u_lo, u_hi] -+ the float error."""
+    y_rad = eq.y_error + e_bar
+    parts = {
+        "x": (eq.x_star, -xi_bar, xi_bar),
+        "y": (eq.y_star, -y_rad, y_rad),
+        "u": (eq.u_star, u_lo - loop.delta_bar, u_hi + loop.delta_bar),
+    }
+    out = {}
+    for name, (centre, below, above) in parts.items():
+        lo = centre + below
+        hi = centre + above
+        lo = lo - np.abs(lo) * 1e-12 - 1e-300
+        hi = hi + np.abs(hi) * 1e-12 + 1e-300
+        for i in range(lo.size):
+            c = Fraction(centre[i])
+            if name == "y":  # the exact y* is within y_error of y_star
+                ok = Fraction(lo[i]) <= c - Fraction(eq.y_error[i]) - Fraction(e_bar[i])
+                ok = ok and Fraction(hi[i]) >= c + Fraction(eq.y_error[i]) + Fraction(e_bar[i])
+            elif name == "u":
+                d = Fraction(loop.delta_bar[i])
+                ok = Fraction(lo[i]) <= c + Fraction(u_lo[i]) - d and Fraction(hi[i]) >= c + Fraction(u_hi[i]) + d
+            else:
+                ok = Fraction(lo[i]) <= c - Fraction(xi_bar[i]) and Fraction(hi[i]) >= c + Fraction(xi_bar[i])
+            if not ok:
+                raise _Failed(f"the absolute sides of {name}[{i}] failed in exact arithmetic")
+        out[name] = (lo, hi)
+    return out
 
 
 def _u_bar(problem: Problem, eq, loop: _Loop, u_lo: Vector, u_hi: Vector) -> Vector:
@@ -968,7 +1002,7 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
         total_s=round(time.perf_counter() - t_start, 2),
     )
     extras["lambda"] = extras.pop("lambda_")
-    violation = first_violation(problem.limits, bars["x_bar"], bars["y_bar"], bars["u_bar"])
+    violation = first_violation(problem.limits, bars["x_bar"], bars["y_bar"], bars["u_bar"], bars["sides"])
     if violation is not None:
         return result(NOT_CERTIFIED, violation, rounds, extras=extras, **bars)
     return result(CERTIFIED, "invariant ellipsoid proved in exact arithmetic", rounds, extras=extras, **bars)

@@ -729,7 +729,12 @@ def _fixed_point(ctx: _Context, bounds: Bounds, margin: float, hint: float | Non
             why = f"no invariant ellipsoid: the SDP was infeasible at every lambda tried (round {rnd})"
             return None, why, None, rnd
         hint = sol.lam
-        Pinv = np.linalg.inv(sol.P)
+        try:
+            Pinv = np.linalg.inv(sol.P)
+        except np.linalg.LinAlgError:
+            return None, f"the solver's P is singular (round {rnd})", None, rnd
+        if not np.all(np.isfinite(Pinv)):
+            return None, f"the solver's P is not finite or singular (round {rnd})", None, rnd
         new, ok = _next_bounds(lf, ctx.net, bounds, Pinv)
         e_lo, e_hi = _ranges(lf, ctx.loop.input_rows(_Float), Pinv)
         e_bar = np.maximum(-e_lo, e_hi)

@@ -53,6 +53,9 @@ class _Loop:
         self.w_bar = problem.w_bar  # per channel: the attack level and any fixed noise bound
         self.r_abs = eq.r_bound
         self.a_star = eq.a_bound
+        # The deviations the attack, noise and start drive with no residual: the scale that says
+        # "without bound" where nothing is limited (absolute sizes mean nothing there).
+        self.xi_ref = float(self.bounds(np.zeros(plant.m), np.zeros(plant.na))[0].sum())
 
     def d_bar(self, a_ref: Vector) -> Vector:
         return self.problem.plant.Gamma @ (self.a_star + a_ref)
@@ -86,8 +89,9 @@ class _Loop:
 
     def ratio(self, xi_bar: Vector, Y: ReachableSet, u0_bar: Vector) -> float:
         """How close the bounds come to the limits (max of bound / limit; > 1 is a violation),
-        with |u| <= |u*| + h_Y(K) + u0_bar; a small multiple of the state bounds' sum when
-        nothing is limited."""
+        with |u| <= |u*| + h_Y(K) + u0_bar. Where nothing is limited: 1e-6 x the growth of the
+        state deviations over those the inputs drive with no residual (so > 10 means 1e7 x that,
+        whatever the loop's scale or its equilibrium)."""
         eq, lim = self.setup.equilibrium, self.problem.limits
         x_bar = np.abs(eq.x_star) + xi_bar
         y_bar = eq.y_bound + Y.box
@@ -95,7 +99,10 @@ class _Loop:
         pairs = ((x_bar, lim.x), (y_bar, lim.y), (u_bar, lim.u))
         parts = [bound[np.isfinite(cap)] / cap[np.isfinite(cap)] for bound, cap in pairs]
         parts = np.concatenate(parts)
-        return float(parts.max()) if parts.size else float(xi_bar.sum()) * 1e-6
+        if parts.size:
+            return float(parts.max())
+        grown = float(xi_bar.sum())
+        return 0.0 if grown == 0.0 else grown / max(self.xi_ref, np.finfo(float).tiny) * 1e-6
 
 
 def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[dict]]:

@@ -49,13 +49,15 @@ import math
 import multiprocessing
 import os
 import sys
+import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from pathlib import Path
 
-from nncert_cli.errors import ArgumentError, NNCertError, SpecError
+from nncert_cli.errors import ArgumentError, FaultError, NNCertError, SpecError
 
 POLICY_SUFFIXES = (".pt", ".zip", ".safetensors", ".npz", ".onnx")
 SPEC_SUFFIXES = (".yaml", ".yml")
@@ -422,6 +424,20 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
         stream.flush()
     parts = chunks(todo, workers)
     ctx = multiprocessing.get_context(method)
+    with _pool_threads_quiet():
+        _run_pool(parts, todo, workers, ctx, method, initializer, initargs, record)
+
+
+def _run_pool(
+    parts: list[list[Entry]],
+    todo: list[Entry],
+    workers: int,
+    ctx: multiprocessing.context.BaseContext,
+    method: str,
+    initializer: Callable[..., None],
+    initargs: tuple,
+    record: Callable[[dict], None],
+) -> None:
     pool = ProcessPoolExecutor(
         max_workers=min(workers, len(parts)), mp_context=ctx, initializer=initializer, initargs=initargs
     )
@@ -443,8 +459,10 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
                 record(answer)
             done += len(answers)
     except BrokenProcessPool:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise NNCertError(
+        # Wait for the pool's threads to end: what they print while the pool falls apart stays
+        # inside _pool_threads_quiet, and the one line below is the last word.
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise FaultError(
             f"batch: a worker process ended abruptly (killed, e.g. out of memory, or a crash outside Python) "
             f"with entry {done + 1} of {len(todo)} ({Path(todo[done].get('policy') or todo[done]['spec']).name}) "
             "or one after it still running; the answers before it are recorded (with a results file, a rerun resumes)"
@@ -453,6 +471,42 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown()
+
+
+class _QuietThreads:
+    """sys.stderr, less what the process pool's own threads write: when a worker is killed,
+    the pool closes its pipes under the thread still feeding them, which then prints an
+    OSError's traceback (a race inside concurrent.futures, harmless: the pool is broken and
+    reported as such). Every other thread writes through."""
+
+    NAMES = ("QueueFeederThread", "ExecutorManagerThread")
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+
+    def write(self, text: str) -> int:
+        if threading.current_thread().name in self.NAMES:
+            return len(text)
+        return self.stream.write(text)
+
+    def __getattr__(self, name: str):
+        return getattr(self.stream, name)
+
+
+@contextmanager
+def _pool_threads_quiet() -> Iterator[None]:
+    """Silence the pool's threads on sys.stderr (and their uncaught exceptions) while it runs."""
+    stderr, hook = sys.stderr, threading.excepthook
+
+    def excepthook(args) -> None:
+        if args.thread is None or args.thread.name not in _QuietThreads.NAMES:
+            hook(args)
+
+    sys.stderr, threading.excepthook = _QuietThreads(stderr), excepthook
+    try:
+        yield
+    finally:
+        sys.stderr, threading.excepthook = stderr, hook
 
 
 def json_line(answer: dict) -> str:

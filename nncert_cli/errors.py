@@ -10,6 +10,9 @@ Every kind is also a ValueError (bad input, not a bug), so a library caller may 
       DataError                  trajectory data for `learn` is malformed
       ArgumentError              a function argument (a CLI option) is out of its range
       NumericError               the input cannot be represented in float64 (overflow)
+
+    FaultError                   not the input and not a bug: the run itself broke (a worker
+                                 process killed); the CLI gives it an exit code of its own
 """
 
 from __future__ import annotations
@@ -45,6 +48,11 @@ class ArgumentError(NNCertError):
 class NumericError(NNCertError):
     """A value the computation needs overflows float64 (e.g. a policy whose Jacobian is inf):
     the input cannot be represented, so there is nothing sound to compute."""
+
+
+class FaultError(RuntimeError):
+    """The run broke for a reason outside nncert and its input (a worker process killed by a
+    signal or the out-of-memory killer): one line, and what was done before it is kept."""
 
 
 def require_file(path, what: str, error: type[NNCertError]) -> None:

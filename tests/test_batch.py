@@ -206,15 +206,15 @@ def _dies_on_the_third(entries):
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork to hand the worker this function")
-def test_a_worker_that_dies_is_one_error_naming_the_entry(runs, tmp_path, monkeypatch):
+def test_a_worker_that_dies_is_one_fault_naming_the_entry(runs, tmp_path, monkeypatch):
     import nncert_cli.batch as batch
-    from nncert_cli.errors import NNCertError
+    from nncert_cli.errors import FaultError
 
     monkeypatch.setattr(batch, "CHUNK_MAX", 1)  # one entry per task: the first two are done
     monkeypatch.setattr(batch, "run_chunk", _dies_on_the_third)
     entries = collect([runs / "checkpoints"], base=default_spec_path())
     results = tmp_path / "r.jsonl"
-    with pytest.raises(NNCertError, match=r"worker process ended abruptly .* entry [23] of 4 \(policy_00[12]") as err:
+    with pytest.raises(FaultError, match=r"worker process ended abruptly .* entry [23] of 4 \(policy_00[12]") as err:
         run_batch(entries, workers=2, start_method="fork", results=results)
     # Every entry before the one named is recorded, in order; the one that killed its worker is not.
     named = int(str(err.value).split(" entry ")[1].split(" ")[0])

@@ -59,7 +59,8 @@ def command(paths, base, command, method, w, workers, scheduler, results, as_jso
 
     One line per result and a summary table on stdout; with --json, one JSON line per result on
     stdout and the summary table on stderr. Exit code 0 when
-    every entry is certified (attack: holds), 1 when some is not, 2 when some entry's input is bad.
+    every entry is certified (attack: holds), 1 when some is not, 2 when some entry's input is bad,
+    4 when a worker process was killed (the answers before it are kept: rerun with --results).
     """
     from nncert_cli.batch import collect, json_line, run_batch, summary
 

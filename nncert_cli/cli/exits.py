@@ -2,10 +2,11 @@
 error into one line and a code, kept apart from cli/app.py so that `nncert --help` loads no more.
 
 Exit codes: 0 certified / no limit broken, 1 not certified, inconclusive or a limit broken,
-2 bad input (one `Error:` line on stderr, never a traceback), 3 an internal error (a bug).
+2 bad input (one `Error:` line on stderr, never a traceback), 3 an internal error (a bug),
+4 a fault of the run itself (a batch worker killed): one `Error:` line; a rerun may succeed.
 """
 
-EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL, EXIT_FAULT = 0, 1, 2, 3, 4
 
 # Library argument -> the command's parameter that sets it, where their names differ: the CLI
 # reports an ArgumentError under the option the user typed (errors.py).

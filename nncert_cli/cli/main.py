@@ -14,8 +14,8 @@ import sys
 import click
 
 from nncert_cli import __version__
-from nncert_cli.cli.exits import EXIT_FAIL, EXIT_INPUT, EXIT_INTERNAL, PARAMETER_OF
-from nncert_cli.errors import ArgumentError, NNCertError
+from nncert_cli.cli.exits import EXIT_FAIL, EXIT_FAULT, EXIT_INPUT, EXIT_INTERNAL, PARAMETER_OF
+from nncert_cli.errors import ArgumentError, FaultError, NNCertError
 
 # name -> (module defining `command`, the line `nncert --help` shows for it). The line is set on
 # the command when its module loads, so this table is the only place it is written.
@@ -31,6 +31,10 @@ COMMANDS = {
 
 class InputError(click.ClickException):
     exit_code = EXIT_INPUT
+
+
+class RunFault(click.ClickException):
+    exit_code = EXIT_FAULT
 
 
 class NNCertGroup(click.Group):
@@ -73,6 +77,8 @@ class NNCertGroup(click.Group):
             raise InputError(" ".join(self._argument_message(ctx, exc).split())) from None
         except NNCertError as exc:
             raise InputError(" ".join(str(exc).split())) from None  # always one line
+        except FaultError as exc:
+            raise RunFault(" ".join(str(exc).split())) from None
         except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort, SystemExit):
             raise
         except Exception as exc:  # a bug of ours: still one line, with a way to see more

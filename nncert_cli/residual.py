@@ -230,7 +230,8 @@ class _Frame:
     Soundness does not need T exact: the network seen by the tiles is s -> pi~(T s) (T folded
     into the first layer), the s-box bounds T^-1 e over Y by its support in T's columns with a
     margin for T^-1 != T' in float, and the float error of evaluating pi~ at e (the policy that
-    runs) is added per tile on top of CROWN's own margin for the folded network.
+    runs) and of the fold are added per tile on top of CROWN's own margin for the folded network
+    (tile_bounds has the proof).
     """
 
     def __init__(self, pi_tilde: Policy, K: Matrix, Y: ReachableSet):
@@ -259,10 +260,27 @@ class _Frame:
         return np.any(lo > off + 1e-9 * scale, axis=1)
 
     def tile_bounds(self, centers: np.ndarray, radii: np.ndarray):
+        """Bounds of u0 = pi(e) - K e (pi the policy that runs, or the exact network its
+        coefficient errors describe) over e = T s, s in each tile.
+
+        Why the folded first layer needs no coefficient error of its own. Write F(M) for
+        self.pi.float_error(M) (Network.float_error: nondecreasing in M), N_s for the network
+        of pi_s in exact arithmetic (first layer fl(W1 T), then pi~'s layers), and M = |T| (|c| + r)
+        for a tile |s - c| <= r; then |e| = |T s| <= |T| |s| <= M. For e = T s (exact: s is T^-1 e):
+        (a) the target (the running float64 policy, or the exact network) is within F(|e|) <= F(M)
+            of pi~(e) in exact arithmetic with its float coefficients: F's definition, and its
+            coefficient terms rel |W1| M + bias use pi~'s own W1, not fl(W1 T);
+        (b) pi~(e) = rest(W1 T s + b1) and N_s(s) = rest(fl(W1 T) s + b1) differ in the first
+            layer by |fl(W1 T) - W1 T| |s| <= gamma_p |W1| |T| |s| <= (p + 2) eps |W1| M, F's first-
+            layer rounding term at M, and the same later layers carry it on as F's recursion does
+            (|W_k| and each activation's Lipschitz constant): <= F(M) again;
+        (c) CROWN on pi_s bounds N_s(s) with the margin 2 F_s(|s|) (bounds.crown_over), whose
+            coefficient term rel |fl(W1 T)| |s| may be below rel |W1| |T| |s| when W1 T cancels:
+            it is only ever used for CROWN's own arithmetic, never for (a) or (b).
+        So target = N_s(s) +- CROWN's bound +- 2 F(M): the 2 F(M) added here."""
         u0, lo, hi = _tile_bounds(self.pi_s, self.K_s, centers, radii)
-        # The running policy evaluates pi~ at e, not at s: add its own float error bound.
         mag = (np.abs(centers) + radii) @ np.abs(self.T).T
-        err = 2.0 * self.pi.float_error(mag)
+        err = 2.0 * self.pi.float_error(mag)  # (a) + (b) above
         return u0 + err, lo - err, hi + err
 
 

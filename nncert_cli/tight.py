@@ -15,9 +15,16 @@ Any u0_bar with that property is a proof, however it was found: here the candida
 cheap estimate (|u0| at points of Y), inflated by a small slack, and branch and bound checks it.
 The choice of K never affects soundness (any K with rho(A + B K C) < 1 gives valid transfer
 matrices); it only decides how much is proved.
+
+tight is never worse than support on the same loop: support's certificate (K_d, one CROWN pass
+over Y) is computed beside it, at a small fraction of tight's cost, and the answer is the better
+of the two. Two proofs of the same loop both hold, so where both certify the bounds are their
+elementwise minimum; where only support certifies, its certificate is the answer.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
@@ -25,6 +32,7 @@ from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepar
 from nncert_cli.initial import free_response
 from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
+from nncert_cli.support import support_certificate
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
@@ -143,11 +151,37 @@ def tight_certificate(
     fit: bool = True,
     max_tiles: int = MAX_TILES,
     total_tiles: int = TOTAL_TILES,
+    with_support: bool = True,
 ) -> Certificate:
     """Certify with the branch-and-bound residual bound; K given, or fitted from K_d (fit=True),
-    or K_d itself (fit=False)."""
-    plant = problem.plant
+    or K_d itself (fit=False). With with_support, the better of this and support's certificate
+    (with the given K, else K_d): never worse than support."""
     setup = setup or prepare(problem)
+    own = _tight(problem, K=K, setup=setup, fit=fit, max_tiles=max_tiles, total_tiles=total_tiles)
+    if not with_support:
+        return own
+    return better_of(own, support_certificate(problem, K=K, setup=setup))
+
+
+def better_of(own: Certificate, support: Certificate) -> Certificate:
+    """tight's answer, or support's where only support certifies; where both do, tight's with
+    each bound the smaller of the two (both sets are invariant, so both bounds hold)."""
+    if not support.certified:
+        return own
+    if not own.certified:
+        note = f"support's set with its K; tight's own iteration: {own.status}, {own.reason}"
+        return replace(
+            support, method="tight", reason=f"{support.reason} ({note})", extras={**own.extras, "from": "support"}
+        )
+    tighter = {f: np.minimum(getattr(own, f), getattr(support, f)) for f in ("x_bar", "y_bar", "u_bar")}
+    return replace(own, **tighter)
+
+
+@np.errstate(over="ignore", invalid="ignore")  # overflow is caught below as "bound not finite"
+def _tight(
+    problem: Problem, *, K: Matrix | None, setup: Setup, fit: bool, max_tiles: int, total_tiles: int
+) -> Certificate:
+    plant = problem.plant
     eq = setup.equilibrium
     if K is None:
         K = setup.K_d

@@ -74,12 +74,12 @@ def test_tile_budget_exhaustion_is_inconclusive_and_says_so():
     plant = make_plant([[0.5, 0.1], [0.0, 0.6]], [[0.0], [0.1]], B_w=[[1.0], [0.5]], D_w=[[0.3], [0.0]])
     policy = make_policy(random_mlp(rng, 2, 1, 2, 32, scale=1.0))
     problem = Problem(plant, policy, Limits.none(plant), 0.5)
-    full = tight_certificate(problem)
+    full = tight_certificate(problem, with_support=False)  # tight's own iteration: its budgets
     assert full.status == CERTIFIED
     # A small budget per bound: the bound of the unrefined tiles is taken instead (sound, looser).
-    coarse = tight_certificate(problem, max_tiles=4)
+    coarse = tight_certificate(problem, max_tiles=4, with_support=False)
     assert coarse.status == CERTIFIED and np.all(coarse.u0_bar >= full.u0_bar)
-    cert = tight_certificate(problem, max_tiles=4, total_tiles=4)
+    cert = tight_certificate(problem, max_tiles=4, total_tiles=4, with_support=False)
     assert cert.status == INCONCLUSIVE and cert.reason.startswith("tile budget (4 tiles in all) ran out")
 
 

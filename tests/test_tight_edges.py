@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-import numpy as np
+from pathlib import Path
 
+import numpy as np
+import pytest
+
+from nncert_cli.bisect import find_edge
 from nncert_cli.plant import make_plant
 from nncert_cli.policy import make_policy
 from nncert_cli.problem import CERTIFIED, Limits, Problem
+from nncert_cli.spec import load_spec
 from nncert_cli.support import support_certificate
 from nncert_cli.tight import tight_certificate
 
@@ -23,3 +28,25 @@ def test_no_limit_loop_far_from_zero_is_certified_where_support_is():
     assert support.status == CERTIFIED
     assert tight.status == CERTIFIED, tight.reason
     assert tight.x_bar[0] <= support.x_bar[0] * (1 + 1e-9)
+
+
+SPECS = sorted((Path(__file__).resolve().parents[1] / "specs").glob("*.yaml"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", SPECS, ids=[p.stem for p in SPECS])
+def test_tight_certifies_at_supports_edge_on_every_shipped_spec(path):
+    # support's w* by a fine bisection at the spec's own limits; tight is "support, then better".
+    spec = load_spec(path)
+
+    def support_holds(w):
+        cert = support_certificate(spec.with_w(w).problem)
+        return cert.certified, cert
+
+    edge = find_edge(support_holds, spec.problem.w_inf, rel_tol=1e-4)
+    if edge.good == 0.0:
+        pytest.skip("support certifies no level here")
+    problem = spec.with_w(edge.good).problem
+    tight = tight_certificate(problem)
+    assert tight.certified, (edge.good, tight.reason)
+    assert np.all(tight.x_bar <= edge.good_result.x_bar * (1 + 1e-12))  # and its bounds are no looser

@@ -30,7 +30,7 @@ import numpy as np
 
 from nncert_cli.certify import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.initial import free_response
-from nncert_cli.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
+from nncert_cli.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
 from nncert_cli.support import support_certificate
 from nncert_cli.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
@@ -39,6 +39,7 @@ from nncert_cli.types import Matrix, Vector
 SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the current value; doubles when the tile budget runs out
 SLACK_MAX = 0.05
 WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconclusive`
+DESCENT_MAX = 4  # steps down from an invariant candidate to the residual proved over its set
 FIT_ROUNDS = 4
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
 
@@ -219,19 +220,16 @@ def _tight(
         return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
     slack, history, jumps, jumped, widened = SLACK, [], True, False, 0
     last = {}
-    for k in range(1, problem.max_iter + 1):
-        budget = min(max_tiles, total_tiles - tiles)
-        if budget < 1:
-            return result(INCONCLUSIVE, f"tile budget ({total_tiles} tiles in all) ran out", k, **last)
-        # The candidate: slightly above the current value, so that a fixed point can be proved.
-        u_c = outward((1.0 + slack) * u + 1e-12)
-        a_c = (1.0 + slack) * a
+
+    def check(u_c: Vector, a_c: Vector, budget: int):
+        """The candidate's verdict: (done, bounds, the residual bound over its set, a_bar)."""
+        nonlocal tiles
         Y = loop.at(u_c, a_c)
         xi_bar, e_bar, a_bar = loop.bounds(u_c, a_c)
         rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=slack / 4.0, max_tiles=budget)
         tiles += rb.tiles
         u_lo, u_hi = _control_range(K, Y, rb)
-        last = dict(
+        bounds = dict(
             x_bar=outward(np.abs(eq.x_star) + xi_bar),
             y_bar=outward(eq.y_bound + e_bar),
             u_bar=outward(np.maximum(np.abs(eq.u_star + u_lo), np.abs(eq.u_star + u_hi))),
@@ -241,13 +239,40 @@ def _tight(
             horizon=loop.resp.T,
         )
         invariant = rb.proves(u_c) and np.all(a_bar <= a_c)
-        done = verdict(problem, last, (rb.upper, xi_bar, e_bar, a_bar), invariant, "invariant support set found")
+        done = verdict(problem, bounds, (rb.upper, xi_bar, e_bar, a_bar), invariant, "invariant support set found")
+        return done, bounds, rb, a_bar
+
+    for k in range(1, problem.max_iter + 1):
+        budget = min(max_tiles, total_tiles - tiles)
+        if budget < 1:
+            return result(INCONCLUSIVE, f"tile budget ({total_tiles} tiles in all) ran out", k, **last)
+        # The candidate: slightly above the current value, so that a fixed point can be proved.
+        u_c = outward((1.0 + slack) * u + 1e-12)
+        a_c = (1.0 + slack) * a
+        done, last, rb, a_bar = check(u_c, a_c, budget)
         if done is not None and done[0] == NOT_CERTIFIED and jumped:
             # An extrapolated candidate overshot into a limit: back to the plain iteration.
             jumps, jumped = False, False
             z = history[-1]
             u, a = z[: plant.m], z[plant.m :]
             continue
+        if done is not None and done[0] == CERTIFIED:
+            # An invariant candidate may lie far above the least one (an extrapolated jump near
+            # the edge, where the iteration converges slowly): the residual proved over its set
+            # is then a smaller candidate, whose set lies inside this one. Descend while it proves.
+            for _ in range(DESCENT_MAX):
+                u_d = outward((1.0 + slack) * rb.upper + 1e-12)
+                a_d = (1.0 + slack) * a_bar
+                budget = min(max_tiles, total_tiles - tiles)
+                if budget < 1 or not (np.all(u_d <= u_c) and np.all(a_d <= a_c)):
+                    break
+                if np.all(u_d >= u_c / (1.0 + 2.0 * slack)) and np.all(a_d >= a_c / (1.0 + 2.0 * slack)):
+                    break  # nothing worth a step
+                lower = check(u_d, a_d, budget)
+                if lower[0] is None or lower[0][0] != CERTIFIED:
+                    break
+                done, last, rb, a_bar = lower
+                u_c, a_c = u_d, a_d
         if done is not None:
             return result(*done, k, **last)
         if rb.exhausted and np.all(rb.lower <= u_c):

@@ -50,3 +50,26 @@ def test_tight_certifies_at_supports_edge_on_every_shipped_spec(path):
     tight = tight_certificate(problem)
     assert tight.certified, (edge.good, tight.reason)
     assert np.all(tight.x_bar <= edge.good_result.x_bar * (1 + 1e-12))  # and its bounds are no looser
+
+
+def test_an_invariant_candidate_far_above_the_least_is_brought_down(monkeypatch):
+    # Near tight's edge the iteration converges slowly and an extrapolated candidate can land far
+    # above the least invariant one and still be invariant: the bound then jumps up at the edge.
+    # Forced here by an estimate 3x too high: the answer must still be the least set's bound.
+    import nncert_cli.tight as tight
+
+    plant = make_plant([[0.5]], [[-0.5]], B_w=[[1.0]], D_w=[[1.0]])
+    policy = make_policy([(np.array([[1.0]]), np.zeros(1)), (np.array([[1.0]]), np.zeros(1))])  # relu
+    problem = Problem(plant, policy, Limits.none(plant), 0.2)
+    K = np.array([[0.5]])
+    plain = tight_certificate(problem, K=K, fit=False, with_support=False)
+    estimate = tight._Loop.estimate
+
+    def too_high(self, *args, **kwargs):
+        u, a, settled = estimate(self, *args, **kwargs)
+        return 3.0 * u, 3.0 * a, settled
+
+    monkeypatch.setattr(tight._Loop, "estimate", too_high)
+    high = tight_certificate(problem, K=K, fit=False, with_support=False)
+    assert plain.status == CERTIFIED and high.status == CERTIFIED
+    assert high.x_bar[0] <= 1.02 * plain.x_bar[0], (high.x_bar, plain.x_bar)

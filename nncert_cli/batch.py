@@ -66,8 +66,20 @@ ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target"}
 CHUNK_MAX = 16  # entries per task at most: answers stream back at least this often per worker
 # What an entry imports, by command (loaded once per worker, before its first entry).
 MODULES = {
-    "certify": ("nncert_cli.spec", "nncert_cli.report", "nncert_cli.certify", "nncert_cli.methods"),
-    "attack": ("nncert_cli.spec", "nncert_cli.report", "nncert_cli.attack", "nncert_cli.target"),
+    "certify": (
+        "nncert_cli.api",
+        "nncert_cli.spec.loader",
+        "nncert_cli.report",
+        "nncert_cli.certificates.alg1",
+        "nncert_cli.certificates.methods",
+    ),
+    "attack": (
+        "nncert_cli.api",
+        "nncert_cli.spec.loader",
+        "nncert_cli.report",
+        "nncert_cli.attacks.search",
+        "nncert_cli.spec.targets",
+    ),
 }
 
 Entry = dict  # {"spec": str, "policy": str | None, "command": str, "method": str | None, "w": float | None, ...}
@@ -142,7 +154,7 @@ def _read_manifest(path: Path):
 
 def _maybe_manifest(path: Path):
     """The parsed manifest if the YAML file is one ({batch: [...]}), else None (a spec)."""
-    from nncert_cli.spec import read_spec_yaml
+    from nncert_cli.spec.loader import read_spec_yaml
 
     try:
         raw = read_spec_yaml(path)
@@ -209,7 +221,7 @@ def run_entry(entry: Entry) -> dict:
 
 
 def _load(entry: Entry):
-    from nncert_cli.spec import read_spec_yaml, spec_from_dict
+    from nncert_cli.spec.loader import read_spec_yaml, spec_from_dict
 
     spec_path = Path(entry["spec"])
     if entry.get("policy") is None:
@@ -249,36 +261,34 @@ def _read_yaml(path: Path, read: Callable[[Path], object]):
 
 
 def _certify(spec, entry: Entry) -> dict:
-    from nncert_cli.certify import prepare
-    from nncert_cli.methods import METHODS
+    """`nncert certify` through the front door, so a batch answers with its errors and numbers."""
+    from nncert_cli import api
     from nncert_cli.report import certificate_dict, clean
 
     method = entry.get("method") or "alg1"
-    if method not in METHODS:
-        raise SpecError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    cert = METHODS[method](spec.problem, prepare(spec.problem))
-    doc = certificate_dict(cert, spec)
-    return clean({"name": spec.name, "method": method, **doc})
+    result = api.certify(spec, method=method)
+    return clean({"name": spec.name, "method": method, **certificate_dict(result.certificate, spec)})
 
 
 def _attack(spec, entry: Entry) -> dict:
-    from nncert_cli.attack import T_DEFAULT, attack
+    """`nncert attack` through the front door: every limited component unless the entry names a
+    target; the line reports the worst one, and every limit any target broke."""
+    from nncert_cli import api
+    from nncert_cli.attacks.search import T_DEFAULT
     from nncert_cli.report import clean
-    from nncert_cli.target import resolve_target
 
     method = entry.get("method") or "sign"
-    target = resolve_target(spec, entry.get("target"))
-    res = attack(spec.problem, target, method, T=int(entry.get("T") or T_DEFAULT))
-    signal, index = target
+    result = api.attack(spec, method=method, target=entry.get("target"), horizon=int(entry.get("T") or T_DEFAULT))
+    signal, index = result.sweep.targets[result.sweep.worst]
     unit = spec.unit_of(signal, index)
     return clean(
         {
             "name": spec.name,
             "method": method,
-            "status": "broken" if res.violates else "holds",
+            "status": "broken" if result.violates else "holds",
             "target": f"{signal}[{index}]",
-            "max_deviation": res.max_deviation / unit,
-            "violations": list(res.violations),
+            "max_deviation": result.sweep.worst_result.max_deviation / unit,
+            "violations": list(result.violations),
         }
     )
 
@@ -334,7 +344,7 @@ def run_batch(
             todo.append(entry)
     sink = None
     if results is not None:
-        sink = open(results, "a+", encoding="utf-8")  # closed in the finally below
+        sink = open(results, "a+", encoding="utf-8")  # noqa: SIM115 (closed in the finally below)
         if sink.tell() > 0:  # an interruption may have cut the last line: start on a fresh one
             sink.seek(sink.tell() - 1)
             if sink.read(1) != "\n":

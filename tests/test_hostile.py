@@ -1,4 +1,4 @@
-"""Hostile inputs (issue 7, items 3 and 4): malformed specs and policy files.
+"""Hostile inputs: malformed specs and policy files.
 
 Most cases are one mutation of the valid case from conftest.make_case, run through
 `nncert certify` (with and without --json). Each must give exit code 2, a one-line message on
@@ -20,9 +20,9 @@ import subprocess
 import sys
 import zipfile
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
@@ -30,7 +30,7 @@ import torch
 from conftest import DELETE, relu_policy, write_case
 from policy_builders import onnx_bytes, safetensors_bytes, state_dict
 
-from nncert_cli.activations import Activation
+from nncert_cli.policy.activations import Activation
 
 HOSTILE_DIR = Path(__file__).parent / "hostile"
 RELU = "<class 'torch.nn.modules.activation.ReLU'>"

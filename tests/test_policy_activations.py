@@ -11,15 +11,15 @@ import pytest
 import torch
 from conftest import cartpole_gain, write_case
 
-from nncert_cli.activations import EVAL_REL, Activation, parse_activation
-from nncert_cli.attack import attack
-from nncert_cli.bounds import crown, ibp, jacobian_bounds
-from nncert_cli.certify import algorithm1
+from nncert_cli.attacks.search import attack
+from nncert_cli.bounds.crown import crown, ibp, jacobian_bounds
+from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.lemma1 import lemma1
+from nncert_cli.certificates.support import support_certificate
 from nncert_cli.errors import SpecError
-from nncert_cli.lipschitz import lemma1
-from nncert_cli.policy import Network, make_policy
-from nncert_cli.spec import load_spec
-from nncert_cli.support import support_certificate
+from nncert_cli.policy.activations import EVAL_REL, Activation, parse_activation
+from nncert_cli.policy.network import Network, make_policy
+from nncert_cli.spec.loader import load_spec
 
 SMOOTH = [Activation("tanh"), Activation("sigmoid")]
 ALL = [
@@ -167,7 +167,7 @@ def test_crown_ibp_jacobian_bounds_contain_samples(names):
     bare = make_policy(list(policy.layers), activation=acts)
     for b in range(4):
         J = bare.jacobian(y[b])
-        assert np.all(J >= J_lo[b] - 1e-12) and np.all(J <= J_hi[b] + 1e-12)
+        assert np.all(J_lo[b] - 1e-12 <= J) and np.all(J_hi[b] + 1e-12 >= J)
 
 
 @pytest.mark.parametrize("names", MIXES, ids=lambda n: "-".join(n))
@@ -214,7 +214,7 @@ def test_eval_allowance_is_far_above_the_observed_error():
             assert rel.max() < EVAL_REL / 16
 
 
-# ------------------------------------------------------------- the Tanh state dict of the issue
+# ------------------------------------- a Tanh state dict, once misread as ReLU
 def tanh_state_dict(seed: int = 0, carry: float = 50.0):
     """Sequential(Linear(4, 32), Tanh, Linear(32, 1)) stabilising the cart-pole: its first neuron
     carries K y as carry * tanh(K y / carry) (near-linear for |K y| << carry), the others are
@@ -247,7 +247,7 @@ def test_tanh_state_dict_with_activation_is_the_torch_network_and_certifies_soun
         ref = net(torch.tensor(y)).numpy()
     np.testing.assert_allclose(spec.policy(y), ref, rtol=1e-12, atol=1e-14)
     relu = load_spec(write_case(tmp_path / "r", spec={"policy": {"activation": "relu"}}, state_dict=net.state_dict()))
-    assert np.abs(relu.policy(y) - ref).max() > 1e-3  # the misreading the issue found is not harmless
+    assert np.abs(relu.policy(y) - ref).max() > 1e-3  # reading it as ReLU would not be harmless
     problem = spec.problem
     for method in (algorithm1, support_certificate, lemma1):
         cert = method(problem)
@@ -261,8 +261,8 @@ def test_gradient_attacks_and_equilibrium_use_the_true_smooth_network(tmp_path):
     # The adjoint gradient (numpy, Policy.jacobian) and autograd (torch_forward) are two
     # computations of the same loop gradient: pgd driven by either reaches the same peak, to
     # rounding. The equilibrium Newton step, with the Tanh Jacobian, converges quadratically.
-    from nncert_cli.attack import AttackSettings
-    from nncert_cli.certify import prepare
+    from nncert_cli.attacks.search import AttackSettings
+    from nncert_cli.loop.setup import prepare
 
     layers = [(np.array(W), np.array(b)) for W, b in zip(*_sigmoid_parts())]
     spec = load_spec(write_case(tmp_path, spec={"policy": {"activation": "sigmoid"}}, state_dict=_torch_sd(layers)))

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from nncert_cli.cli.exits import EXIT_FAULT
-from nncert_cli.spec import default_spec_path
+from nncert_cli.spec.loader import default_spec_path
 from tests.test_batch import perturbed_policies
 
 pytestmark = [

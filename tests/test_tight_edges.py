@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nncert_cli.bisect import find_edge
-from nncert_cli.plant import make_plant
-from nncert_cli.policy import make_policy
-from nncert_cli.problem import CERTIFIED, Limits, Problem
-from nncert_cli.spec import load_spec
-from nncert_cli.support import support_certificate
-from nncert_cli.tight import tight_certificate
+from nncert_cli.certificates.support import support_certificate
+from nncert_cli.certificates.tight import tight_certificate
+from nncert_cli.levels.bisection import find_edge
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import CERTIFIED, Limits, Problem
+from nncert_cli.policy.network import make_policy
+from nncert_cli.spec.loader import load_spec
 
 
 def test_no_limit_loop_far_from_zero_is_certified_where_support_is():
@@ -56,7 +56,7 @@ def test_an_invariant_candidate_far_above_the_least_is_brought_down(monkeypatch)
     # Near tight's edge the iteration converges slowly and an extrapolated candidate can land far
     # above the least invariant one and still be invariant: the bound then jumps up at the edge.
     # Forced here by an estimate 3x too high: the answer must still be the least set's bound.
-    import nncert_cli.tight as tight
+    import nncert_cli.certificates.tight as tight
 
     plant = make_plant([[0.5]], [[-0.5]], B_w=[[1.0]], D_w=[[1.0]])
     policy = make_policy([(np.array([[1.0]]), np.zeros(1)), (np.array([[1.0]]), np.zeros(1))])  # relu

@@ -10,8 +10,10 @@ from hypothesis import strategies as st
 from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.certificates.support import support_certificate
 from nncert_cli.levels.bisection import largest_certified
-from nncert_cli.loop.problem import Limits
+from nncert_cli.loop.plant import make_plant
+from nncert_cli.loop.problem import CERTIFIED, Limits, Problem
 from nncert_cli.loop.setup import prepare
+from nncert_cli.policy.network import make_policy
 from tests.randomcases import random_problem
 from tests.test_properties import simulate_worst
 
@@ -46,3 +48,16 @@ def test_support_bounds_are_no_looser_than_the_box_at_the_same_level():
     sup = support_certificate(problem, setup=setup)
     assert box.certified and sup.certified
     assert np.all(sup.x_bar <= box.x_bar * (1 + 1e-5))
+
+
+def test_a_slowly_contracting_iteration_is_certified_at_its_fixed_point():
+    # x+ = 0.5 x - 0.5 u + w, y = x + w, pi(y) = K y + s |y| (two ReLUs), K = 0.5: the residual
+    # s |e| feeds back with a gain of about s / 1.5, so each iteration closes only 1 - s / 1.5
+    # of the gap: at s = 1.49, 0.7% (200 iterations end far below the fixed point). The least
+    # invariant set has |x| <= 0.3 / (1.5 - s) - 0.1 (w = 0.1), here 29.9.
+    K, s, w = 0.5, 1.49, 0.1
+    plant = make_plant([[0.5]], [[-0.5]], B_w=[[1.0]], D_w=[[1.0]])
+    policy = make_policy([(np.array([[1.0], [-1.0]]), np.zeros(2)), (np.array([[K + s, -(K - s)]]), np.zeros(1))])
+    cert = support_certificate(Problem(plant, policy, Limits.none(plant), w), K=np.array([[K]]))
+    assert cert.status == CERTIFIED, cert.reason
+    assert 29.9 * (1 - 1e-9) <= cert.x_bar[0] <= 29.9 * 1.001

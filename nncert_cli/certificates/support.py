@@ -16,7 +16,7 @@ import numpy as np
 
 from nncert_cli.bounds.crown import SupportSet, crown_over
 from nncert_cli.loop.initial import FreeResponse, free_response
-from nncert_cli.loop.problem import INCONCLUSIVE, Certificate, Problem, answers
+from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.loop.transfer import (
     ADD_UP,
@@ -30,6 +30,11 @@ from nncert_cli.loop.transfer import (
     spectral_radius,
 )
 from nncert_cli.types import Matrix, Vector
+
+DESCENT_MAX = 8  # steps down from a proof found after an extrapolated jump
+# Aitken's step up to this contraction: a CROWN pass is cheap, so an overshoot (caught by the
+# limits or stepped down from) costs little, and near the edge the contraction is close to 1.
+RATIO_MAX = 0.999
 
 
 def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse | None = None):
@@ -74,10 +79,10 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
 
     w_bar = problem.w_bar
     r_abs = eq.r_bound
-    u0_bar = np.zeros(plant.m)
-    a_ref = np.zeros(plant.na)
-    last = {}
-    for k in range(1, problem.max_iter + 1):
+
+    def check(u0_bar: Vector, a_ref: Vector):
+        """The candidate's verdict: (done, bounds, u0_new, a_bar); u0_new bounds the residual
+        over Y(u0_bar), a_bar the uncertainty input."""
         d_bar = plant.Gamma @ (eq.a_bound + a_ref)
         h = measurement_support(resp, np.concatenate([w_bar, u0_bar, d_bar, r_abs]), free)
         lb = crown_over(setup.pi_tilde, SupportSet(h, plant.p))
@@ -89,18 +94,60 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         x_bar = outward(np.abs(eq.x_star) + xi_bar)
         y_bar = outward(eq.y_bound + e_bar)
         u_bar = outward(np.maximum(np.abs(eq.u_star + lb.lower[0]), np.abs(eq.u_star + lb.upper[0])))
-        last = dict(
+        bounds = dict(
             x_bar=x_bar, y_bar=y_bar, u_bar=u_bar, u0_bar=u0_bar.copy(), e_bar=e_bar, a_bar=a_ref.copy(), horizon=resp.T
         )
         done = verdict(
             problem,
-            last,
+            bounds,
             (u0_new, xi_bar, e_bar, a_bar),
             np.all(u0_new <= u0_bar) and np.all(a_bar <= a_ref),
             "invariant support set found",
         )
-        if done is not None:
+        return done, bounds, u0_new, a_bar
+
+    # The iteration u0_bar <- (1 + eps) u0_new creeps where it converges slowly (near the edge,
+    # the contraction is close to 1): Aitken's step jumps ahead (any candidate that proves
+    # invariant is a proof). A jump into a limit goes back to the plain iteration; a proof
+    # after a jump steps down while the smaller candidates still prove (the jump may overshoot).
+    m = plant.m
+    u0_bar, a_ref = np.zeros(m), np.zeros(plant.na)
+    # anchor: the length of the history before the first jump still in force (None: none is).
+    history, jumps, anchor, last = [], True, None, {}
+    for k in range(1, problem.max_iter + 1):
+        done, last, u0_new, a_bar = check(u0_bar, a_ref)
+        if done is not None and done[0] == NOT_CERTIFIED and anchor is not None:
+            jumps = False
+            del history[anchor:]
+            z, anchor = history[-1], None
+        elif done is not None and done[0] == CERTIFIED and anchor is not None:
+            for _ in range(DESCENT_MAX):
+                lower = check((1.0 + problem.eps) * u0_new, (1.0 + problem.eps) * a_bar)
+                if lower[0] is None or lower[0][0] != CERTIFIED:
+                    break
+                done, last, u0_new, a_bar = lower
             return result(*done, k, **last)
-        u0_bar = (1.0 + problem.eps) * u0_new
-        a_ref = (1.0 + problem.eps) * a_bar
+        elif done is not None:
+            return result(*done, k, **last)
+        else:
+            history.append(np.concatenate([u0_new, a_bar]))
+            z = extrapolate(history, RATIO_MAX) if jumps else history[-1]
+            if anchor is None and np.any(z > history[-1]):
+                anchor = len(history)
+        u0_bar = (1.0 + problem.eps) * z[:m]
+        a_ref = (1.0 + problem.eps) * z[m:]
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)
+
+
+def extrapolate(history: list[Vector], ratio_max: float = 0.95) -> Vector:
+    """Aitken's step on a slowly converging increasing sequence: the predicted limit when the
+    last increments shrink geometrically (ratio < ratio_max), else the last value. Only a guess
+    for the next candidate; the candidate is then checked."""
+    z = history[-1]
+    if len(history) < 3:
+        return z
+    d1, d2 = history[-2] - history[-3], history[-1] - history[-2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(d1 > 0, d2 / d1, 0.0)
+    ok = (d2 > 0) & (s > 0) & (s < ratio_max)
+    return np.where(ok, z + d2 * s / (1.0 - s), z)

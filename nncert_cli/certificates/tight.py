@@ -29,7 +29,7 @@ from dataclasses import replace
 import numpy as np
 
 from nncert_cli.certificates.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
-from nncert_cli.certificates.support import support_certificate
+from nncert_cli.certificates.support import extrapolate, support_certificate
 from nncert_cli.loop.initial import free_response
 from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
@@ -291,7 +291,7 @@ def _tight(
             slack = min(2.0 * slack, SLACK_MAX)
             continue
         history.append(np.concatenate([rb.upper, a_bar]))
-        z = _extrapolate(history) if jumps else history[-1]
+        z = extrapolate(history) if jumps else history[-1]
         jumped = bool(np.any(z > history[-1]))
         u, a = np.maximum(u, z[: plant.m]), np.maximum(a, z[plant.m :])
     return result(
@@ -308,20 +308,6 @@ def _control_range(K: Matrix, Y: ReachableSet, rb) -> tuple[Vector, Vector]:
     (Y is symmetric about 0); the second is the tight one when the residual is small."""
     reach = outward(Y.row_support + rb.upper)
     return np.maximum(rb.u_lower, -reach), np.minimum(rb.u_upper, reach)
-
-
-def _extrapolate(history: list[Vector]) -> Vector:
-    """Aitken's step on a slowly converging increasing sequence: the predicted limit when the
-    last increments shrink geometrically (ratio < 0.95), else the last value. Only a guess for
-    the next candidate; the candidate is then checked."""
-    z = history[-1]
-    if len(history) < 3:
-        return z
-    d1, d2 = history[-2] - history[-3], history[-1] - history[-2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(d1 > 0, d2 / d1, 0.0)
-    ok = (d2 > 0) & (s > 0) & (s < 0.95)
-    return np.where(ok, z + d2 * s / (1.0 - s), z)
 
 
 def _excess(value: Vector, assumed: Vector) -> str:

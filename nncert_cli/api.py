@@ -34,7 +34,7 @@ from nncert_cli.policy.activations import parse_activation
 from nncert_cli.policy.readers.contents import PolicyFile
 from nncert_cli.report import attack_dict, certificate_dict, clean, montecarlo_dict, schema, sweep_dict, units
 from nncert_cli.spec.loader import Spec, default_spec_path, read_spec_yaml, spec_from_dict
-from nncert_cli.spec.targets import Target, resolve_target
+from nncert_cli.spec.targets import Target, label, resolve_target
 
 SpecLike = str | Path | Spec | Mapping | None
 Layers = list[tuple[np.ndarray, np.ndarray]]
@@ -213,10 +213,14 @@ class CertifyResult:
 
     spec: Spec
     certificate: Certificate
+    # Beside the certificate: "use" (a method whose bounds here are far tighter) and "binds"
+    # (the nonlinearity a failed certificate ran into, and the method to try); spec units.
+    advice: dict | None = None
 
     def to_dict(self) -> dict:
         doc = certificate_dict(self.certificate, self.spec)
-        return clean({"schema": schema("certify"), "spec": self.spec.name, **doc})
+        extra = {"advice": self.advice} if self.advice else {}
+        return clean({"schema": schema("certify"), "spec": self.spec.name, **doc, **extra})
 
     @property
     def status(self) -> str:
@@ -306,7 +310,33 @@ def certify(
     if method not in METHODS:
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     loaded = load(spec, policy=policy, w=w, xlim=xlim)
-    return CertifyResult(loaded, METHODS[method](loaded.problem, prepare(loaded.problem)))
+    setup = prepare(loaded.problem)
+    cert = METHODS[method](loaded.problem, setup)
+    return CertifyResult(loaded, cert, certificate_advice(loaded, setup, cert, method))
+
+
+def certificate_advice(spec: Spec, setup, cert: Certificate, method: str) -> dict | None:
+    """What certify says beside its answer (CertifyResult.advice), or None."""
+    from nncert_cli.certificates.advice import tighter_method
+    from nncert_cli.levels.binding import advice, first_to_leave
+
+    out = {}
+    use = tighter_method(spec.problem, setup, cert, METHODS)
+    if use is not None:
+        name = label(("x", use["state"]), spec.state_names)
+        out["use"] = {
+            "method": use["method"],
+            "factor": use["factor"],
+            "bound": float(use["x_bar"][use["state"]] / spec.unit_of("x", use["state"])),
+            "line": f"{use['method']} certifies {name} {use['factor']:.3g}x tighter at this level: "
+            f"use --method {use['method']}",
+        }
+    if cert.sound and not cert.certified:
+        binding = first_to_leave(lambda w: spec.with_w(w).problem, setup)
+        level = cert.w_inf / spec.level_unit
+        if binding is not None and binding["level"] <= 2.0 * level:  # it bends the loop near here
+            out["binds"] = {**binding, "line": advice(binding, [method], list(METHODS))}
+    return out or None
 
 
 def bisect(

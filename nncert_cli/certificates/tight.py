@@ -114,6 +114,12 @@ class _Loop:
         return 0.0 if grown == 0.0 else grown / max(self.xi_ref, np.finfo(float).tiny) * 1e-6
 
 
+def limited(problem: Problem) -> bool:
+    """Some component of x, y or u has a finite limit."""
+    lim = problem.limits
+    return bool(any(np.any(np.isfinite(v)) for v in (lim.x, lim.y, lim.u)))
+
+
 def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[dict]]:
     """K fitted to pi~ by least squares over points of the estimated Y, iterated with the set
     (Y depends on K), keeping the candidate whose estimated bounds sit furthest inside the
@@ -140,6 +146,11 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[d
         if np.abs(K_new - K).max() <= 1e-4 * (np.abs(K).max() + 1e-12):
             break
         K = K_new
+    if best_score > 1.0 and limited(problem):
+        # No candidate's estimate (a lower bound of what a proof needs) stays inside the limits:
+        # none can certify. A K fitted over a set that ran past the limits (the network saturated
+        # over most of it) says nothing about the loop: keep the Jacobian, whose failure says why.
+        return K0, history
     return best, history
 
 
@@ -202,22 +213,7 @@ def _tight(
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
     u, a, settled = loop.estimate()
     if not settled:
-        # The estimate is a lower bound of what the proof needs at every u0_bar, so a proof
-        # below the limits would have stopped it there (up to sampling): report where it went.
-        xi_bar, e_bar, a_bar = loop.bounds(u, a)
-        last = dict(
-            x_bar=outward(np.abs(eq.x_star) + xi_bar),
-            y_bar=outward(eq.y_bound + e_bar),
-            u_bar=outward(np.abs(eq.u_star) + loop.at(u, a).row_support + u),
-            u0_bar=u,
-            e_bar=e_bar,
-            a_bar=a,
-            horizon=loop.resp.T,
-        )
-        done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
-        if done is not None:
-            return result(*done, 0, **last)
-        return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
+        return _runaway(problem, loop, u, a, result)
     slack, history, jumps, jumped, widened = SLACK, [], True, False, 0
     last = {}
 
@@ -301,6 +297,36 @@ def _tight(
         problem.max_iter,
         **last,
     )
+
+
+def _runaway(problem: Problem, loop: _Loop, u: Vector, a: Vector, result) -> Certificate:
+    """The answer when the estimate ran far past the limits: it is a lower bound of what the
+    proof needs at every u0_bar, so a proof below the limits would have stopped it there (up to
+    sampling). Its last iterate bounds nothing; the reason says where it went."""
+    eq = loop.setup.equilibrium
+    xi_bar, e_bar, a_bar = loop.bounds(u, a)
+    last = dict(
+        x_bar=outward(np.abs(eq.x_star) + xi_bar),
+        y_bar=outward(eq.y_bound + e_bar),
+        u_bar=outward(np.abs(eq.u_star) + loop.at(u, a).row_support + u),
+        u0_bar=u,
+        e_bar=e_bar,
+        a_bar=a,
+        horizon=loop.resp.T,
+    )
+    done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
+    if done is not None and done[0] == NOT_CERTIFIED:
+        past = done[1].replace("bound exceeds its limit", "reaches past its limit")
+        return result(
+            NOT_CERTIFIED,
+            f"no invariant set inside the limits: the residual grows with the set ({past} at the "
+            "estimate, a lower bound of what a proof needs)",
+            0,
+            **last,
+        )
+    if done is not None:
+        return result(*done, 0, **last)
+    return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
 
 
 def _control_range(K: Matrix, Y: ReachableSet, rb) -> tuple[Vector, Vector]:

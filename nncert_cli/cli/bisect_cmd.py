@@ -87,6 +87,9 @@ def command(spec, xlim, methods, tol, tune_k, mc_steps, as_json, output, plot):
 
     def render():
         stdout.print(bisect_table(doc, names))
+        for r in doc["results"]:
+            if "binds" in r:  # far from what the attacks need: say what stops the certificates
+                stdout.print(f"limit {fmt(r['x_lim'])}: gap {r['gap_ratio']:.3g}: {r['binds']['advice']}")
         stdout.print(
             f"units: {spec.unit if spec.uniform_units else f'limit in {spec.watch_unit}, level in {spec.level_name}'}; "
             f"relative tolerance {tol:g}"

@@ -58,6 +58,8 @@ def command(spec, w, xlim, method, as_json, output, plot, plot_states):
     def render():
         stdout.print(certificate_table(doc, spec))
         stdout.print(certificate_summary(doc, spec))
+        for note in (doc.get("advice") or {}).values():
+            stdout.print(note["line"])
 
     emit(doc, as_json=as_json, output=output, render=render)
     # A Lemma 1 "certificate" from a sampled gain is not a proof: it never exits 0.

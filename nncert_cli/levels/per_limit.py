@@ -11,6 +11,7 @@ from collections.abc import Callable, Sequence
 
 from nncert_cli.certificates.methods import METHODS
 from nncert_cli.errors import ArgumentError
+from nncert_cli.levels.binding import GAP_ADVICE, advice, first_to_leave
 from nncert_cli.levels.bisection import gap_summary, largest_certified
 from nncert_cli.levels.breaking import smallest_breaking_level
 from nncert_cli.levels.ksearch import tune_k
@@ -53,7 +54,7 @@ def level_sweep(
             raise ArgumentError("x_lim", f"limits must be positive finite numbers, got {x_lim!r}")
     setup = prepare(spec.problem)
     report = progress or (lambda name, x_lim, w: None)
-    results = []
+    results, binding = [], None
     for x_lim in limits:
         limited = spec.with_limit(x_lim)
         entry = {"x_lim": x_lim, "methods": {}}
@@ -71,6 +72,10 @@ def level_sweep(
 
                 entry["methods"][name] = method_entry(largest_certified(certify_at, rel_tol=rel_tol), limited)
         entry.update(gap_summary(entry["methods"]))
+        if (entry.get("gap_ratio") or 0.0) > GAP_ADVICE:
+            if binding is None:
+                binding = first_to_leave(lambda w: spec.with_w(w).problem, setup) or {}
+            entry["binds"] = {**binding, "advice": advice(binding or None, list(methods), list(METHODS))}
         results.append(entry)
     return results
 

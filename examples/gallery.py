@@ -38,6 +38,7 @@ GALLERY = (
         "lane-keeping.yaml",
         "LQR clone (24-24 ReLU); matrices from a .mat file, continuous-time, own simulator, initial set",
     ),
+    ("dc-motor-ppo.yaml", "SB3 PPO as a new user trains it (default Tanh 64-64), the action clipped at +-12 V"),
 )
 # The sound certifiers, in this order, with any further ones registered in nncert_cli.certificates.methods.
 CERTIFIERS = tuple(dict.fromkeys(("alg1", "support", "lemma1", *(n for n in METHODS if n != "lemma1-sampled"))))

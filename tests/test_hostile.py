@@ -236,8 +236,46 @@ spec_case("unknown key: top level", {"colour": "red"}, "spec: unknown key 'colou
 spec_case("unknown key: units", {"units": {"colour": 1}}, "units: unknown key 'colour'")
 plant_case("unknown key: plant", {"E": [[1.0]]}, "plant: unknown key 'E'")
 spec_case("unknown key: uncertainty", {"uncertainty": {"Delta": 1}}, "uncertainty: unknown key 'Delta'")
-spec_case("unknown key: limits", {"limits": {"z": {"theta": 1}}}, "limits: unknown key 'z'")
+spec_case("unknown key: limits", {"limits": {"w": {"theta": 1}}}, "limits: unknown key 'w'")
 spec_case("unknown component: limits.x", {"limits": {"x": {"phi": 5}}}, "limits.x: unknown component 'phi'")
+# Interval and combination limits, the plant's offset.
+spec_case("interval lo > hi", {"limits": {"x": {"theta": [40, 10]}}}, "limits.x[2]: the interval is empty")
+spec_case("interval lo = hi", {"limits": {"x": {"theta": [10, 10]}}}, "limits.x[2]: the interval is empty")
+spec_case("interval nan", {"limits": {"x": {"theta": [float("nan"), 10]}}}, "limits.x[2].lo: expected a finite")
+spec_case("interval of three", {"limits": {"x": {"theta": [1, 2, 3]}}}, "limits.x[2]: expected a limit")
+spec_case("interval no side", {"limits": {"x": {"theta": [None, None]}}}, "limits.x[2]: an interval needs")
+spec_case("interval text", {"limits": {"x": {"theta": ["a", 3]}}}, "limits.x[2].lo: expected a number")
+spec_case(
+    "combination unknown state",
+    {"limits": {"z": [{"row": {"phi": 1}, "lo": 0}]}},
+    "limits.z[0].row: unknown component 'phi'",
+)
+spec_case(
+    "combination short row", {"limits": {"z": [{"row": [1, 2], "lo": 0}]}}, "limits.z[0].row: expected 4 coefficients"
+)
+spec_case(
+    "combination lo > hi",
+    {"limits": {"z": [{"row": [1, 0, 0, 0], "lo": 3, "hi": 1}]}},
+    "limits.z[0]: the interval is empty",
+)
+spec_case("combination no side", {"limits": {"z": [{"row": [1, 0, 0, 0]}]}}, "limits.z[0]: give lo, hi or both")
+spec_case("combination zero row", {"limits": {"z": [{"row": [0, 0, 0, 0], "lo": 1}]}}, "every coefficient is zero")
+spec_case(
+    "combination nan", {"limits": {"z": [{"row": [1, 0, 0, 0], "hi": float("nan")}]}}, "limits.z[0].hi: expected a"
+)
+spec_case("combination not a list", {"limits": {"z": {"row": [1, 0, 0, 0]}}}, "limits.z: expected a list")
+spec_case(
+    "combination name taken",
+    {"limits": {"z": [{"row": [1, 0, 0, 0], "lo": -1, "name": "theta"}]}},
+    "limits.z[0].name: 'theta' is already the name",
+)
+spec_case(
+    "combination unknown key", {"limits": {"z": [{"row": [1, 0, 0, 0], "low": 1}]}}, "limits.z[0]: unknown key 'low'"
+)
+plant_case("offset too short", {"offset": [1.0, 2.0]}, "offset: expected 4 entries (one per state), got 2x1")
+plant_case("offset nan", {"offset": [float("nan")] * 4}, "offset: entries must be finite numbers")
+plant_case("offset text", {"offset": "up"}, "offset: expected a matrix")
+spec_case("equilibrium start short", {"certify": {"start": [1.0, 2.0]}}, "certify.start: expected a number or a list")
 spec_case("unknown key: attack", {"attack": {"w_max": 1}}, "attack: unknown key 'w_max'")
 spec_case("unknown key: certify", {"certify": {"iters": 3}}, "certify: unknown key 'iters'")
 spec_case("unknown key: policy", {"policy": {"path": "p.pt"}}, "policy: unknown key 'path'")
@@ -454,6 +492,139 @@ state_dict_case(
 )
 
 
+# Training checkpoints (policy.key) and the torch-free reader's checks of the zip's storages.
+def checkpoint_case(id: str, key: str | None, *expect: str, checkpoint: object = None) -> None:
+    """A training checkpoint {'model': state dict, 'epoch': 3, ...} with `policy.key: key`."""
+
+    def build(tmp: Path) -> list[str]:
+        held = checkpoint if checkpoint is not None else {"model": relu_policy(), "epoch": 3, "optimizer": {}}
+        spec = {"policy": {"key": key}} if key is not None else None
+        return [str(write_case(tmp, state_dict=held, spec=spec))]
+
+    CASES.append(Case(id, build, expect))
+
+
+checkpoint_case(
+    "checkpoint without policy.key", None, "a checkpoint, not a state dict", "'model' (OrderedDict)", "`key: model`"
+)
+checkpoint_case("policy.key missing", "weights", "policy.key: case_policy.pt has no entry 'weights'", "model, epoch")
+checkpoint_case("policy.key below a number", "epoch.model", "policy.key: case_policy.pt's entry 'epoch' is a int")
+checkpoint_case("policy.key of a number", "epoch", "expected a state dict", "got int")
+checkpoint_case("policy.key of a list", "steps", "got list", checkpoint={"steps": [relu_policy()], "epoch": 3})
+checkpoint_case(
+    "checkpoint keys with control characters",
+    "absent",
+    "has no entry 'absent' (its keys: 'bad\\nkey', epoch)",
+    checkpoint={"bad\nkey": relu_policy(), "epoch": 3},
+)
+spec_case("policy.key empty", {"policy": {"key": ""}}, "policy.key: expected the name of a checkpoint entry")
+spec_case("policy.key with an empty part", {"policy": {"key": "a..b"}}, "policy.key: expected the name")
+spec_case("policy.key a number", {"policy": {"key": 3}}, "policy.key: expected the name of a checkpoint entry")
+
+
+@case("policy.key on an ONNX file", "policy.key: p.onnx is not a torch checkpoint")
+def _(tmp):
+    (tmp / "p.onnx").write_bytes(onnx_bytes(_ONNX_LAYERS, _RELU))
+    return [str(write_case(tmp, spec={"policy": {"file": "p.onnx", "key": "model"}}))]
+
+
+def _rezipped(change: Callable[[str, bytes], bytes | None]) -> Callable[[Path], None]:
+    """torch.save(relu_policy()) with each member's bytes replaced by change(name, data) (None drops it)."""
+
+    def write(path: Path) -> None:
+        buf = io.BytesIO()
+        torch.save(relu_policy(), buf)
+        out = io.BytesIO()
+        with zipfile.ZipFile(buf) as src, zipfile.ZipFile(out, "w") as dst:
+            for info in src.infolist():
+                data = change(info.filename, src.read(info))
+                if data is not None:
+                    dst.writestr(info.filename, data)
+        path.write_bytes(out.getvalue())
+
+    return write
+
+
+policy_case(
+    "torch storage shorter than its record",
+    _rezipped(lambda name, data: data[:16] if name.endswith("/data/0") else data),
+    "torch storage data/'0' holds 16 bytes, its record says 32 DoubleStorage elements (256 bytes)",
+)
+policy_case(
+    "torch storage longer than its record",
+    _rezipped(lambda name, data: data + bytes(8) if name.endswith("/data/1") else data),
+    "torch storage data/'1' holds 72 bytes",
+)
+policy_case(
+    "torch storage missing",
+    _rezipped(lambda name, data: None if name.endswith("/data/2") else data),
+    "torch file without the storage data/'2' that its pickle names",
+)
+
+
+class _StorageRecord:
+    """A storage as torch.save's pickle names it: ('storage', torch.FloatStorage, key, 'cpu', numel)."""
+
+    def __init__(self, key: str, numel: int):
+        self.key, self.numel = key, numel
+
+
+class _TensorRecord:
+    """A tensor as torch.save pickles it (torch._utils._rebuild_tensor_v2 of a storage), its size
+    and stride whatever the test says."""
+
+    def __init__(self, storage: _StorageRecord, size: tuple, stride: tuple):
+        self.storage, self.size, self.stride = storage, size, stride
+
+    def __reduce__(self):
+        return torch._utils._rebuild_tensor_v2, (self.storage, 0, self.size, self.stride, False, OrderedDict())
+
+
+def _hand_saved(tensors: dict[str, _TensorRecord]) -> Callable[[Path], None]:
+    """A torch zip written by hand around `tensors` (float32 storages of zeros)."""
+
+    class _Pickler(pickle.Pickler):
+        def persistent_id(self, obj):
+            if isinstance(obj, _StorageRecord):
+                return ("storage", torch.FloatStorage, obj.key, "cpu", obj.numel)
+            return None
+
+    def write(path: Path) -> None:
+        buf = io.BytesIO()
+        _Pickler(buf, protocol=2).dump(OrderedDict(tensors))
+        with zipfile.ZipFile(path, "w") as zf:
+            zf.writestr("archive/data.pkl", buf.getvalue())
+            zf.writestr("archive/byteorder", "little")
+            zf.writestr("archive/version", "3\n")
+            for record in {t.storage.key: t.storage for t in tensors.values()}.values():
+                zf.writestr(f"archive/data/{record.key}", bytes(4 * record.numel))
+
+    return write
+
+
+_S16 = _StorageRecord("0", 16)
+policy_case(
+    "torch tensor larger than its storage",
+    _hand_saved({"0.weight": _TensorRecord(_S16, (8, 4), (4, 1))}),
+    "a tensor of size [8, 4] reaches element 31 of a storage of 16",
+)
+policy_case(
+    "torch tensor of stride 0 claiming 2^40 elements",
+    _hand_saved({"0.weight": _TensorRecord(_S16, (2**20, 2**20), (0, 0))}),
+    "the torch file's tensors claim over 67108864 elements",
+)
+policy_case(
+    "torch tensor with a negative stride",
+    _hand_saved({"0.weight": _TensorRecord(_S16, (4, 4), (-1, 1))}),
+    "not a readable torch file",
+)
+policy_case(
+    "torch file with an unknown byte order",
+    _rezipped(lambda name, data: b"middle" if name.endswith("/byteorder") else data),
+    "unknown byte order 'middle'",
+)
+
+
 def _torchscript(path: Path) -> None:
     import warnings
 
@@ -617,8 +788,9 @@ def _branch(model) -> None:
     model.graph.node.insert(2, helper.make_node("Relu", ["z0"], ["side"]))
 
 
-for _op in ("Softmax", "Elu", "Clip", "Dropout", "Conv", "Squeeze"):
+for _op in ("Softmax", "Elu", "Clip", "Dropout", "Expand"):
     file_case(f"ONNX with {_op}", "p.onnx", _onnx(extra_nodes=[(_op, {})]), f"ONNX operator {_op} is not supported")
+file_case("ONNX Conv without weights", "p.onnx", _onnx(extra_nodes=[("Conv", {})]), "ONNX Conv must take the data")
 file_case("ONNX Mul without a constant", "p.onnx", _onnx(extra_nodes=[("Mul", {})]), "ONNX Mul must take the data")
 file_case(
     "ONNX BatchNormalization without statistics",
@@ -626,13 +798,18 @@ file_case(
     _onnx(extra_nodes=[("BatchNormalization", {})]),
     "ONNX BatchNormalization needs the data and constant scale, B, mean and var",
 )
-file_case("ONNX Transpose of the data", "p.onnx", _onnx(extra_nodes=[("Transpose", {})]), "ONNX Transpose of the data")
+file_case(
+    "ONNX Transpose of the data with a bad perm",
+    "p.onnx",
+    _onnx(extra_nodes=[("Transpose", {"perm": [0, 0]})]),
+    "ONNX Transpose with perm [0, 0] on a tensor of rank 2",
+)
 file_case(
     "ONNX not protobuf", "p.onnx", lambda p: p.write_bytes(b"\x08\x07garbage\xff" * 20), "not a readable ONNX model"
 )
 file_case("ONNX oversized tensor", "p.onnx", _onnx_edit(_oversized), "claims 1099511627776 elements")
 file_case("ONNX tensor shorter than its shape", "p.onnx", _onnx_edit(_short_tensor), "holds 16 values or bytes")
-file_case("ONNX external data", "p.onnx", _onnx_edit(_external), "stored in an external file")
+file_case("ONNX external data at an absolute path", "p.onnx", _onnx_edit(_external), "'/etc/passwd', outside")
 file_case("ONNX integer weights", "p.onnx", _onnx_edit(_int_weights), "ONNX Gemm has an input of type INT64")
 file_case("ONNX custom-domain operator", "p.onnx", _onnx_edit(_custom_domain), "ONNX operator com.example.Relu")
 file_case("ONNX branching graph", "p.onnx", _onnx_edit(_branch), "not a single chain")
@@ -640,8 +817,112 @@ file_case(
     "ONNX Gemm with transA",
     "p.onnx",
     _onnx_edit(lambda m: m.graph.node[0].attribute.append(__import__("onnx").helper.make_attribute("transA", 1))),
-    "transA = 1",
+    "ONNX Gemm takes the data of shape 1x4, expected n x 1 (a column)",
 )
+
+
+def onnx_external_case(id: str, edit: Callable[[Path, dict], None], *expect: str) -> None:
+    """A policy whose first weight lives in a side file `p.onnx.data` (as torch.onnx.export writes
+    it), with `edit(tmp, entries)` changing the record {location, offset, length} or the files."""
+
+    def build(tmp: Path) -> list[str]:
+        import onnx
+        from onnx import TensorProto
+
+        model = onnx.load_model_from_string(onnx_bytes(_ONNX_LAYERS, _RELU))
+        w = model.graph.initializer[0]
+        (tmp / "p.onnx.data").write_bytes(w.raw_data)
+        entries = {"location": "p.onnx.data", "offset": "0", "length": str(len(w.raw_data))}
+        edit(tmp, entries)
+        w.ClearField("raw_data")
+        w.data_location = TensorProto.EXTERNAL
+        for key, value in entries.items():
+            entry = w.external_data.add()
+            entry.key, entry.value = key, value
+        (tmp / "p.onnx").write_bytes(model.SerializeToString())
+        return [str(write_case(tmp, spec={"policy": {"file": "p.onnx"}}))]
+
+    CASES.append(Case(id, build, expect))
+
+
+def _outside(tmp: Path, entries: dict) -> None:
+    """The side file moved to the folder above, where the record points: a real file, refused."""
+    outside = tmp.parent / f"{tmp.name}-outside.data"
+    (tmp / "p.onnx.data").rename(outside)
+    entries["location"] = f"../{outside.name}"
+
+
+def _symlink_out(tmp: Path, entries: dict) -> None:
+    outside = tmp.parent / f"{tmp.name}-outside.data"
+    (tmp / "p.onnx.data").rename(outside)
+    (tmp / "p.onnx.data").symlink_to(outside)
+
+
+onnx_external_case("ONNX external data in the folder above", _outside, "outside the model's folder")
+onnx_external_case(
+    "ONNX external data that leaves the folder",
+    lambda tmp, e: e.update(location="../" + tmp.name + "/../x.data"),
+    "outside the model's folder",
+)
+onnx_external_case("ONNX external data through a link outside", _symlink_out, "outside the model's folder")
+onnx_external_case("ONNX external data whose length lies", lambda tmp, e: e.update(length="16"), "claims 16 bytes")
+onnx_external_case(
+    "ONNX external data past the end of its file",
+    lambda tmp, e: e.update(offset="200"),
+    "claims bytes 200 to 456 of 'p.onnx.data', which has 256",
+)
+onnx_external_case(
+    "ONNX external data file missing",
+    lambda tmp, e: (tmp / "p.onnx.data").unlink(),
+    "external data file 'p.onnx.data' is not there",
+)
+onnx_external_case(
+    "ONNX external data offset not a number", lambda tmp, e: e.update(offset="-8"), "offset '-8', not a number"
+)
+onnx_external_case("ONNX external data unknown key", lambda tmp, e: e.update(basepath="/"), "external data key")
+onnx_external_case("ONNX external data at the folder itself", lambda tmp, e: e.update(location="."), "is not there")
+
+
+def _conv_model(**attrs) -> Callable[[Path], None]:
+    """Input N x 4 x 1 x 1, a Conv with a 3x3 kernel (attributes as given), Relu, Flatten, Gemm."""
+
+    def write(path: Path) -> None:
+        from onnx import TensorProto, helper, numpy_helper
+
+        nodes = [
+            helper.make_node("Conv", ["y", "K", "kb"], ["c"], **attrs),
+            helper.make_node("Relu", ["c"], ["h"]),
+            helper.make_node("Flatten", ["h"], ["f"]),
+            helper.make_node("Gemm", ["f", "W", "b"], ["u"], transB=1),
+        ]
+        inits = [
+            numpy_helper.from_array(np.zeros((8, 4, 3, 3)), "K"),
+            numpy_helper.from_array(np.zeros(8), "kb"),
+            numpy_helper.from_array(np.zeros((1, 8)), "W"),
+            numpy_helper.from_array(np.zeros(1), "b"),
+        ]
+        graph = helper.make_graph(
+            nodes,
+            "p",
+            [helper.make_tensor_value_info("y", TensorProto.DOUBLE, ["N", 4, 1, 1])],
+            [helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["N", 1])],
+            initializer=inits,
+        )
+        path.write_bytes(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString())
+
+    return write
+
+
+file_case("ONNX Conv with groups", "p.onnx", _conv_model(pads=[1, 1, 1, 1], group=2), "ONNX Conv with group 2")
+file_case(
+    "ONNX Conv whose pads grow the image",
+    "p.onnx",
+    _conv_model(pads=[2, 2, 2, 2]),
+    "gives an output of size 3 along axis 2",
+    "keep the image 1x1",
+)
+file_case("ONNX Conv kernel_shape that lies", "p.onnx", _conv_model(kernel_shape=[1, 1]), "kernel_shape [1, 1] is not")
+file_case("ONNX Conv with auto_pad nonsense", "p.onnx", _conv_model(auto_pad="ODD"), "auto_pad 'ODD'")
 
 
 def _leaky_alpha(model) -> None:
@@ -900,3 +1181,17 @@ def test_yaml_python_tag_does_not_run(cli, tmp_path, monkeypatch):
     )
     _check_refused(cli, tmp_path, monkeypatch, [str(spec)], ("malformed YAML",), as_json=True)
     assert not marker.exists()
+
+
+def test_hand_saved_torch_files_are_real_ones(tmp_path):
+    """The control for the hand-written torch zips above: with honest sizes torch.load reads one,
+    and so does nncert, to the same arrays (so the refusals above are of the lies alone)."""
+    from nncert_cli.policy.readers.torch_zip import read_torch_zip
+
+    path = tmp_path / "hand.pt"
+    _hand_saved({"w": _TensorRecord(_S16, (4, 4), (1, 4)), "v": _TensorRecord(_S16, (3,), (5,))})(path)
+    theirs = torch.load(path, weights_only=True)
+    mine = read_torch_zip(path, path.read_bytes())
+    assert set(theirs) == set(mine) == {"w", "v"}
+    for key in theirs:
+        assert theirs[key].shape == mine[key].shape and np.array_equal(theirs[key].double().numpy(), mine[key])

@@ -16,6 +16,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.linalg
+from conftest import sampled_seeds
 
 from nncert_cli.attacks.montecarlo import montecarlo
 from nncert_cli.attacks.search import AttackSettings, attack
@@ -122,9 +123,10 @@ def run_suite(seeds, make=None, label: str = "relu") -> dict:
 
 
 def test_soundness_suite_quick():
-    stats = run_suite(range(24))
+    # A few fixed loops in the default run; the sampled and slow tiers attack hundreds more.
+    stats = run_suite(range(8))
     # The suite must exercise certificates, or it proves nothing.
-    assert stats["certified"] >= 10
+    assert stats["certified"] >= 3
     assert stats["worst_ratio"] > 0.2
 
 
@@ -132,6 +134,12 @@ def test_soundness_suite_quick():
 def test_soundness_suite_long():
     stats = run_suite(range(1000, 1300))
     assert stats["certified"] >= 100
+
+
+@pytest.mark.sampled
+def test_soundness_suite_sampled():
+    stats = run_suite(sampled_seeds(range(1000, 1300), 24))
+    assert stats["certified"] >= 2, stats  # a sample that certifies nothing attacks nothing
 
 
 def test_unstable_plants_are_in_the_sample():
@@ -220,8 +228,8 @@ def activation_loop(seed: int, family: str) -> Problem:
 
 @pytest.mark.parametrize("family", list(ACTIVATION_SETS))
 def test_soundness_suite_activations(family):
-    stats = run_suite(range(10), lambda seed: activation_loop(seed, family), label=family)
-    assert stats["certified"] >= 4, stats
+    stats = run_suite(range(4), lambda seed: activation_loop(seed, family), label=family)
+    assert stats["certified"] >= 2, stats
     assert stats["worst_ratio"] > 0.2
 
 
@@ -230,6 +238,13 @@ def test_soundness_suite_activations(family):
 def test_soundness_suite_activations_long(family):
     stats = run_suite(range(2000, 2100), lambda seed: activation_loop(seed, family), label=family)
     assert stats["certified"] >= 40
+
+
+@pytest.mark.sampled
+@pytest.mark.parametrize("family", list(ACTIVATION_SETS))
+def test_soundness_suite_activations_sampled(family):
+    stats = run_suite(sampled_seeds(range(2000, 2100), 8), lambda seed: activation_loop(seed, family), label=family)
+    assert stats["certified"] >= 1, stats
 
 
 def test_activation_loops_use_their_activations():
@@ -330,8 +345,8 @@ def test_general_loops_have_every_feature():
 
 def test_tight_soundness_quick():
     # The quick run: sign attacks on the nominal plant and one mixed-sign model error.
-    stats = run_tight_suite(range(12), attacks=("sign", "pgd"), all_deltas=False)
-    assert stats["certified"] >= 6
+    stats = run_tight_suite(range(4), attacks=("sign", "pgd"), all_deltas=False)
+    assert stats["certified"] >= 2
     assert stats["worst_ratio"] > 0.2
 
 
@@ -339,6 +354,12 @@ def test_tight_soundness_quick():
 def test_tight_soundness_long():
     stats = run_tight_suite(range(2000, 2080))
     assert stats["certified"] >= 30
+
+
+@pytest.mark.sampled
+def test_tight_soundness_sampled():
+    stats = run_tight_suite(sampled_seeds(range(2000, 2080), 8))
+    assert stats["certified"] >= 1, stats
 
 
 def test_tight_covers_the_initial_set():

@@ -20,7 +20,7 @@ from nncert_cli.loop.problem import (
     Problem,
     answers,
 )
-from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
+from nncert_cli.loop.setup import Setup, deviation_bounds, limit_sides, no_stabilising_k, prepare, verdict
 from nncert_cli.loop.transfer import (
     LoopResponse,
     TailBoundError,
@@ -145,6 +145,7 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
             e_bar=e_ref.copy(),
             a_bar=a_ref.copy(),
             horizon=resp.T,
+            sides=limit_sides(problem, eq, xi_bar, e_bar, net.u_lower, net.u_upper),
         )
         done = verdict(
             problem,

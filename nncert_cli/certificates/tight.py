@@ -28,8 +28,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from nncert_cli.certificates.alg1 import limit_sides
 from nncert_cli.certificates.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
-from nncert_cli.certificates.support import extrapolate, support_certificate
+from nncert_cli.certificates.support import extrapolate, state_support, support_certificate
 from nncert_cli.loop.initial import free_response
 from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
@@ -75,6 +76,11 @@ class _Loop:
     def bounds(self, u0_bar: Vector, a_ref: Vector):
         return deviation_bounds(self.resp, self.w_bar, u0_bar, self.d_bar(a_ref), self.r_abs, self.free)
 
+    def sides(self, xi_bar: Vector, e_bar: Vector, u_lower: Vector, u_upper: Vector, Y: ReachableSet) -> dict:
+        """limit_sides with the exact support of the state deviations (the set Y belongs to)."""
+        h_x = state_support(self.resp, Y.bounds, self.free) if self.problem.limits.z else None
+        return limit_sides(self.problem, self.setup.equilibrium, xi_bar, e_bar, u_lower, u_upper, h_x)
+
     def estimate(self, iterations: int = 200, rtol: float = 1e-6) -> tuple[Vector, Vector, bool]:
         """The fixed point of u0_bar -> max |u0| at points of Y(u0_bar) (and a_ref -> a_bar):
         a LOWER estimate of the certificate's fixed point (points of Y give lower bounds).
@@ -115,7 +121,7 @@ class _Loop:
 
 
 def limited(problem: Problem) -> bool:
-    """Some component of x, y or u has a finite limit."""
+    """Some component of x, y or u has a finite limit (what _Loop.ratio measures against)."""
     lim = problem.limits
     return bool(any(np.any(np.isfinite(v)) for v in (lim.x, lim.y, lim.u)))
 
@@ -233,6 +239,7 @@ def _tight(
             e_bar=e_bar,
             a_bar=a_c,
             horizon=loop.resp.T,
+            sides=loop.sides(xi_bar, e_bar, eq.u_star + u_lo, eq.u_star + u_hi, Y),
         )
         invariant = rb.proves(u_c) and np.all(a_bar <= a_c)
         done = verdict(problem, bounds, (rb.upper, xi_bar, e_bar, a_bar), invariant, "invariant support set found")
@@ -305,14 +312,17 @@ def _runaway(problem: Problem, loop: _Loop, u: Vector, a: Vector, result) -> Cer
     sampling). Its last iterate bounds nothing; the reason says where it went."""
     eq = loop.setup.equilibrium
     xi_bar, e_bar, a_bar = loop.bounds(u, a)
+    Y = loop.at(u, a)
+    reach = Y.row_support + u
     last = dict(
         x_bar=outward(np.abs(eq.x_star) + xi_bar),
         y_bar=outward(eq.y_bound + e_bar),
-        u_bar=outward(np.abs(eq.u_star) + loop.at(u, a).row_support + u),
+        u_bar=outward(np.abs(eq.u_star) + reach),
         u0_bar=u,
         e_bar=e_bar,
         a_bar=a,
         horizon=loop.resp.T,
+        sides=loop.sides(xi_bar, e_bar, eq.u_star - reach, eq.u_star + reach, Y),
     )
     done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
     if done is not None and done[0] == NOT_CERTIFIED:

@@ -87,10 +87,10 @@ def command(paths, base, command, method, w, workers, scheduler, results, as_jso
 
 
 def _summary_table(answers, summ, workers, scheduler):
-    from rich.table import Table
+    from nncert_cli.cli.render import titled_table
 
-    table = Table(
-        title=f"nncert batch: {summ['entries']} entries on "
+    table = titled_table(
+        f"nncert batch: {summ['entries']} entries on "
         + (f"the cluster at {scheduler}" if scheduler else f"{workers} worker(s)")
     )
     table.add_column("status")

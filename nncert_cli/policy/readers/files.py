@@ -1,17 +1,20 @@
-"""Reading policy files into a PolicyFile (policy_file.py), never running code from them.
+"""Reading policy files into a PolicyFile (contents.py), never running code from them.
 
-  torch state dict (.pt, .pth: torch.save(model.state_dict()), loaded with weights_only=True):
-      the Linear layers of any module, applied in the order they were registered (nn.Sequential
-      keys '0.weight', '2.weight', ..., or names such as fc1, fc2, out under any wrapper prefix),
-      accepted when their shapes chain. A state dict does not record activations. A Linear
-      without bias (bias=False) is W x; float16 / bfloat16 tensors become float64 exactly.
-      BatchNorm1d (running statistics) beside a Linear in an nn.Sequential is folded into it
-      (_fold_groups, policy_fold.py), its eps from the spec (a state dict does not record it).
+  torch state dict (.pt, .pth: torch.save(model.state_dict())): read by torch_zip.py without
+      torch where it can, else by torch.load(weights_only=True): the Linear layers of any
+      module, applied in the order they were registered (nn.Sequential keys '0.weight',
+      '2.weight', ..., or names such as fc1, fc2, out under any wrapper prefix), accepted when
+      their shapes chain. A state dict does not record activations. A Linear without bias
+      (bias=False) is W x; float16 / bfloat16 tensors become float64 exactly. BatchNorm1d
+      (running statistics) beside a Linear in an nn.Sequential is folded into it (fold_groups,
+      policy/folds.py), its eps from the spec (a state dict does not record it).
+  training checkpoint ({'model': state dict, 'epoch': 3, ...}): the entry `key` (policy.key,
+      see checkpoint_entry); without it, refused with its entries listed and the key to add.
   .safetensors (read here from its header and raw bytes, no torch needed; F64, F32, F16, BF16):
       the same tensors; the file does not record their order, so it comes from Sequential
       indices or, for other names, from the one order in which the shapes chain.
-  .onnx (policy_onnx.py, the optional onnx package): Gemm / MatMul + Add / activation chains.
-  stable-baselines3 .zip (policy_sb3.py): the deterministic actor, with its recorded activation.
+  .onnx (onnx_graph.py, the optional onnx package): Gemm / MatMul / Conv / activation chains.
+  stable-baselines3 .zip (sb3.py): the deterministic actor, with its recorded activation.
 Refused, with a one-line reason: a pickled module (torch.save(model)), TorchScript, anything else.
 """
 
@@ -21,6 +24,7 @@ import io
 import json
 import re
 import struct
+import sys
 import warnings
 import zipfile
 import zlib
@@ -31,14 +35,21 @@ import numpy as np
 from nncert_cli.errors import PolicyError, require_file
 from nncert_cli.policy.network import Layer
 from nncert_cli.policy.readers.contents import PolicyFile, check_chain
+from nncert_cli.policy.readers.state_dict import module_layers, named_modules
 
-_SEQ = re.compile(r"^(?P<prefix>(?:.*\.)?)(?P<index>\d+)$")  # a module name ending in a Sequential index
 # safetensors dtypes nncert reads (little-endian); BF16 is the top half of a float32.
 _SAFETENSORS_DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "F16": np.dtype("<f2"), "BF16": np.dtype("<u2")}
 MAX_HEADER = 100_000_000  # bytes of a safetensors JSON header: far above any policy's
 
 
-def read_policy(path: Path, *, n_in: int, n_out: int, batchnorm_eps: float | list[float] | None = None) -> PolicyFile:
+def read_policy(
+    path: Path,
+    *,
+    n_in: int,
+    n_out: int,
+    batchnorm_eps: float | list[float] | None = None,
+    key: str | None = None,
+) -> PolicyFile:
     """The network in the policy file at `path`, checked to map n_in inputs to n_out outputs.
 
     batchnorm_eps: the eps of the file's BatchNorm layers (one number, or one per BatchNorm
@@ -49,15 +60,17 @@ def read_policy(path: Path, *, n_in: int, n_out: int, batchnorm_eps: float | lis
     if path.stat().st_size == 0:
         raise PolicyError(f"policy file is empty: {path}")
     suffix = path.suffix.lower()
+    if key is not None and (suffix in (".onnx", ".safetensors") or _is_sb3(path)):
+        raise PolicyError(f"policy.key: {path.name} is not a torch checkpoint (the key picks a state dict in a .pt)")
     if suffix == ".onnx":
         from nncert_cli.policy.readers.onnx_graph import read_onnx
 
         result = read_onnx(path)
     elif suffix == ".safetensors":
-        modules = _modules(_safetensors(path), path)
+        modules = named_modules(_safetensors(path), path)
         result = _state_dict_file(modules, path, n_in, n_out, batchnorm_eps, ordered=False)
     else:
-        result = _read_torch_or_zip(path, n_in, n_out, batchnorm_eps)
+        result = _read_torch_or_zip(path, n_in, n_out, batchnorm_eps, key)
     if batchnorm_eps is not None and not result.batchnorm:
         raise PolicyError(f"policy.batchnorm_eps: {path.name} has no BatchNorm layers (remove the key)")
     check_chain(result.layers, path, n_in, n_out)
@@ -66,10 +79,21 @@ def read_policy(path: Path, *, n_in: int, n_out: int, batchnorm_eps: float | lis
 
 def read_layers(path: Path, *, n_in: int, n_out: int) -> list[Layer]:
     """The affine layers (W, b) of the policy file at `path` (see read_policy)."""
-    return list(read_policy(path, n_in=n_in, n_out=n_out).layers)
+    return list(read_policy(path, n_in=n_in, n_out=n_out).folded().layers)
 
 
-def _read_torch_or_zip(path: Path, n_in: int, n_out: int, batchnorm_eps=None) -> PolicyFile:
+def _is_sb3(path: Path) -> bool:
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as zf:
+                names = zf.namelist()
+                return "policy.pth" in names or "data" in names
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError):
+        pass
+    return False
+
+
+def _read_torch_or_zip(path: Path, n_in: int, n_out: int, batchnorm_eps=None, key: str | None = None) -> PolicyFile:
     try:
         if zipfile.is_zipfile(path):
             with zipfile.ZipFile(path) as zf:
@@ -85,27 +109,50 @@ def _read_torch_or_zip(path: Path, n_in: int, n_out: int, batchnorm_eps=None) ->
                     )
     except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError) as exc:
         raise PolicyError(f"{path}: corrupt zip archive ({exc})") from None
-    state = _torch_load(path, path.read_bytes())
-    return _state_dict_file(_modules(state, path), path, n_in, n_out, batchnorm_eps, ordered=True)
+    state = _torch_load(path, path.read_bytes(), key)
+    return _state_dict_file(named_modules(state, path), path, n_in, n_out, batchnorm_eps, ordered=True)
 
 
 def _state_dict_file(modules, path: Path, n_in: int, n_out: int, batchnorm_eps, *, ordered: bool) -> PolicyFile:
-    layers, coef, bn = _module_layers(modules, path, n_in, n_out, ordered=ordered, batchnorm_eps=batchnorm_eps)
+    layers, coef, bn = module_layers(modules, path, n_in, n_out, ordered=ordered, batchnorm_eps=batchnorm_eps)
     return PolicyFile(tuple(layers), None, coefficient_error=coef, batchnorm=bn)
 
 
-def _torch_load(path: Path, raw: bytes) -> dict[str, np.ndarray]:
-    """A torch state dict of plain tensors, as float64 numpy arrays in the saved order."""
+def _torch_load(path: Path, raw: bytes, key: str | None = None) -> dict[str, np.ndarray]:
+    """A torch state dict of plain tensors (the entry `key` of a checkpoint, policy.key), as
+    float64 numpy arrays in the saved order: read without torch where torch_zip.py can,
+    else by torch.load(weights_only=True)."""
+    from nncert_cli.policy.readers.torch_zip import NEEDS_TORCH, clean, read_torch_zip
+
+    if not (raw[:2] == b"PK" or raw[:1] == b"\x80"):  # neither torch's zip format nor a pickle
+        raise PolicyError(f"{path}: not a torch file (expected a state dict saved with torch.save)")
+    whole = read_torch_zip(path, raw) if raw[:2] == b"PK" else NEEDS_TORCH
+    obj = NEEDS_TORCH
+    if whole is not NEEDS_TORCH:
+        try:
+            obj = checkpoint_entry(whole, key, path)
+        except PolicyError:
+            if clean(whole):
+                raise
+        if isinstance(obj, dict) and any(isinstance(v, dict) for v in obj.values()):
+            _refuse_checkpoint(obj, path)  # whatever else it holds: say which entry to pick
+        if not clean(obj):  # something only torch can tell: it accepts or refuses the whole file
+            obj = NEEDS_TORCH
+    if obj is NEEDS_TORCH:
+        obj = checkpoint_entry(_torch_object(path, raw), key, path)
+    return _tensors(obj, path)
+
+
+def _torch_object(path: Path, raw: bytes):
+    """torch.load(weights_only=True) of the file, its refusals in nncert's words."""
     import pickle
 
     import torch
 
-    if not (raw[:2] == b"PK" or raw[:1] == b"\x80"):  # neither torch's zip format nor a pickle
-        raise PolicyError(f"{path}: not a torch file (expected a state dict saved with torch.save)")
     try:
         with warnings.catch_warnings():  # torch warns about pickle protocols on stderr
             warnings.simplefilter("ignore")
-            obj = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+            return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         # torch's message advises weights_only=False; say instead what the file wanted.
         text = str(exc)
@@ -122,14 +169,104 @@ def _torch_load(path: Path, raw: bytes) -> dict[str, np.ndarray]:
         ) from None
     except Exception as exc:  # torch raises RuntimeError, EOFError, ... on corrupt files
         raise PolicyError(f"{path}: not a readable torch file ({type(exc).__name__})") from None
+
+
+def _is_tensor(value) -> bool:
+    """A tensor as either reader gives it: a numpy array (torch_zip.py) or a torch.Tensor."""
+    torch = sys.modules.get("torch")
+    return isinstance(value, np.ndarray) or (torch is not None and isinstance(value, torch.Tensor))
+
+
+def _kind(value) -> str:
+    from nncert_cli.policy.readers.torch_zip import Foreign
+
+    if isinstance(value, Foreign):  # a class the file names and nncert did not import
+        return type(value).name.rpartition(".")[2]
+    return "Tensor" if _is_tensor(value) else type(value).__name__
+
+
+def checkpoint_entry(obj, key: str | None, path: Path):
+    """The entry `key` of a checkpoint (policy.key): dotted for nested dicts ('model',
+    'agent.actor'), a key with dots in it read whole where it exists. A last part that is no
+    key but a prefix of the chosen dict's keys ('state_dict.actor' for 'actor.0.weight', ...)
+    picks those entries with the prefix removed."""
+    if key is None:
+        return obj
+    parts, at, node = key.split("."), [], obj
+    while parts:
+        if not isinstance(node, dict):
+            what = f"entry {'.'.join(at)!r}" if at else "content"
+            raise PolicyError(f"policy.key: {path.name}'s {what} is a {_kind(node)}, not a dict (key {key!r})")
+        for k in range(len(parts), 0, -1):  # the longest run of parts that is one key
+            name = ".".join(parts[:k])
+            if name in node:
+                node, at, parts = node[name], [*at, name], parts[k:]
+                break
+        else:
+            prefix = ".".join(parts) + "."
+            picked = {k[len(prefix) :]: v for k, v in node.items() if isinstance(k, str) and k.startswith(prefix)}
+            if picked:
+                return picked
+            where = f" in {'.'.join(at)!r}" if at else ""
+            raise PolicyError(
+                f"policy.key: {path.name} has no entry {'.'.join(parts)!r}{where} (its keys: {_keys(node)})"
+            )
+    return node
+
+
+def _name(key) -> str:
+    """A checkpoint key for a one-line message: as written when printable, else its repr."""
+    return key if isinstance(key, str) and key.isprintable() else repr(key)[:60]
+
+
+def _keys(d: dict, limit: int = 8) -> str:
+    names = [_name(k) for k in d]
+    return ", ".join(names[:limit]) + (f", ... ({len(names) - limit} more)" if len(names) > limit else "")
+
+
+def _state_dicts(obj, at: str = "", depth: int = 0) -> list[str]:
+    """The dotted keys of the dicts of tensors inside a checkpoint (a candidate policy.key)."""
+    if not isinstance(obj, dict) or depth > 4:
+        return []
+    if obj and all(isinstance(k, str) for k in obj) and all(_is_tensor(v) for v in obj.values()):
+        return [at] if at else []
+    found = []
+    for k, v in obj.items():
+        if isinstance(k, str):
+            found += _state_dicts(v, f"{at}.{k}" if at else k, depth + 1)
+    return found
+
+
+def _refuse_checkpoint(obj: dict, path: Path) -> None:
+    """A training checkpoint ({'model': state dict, 'epoch': 3, ...}): name what it holds and the
+    policy.key that picks its state dict."""
+    found = [k for k in _state_dicts(obj) if k.isprintable()]
+    hint = (
+        f"; pick the state dict with `key: {found[0]}` under `policy:`"
+        if found
+        else "; pick the state dict with `key: NAME` under `policy:` (dotted for nested dicts)"
+    )
+    items = list(obj.items())
+    listing = ", ".join(f"{k!r:.40} ({_kind(v)})" for k, v in items[:8]) + (", ..." if len(items) > 8 else "")
+    raise PolicyError(f"{path}: a checkpoint, not a state dict: it holds {listing}{hint}")
+
+
+def _tensors(obj, path: Path) -> dict[str, np.ndarray]:
+    """The state dict `obj` checked to be a mapping of names to plain real tensors, as float64."""
     if not isinstance(obj, dict):
-        raise PolicyError(f"{path}: expected a state dict (a mapping of names to tensors), got {type(obj).__name__}")
+        raise PolicyError(f"{path}: expected a state dict (a mapping of names to tensors), got {_kind(obj)}")
+    if any(isinstance(v, dict) for v in obj.values()):
+        _refuse_checkpoint(obj, path)
     out = {}
     for key, value in obj.items():
         if not isinstance(key, str):
             raise PolicyError(f"{path}: expected a state dict, but its keys must be strings (found {key!r:.40})")
-        if not isinstance(value, torch.Tensor):
+        if isinstance(value, np.ndarray):
+            out[key] = value
+            continue
+        if not _is_tensor(value):
             raise PolicyError(f"{path}: entry {key!r} is a {type(value).__name__}, not a tensor")
+        torch = sys.modules["torch"]
         if value.layout != torch.strided or value.is_quantized:
             raise PolicyError(f"{path}: entry {key!r} is a sparse or quantised tensor, expected a plain dense one")
         if value.is_complex():
@@ -194,256 +331,3 @@ def _safetensors(path: Path) -> dict[str, np.ndarray]:
             values = (values.astype(np.uint32) << 16).view(np.float32)
         out[key] = values.astype(np.float64).reshape(info["shape"])
     return out
-
-
-_KINDS = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
-
-
-def _modules(state: dict[str, np.ndarray], path: Path) -> dict[str, dict[str, np.ndarray]]:
-    """Tensors grouped by module name ('fc1', 'net.0'), in the order first seen."""
-    if not state:
-        raise PolicyError(f"{path}: the state dict is empty")
-    modules: dict[str, dict[str, np.ndarray]] = {}
-    for key, tensor in state.items():
-        name, _, kind = key.rpartition(".")
-        if kind not in _KINDS or (not name and not kind):
-            raise PolicyError(
-                f"{path}: unexpected tensor {key!r} (expected the weight and bias of Linear layers, "
-                "e.g. '0.weight' / '0.bias' or 'fc1.weight' / 'fc1.bias', and BatchNorm1d statistics)"
-            )
-        modules.setdefault(name, {})[kind] = tensor
-    return modules
-
-
-def _is_batchnorm(entry: dict) -> bool:
-    """A BatchNorm's tensors: running statistics, and a 1-D weight if any (a Linear's is 2-D)."""
-    stats = "running_mean" in entry or "running_var" in entry or "num_batches_tracked" in entry
-    return stats and ("weight" not in entry or np.ndim(entry["weight"]) == 1)
-
-
-def sequential_layers(state: dict[str, np.ndarray], path: Path) -> list[Layer]:
-    """Linear layers of an nn.Sequential, from keys like '0.weight', '2.bias' (any common prefix):
-    each two consecutive Linear layers must have exactly one module (the activation) between."""
-    modules = _modules(state, path)
-    for name, entry in modules.items():
-        if _SEQ.match(name) is None:
-            raise PolicyError(
-                f"{path}: unexpected tensor {name + '.weight'!r} (expected '<index>.weight' of Linear layers)"
-            )
-        if _is_batchnorm(entry):
-            raise PolicyError(f"{path}: unexpected BatchNorm layer '{name}' in this network (not read here)")
-    layers, _, _ = _sequential(modules, path, None)
-    return layers
-
-
-def _sequential(modules: dict[str, dict], path: Path, batchnorm_eps):
-    """The layers of an nn.Sequential (see _fold_groups), from the gaps between its indices:
-    a gap of 2 between two modules with parameters is one parameterless module (the activation)."""
-    by_index, prefixes = {}, set()
-    for name, entry in modules.items():
-        match = _SEQ.match(name)
-        prefixes.add(match["prefix"])
-        by_index[int(match["index"])] = (name, entry)
-    if len(prefixes) > 1:
-        raise PolicyError(f"{path}: tensors come from more than one module ({', '.join(sorted(prefixes))})")
-    indices = sorted(by_index)
-    groups: list[list[tuple[str, dict]]] = [[by_index[indices[0]]]]
-    for a, b in zip(indices, indices[1:]):
-        if b - a == 1:
-            groups[-1].append(by_index[b])
-        elif b - a == 2:
-            groups.append([by_index[b]])
-        else:
-            raise PolicyError(
-                f"{path}: layers {a} and {b} are not separated by exactly one activation "
-                "(expected nn.Sequential(Linear, activation, Linear, ...))"
-            )
-    return _fold_groups(groups, path, batchnorm_eps)
-
-
-def _fold_groups(groups: list[list[tuple[str, dict]]], path: Path, batchnorm_eps):
-    """One affine layer per group of adjacent modules (one Linear, BatchNorm layers directly
-    before or after it), folded by policy_fold with its rounding bounded; an activation between
-    groups. Returns (layers, coefficient errors or None when nothing was folded, BatchNorm names)."""
-    from nncert_cli.policy.folds import after, before, exact
-
-    for group in groups:  # a module that is neither says why first (a 1-D weight: LayerNorm, ...)
-        for name, entry in group:
-            if not _is_batchnorm(entry):
-                to_layer(entry, name, path)
-    bn_names = [name for group in groups for name, entry in group if _is_batchnorm(entry)]
-    eps = _batchnorm_eps(bn_names, path, batchnorm_eps)
-    layers, errors = [], []
-    for group in groups:
-        linear = [k for k, (_, entry) in enumerate(group) if not _is_batchnorm(entry)]
-        names = ", ".join(name for name, _ in group)
-        if len(linear) > 1:
-            a, b = (_SEQ.match(group[k][0])["index"] for k in linear[:2])
-            raise PolicyError(
-                f"{path}: layers {a} and {b} are not separated by exactly one activation "
-                "(expected nn.Sequential(Linear, activation, Linear, ...))"
-            )
-        if len(linear) != 1:
-            what = "no Linear layer" if not linear else "two Linear layers"
-            raise PolicyError(
-                f"{path}: modules {names} apply with no activation between them and hold {what} "
-                "(expected nn.Sequential(Linear, activation, Linear, ...), a BatchNorm1d beside a Linear)"
-            )
-        k = linear[0]
-        name, entry = group[k]
-        layer = to_layer(entry, name, path)
-        err = exact(layer)
-        for bn_name, bn_entry in reversed(group[:k]):  # applied before the Linear: into its columns
-            layer, err = before(_batchnorm(bn_entry, bn_name, path, eps[bn_name], layer[0].shape[1]), layer, err)
-        for bn_name, bn_entry in group[k + 1 :]:  # after it: into its rows
-            layer, err = after(layer, err, _batchnorm(bn_entry, bn_name, path, eps[bn_name], layer[0].shape[0]))
-        layers.append(layer)
-        errors.append(err)
-    return layers, (tuple(errors) if bn_names else None), tuple(bn_names)
-
-
-def _batchnorm_eps(names: list[str], path: Path, given) -> dict[str, float]:
-    """The eps of each BatchNorm layer: a state dict does not record it, the spec must say."""
-    if not names:
-        return {}
-    if given is None:
-        raise PolicyError(
-            f"policy.batchnorm_eps: {path.name} has BatchNorm layers ({', '.join(names)}), whose eps a "
-            "state dict does not record: add `batchnorm_eps: 1.0e-5` under `policy:` (torch's default; "
-            "give the eps the modules were built with, or a list with one per BatchNorm layer)"
-        )
-    values = given if isinstance(given, (list, tuple)) else [given] * len(names)
-    if len(values) != len(names):
-        raise PolicyError(
-            f"policy.batchnorm_eps: {path.name} has {len(names)} BatchNorm layers, the list gives {len(values)}"
-        )
-    out = {}
-    for name, v in zip(names, values):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
-            raise PolicyError(f"policy.batchnorm_eps: expected a number >= 0 for '{name}', got {v!r:.40}")
-        out[name] = float(v)
-    return out
-
-
-def _batchnorm(entry: dict, name: str, path: Path, eps: float, width: int):
-    """A BatchNorm1d's eval-mode map from its state-dict tensors (affine or not)."""
-    from nncert_cli.policy.folds import batch_norm
-
-    if "running_mean" not in entry or "running_var" not in entry:
-        raise PolicyError(
-            f"{path}: BatchNorm layer '{name}' without running_mean and running_var "
-            "(built with track_running_stats=False: its output depends on the batch, not a policy)"
-        )
-    if ("weight" in entry) != ("bias" in entry):
-        raise PolicyError(f"{path}: BatchNorm layer '{name}' has a weight without a bias or a bias without a weight")
-    parts = {
-        k: np.asarray(entry[k], np.float64) for k in ("running_mean", "running_var", "weight", "bias") if k in entry
-    }
-    for k, v in parts.items():
-        if v.shape != (width,):
-            raise PolicyError(
-                f"{path}: '{name}.{k}' has shape {tuple(v.shape)}, expected ({width},) to match its Linear"
-            )
-        if not np.all(np.isfinite(v)):
-            raise PolicyError(f"{path}: BatchNorm layer '{name}' has NaN or infinite entries")
-    try:
-        return batch_norm(parts["running_mean"], parts["running_var"], eps, parts.get("weight"), parts.get("bias"))
-    except PolicyError as exc:
-        raise PolicyError(f"{path}: BatchNorm layer '{name}': {exc}") from None
-
-
-def _module_layers(
-    modules: dict[str, dict[str, np.ndarray]], path: Path, n_in: int, n_out: int, *, ordered: bool, batchnorm_eps=None
-):
-    """The Linear layers of a state dict in the order they apply (see the module doc), with
-    BatchNorm layers folded in: (layers, coefficient errors or None, BatchNorm names).
-
-    ordered: the container kept the registration order (torch); a safetensors file does not.
-    """
-    if all(_SEQ.match(name) for name in modules):
-        return _sequential(modules, path, batchnorm_eps)
-    names = list(modules)
-    for name in names:
-        if _is_batchnorm(modules[name]):
-            raise PolicyError(
-                f"{path}: BatchNorm layer '{name}' in a module whose forward() is not recorded: it may apply "
-                "before or after the activation; save the state dict of an nn.Sequential (keys 0, 1, 2, ...)"
-            )
-    layers = {name: to_layer(modules[name], name, path) for name in names}
-    if ordered:
-        order = names
-        if not _chains([layers[n] for n in order], n_in, n_out):
-            raise PolicyError(
-                f"{path}: the Linear layers, in the order saved, do not chain from {n_in} inputs to {n_out} "
-                f"outputs: {_listing(modules)}"
-            )
-        return [layers[n] for n in order], None, ()
-    orders = _chain_orders(layers, n_in, n_out)
-    if not orders:
-        raise PolicyError(
-            f"{path}: the Linear layers do not chain from {n_in} inputs to {n_out} outputs in any order: "
-            f"{_listing(modules)}"
-        )
-    if len(orders) > 1:
-        raise PolicyError(
-            f"{path}: the file does not record the order of its layers and their shapes allow more than one "
-            f"({_listing(modules)}): name them 0, 2, 4, ... as nn.Sequential does, or save a torch state dict"
-        )
-    return [layers[n] for n in orders[0]], None, ()
-
-
-def _chains(layers: list[Layer], n_in: int, n_out: int) -> bool:
-    sizes = [n_in] + [W.shape[0] for W, _ in layers]
-    takes = [W.shape[1] for W, _ in layers]
-    return takes == sizes[:-1] and sizes[-1] == n_out
-
-
-def _chain_orders(layers: dict[str, Layer], n_in: int, n_out: int) -> list[list[str]]:
-    """Up to two orders of all the layers in which the shapes chain from n_in to n_out."""
-    found: list[list[str]] = []
-
-    def extend(order: list[str], size: int) -> None:
-        if len(found) > 1:
-            return
-        if len(order) == len(layers):
-            if size == n_out:
-                found.append(order)
-            return
-        for name, (W, _) in layers.items():
-            if name not in order and W.shape[1] == size:
-                extend([*order, name], W.shape[0])
-
-    extend([], n_in)
-    return found
-
-
-def _listing(modules: dict[str, dict[str, np.ndarray]], limit: int = 12) -> str:
-    items = [f"{name}.{kind} {tuple(t.shape)}" for name, entry in modules.items() for kind, t in entry.items()]
-    more = f", ... ({len(items) - limit} more)" if len(items) > limit else ""
-    return ", ".join(items[:limit]) + more
-
-
-def to_layer(entry: dict, name: str, path: Path) -> Layer:
-    """(W, b) float64 from a module's 'weight' (out x in) and 'bias' (out,) arrays. A Linear built
-    with bias=False saves no bias: its map is W x exactly, so b = 0."""
-    if "weight" not in entry:
-        raise PolicyError(f"{path}: layer '{name}' has no weight tensor")
-    extra = sorted(set(entry) - {"weight", "bias"})
-    if extra:
-        raise PolicyError(
-            f"{path}: unexpected tensor '{name}.{extra[0]}' (a Linear layer holds a weight and a bias only)"
-        )
-    W = np.asarray(entry["weight"], dtype=np.float64)
-    if W.ndim != 2:
-        raise PolicyError(
-            f"{path}: '{name}.weight' has shape {tuple(W.shape)}, expected a 2-D Linear weight (not a Linear layer; "
-            "a normalisation layer without running statistics, such as LayerNorm, is not read)"
-        )
-    b = np.asarray(entry["bias"], dtype=np.float64) if "bias" in entry else np.zeros(W.shape[0])
-    if b.shape != (W.shape[0],):
-        raise PolicyError(
-            f"{path}: '{name}.bias' has shape {tuple(b.shape)}, expected ({W.shape[0]},) to match '{name}.weight'"
-        )
-    if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
-        raise PolicyError(f"{path}: layer '{name}' has NaN or infinite entries")
-    return W.copy(), b.copy()

@@ -134,8 +134,11 @@ def _distance_to_edge(act, z: float) -> float | None:
 
 
 def advice(binding: dict | None, methods: list[str], available: list[str]) -> str:
-    """One line: what binds, at what level, and the method to try."""
-    where = "" if binding is None else f"{binding['what']} leaves its linear piece at about w = {binding['level']:.3g}"
+    """One line: what binds (first_to_leave's answer, or None), at what level, and the method
+    to try: qc where it is registered and was not run, else tight, else none of the others."""
+    where = ""
+    if binding is not None:
+        where = f"{binding['what']} leaves its linear piece at about w = {binding['level']:.3g} (linearised at x*)"
     if "qc" in available and "qc" not in methods:
         try_ = "try --method qc (quadratic constraints for the clip and switching neurons)"
     elif "tight" in available and "tight" not in methods:

@@ -155,3 +155,20 @@ def test_shipped_double_integrator_certificate_holds_against_attacks():
             assert np.all(res.peaks["x"] <= cert.x_bar) and np.all(res.peaks["u"] <= cert.u_bar), (how, i)
     # The bound is close to what the attack reaches: within the 7% the bisection table shows.
     assert attack(problem, ("x", 0), "best", T=400).peaks["x"][0] >= 0.8 * cert.x_bar[0]
+
+
+def test_the_folded_frame_covers_the_first_layers_coefficient_error():
+    # W1 = [1, -1] folded into a frame T along Y's long diagonal: W1 T cancels there, so rel |W1 T| |s|
+    # is far below rel |W1| |e|, the coefficient error the exact network may have. The tiles'
+    # bound must still hold for every exact network within that error (_Frame.tile_bounds' proof).
+    rel = 1e-3
+    plant = make_plant([[0.5, 0.0], [0.0, 0.5]], [[0.0], [0.0]], B_w=[[1.0], [1.0]], D_w=[[1.0], [1.0]])
+    layers = [(np.array([[1.0, -1.0]]), np.zeros(1)), (np.array([[1.0]]), np.zeros(1))]
+    policy = make_policy(layers, activation="identity", coefficient_error=[(rel, np.zeros(1)), (0.0, np.zeros(1))])
+    K = np.array([[1.0, -1.0]])  # the float network exactly: its residual is 0
+    resp = loop_response(plant, K)
+    Y = ReachableSet(resp, default_directions(policy, K, 2)).set_bounds(np.array([0.1, 0.0, 0.0, 0.0]))
+    rb = residual_bound(policy, K, Y, np.zeros(1), rel_tol=1e-3)
+    # The exact network W1* = W1 + rel |W1| sign(e) reaches rel |W1| |e| at Y's points.
+    worst = rel * np.max(np.abs(Y.points) @ np.abs(layers[0][0]).T)
+    assert worst > 0.0 and rb.upper[0] >= worst, (rb.upper, worst)

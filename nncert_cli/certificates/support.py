@@ -132,19 +132,26 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
 
     # The iteration u0_bar <- (1 + eps) u0_new creeps where it converges slowly (near the edge,
     # the contraction is close to 1): Aitken's step jumps ahead (any candidate that proves
-    # invariant is a proof). A jump into a limit goes back to the plain iteration; a proof
-    # after a jump steps down while the smaller candidates still prove (the jump may overshoot).
+    # invariant is a proof). A jump into a limit goes back to where it jumped from, and later
+    # jumps go at most a quarter as far; a limit met later, after earlier jumps, goes back to
+    # before the first and on without jumps: a "not certified" is always the plain iteration's.
+    # A proof after a jump steps down while the smaller candidates still prove (it may overshoot).
     m = plant.m
     u0_bar, a_ref = np.zeros(m), np.zeros(plant.na)
-    # anchor: the length of the history before the first jump still in force (None: none is).
-    history, jumps, anchor, last = [], True, None, {}
+    # anchor: the history's length when the last jump was taken (None: none since the last
+    # return); first: when the first was taken (None: none, or jumps are off).
+    history, anchor, first, reach, last = [], None, None, np.inf, {}
     for k in range(1, problem.max_iter + 1):
         done, last, u0_new, a_bar = check(u0_bar, a_ref)
-        if done is not None and done[0] == NOT_CERTIFIED and anchor is not None:
-            jumps = False
-            del history[anchor:]
+        if done is not None and done[0] == NOT_CERTIFIED and (anchor is not None or first is not None):
+            if anchor is not None:
+                del history[anchor:]
+                reach = _jump_length(history) / 4.0
+            else:
+                del history[first:]
+                reach, first = 0.0, None
             z, anchor = history[-1], None
-        elif done is not None and done[0] == CERTIFIED and anchor is not None:
+        elif done is not None and done[0] == CERTIFIED and (anchor is not None or first is not None):
             for _ in range(DESCENT_MAX):
                 lower = check((1.0 + problem.eps) * u0_new, (1.0 + problem.eps) * a_bar)
                 if lower[0] is None or lower[0][0] != CERTIFIED:
@@ -155,18 +162,20 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
             return result(*done, k, **last)
         else:
             history.append(np.concatenate([u0_new, a_bar]))
-            z = extrapolate(history, RATIO_MAX) if jumps else history[-1]
-            if anchor is None and np.any(z > history[-1]):
+            z = extrapolate(history, RATIO_MAX, reach)
+            if np.any(z > history[-1]):
                 anchor = len(history)
+                first = anchor if first is None else first
         u0_bar = (1.0 + problem.eps) * z[:m]
         a_ref = (1.0 + problem.eps) * z[m:]
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)
 
 
-def extrapolate(history: list[Vector], ratio_max: float = 0.95) -> Vector:
+def extrapolate(history: list[Vector], ratio_max: float = 0.95, reach: float = np.inf) -> Vector:
     """Aitken's step on a slowly converging increasing sequence: the predicted limit when the
-    last increments shrink geometrically (ratio < ratio_max), else the last value. Only a guess
-    for the next candidate; the candidate is then checked."""
+    last increments shrink geometrically (ratio s < ratio_max), else the last value; the step
+    goes at most `reach` times the last increment. Only a guess for the next candidate; the
+    candidate is then checked."""
     z = history[-1]
     if len(history) < 3:
         return z
@@ -174,4 +183,15 @@ def extrapolate(history: list[Vector], ratio_max: float = 0.95) -> Vector:
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(d1 > 0, d2 / d1, 0.0)
     ok = (d2 > 0) & (s > 0) & (s < ratio_max)
-    return np.where(ok, z + d2 * s / (1.0 - s), z)
+    return np.where(ok, z + d2 * np.minimum(np.where(ok, s / (1.0 - s), 0.0), reach), z)
+
+
+def _jump_length(history: list[Vector]) -> float:
+    """The multiple of the last increment that Aitken's step would go from `history` (0 if none)."""
+    if len(history) < 3:
+        return 0.0
+    d1, d2 = history[-2] - history[-3], history[-1] - history[-2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where((d1 > 0) & (d2 > 0), d2 / d1, 0.0)
+    s = np.clip(s, 0.0, RATIO_MAX)
+    return float(np.max(s / (1.0 - s)))

@@ -23,7 +23,7 @@ from nncert_cli.policy.network import make_policy
 from nncert_cli.spec.loader import load_spec, spec_from_dict
 from nncert_cli.spec.targets import label, limited_targets, parse_target
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 INF = np.array([np.inf])
 
 

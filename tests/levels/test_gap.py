@@ -14,7 +14,7 @@ from nncert_cli.loop.plant import make_plant
 from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.setup import prepare
 from nncert_cli.loop.transfer import closed_loop_matrix, spectral_radius
-from tests.test_reference import linear_relu_policy
+from tests.bounds.test_reference import linear_relu_policy
 
 
 def test_bisect_gap_on_the_shipped_case_is_never_below_one():

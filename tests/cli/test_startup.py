@@ -17,7 +17,7 @@ import yaml
 from nncert_cli.errors import SpecError
 from nncert_cli.spec import loader as spec_module
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _imported_after(code: str) -> set[str]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PACKAGES = [Path(__file__).resolve().parents[1] / "nncert_cli", Path(__file__).resolve().parents[1] / "nncert"]
+PACKAGES = [Path(__file__).resolve().parents[2] / "nncert_cli", Path(__file__).resolve().parents[2] / "nncert"]
 CLI_ONLY = ("click", "rich")
 
 

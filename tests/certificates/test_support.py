@@ -15,7 +15,7 @@ from nncert_cli.loop.problem import CERTIFIED, Limits, Problem
 from nncert_cli.loop.setup import prepare
 from nncert_cli.policy.network import make_policy
 from tests.randomcases import random_problem
-from tests.test_properties import simulate_worst
+from tests.soundness.test_properties import simulate_worst
 
 
 @pytest.mark.parametrize("seed", range(8))

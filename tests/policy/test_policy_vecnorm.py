@@ -19,7 +19,7 @@ from nncert_cli.spec.loader import load_spec
 
 sb3 = pytest.importorskip("stable_baselines3")
 gym = pytest.importorskip("gymnasium")
-FIXTURES = Path(__file__).parent / "fixtures" / "sb3"
+FIXTURES = Path(__file__).parents[1] / "fixtures" / "sb3"
 CLIP = 1.5  # small, so that ordinary Pendulum observations reach it
 
 

@@ -25,7 +25,7 @@ from nncert_cli.errors import PolicyError
 from nncert_cli.policy.readers.files import _torch_load
 from nncert_cli.policy.readers.torch_zip import NEEDS_TORCH, Foreign, clean, read_torch_zip
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class HyperParameters(dict):

@@ -24,7 +24,7 @@ from nncert_cli.errors import SpecError
 from nncert_cli.loop import cartpole
 from nncert_cli.loop.dynamics import INTERVAL, parse_dynamics
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 mpmath.mp.dps = 60
 
 

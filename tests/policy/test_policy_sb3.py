@@ -19,7 +19,7 @@ from nncert_cli.policy.network import make_policy
 from nncert_cli.policy.readers.files import read_policy
 from nncert_cli.spec.loader import load_spec
 
-FIXTURES = Path(__file__).parent / "fixtures" / "sb3"
+FIXTURES = Path(__file__).parents[1] / "fixtures" / "sb3"
 RELU, TANH = Activation("relu"), Activation("tanh")
 # name: (SB3 class, hidden activations as recorded, whether a final tanh squashes the output)
 ZIPS = {
@@ -106,7 +106,7 @@ def test_shipped_tanh_cartpole_case():
     # the network the state dict export holds, and the case certifies at the spec's level.
     from nncert_cli.certificates.alg1 import algorithm1
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     spec = load_spec(root / "specs" / "cartpole-tanh.yaml")
     assert spec.policy.activations == (TANH, TANH)
     exported = read_policy(root / "nncert_cli" / "data" / "cartpole_tanh_policy.pt", n_in=4, n_out=1)
@@ -118,7 +118,7 @@ def test_shipped_tanh_cartpole_case():
 
 def test_shipped_tanh_zip_equals_sb3_predict():
     sb3 = pytest.importorskip("stable_baselines3")
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     model = sb3.PPO.load(root / "nncert_cli" / "data" / "cartpole_tanh_ppo.zip", device="cpu")
     read = read_policy(root / "nncert_cli" / "data" / "cartpole_tanh_ppo.zip", n_in=4, n_out=1)
     policy = make_policy(list(read.layers), activation=list(read.activations), clip=read.clip)

@@ -143,7 +143,7 @@ def test_shipped_double_integrator_certificate_holds_against_attacks():
     from nncert_cli.certificates.support import support_certificate
     from nncert_cli.spec.loader import load_spec
 
-    spec = load_spec(Path(__file__).resolve().parents[1] / "specs" / "double-integrator.yaml")
+    spec = load_spec(Path(__file__).resolve().parents[2] / "specs" / "double-integrator.yaml")
     problem = spec.with_limit(2.0).with_w(1.7).problem
     setup = prepare(problem)
     cert = tight_certificate(problem, setup=setup)

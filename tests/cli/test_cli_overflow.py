@@ -21,7 +21,7 @@ from nncert_cli.errors import NumericError
 from nncert_cli.loop.transfer import TailBoundError, loop_response, spectral_radius
 from nncert_cli.spec.loader import load_spec
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def huge_plant_case(tmp_path: Path) -> Path:

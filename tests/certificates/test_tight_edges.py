@@ -30,7 +30,7 @@ def test_no_limit_loop_far_from_zero_is_certified_where_support_is():
     assert tight.x_bar[0] <= support.x_bar[0] * (1 + 1e-9)
 
 
-SPECS = sorted((Path(__file__).resolve().parents[1] / "specs").glob("*.yaml"))
+SPECS = sorted((Path(__file__).resolve().parents[2] / "specs").glob("*.yaml"))
 
 
 @pytest.mark.slow

@@ -67,7 +67,7 @@ def test_a_limit_the_equilibrium_already_breaks_has_no_w_star():
 
     from nncert_cli import api
 
-    spec = Path(__file__).resolve().parents[1] / "specs" / "double-integrator.yaml"
+    spec = Path(__file__).resolve().parents[2] / "specs" / "double-integrator.yaml"
     doc = api.bisect(str(spec), [0.01, 1.0], methods=["alg1"]).to_dict()
     low, high = doc["results"]
     assert low["methods"]["alg1"]["w_star"] is None and low["best_certified"] is None

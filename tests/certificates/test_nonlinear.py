@@ -26,9 +26,9 @@ from nncert_cli.errors import ArgumentError
 from nncert_cli.loop.dynamics import parse_dynamics
 from nncert_cli.loop.simulate import closed_loop, simulate
 from tests.randomcases import random_mlp
-from tests.test_dynamics import MP
+from tests.loop.test_dynamics import MP
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 mpmath.mp.dps = 60
 
 

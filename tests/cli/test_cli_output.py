@@ -14,7 +14,7 @@ import pytest
 
 from nncert_cli.cli.render import fmt_against
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 FAST = {
     "certify": ["--w", "1"],
     "bisect": ["--xlim", "50", "--method", "alg1", "--tol", "0.05"],

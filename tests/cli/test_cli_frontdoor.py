@@ -17,7 +17,7 @@ import yaml
 import nncert
 from nncert_cli.spec.loader import load_spec
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def cli_json(cli, *args) -> dict:

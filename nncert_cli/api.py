@@ -25,7 +25,7 @@ from nncert_cli.attacks.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
 from nncert_cli.attacks.search import T_DEFAULT, AttackSettings
 from nncert_cli.attacks.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
 from nncert_cli.certificates.methods import METHODS
-from nncert_cli.errors import ArgumentError, PolicyError
+from nncert_cli.errors import ArgumentError, NumericError, PolicyError
 from nncert_cli.levels.per_limit import MC_STEPS, LevelProgress, level_sweep
 from nncert_cli.loop.problem import INCONCLUSIVE, Certificate
 from nncert_cli.loop.setup import prepare, unstable_at_equilibrium
@@ -399,7 +399,10 @@ def certify(
     cert = METHODS[method](loaded.problem, setup)
     observed = None
     if cert.status == INCONCLUSIVE and unstable_at_equilibrium(setup):
-        observed = observe(loaded)
+        try:
+            observed = observe(loaded)
+        except NumericError:  # the runs overflowed float64: nothing to show beside the reason
+            observed = None
     return CertifyResult(loaded, cert, observed)
 
 

@@ -65,8 +65,8 @@ def no_stabilising_k(setup: Setup) -> str:
 
 
 def unstable_at_equilibrium(setup: Setup) -> bool:
-    """True when the policy's own linearisation at x* does not stabilise the loop."""
-    return not setup.rho_d < 1.0 and not setup.K_d_given
+    """True when the policy's own (finite) linearisation at x* does not stabilise the loop."""
+    return bool(np.all(np.isfinite(setup.K_d))) and not setup.rho_d < 1.0 and not setup.K_d_given
 
 
 def deviation_bounds(

@@ -268,3 +268,39 @@ def test_bisect_keeps_an_interval_or_combination_limit_as_written():
     lo, hi = alg1["bound_at_w_star"]
     assert 10.0 <= lo < 12.0 < hi
     assert alg1["reason_at_w_fail"].startswith("safe_gap lower bound")
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_loops_combination_sides_are_sound_and_exact(seed):
+    """Random stable 3-state loops (linear policy, offset, attack on the state and the
+    measurement): every method's combination side holds the exact sup of row . x over all attacks
+    (a long sum), support's equals it, and sign attacks on each side stay inside."""
+    rng = np.random.default_rng(seed)
+    n = 3
+    A = rng.normal(size=(n, n))
+    A *= 0.8 / max(abs(np.linalg.eigvals(A)))
+    B = rng.normal(size=(n, 1))
+    K = 0.05 * rng.normal(size=(1, n))
+    while max(abs(np.linalg.eigvals(A + B @ K))) >= 0.95:
+        K *= 0.5
+    plant = make_plant(A, B, B_w=rng.normal(size=(n, 1)), D_w=rng.normal(size=(n, 1)), offset=rng.normal(size=n))
+    row = rng.normal(size=n)
+    limits = Limits(np.full(n, np.inf), np.full(n, np.inf), INF, z=(Combination(row, -50.0, 50.0, "c"),))
+    problem = Problem(plant, affine_policy(K), limits, 0.1)
+    setup = prepare(problem)
+    centre = float(row @ setup.equilibrium.x_star)
+    A_cl, B_cl = A + B @ K, plant.B_w + B @ K @ plant.D_w
+    v, exact = row.copy(), 0.0
+    for _ in range(3000):
+        exact += float(np.abs(v @ B_cl).sum()) * problem.w_inf
+        v = v @ A_cl
+    for method in ("alg1", "support", "tight", "lemma1"):
+        cert = METHODS[method](problem, setup)
+        lo, hi = cert.sides["z"]
+        assert hi[0] - centre >= exact and centre - lo[0] >= exact, method
+    lo, hi = METHODS["support"](problem, setup).sides["z"]
+    assert hi[0] - centre == pytest.approx(exact, rel=1e-6)
+    for side, reach in ((1, hi[0]), (-1, lo[0])):
+        res = attack(problem, ("z", 0, side), "sign", T=300)
+        assert side * (res.max_deviation - reach) <= 0.0
+        assert abs(res.max_deviation - centre) >= 0.9 * exact  # the linear loop's sign attack nearly reaches it

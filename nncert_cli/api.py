@@ -24,11 +24,13 @@ import numpy as np
 from nncert_cli.attacks.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
 from nncert_cli.attacks.search import T_DEFAULT, AttackSettings
 from nncert_cli.attacks.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
-from nncert_cli.certificates.methods import METHODS
-from nncert_cli.errors import ArgumentError, NumericError, PolicyError
+from nncert_cli.certificates.advice import tighter_method
+from nncert_cli.certificates.methods import METHODS, certifier
+from nncert_cli.errors import ArgumentError, PolicyError
+from nncert_cli.levels.binding import advice, first_to_leave
 from nncert_cli.levels.per_limit import MC_STEPS, LevelProgress, level_sweep
 from nncert_cli.loop.problem import INCONCLUSIVE, Certificate
-from nncert_cli.loop.setup import prepare, unstable_at_equilibrium
+from nncert_cli.loop.setup import Setup, prepare, unstable_at_equilibrium
 from nncert_cli.loop.simulate import closed_loop
 from nncert_cli.policy.activations import parse_activation
 from nncert_cli.policy.readers.contents import PolicyFile
@@ -43,7 +45,7 @@ from nncert_cli.report import (
     units,
 )
 from nncert_cli.spec.loader import Spec, default_spec_path, read_spec_yaml, spec_from_dict
-from nncert_cli.spec.targets import Target, resolve_target
+from nncert_cli.spec.targets import Target, label, resolve_target
 
 SpecLike = str | Path | Spec | Mapping | None
 Layers = list[tuple[np.ndarray, np.ndarray]]
@@ -162,8 +164,8 @@ _MODULE_ACTIVATIONS = {"ReLU": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Id
 
 def _module_network(module, nn) -> PolicyFile:
     """nn.Sequential(Linear, activation, ..., Linear), a BatchNorm1d in eval mode allowed directly
-    before or after a Linear (folded into it with its rounding bounded: policy_io._fold_groups)."""
-    from nncert_cli.policy.readers.files import _fold_groups
+    before or after a Linear (folded into it with its rounding bounded: policy/readers/state_dict.fold_groups)."""
+    from nncert_cli.policy.readers.state_dict import fold_groups
 
     children = list(module.children()) if isinstance(module, nn.Sequential) else [module]
     groups: list[list[tuple[str, dict]]] = [[]]
@@ -192,7 +194,7 @@ def _module_network(module, nn) -> PolicyFile:
             )
     if expect_linear:
         raise PolicyError("policy: expected nn.Sequential(Linear, activation, ..., Linear), ending with a Linear layer")
-    layers, coef, bn = _fold_groups(groups, Path("policy"), eps or None)
+    layers, coef, bn = fold_groups(groups, Path("policy"), eps or None)
     return PolicyFile(
         tuple(_checked(layers, "policy")), tuple(activations), kind="torch module", coefficient_error=coef, batchnorm=bn
     )
@@ -259,6 +261,9 @@ class CertifyResult:
     # Where the policy's linearisation at x* is unstable: what a sign attack and a Monte Carlo run
     # on the watched component show instead ((AttackResult, MonteCarloResult)); None otherwise.
     observed: tuple | None = None
+    # Beside the certificate: "use" (a method whose bounds here are far tighter) and "binds"
+    # (the nonlinearity a failed certificate ran into, and the method to try); spec units.
+    advice: dict | None = None
 
     def __repr__(self) -> str:
         cert = self.certificate
@@ -271,6 +276,8 @@ class CertifyResult:
         doc = certificate_dict(self.certificate, self.spec)
         if self.observed is not None:
             doc["observed"] = observed_dict(*self.observed, self.spec)
+        if self.advice:
+            doc["advice"] = self.advice
         return clean({"schema": schema("certify"), "spec": self.spec.name, **doc})
 
     @property
@@ -367,7 +374,13 @@ class SweepResult:
 
 # ---------------------------------------------------------------------------------- commands
 def certify(
-    spec: SpecLike = None, *, w: float | None = None, method: str = "alg1", xlim: float | None = None, policy=None
+    spec: SpecLike = None,
+    *,
+    w: float | None = None,
+    method: str = "alg1",
+    xlim: float | None = None,
+    plant: str = "linear",
+    policy=None,
 ) -> CertifyResult:
     """`nncert certify`: one certificate at one attack level.
 
@@ -382,6 +395,8 @@ def certify(
         tight, lemma1, lemma1-sampled.
     xlim : float, optional
         A symmetric limit on the watched component, spec units.
+    plant : str
+        'linear' (the model x+ = A x + B u) or 'nonlinear' (the spec's `plant.dynamics`).
     policy : nn.Sequential or list of (W, b), optional
         The policy in memory instead of the spec's file.
 
@@ -395,15 +410,55 @@ def certify(
     if method not in METHODS:
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     loaded = load(spec, policy=policy, w=w, xlim=xlim)
+    cert = certifier(loaded, method, plant)(loaded.problem)
     setup = prepare(loaded.problem)
-    cert = METHODS[method](loaded.problem, setup)
     observed = None
     if cert.status == INCONCLUSIVE and unstable_at_equilibrium(setup):
-        try:
-            observed = observe(loaded)
-        except NumericError:  # the runs overflowed float64: nothing to show beside the reason
-            observed = None
-    return CertifyResult(loaded, cert, observed)
+        observed = observe(loaded)
+    # The advice compares and linearises the linear model: only for a certificate of it.
+    notes = certificate_advice(loaded, setup, cert, method) if plant == "linear" else None
+    return CertifyResult(loaded, cert, observed, notes)
+
+
+def certificate_advice(spec: Spec, setup: Setup, cert: Certificate, method: str) -> dict | None:
+    """What certify says beside its answer (CertifyResult.advice).
+
+    Parameters
+    ----------
+    spec : Spec
+        The loaded spec, at the certificate's level.
+    setup : Setup
+        Its equilibrium, shifted policy and K_d.
+    cert : Certificate
+        The answer of `method`.
+    method : str
+        The method's name.
+
+    Returns
+    -------
+    dict or None
+        "use": a method whose bounds at this level are FAR times tighter (certificates.advice);
+        "binds": for a failed sound certificate, the nonlinearity that leaves its linear piece
+        near this level and the method to try (levels.binding); each with its "line". None
+        when there is nothing to say.
+    """
+    out = {}
+    use = tighter_method(spec.problem, setup, cert, METHODS)
+    if use is not None:
+        name = label(("x", use["state"]), spec.state_names)
+        out["use"] = {
+            "method": use["method"],
+            "factor": use["factor"],
+            "bound": float(use["x_bar"][use["state"]] / spec.unit_of("x", use["state"])),
+            "line": f"{use['method']} certifies {name} {use['factor']:.3g}x tighter at this level: "
+            f"use --method {use['method']}",
+        }
+    if cert.sound and not cert.certified:
+        binding = first_to_leave(lambda w: spec.with_w(w).problem, setup)
+        level = cert.w_inf / spec.level_unit
+        if binding is not None and binding["level"] <= 2.0 * level:  # it bends the loop near here
+            out["binds"] = {**binding, "line": advice(binding, [method], list(METHODS))}
+    return out or None
 
 
 OBSERVE_STEPS = 100_000  # Monte Carlo steps of `observe`
@@ -443,6 +498,7 @@ def bisect(
     tol: float = 1e-3,
     tune_k: bool = False,
     mc_steps: int = MC_STEPS,
+    plant: str = "linear",
     policy=None,
     progress: LevelProgress | None = None,
 ) -> BisectResult:
@@ -492,7 +548,9 @@ def bisect(
         limits = [float(v) for v in np.atleast_1d(np.asarray(xlim, dtype=np.float64))]
     names = [m.strip() for m in methods.split(",")] if isinstance(methods, str) else list(methods)
     names = list(dict.fromkeys(n for n in names if n))
-    results = level_sweep(loaded, limits, names, rel_tol=tol, tune=tune_k, mc_steps=mc_steps, progress=progress)
+    results = level_sweep(
+        loaded, limits, names, rel_tol=tol, tune=tune_k, mc_steps=mc_steps, plant=plant, progress=progress
+    )
     return BisectResult(loaded, tol, results)
 
 
@@ -547,7 +605,7 @@ def attack(
         `.violates`, `.violations`, `.worst`, `.peak` (spec units), `.to_dict()`.
     """
     loaded = load(spec, policy=policy, w=w)
-    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
+    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator, dynamics=loaded.dynamics)
     sweep = attack_targets(
         loaded.problem,
         _targets(loaded, target),
@@ -605,7 +663,7 @@ def montecarlo(
     SweepResult
     """
     loaded = load(spec, policy=policy, w=w)
-    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator)
+    loop = closed_loop(loaded.problem, plant=plant, simulator=loaded.simulator, dynamics=loaded.dynamics)
     sweep = montecarlo_targets(
         loaded.problem,
         _targets(loaded, target),

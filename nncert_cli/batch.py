@@ -49,18 +49,20 @@ import math
 import multiprocessing
 import os
 import sys
+import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from pathlib import Path
 
-from nncert_cli.errors import ArgumentError, NNCertError, SpecError
+from nncert_cli.errors import ArgumentError, FaultError, NNCertError, SpecError
 
 POLICY_SUFFIXES = (".pt", ".zip", ".safetensors", ".npz", ".onnx")
 SPEC_SUFFIXES = (".yaml", ".yml")
 COMMANDS = ("certify", "attack")
-ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target"}
+ENTRY_KEYS = {"spec", "policy", "command", "method", "w", "T", "target", "plant"}
 CHUNK_MAX = 16  # entries per task at most: answers stream back at least this often per worker
 # What an entry imports, by command (loaded once per worker, before its first entry).
 MODULES = {
@@ -86,8 +88,8 @@ Entry = dict  # {"spec": str, "policy": str | None, "command": str, "method": st
 def key(entry: Entry) -> str:
     """The identity of an entry in a results file: what it runs on and what it runs."""
     parts = [entry["command"], entry["spec"], entry.get("policy") or "", entry.get("method") or ""]
-    for opt in ("w", "T", "target"):
-        if entry.get(opt) is not None:
+    for opt in ("w", "T", "target", "plant"):
+        if entry.get(opt) is not None and not (opt == "plant" and entry[opt] == "linear"):
             parts.append(f"{opt}={entry[opt]}")
     return "|".join(str(p) for p in parts)
 
@@ -202,7 +204,7 @@ def run_entry(entry: Entry) -> dict:
     """Run one entry and answer a plain dict (JSON-ready): the entry, its key, the result, or
     status 'error' with a one-line reason when its input is bad. Runs in a worker process."""
     t0 = time.perf_counter()
-    out = {"key": key(entry), **{k: entry.get(k) for k in ("command", "spec", "policy", "method", "w")}}
+    out = {"key": key(entry), **{k: entry.get(k) for k in ("command", "spec", "policy", "method", "w", "plant")}}
     try:
         spec = _load(entry)
         if entry["command"] == "certify":
@@ -264,8 +266,17 @@ def _certify(spec, entry: Entry) -> dict:
     from nncert_cli.report import certificate_dict, clean
 
     method = entry.get("method") or "alg1"
-    result = api.certify(spec, method=method)
+    result = api.certify(spec, method=method, plant=_plant(entry))
     return clean({"name": spec.name, "method": method, **certificate_dict(result.certificate, spec)})
+
+
+def _plant(entry: Entry) -> str:
+    from nncert_cli.certificates.methods import PLANTS
+
+    plant = entry.get("plant") or "linear"
+    if plant not in PLANTS:
+        raise SpecError(f"plant: expected one of {', '.join(PLANTS)}, got {plant!r:.40}")
+    return plant
 
 
 def _attack(spec, entry: Entry) -> dict:
@@ -276,7 +287,9 @@ def _attack(spec, entry: Entry) -> dict:
     from nncert_cli.report import clean
 
     method = entry.get("method") or "sign"
-    result = api.attack(spec, method=method, target=entry.get("target"), horizon=int(entry.get("T") or T_DEFAULT))
+    result = api.attack(
+        spec, method=method, target=entry.get("target"), horizon=int(entry.get("T") or T_DEFAULT), plant=_plant(entry)
+    )
     signal, index = result.sweep.targets[result.sweep.worst]
     unit = spec.unit_of(signal, index)
     return clean(
@@ -432,6 +445,20 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
         stream.flush()
     parts = chunks(todo, workers)
     ctx = multiprocessing.get_context(method)
+    with _pool_threads_quiet():
+        _run_pool(parts, todo, workers, ctx, method, initializer, initargs, record)
+
+
+def _run_pool(
+    parts: list[list[Entry]],
+    todo: list[Entry],
+    workers: int,
+    ctx: multiprocessing.context.BaseContext,
+    method: str,
+    initializer: Callable[..., None],
+    initargs: tuple,
+    record: Callable[[dict], None],
+) -> None:
     pool = ProcessPoolExecutor(
         max_workers=min(workers, len(parts)), mp_context=ctx, initializer=initializer, initargs=initargs
     )
@@ -453,8 +480,10 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
                 record(answer)
             done += len(answers)
     except BrokenProcessPool:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise NNCertError(
+        # Wait for the pool's threads to end: what they print while the pool falls apart stays
+        # inside _pool_threads_quiet, and the one line below is the last word.
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise FaultError(
             f"batch: a worker process ended abruptly (killed, e.g. out of memory, or a crash outside Python) "
             f"with entry {done + 1} of {len(todo)} ({Path(todo[done].get('policy') or todo[done]['spec']).name}) "
             "or one after it still running; the answers before it are recorded (with a results file, a rerun resumes)"
@@ -463,6 +492,42 @@ def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], 
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown()
+
+
+class _QuietThreads:
+    """sys.stderr, less what the process pool's own threads write: when a worker is killed,
+    the pool closes its pipes under the thread still feeding them, which then prints an
+    OSError's traceback (a race inside concurrent.futures, harmless: the pool is broken and
+    reported as such). Every other thread writes through."""
+
+    NAMES = ("QueueFeederThread", "ExecutorManagerThread")
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+
+    def write(self, text: str) -> int:
+        if threading.current_thread().name in self.NAMES:
+            return len(text)
+        return self.stream.write(text)
+
+    def __getattr__(self, name: str):
+        return getattr(self.stream, name)
+
+
+@contextmanager
+def _pool_threads_quiet() -> Iterator[None]:
+    """Silence the pool's threads on sys.stderr (and their uncaught exceptions) while it runs."""
+    stderr, hook = sys.stderr, threading.excepthook
+
+    def excepthook(args) -> None:
+        if args.thread is None or args.thread.name not in _QuietThreads.NAMES:
+            hook(args)
+
+    sys.stderr, threading.excepthook = _QuietThreads(stderr), excepthook
+    try:
+        yield
+    finally:
+        sys.stderr, threading.excepthook = stderr, hook
 
 
 def json_line(answer: dict) -> str:

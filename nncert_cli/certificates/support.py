@@ -17,7 +17,7 @@ import numpy as np
 from nncert_cli.bounds.crown import SupportSet, crown_over
 from nncert_cli.certificates.alg1 import limit_sides
 from nncert_cli.loop.initial import FreeResponse, free_response
-from nncert_cli.loop.problem import INCONCLUSIVE, Certificate, Problem, answers
+from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.loop.transfer import (
     ADD_UP,
@@ -31,6 +31,11 @@ from nncert_cli.loop.transfer import (
     spectral_radius,
 )
 from nncert_cli.types import Matrix, Vector
+
+DESCENT_MAX = 8  # steps down from a proof found after an extrapolated jump
+# Aitken's step up to this contraction: a CROWN pass is cheap, so an overshoot (caught by the
+# limits or stepped down from) costs little, and near the edge the contraction is close to 1.
+RATIO_MAX = 0.999
 
 
 def measurement_support(resp: LoopResponse, bounds: Vector, free: FreeResponse | None = None):
@@ -88,10 +93,10 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
 
     w_bar = problem.w_bar
     r_abs = eq.r_bound
-    u0_bar = np.zeros(plant.m)
-    a_ref = np.zeros(plant.na)
-    last = {}
-    for k in range(1, problem.max_iter + 1):
+
+    def check(u0_bar: Vector, a_ref: Vector):
+        """The candidate's verdict: (done, bounds, u0_new, a_bar); u0_new bounds the residual
+        over Y(u0_bar), a_bar the uncertainty input."""
         d_bar = plant.Gamma @ (eq.a_bound + a_ref)
         h = measurement_support(resp, np.concatenate([w_bar, u0_bar, d_bar, r_abs]), free)
         lb = crown_over(setup.pi_tilde, SupportSet(h, plant.p))
@@ -104,9 +109,9 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         y_bar = outward(eq.y_bound + e_bar)
         u_lower, u_upper = eq.u_star + lb.lower[0], eq.u_star + lb.upper[0]
         u_bar = outward(np.maximum(np.abs(u_lower), np.abs(u_upper)))
-        bounds = np.concatenate([w_bar, u0_bar, d_bar, r_abs])
-        h_x = None if not problem.limits.z else state_support(resp, bounds, free)
-        last = dict(
+        inputs = np.concatenate([w_bar, u0_bar, d_bar, r_abs])
+        h_x = None if not problem.limits.z else state_support(resp, inputs, free)
+        bounds = dict(
             x_bar=x_bar,
             y_bar=y_bar,
             u_bar=u_bar,
@@ -118,13 +123,75 @@ def support_certificate(problem: Problem, *, K: Matrix | None = None, setup: Set
         )
         done = verdict(
             problem,
-            last,
+            bounds,
             (u0_new, xi_bar, e_bar, a_bar),
             np.all(u0_new <= u0_bar) and np.all(a_bar <= a_ref),
             "invariant support set found",
         )
-        if done is not None:
+        return done, bounds, u0_new, a_bar
+
+    # The iteration u0_bar <- (1 + eps) u0_new creeps where it converges slowly (near the edge,
+    # the contraction is close to 1): Aitken's step jumps ahead (any candidate that proves
+    # invariant is a proof). A jump into a limit goes back to where it jumped from, and later
+    # jumps go at most a quarter as far; a limit met later, after earlier jumps, goes back to
+    # before the first and on without jumps: a "not certified" is always the plain iteration's.
+    # A proof after a jump steps down while the smaller candidates still prove (it may overshoot).
+    m = plant.m
+    u0_bar, a_ref = np.zeros(m), np.zeros(plant.na)
+    # anchor: the history's length when the last jump was taken (None: none since the last
+    # return); first: when the first was taken (None: none, or jumps are off).
+    history, anchor, first, reach, last = [], None, None, np.inf, {}
+    for k in range(1, problem.max_iter + 1):
+        done, last, u0_new, a_bar = check(u0_bar, a_ref)
+        if done is not None and done[0] == NOT_CERTIFIED and (anchor is not None or first is not None):
+            if anchor is not None:
+                del history[anchor:]
+                reach = _jump_length(history) / 4.0
+            else:
+                del history[first:]
+                reach, first = 0.0, None
+            z, anchor = history[-1], None
+        elif done is not None and done[0] == CERTIFIED and (anchor is not None or first is not None):
+            for _ in range(DESCENT_MAX):
+                lower = check((1.0 + problem.eps) * u0_new, (1.0 + problem.eps) * a_bar)
+                if lower[0] is None or lower[0][0] != CERTIFIED:
+                    break
+                done, last, u0_new, a_bar = lower
             return result(*done, k, **last)
-        u0_bar = (1.0 + problem.eps) * u0_new
-        a_ref = (1.0 + problem.eps) * a_bar
+        elif done is not None:
+            return result(*done, k, **last)
+        else:
+            history.append(np.concatenate([u0_new, a_bar]))
+            z = extrapolate(history, RATIO_MAX, reach)
+            if np.any(z > history[-1]):
+                anchor = len(history)
+                first = anchor if first is None else first
+        u0_bar = (1.0 + problem.eps) * z[:m]
+        a_ref = (1.0 + problem.eps) * z[m:]
     return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)
+
+
+def extrapolate(history: list[Vector], ratio_max: float = 0.95, reach: float = np.inf) -> Vector:
+    """Aitken's step on a slowly converging increasing sequence: the predicted limit when the
+    last increments shrink geometrically (ratio s < ratio_max), else the last value; the step
+    goes at most `reach` times the last increment. Only a guess for the next candidate; the
+    candidate is then checked."""
+    z = history[-1]
+    if len(history) < 3:
+        return z
+    d1, d2 = history[-2] - history[-3], history[-1] - history[-2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(d1 > 0, d2 / d1, 0.0)
+    ok = (d2 > 0) & (s > 0) & (s < ratio_max)
+    return np.where(ok, z + d2 * np.minimum(np.where(ok, s / (1.0 - s), 0.0), reach), z)
+
+
+def _jump_length(history: list[Vector]) -> float:
+    """The multiple of the last increment that Aitken's step would go from `history` (0 if none)."""
+    if len(history) < 3:
+        return 0.0
+    d1, d2 = history[-2] - history[-3], history[-1] - history[-2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where((d1 > 0) & (d2 > 0), d2 / d1, 0.0)
+    s = np.clip(s, 0.0, RATIO_MAX)
+    return float(np.max(s / (1.0 - s)))

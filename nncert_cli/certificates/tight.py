@@ -15,17 +15,24 @@ Any u0_bar with that property is a proof, however it was found: here the candida
 cheap estimate (|u0| at points of Y), inflated by a small slack, and branch and bound checks it.
 The choice of K never affects soundness (any K with rho(A + B K C) < 1 gives valid transfer
 matrices); it only decides how much is proved.
+
+tight is never worse than support on the same loop: support's certificate (K_d, one CROWN pass
+over Y) is computed beside it, at a small fraction of tight's cost, and the answer is the better
+of the two. Two proofs of the same loop both hold, so where both certify the bounds are their
+elementwise minimum; where only support certifies, its certificate is the answer.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
 from nncert_cli.certificates.alg1 import limit_sides
 from nncert_cli.certificates.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
-from nncert_cli.certificates.support import state_support
+from nncert_cli.certificates.support import extrapolate, state_support, support_certificate
 from nncert_cli.loop.initial import free_response
-from nncert_cli.loop.problem import INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
+from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
 from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
@@ -33,6 +40,7 @@ from nncert_cli.types import Matrix, Vector
 SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the current value; doubles when the tile budget runs out
 SLACK_MAX = 0.05
 WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconclusive`
+DESCENT_MAX = 4  # steps down from an invariant candidate to the residual proved over its set
 FIT_ROUNDS = 4
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
 
@@ -55,6 +63,9 @@ class _Loop:
         self.w_bar = problem.w_bar  # per channel: the attack level and any fixed noise bound
         self.r_abs = eq.r_bound
         self.a_star = eq.a_bound
+        # The deviations the attack, noise and start drive with no residual: the scale that says
+        # "without bound" where nothing is limited (absolute sizes mean nothing there).
+        self.xi_ref = float(self.bounds(np.zeros(plant.m), np.zeros(plant.na))[0].sum())
 
     def d_bar(self, a_ref: Vector) -> Vector:
         return self.problem.plant.Gamma @ (self.a_star + a_ref)
@@ -93,8 +104,9 @@ class _Loop:
 
     def ratio(self, xi_bar: Vector, Y: ReachableSet, u0_bar: Vector) -> float:
         """How close the bounds come to the limits (max of bound / limit; > 1 is a violation),
-        with |u| <= |u*| + h_Y(K) + u0_bar; a small multiple of the state bounds' sum when
-        nothing is limited."""
+        with |u| <= |u*| + h_Y(K) + u0_bar. Where nothing is limited: 1e-6 x the growth of the
+        state deviations over those the inputs drive with no residual (so > 10 means 1e7 x that,
+        whatever the loop's scale or its equilibrium)."""
         eq, lim = self.setup.equilibrium, self.problem.limits
         x_bar = np.abs(eq.x_star) + xi_bar
         y_bar = eq.y_bound + Y.box
@@ -102,7 +114,16 @@ class _Loop:
         pairs = ((x_bar, lim.x), (y_bar, lim.y), (u_bar, lim.u))
         parts = [bound[np.isfinite(cap)] / cap[np.isfinite(cap)] for bound, cap in pairs]
         parts = np.concatenate(parts)
-        return float(parts.max()) if parts.size else float(xi_bar.sum()) * 1e-6
+        if parts.size:
+            return float(parts.max())
+        grown = float(xi_bar.sum())
+        return 0.0 if grown == 0.0 else grown / max(self.xi_ref, np.finfo(float).tiny) * 1e-6
+
+
+def limited(problem: Problem) -> bool:
+    """Some component of x, y or u has a finite limit (what _Loop.ratio measures against)."""
+    lim = problem.limits
+    return bool(any(np.any(np.isfinite(v)) for v in (lim.x, lim.y, lim.u)))
 
 
 def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[dict]]:
@@ -131,6 +152,11 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[d
         if np.abs(K_new - K).max() <= 1e-4 * (np.abs(K).max() + 1e-12):
             break
         K = K_new
+    if best_score > 1.0 and limited(problem):
+        # No candidate's estimate (a lower bound of what a proof needs) stays inside the limits:
+        # none can certify. A K fitted over a set that ran past the limits (the network saturated
+        # over most of it) says nothing about the loop: keep the Jacobian, whose failure says why.
+        return K0, history
     return best, history
 
 
@@ -143,11 +169,37 @@ def tight_certificate(
     fit: bool = True,
     max_tiles: int = MAX_TILES,
     total_tiles: int = TOTAL_TILES,
+    with_support: bool = True,
 ) -> Certificate:
     """Certify with the branch-and-bound residual bound; K given, or fitted from K_d (fit=True),
-    or K_d itself (fit=False)."""
-    plant = problem.plant
+    or K_d itself (fit=False). With with_support, the better of this and support's certificate
+    (with the given K, else K_d): never worse than support."""
     setup = setup or prepare(problem)
+    own = _tight(problem, K=K, setup=setup, fit=fit, max_tiles=max_tiles, total_tiles=total_tiles)
+    if not with_support:
+        return own
+    return better_of(own, support_certificate(problem, K=K, setup=setup))
+
+
+def better_of(own: Certificate, support: Certificate) -> Certificate:
+    """tight's answer, or support's where only support certifies; where both do, tight's with
+    each bound the smaller of the two (both sets are invariant, so both bounds hold)."""
+    if not support.certified:
+        return own
+    if not own.certified:
+        note = f"support's set with its K; tight's own iteration: {own.status}, {own.reason}"
+        return replace(
+            support, method="tight", reason=f"{support.reason} ({note})", extras={**own.extras, "from": "support"}
+        )
+    tighter = {f: np.minimum(getattr(own, f), getattr(support, f)) for f in ("x_bar", "y_bar", "u_bar")}
+    return replace(own, **tighter)
+
+
+@np.errstate(over="ignore", invalid="ignore")  # overflow is caught below as "bound not finite"
+def _tight(
+    problem: Problem, *, K: Matrix | None, setup: Setup, fit: bool, max_tiles: int, total_tiles: int
+) -> Certificate:
+    plant = problem.plant
     eq = setup.equilibrium
     if K is None:
         K = setup.K_d
@@ -167,40 +219,19 @@ def tight_certificate(
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
     u, a, settled = loop.estimate()
     if not settled:
-        # The estimate is a lower bound of what the proof needs at every u0_bar, so a proof
-        # below the limits would have stopped it there (up to sampling): report where it went.
-        xi_bar, e_bar, a_bar = loop.bounds(u, a)
-        Y = loop.at(u, a)
-        reach = Y.row_support + u
-        last = dict(
-            x_bar=outward(np.abs(eq.x_star) + xi_bar),
-            y_bar=outward(eq.y_bound + e_bar),
-            u_bar=outward(np.abs(eq.u_star) + reach),
-            u0_bar=u,
-            e_bar=e_bar,
-            a_bar=a,
-            horizon=loop.resp.T,
-            sides=loop.sides(xi_bar, e_bar, eq.u_star - reach, eq.u_star + reach, Y),
-        )
-        done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
-        if done is not None:
-            return result(*done, 0, **last)
-        return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
+        return _runaway(problem, loop, u, a, result)
     slack, history, jumps, jumped, widened = SLACK, [], True, False, 0
     last = {}
-    for k in range(1, problem.max_iter + 1):
-        budget = min(max_tiles, total_tiles - tiles)
-        if budget < 1:
-            return result(INCONCLUSIVE, f"tile budget ({total_tiles} tiles in all) ran out", k, **last)
-        # The candidate: slightly above the current value, so that a fixed point can be proved.
-        u_c = outward((1.0 + slack) * u + 1e-12)
-        a_c = (1.0 + slack) * a
+
+    def check(u_c: Vector, a_c: Vector, budget: int):
+        """The candidate's verdict: (done, bounds, the residual bound over its set, a_bar)."""
+        nonlocal tiles
         Y = loop.at(u_c, a_c)
         xi_bar, e_bar, a_bar = loop.bounds(u_c, a_c)
         rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=slack / 4.0, max_tiles=budget)
         tiles += rb.tiles
         u_lo, u_hi = _control_range(K, Y, rb)
-        last = dict(
+        bounds = dict(
             x_bar=outward(np.abs(eq.x_star) + xi_bar),
             y_bar=outward(eq.y_bound + e_bar),
             u_bar=outward(np.maximum(np.abs(eq.u_star + u_lo), np.abs(eq.u_star + u_hi))),
@@ -211,13 +242,40 @@ def tight_certificate(
             sides=loop.sides(xi_bar, e_bar, eq.u_star + u_lo, eq.u_star + u_hi, Y),
         )
         invariant = rb.proves(u_c) and np.all(a_bar <= a_c)
-        done = verdict(problem, last, (rb.upper, xi_bar, e_bar, a_bar), invariant, "invariant support set found")
+        done = verdict(problem, bounds, (rb.upper, xi_bar, e_bar, a_bar), invariant, "invariant support set found")
+        return done, bounds, rb, a_bar
+
+    for k in range(1, problem.max_iter + 1):
+        budget = min(max_tiles, total_tiles - tiles)
+        if budget < 1:
+            return result(INCONCLUSIVE, f"tile budget ({total_tiles} tiles in all) ran out", k, **last)
+        # The candidate: slightly above the current value, so that a fixed point can be proved.
+        u_c = outward((1.0 + slack) * u + 1e-12)
+        a_c = (1.0 + slack) * a
+        done, last, rb, a_bar = check(u_c, a_c, budget)
         if done is not None and done[0] == NOT_CERTIFIED and jumped:
             # An extrapolated candidate overshot into a limit: back to the plain iteration.
             jumps, jumped = False, False
             z = history[-1]
             u, a = z[: plant.m], z[plant.m :]
             continue
+        if done is not None and done[0] == CERTIFIED:
+            # An invariant candidate may lie far above the least one (an extrapolated jump near
+            # the edge, where the iteration converges slowly): the residual proved over its set
+            # is then a smaller candidate, whose set lies inside this one. Descend while it proves.
+            for _ in range(DESCENT_MAX):
+                u_d = outward((1.0 + slack) * rb.upper + 1e-12)
+                a_d = (1.0 + slack) * a_bar
+                budget = min(max_tiles, total_tiles - tiles)
+                if budget < 1 or not (np.all(u_d <= u_c) and np.all(a_d <= a_c)):
+                    break
+                if np.all(u_d >= u_c / (1.0 + 2.0 * slack)) and np.all(a_d >= a_c / (1.0 + 2.0 * slack)):
+                    break  # nothing worth a step
+                lower = check(u_d, a_d, budget)
+                if lower[0] is None or lower[0][0] != CERTIFIED:
+                    break
+                done, last, rb, a_bar = lower
+                u_c, a_c = u_d, a_d
         if done is not None:
             return result(*done, k, **last)
         if rb.exhausted and np.all(rb.lower <= u_c):
@@ -236,7 +294,7 @@ def tight_certificate(
             slack = min(2.0 * slack, SLACK_MAX)
             continue
         history.append(np.concatenate([rb.upper, a_bar]))
-        z = _extrapolate(history) if jumps else history[-1]
+        z = extrapolate(history) if jumps else history[-1]
         jumped = bool(np.any(z > history[-1]))
         u, a = np.maximum(u, z[: plant.m]), np.maximum(a, z[plant.m :])
     return result(
@@ -248,25 +306,44 @@ def tight_certificate(
     )
 
 
+def _runaway(problem: Problem, loop: _Loop, u: Vector, a: Vector, result) -> Certificate:
+    """The answer when the estimate ran far past the limits: it is a lower bound of what the
+    proof needs at every u0_bar, so a proof below the limits would have stopped it there (up to
+    sampling). Its last iterate bounds nothing; the reason says where it went."""
+    eq = loop.setup.equilibrium
+    xi_bar, e_bar, a_bar = loop.bounds(u, a)
+    Y = loop.at(u, a)
+    reach = Y.row_support + u
+    last = dict(
+        x_bar=outward(np.abs(eq.x_star) + xi_bar),
+        y_bar=outward(eq.y_bound + e_bar),
+        u_bar=outward(np.abs(eq.u_star) + reach),
+        u0_bar=u,
+        e_bar=e_bar,
+        a_bar=a,
+        horizon=loop.resp.T,
+        sides=loop.sides(xi_bar, e_bar, eq.u_star - reach, eq.u_star + reach, Y),
+    )
+    done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
+    if done is not None and done[0] == NOT_CERTIFIED:
+        past = done[1].replace("bound exceeds its limit", "reaches past its limit")
+        return result(
+            NOT_CERTIFIED,
+            f"no invariant set inside the limits: the residual grows with the set ({past} at the "
+            "estimate, a lower bound of what a proof needs)",
+            0,
+            **last,
+        )
+    if done is not None:
+        return result(*done, 0, **last)
+    return result(NOT_CERTIFIED, "no invariant set: the residual grows with the set without bound", 0, **last)
+
+
 def _control_range(K: Matrix, Y: ReachableSet, rb) -> tuple[Vector, Vector]:
     """pi~(e) on Y: within the tiles' range, and within K e +- u0_bar, |K_j e| <= h_Y(K_j)
     (Y is symmetric about 0); the second is the tight one when the residual is small."""
     reach = outward(Y.row_support + rb.upper)
     return np.maximum(rb.u_lower, -reach), np.minimum(rb.u_upper, reach)
-
-
-def _extrapolate(history: list[Vector]) -> Vector:
-    """Aitken's step on a slowly converging increasing sequence: the predicted limit when the
-    last increments shrink geometrically (ratio < 0.95), else the last value. Only a guess for
-    the next candidate; the candidate is then checked."""
-    z = history[-1]
-    if len(history) < 3:
-        return z
-    d1, d2 = history[-2] - history[-3], history[-1] - history[-2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(d1 > 0, d2 / d1, 0.0)
-    ok = (d2 > 0) & (s > 0) & (s < 0.95)
-    return np.where(ok, z + d2 * s / (1.0 - s), z)
 
 
 def _excess(value: Vector, assumed: Vector) -> str:

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from nncert_cli.certificates.methods import METHODS
+from nncert_cli.certificates.methods import METHODS, certifier
 from nncert_cli.errors import ArgumentError
+from nncert_cli.levels.binding import GAP_ADVICE, advice, first_to_leave
 from nncert_cli.levels.bisection import gap_summary, largest_certified
 from nncert_cli.levels.breaking import smallest_breaking_level
 from nncert_cli.levels.ksearch import tune_k
@@ -38,12 +39,15 @@ def level_sweep(
     rel_tol: float = 1e-3,
     tune: bool = False,
     mc_steps: int = MC_STEPS,
+    plant: str = "linear",
     progress: LevelProgress | None = None,
 ) -> list[dict]:
     """One entry per limit (spec units): {"x_lim", "methods": {name: entry}, + the gap summary}.
 
     A limit None stands for the spec's own limits as written (an interval or a combination
-    limit on the watched component, which a single number cannot give)."""
+    limit on the watched component, which a single number cannot give).
+
+    plant 'nonlinear': certifiers and attacks on the spec's `plant.dynamics`."""
     unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown or not methods:
         raise ArgumentError(
@@ -56,26 +60,33 @@ def level_sweep(
             continue
         if not (x_lim > 0 and x_lim != float("inf")):
             raise ArgumentError("x_lim", f"limits must be positive finite numbers, got {x_lim!r}")
+    if plant == "nonlinear" and tune:
+        raise ArgumentError("tune_k", "the K search runs on the linear plant only")
     setup = prepare(spec.problem)
+    certifiers = {name: certifier(spec, name, plant) for name in methods if name in METHODS}
     report = progress or (lambda name, x_lim, w: None)
-    results = []
+    results, binding = [], None
     for x_lim in limits:
         limited = spec if x_lim is None else spec.with_limit(x_lim)
         entry = {"x_lim": x_lim, "methods": {}}
         for name in methods:
             if name in BREAKING_METHODS:
-                entry["methods"][name] = _breaking_entry(name, limited, x_lim, rel_tol, mc_steps, report)
+                entry["methods"][name] = _breaking_entry(name, limited, x_lim, rel_tol, mc_steps, report, plant)
             elif tune and METHODS[name].takes_k:
                 entry["methods"][name] = _tuned_entry(name, limited, setup, rel_tol, report, x_lim)
             else:
-                fn = METHODS[name]
+                fn = certifiers[name]
 
                 def certify_at(w: float, fn=fn, name=name, x_lim=x_lim, limited=limited) -> Certificate:
                     report(name, x_lim, w)
-                    return fn(limited.with_w(w).problem, setup)
+                    return fn(limited.with_w(w).problem)
 
                 entry["methods"][name] = method_entry(largest_certified(certify_at, rel_tol=rel_tol), limited)
         entry.update(gap_summary(entry["methods"]))
+        if (entry.get("gap_ratio") or 0.0) > GAP_ADVICE:
+            if binding is None:
+                binding = first_to_leave(lambda w: spec.with_w(w).problem, setup) or {}
+            entry["binds"] = {**binding, "advice": advice(binding or None, list(methods), list(METHODS))}
         results.append(entry)
     return results
 
@@ -102,13 +113,21 @@ def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelP
     return entry
 
 
-def _breaking_entry(name: str, spec: Spec, x_lim: float, tol: float, mc_steps: int, report: LevelProgress) -> dict:
+def _breaking_entry(
+    name: str, spec: Spec, x_lim: float, tol: float, mc_steps: int, report: LevelProgress, plant: str = "linear"
+) -> dict:
     """The smallest level found to break the limit on the watched component."""
     method = BREAKING_METHODS[name]
     # Monte Carlo maxima are noisy in w: a percent is as fine as its bisection can honestly go.
     rel_tol = max(tol, 1e-2) if method == "montecarlo" else tol
     found = smallest_breaking_level(
-        spec, x_lim, method=method, rel_tol=rel_tol, mc_steps=mc_steps, progress=lambda w: report(name, x_lim, w)
+        spec,
+        x_lim,
+        method=method,
+        plant=plant,
+        rel_tol=rel_tol,
+        mc_steps=mc_steps,
+        progress=lambda w: report(name, x_lim, w),
     )
     return {"w_break": found.w_break, "w_hold": found.w_hold, "evaluations": found.evaluations, "attack": method}
 

@@ -43,6 +43,13 @@ def _inflate(a: Interval) -> Interval:
     return Interval(a.lo - pad, a.hi + pad)
 
 
+def _stack(rows: list[list[Interval]]) -> Interval:
+    """A matrix of scalar Intervals as one Interval of arrays."""
+    return Interval(
+        np.array([[float(v.lo) for v in row] for row in rows]), np.array([[float(v.hi) for v in row] for row in rows])
+    )
+
+
 def _inside(a: Interval, b: Interval) -> bool:
     return bool(np.all(b.lo <= a.lo) and np.all(a.hi <= b.hi))
 
@@ -77,27 +84,26 @@ def flow_enclosure(
     def f(states: list[Interval]) -> list[Interval]:
         return [e.eval(states + U, INTERVAL) for e in dynamics.exprs]
 
-    W = [[point(1.0 if i == k else 0.0) for k in range(n + m)] for i in range(n)] if jacobian else None
+    # W as one Interval of (n, n + m) arrays: the matrix products run as array operations.
+    W = point(np.eye(n, n + m)) if jacobian else None
     for _ in range(substeps):
         E = _a_priori(X, f, tau, "state")
         if jacobian:
-            J = [[d.eval(E + U, INTERVAL) for d in row] for row in jac]
+            J = _stack([[d.eval(E + U, INTERVAL) for d in row] for row in jac])  # (n, n + m)
+            G = Interval(
+                np.concatenate([np.zeros((n, n)), J.lo[:, n:]], 1), np.concatenate([np.zeros((n, n)), J.hi[:, n:]], 1)
+            )
+            Jx = J[:, :n]
 
-            def w_rhs(flat: list[Interval], J=J) -> list[Interval]:
-                Wm = [flat[i * (n + m) : (i + 1) * (n + m)] for i in range(n)]
-                out = []
-                for i in range(n):
-                    for k in range(n + m):
-                        acc = J[i][k] if k >= n else point(0.0)
-                        for j in range(n):
-                            acc = acc + J[i][j] * Wm[j][k]
-                        out.append(acc)
-                return out
+            def w_rhs(Wc: list[Interval], Jx=Jx, G=G) -> list[Interval]:
+                acc = G
+                for j in range(n):  # (J_x W)_ik = sum_j J_ij W_jk, each term rounded outward
+                    acc = acc + Jx[:, j : j + 1] * Wc[0][j : j + 1, :]
+                return [acc]
 
-            flat = [w for row in W for w in row]
-            W_tilde = _a_priori(flat, w_rhs, tau, "Jacobian")
-            step = w_rhs(W_tilde)
-            flat = [w + point(h) * s for w, s in zip(flat, step)]
-            W = [flat[i * (n + m) : (i + 1) * (n + m)] for i in range(n)]
+            W_tilde = _a_priori([W], w_rhs, tau, "Jacobian")
+            W = W + point(h) * w_rhs(W_tilde)[0]
         X = [x + point(h) * fx for x, fx in zip(X, f(E))]
+    if W is not None:
+        W = [[W[i, k] for k in range(n + m)] for i in range(n)]
     return X, W

@@ -67,7 +67,7 @@ class Interval:
     def __post_init__(self):
         lo = np.asarray(self.lo, dtype=np.float64)
         hi = np.asarray(self.hi, dtype=np.float64)
-        if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        if np.isnan(lo).any() or np.isnan(hi).any():  # min/max propagate NaN: this one check catches them
             raise IntervalOverflow("an interval bound is NaN (an infinite value met zero)")
         object.__setattr__(self, "lo", lo)
         object.__setattr__(self, "hi", hi)
@@ -112,8 +112,7 @@ class Interval:
         o = Interval.of(other)
         with np.errstate(invalid="ignore", over="ignore"):
             products = [self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi]
-        if any(np.any(np.isnan(p)) for p in products):
-            raise IntervalOverflow("an unbounded interval times an interval containing 0")
+        # inf * 0 is NaN, which min/max carry into the result: Interval() raises IntervalOverflow.
         return Interval(_down(np.minimum.reduce(products)), _up(np.maximum.reduce(products)))
 
     __rmul__ = __mul__
@@ -124,8 +123,6 @@ class Interval:
             raise IntervalDomainError("division by an interval containing 0")
         with np.errstate(invalid="ignore", over="ignore"):
             quotients = [self.lo / o.lo, self.lo / o.hi, self.hi / o.lo, self.hi / o.hi]
-        if any(np.any(np.isnan(q)) for q in quotients):
-            raise IntervalOverflow("an unbounded interval divided by an unbounded one")
         return Interval(_down(np.minimum.reduce(quotients)), _up(np.maximum.reduce(quotients)))
 
     def __rtruediv__(self, other) -> Interval:

@@ -4,6 +4,7 @@ The front door of the library (the package `nncert_cli` holds the modules):
 
     import nncert
     cert = nncert.certify("specs/cartpole.yaml", w=1.0)             # spec units throughout
+    nl = nncert.certify("specs/pendulum.yaml", plant="nonlinear")    # the true plant (plant.dynamics)
     levels = nncert.bisect("specs/cartpole.yaml", "10:100:10", methods=["alg1", "support"])
     hit = nncert.attack("specs/cartpole.yaml", w=8.0, method="best")  # every limited component
     runs = nncert.montecarlo("specs/cartpole.yaml", w=5.0, steps=100_000)

@@ -19,7 +19,7 @@ from nncert_cli.errors import ArgumentError
 from nncert_cli.loop.problem import Certificate
 from nncert_cli.loop.simulate import closed_loop, simulate
 from nncert_cli.spec.loader import Spec
-from nncert_cli.spec.targets import label, parse_target, signal_sizes
+from nncert_cli.spec.targets import parse_target, signal_sizes
 
 __all__ = ["ATTACK_HORIZON", "Projection", "plot_states", "projection"]
 
@@ -77,7 +77,7 @@ def projection(cert: Certificate, spec: Spec, states: str | None = None, horizon
     trajectories = []
     for target in default_targets(problem, spec.watch):
         result = attack(problem, target, "sign", T=horizon, loop=loop)
-        name = f"sign attack on {label(target, spec.state_names)}"
+        name = f"sign attack on {spec.label(target)}"
         trajectories.append((name, spec.to_units("x", result.trajectory.x[0])))
         mirrored = simulate(loop, -result.w, x0=result.x0).x[0]
         trajectories.append((f"{name} (mirrored)", spec.to_units("x", mirrored)))

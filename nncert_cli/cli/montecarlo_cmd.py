@@ -6,7 +6,6 @@ from __future__ import annotations
 import sys
 
 import click
-from rich.markup import escape
 from rich.table import Table
 
 from nncert_cli import api
@@ -24,8 +23,7 @@ from nncert_cli.cli.app import (
     w_option,
 )
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_OK
-from nncert_cli.cli.render import fmt, fmt_against, fmt_limit
-from nncert_cli.spec.targets import label
+from nncert_cli.cli.render import fmt, fmt_against, fmt_limit, titled_table
 
 
 @click.command(name="montecarlo")
@@ -66,7 +64,7 @@ def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, ou
     with status("montecarlo", total=steps) as bar:
 
         def on_target(tgt, k, count):
-            bar.update(f"montecarlo on {label(tgt, spec.state_names)} ({k + 1}/{count})", total=steps, completed=0)
+            bar.update(f"montecarlo on {spec.label(tgt)} ({k + 1}/{count})", total=steps, completed=0)
 
         def on_steps(n, total):
             bar.update(completed=n)
@@ -98,8 +96,8 @@ def command(spec, w, steps, dist, seed, trajectories, target, plant, as_json, ou
 
 
 def montecarlo_table(doc: dict) -> Table:
-    table = Table(title=escape(f"nncert montecarlo [{doc['dist']}] {doc['spec']}"), title_justify="left")
-    for col in ("signal", "mean", "std", "max |.|", "limit", "steps"):
+    table = titled_table(f"nncert montecarlo [{doc['dist']}] {doc['spec']}")
+    for col in ("signal", "mean", "std", "peak", "limit", "steps"):
         table.add_column(col, justify="right")
     for entry in doc["targets"]:
         tgt = entry["target"]

@@ -8,14 +8,15 @@ invariant.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from nncert_cli.loop.equilibrium import Equilibrium, find_equilibrium
 from nncert_cli.loop.initial import FreeResponse, active
-from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Problem, first_violation
-from nncert_cli.loop.transfer import LoopResponse, closed_loop_matrix, outward, spectral_radius
+from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Problem, Sides, first_violation
+from nncert_cli.loop.transfer import ROUND_REL, LoopResponse, closed_loop_matrix, gamma, outward, spectral_radius
 from nncert_cli.policy.network import Policy
 from nncert_cli.types import Matrix, Vector
 
@@ -29,11 +30,12 @@ class Setup:
     K_d: Matrix
     rho_d: float
     x0_dev: tuple[Vector, Vector] | None = None  # (c, r): xi[0] in c +/- r; None: xi[0] = 0
+    K_d_given: bool = False  # K_d from the spec (policy.K_d), not the policy's Jacobian at x*
 
 
 @np.errstate(over="ignore", invalid="ignore")  # a policy that overflows float64 gives a non-finite K_d
 def prepare(problem: Problem) -> Setup:
-    eq = find_equilibrium(problem.plant, problem.policy, problem.equilibrium)
+    eq = find_equilibrium(problem.plant, problem.policy, problem.equilibrium, problem.equilibrium_start)
     K_d = problem.K_d if problem.K_d is not None else problem.policy.jacobian(eq.y_star)
     x0_dev = problem.initial.deviation(eq.x_star) if active(problem.initial) else None
     return Setup(
@@ -42,14 +44,30 @@ def prepare(problem: Problem) -> Setup:
         K_d,
         spectral_radius(closed_loop_matrix(problem.plant, K_d)),
         x0_dev,
+        problem.K_d is not None,
     )
 
 
 def no_stabilising_k(setup: Setup) -> str:
-    """The reason when no stabilising K is available, saying so when K_d itself overflowed."""
-    if np.all(np.isfinite(setup.K_d)):
-        return "no stabilising K"
-    return "no stabilising K (the policy's Jacobian at the equilibrium overflows float64)"
+    """The reason when no stabilising K is available: why, where it can be said. A policy whose
+    own linearisation at x* is unstable (rho >= 1) has no invariant set around x* for any method
+    here to find: every one works on deviations from x*, through a K that must stabilise them."""
+    if not np.all(np.isfinite(setup.K_d)):
+        return "no stabilising K (the policy's Jacobian at the equilibrium overflows float64)"
+    if setup.rho_d >= 1.0 and not setup.K_d_given:
+        return (
+            f"no stabilising K: the policy's linearisation at x* is unstable (rho {setup.rho_d:.3g}); "
+            "no certificate around x*"
+        )
+    if setup.rho_d >= 1.0:
+        return f"no stabilising K: policy.K_d does not stabilise the loop (rho {setup.rho_d:.3g})"
+    return "no stabilising K"
+
+
+def unstable_at_equilibrium(setup: Setup) -> bool:
+    """True when the policy's own linearisation at x* does not stabilise the loop (False where
+    K_d overflows float64: there is no linearisation to speak of, and nothing to simulate)."""
+    return bool(np.all(np.isfinite(setup.K_d))) and not setup.rho_d < 1.0 and not setup.K_d_given
 
 
 def deviation_bounds(
@@ -78,12 +96,55 @@ def deviation_bounds(
 
 def verdict(problem: Problem, last: dict, parts: tuple, invariant: bool, success: str) -> tuple[str, str] | None:
     """(status, reason) once an iterate settles the question, None to iterate on. Certified only
-    when every bound is finite, no limit is violated and the set is invariant."""
+    when every bound is finite, no limit is violated (each side of an interval or combination
+    limit against last['sides']) and the set is invariant."""
     if not all(np.all(np.isfinite(v)) for v in (*parts, last["x_bar"], last["y_bar"], last["u_bar"])):
         return INCONCLUSIVE, "bound not finite"
-    violation = first_violation(problem.limits, last["x_bar"], last["y_bar"], last["u_bar"])
+    violation = first_violation(problem.limits, last["x_bar"], last["y_bar"], last["u_bar"], last.get("sides"))
     if violation is not None:
         return NOT_CERTIFIED, violation
     if invariant:
         return CERTIFIED, success
     return None
+
+
+def limit_sides(
+    problem: Problem,
+    eq: Equilibrium,
+    xi_bar: Vector,
+    e_bar: Vector,
+    u_lower: Vector,
+    u_upper: Vector,
+    h_x: Callable[[Matrix], Vector] | None = None,
+) -> Sides:
+    """Absolute per-side bounds from the deviation bounds: x in x* +- xi_bar, y in y* +- (its
+    rounding + e_bar), u in [u_lower, u_upper] (absolute), and each combination row . x in
+    row . x* +- h(row), h the support function of the set of state deviations (h_x: exact for the
+    support methods, which keep the set; |row| xi_bar, the box's, when None). Every side is
+    rounded outward by ROUND_REL of the magnitudes that entered it (far above the float error of
+    the one sum or dot product that formed it)."""
+    x_star, u_star = eq.x_star, eq.u_star
+    sides = {
+        "x": _interval(x_star, xi_bar),
+        "y": _interval(eq.y_star, eq.y_error + e_bar),
+        "u": (
+            u_lower - ROUND_REL * (2.0 * np.abs(u_star) + np.abs(u_lower)),
+            u_upper + ROUND_REL * (2.0 * np.abs(u_star) + np.abs(u_upper)),
+        ),
+    }
+    rows = np.array([c.row for c in problem.limits.z]).reshape(len(problem.limits.z), x_star.size)
+    if rows.shape[0]:
+        h = outward(np.abs(rows) @ xi_bar) if h_x is None else h_x(rows)
+        centre = rows @ x_star
+        err = gamma(x_star.size) * (np.abs(rows) @ np.abs(x_star))
+        lo, hi = _interval(centre, h + err)
+        sides["z"] = (lo, hi)
+    else:
+        sides["z"] = (np.zeros(0), np.zeros(0))
+    return sides
+
+
+def _interval(centre: Vector, radius: Vector) -> tuple[Vector, Vector]:
+    """[centre - radius, centre + radius], each end rounded outward (radius >= 0)."""
+    margin = ROUND_REL * (np.abs(centre) + radius)
+    return centre - radius - margin, centre + radius + margin

@@ -415,7 +415,8 @@ def _dynamics(plant_raw: dict, matrices: dict) -> Dynamics:
         m = _controls(raw)
     continuous = plant_raw.get("continuous", False) is True
     raw = {k: v for k, v in raw.items() if k != "controls"} if isinstance(raw, dict) else raw
-    return parse_dynamics(raw, state_names, m, continuous=continuous, dt=plant_raw.get("dt"))
+    dt = _positive("plant.dt", plant_raw["dt"]) if continuous and "dt" in plant_raw else None
+    return parse_dynamics(raw, state_names, m, continuous=continuous, dt=dt)
 
 
 def _controls(raw) -> int:

@@ -261,6 +261,17 @@ def test_flow_enclosure_contains_the_sampled_map_quick():
         assert all(X[i].lo <= x[i] <= X[i].hi for i in range(2))
         dk = (_flow(z + [0, 0, 1e-6]) - _flow(z - [0, 0, 1e-6])) / 2e-6
         assert all(W[i][2].lo - 1e-7 <= dk[i] <= W[i][2].hi + 1e-7 for i in range(2))
+    # From a single start the enclosure is narrow, and must still hold the exact flow (an Euler
+    # step without its a priori box would miss it by O(h^2) per step).
+    z = np.array([0.3, -0.2, 0.4])
+    X, W = flow_enclosure(dyn, [Interval(np.float64(v), np.float64(v)) for v in z], 0.05, 8)
+    x = _flow(z)
+    assert all(X[i].lo <= x[i] <= X[i].hi for i in range(2)) and max(float(v.hi - v.lo) for v in X) < 1e-2
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-5
+        dk = (_flow(z + e) - _flow(z - e)) / 2e-5
+        assert all(W[i][k].lo - 1e-8 <= dk[i] <= W[i][k].hi + 1e-8 for i in range(2)), k
 
 
 @pytest.mark.slow

@@ -51,6 +51,7 @@ GALLERY = (
         "double-integrator-gravity.yaml",
         "the double integrator on a slope: a constant push as plant.offset, held by the same LQR clone off the origin",
     ),
+    ("dc-motor-ppo.yaml", "SB3 PPO as a new user trains it (default Tanh 64-64), the action clipped at +-12 V"),
 )
 # The sound certifiers, in this order, with any further ones registered in nncert_cli.certificates.methods.
 CERTIFIERS = tuple(dict.fromkeys(("alg1", "support", "lemma1", *(n for n in METHODS if n != "lemma1-sampled"))))

@@ -11,8 +11,8 @@ from nncert_cli.certificates.support import support_certificate
 from nncert_cli.loop import transfer
 from nncert_cli.loop.plant import make_plant
 from nncert_cli.loop.problem import Limits, Problem
-from tests.randomcases import random_problem
 from tests.bounds.test_reference import linear_relu_policy
+from tests.randomcases import random_problem
 
 
 def scalar_problem(limit: float, w: float = 1.0) -> Problem:

@@ -25,8 +25,8 @@ from nncert_cli.certificates.remainder import certify_nonlinear, nonlinear_equil
 from nncert_cli.errors import ArgumentError
 from nncert_cli.loop.dynamics import parse_dynamics
 from nncert_cli.loop.simulate import closed_loop, simulate
-from tests.randomcases import random_mlp
 from tests.loop.test_dynamics import MP
+from tests.randomcases import random_mlp
 
 ROOT = Path(__file__).resolve().parents[2]
 mpmath.mp.dps = 60

@@ -360,6 +360,10 @@ class Policy:
         if self.origin is None:
             return self.network.float_error(magnitude)
         pi, y_reach, first = self.origin
+        if first.size != self.network.layers[0][0].shape[0]:
+            # One affine layer under a clip: the network's first layer is [W1; W1] (see
+            # `network`), and both copies of a row move with W1's own row.
+            first = np.concatenate([first, first])
         eps = np.finfo(np.float64).eps
         running = pi.float_error(y_reach + np.asarray(magnitude, dtype=np.float64))
         return running + self.network.propagated(first) * (1.0 + 8.0 * eps)

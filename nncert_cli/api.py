@@ -24,11 +24,13 @@ import numpy as np
 from nncert_cli.attacks.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
 from nncert_cli.attacks.search import T_DEFAULT, AttackSettings
 from nncert_cli.attacks.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
+from nncert_cli.certificates.advice import tighter_method
 from nncert_cli.certificates.methods import METHODS, certifier
 from nncert_cli.errors import ArgumentError, PolicyError
+from nncert_cli.levels.binding import advice, first_to_leave
 from nncert_cli.levels.per_limit import MC_STEPS, LevelProgress, level_sweep
 from nncert_cli.loop.problem import INCONCLUSIVE, Certificate
-from nncert_cli.loop.setup import prepare, unstable_at_equilibrium
+from nncert_cli.loop.setup import Setup, prepare, unstable_at_equilibrium
 from nncert_cli.loop.simulate import closed_loop
 from nncert_cli.policy.activations import parse_activation
 from nncert_cli.policy.readers.contents import PolicyFile
@@ -43,7 +45,7 @@ from nncert_cli.report import (
     units,
 )
 from nncert_cli.spec.loader import Spec, default_spec_path, read_spec_yaml, spec_from_dict
-from nncert_cli.spec.targets import Target, resolve_target
+from nncert_cli.spec.targets import Target, label, resolve_target
 
 SpecLike = str | Path | Spec | Mapping | None
 Layers = list[tuple[np.ndarray, np.ndarray]]
@@ -259,6 +261,9 @@ class CertifyResult:
     # Where the policy's linearisation at x* is unstable: what a sign attack and a Monte Carlo run
     # on the watched component show instead ((AttackResult, MonteCarloResult)); None otherwise.
     observed: tuple | None = None
+    # Beside the certificate: "use" (a method whose bounds here are far tighter) and "binds"
+    # (the nonlinearity a failed certificate ran into, and the method to try); spec units.
+    advice: dict | None = None
 
     def __repr__(self) -> str:
         cert = self.certificate
@@ -271,6 +276,8 @@ class CertifyResult:
         doc = certificate_dict(self.certificate, self.spec)
         if self.observed is not None:
             doc["observed"] = observed_dict(*self.observed, self.spec)
+        if self.advice:
+            doc["advice"] = self.advice
         return clean({"schema": schema("certify"), "spec": self.spec.name, **doc})
 
     @property
@@ -404,10 +411,54 @@ def certify(
         raise ArgumentError("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     loaded = load(spec, policy=policy, w=w, xlim=xlim)
     cert = certifier(loaded, method, plant)(loaded.problem)
+    setup = prepare(loaded.problem)
     observed = None
-    if cert.status == INCONCLUSIVE and unstable_at_equilibrium(prepare(loaded.problem)):
+    if cert.status == INCONCLUSIVE and unstable_at_equilibrium(setup):
         observed = observe(loaded)
-    return CertifyResult(loaded, cert, observed)
+    # The advice compares and linearises the linear model: only for a certificate of it.
+    notes = certificate_advice(loaded, setup, cert, method) if plant == "linear" else None
+    return CertifyResult(loaded, cert, observed, notes)
+
+
+def certificate_advice(spec: Spec, setup: Setup, cert: Certificate, method: str) -> dict | None:
+    """What certify says beside its answer (CertifyResult.advice).
+
+    Parameters
+    ----------
+    spec : Spec
+        The loaded spec, at the certificate's level.
+    setup : Setup
+        Its equilibrium, shifted policy and K_d.
+    cert : Certificate
+        The answer of `method`.
+    method : str
+        The method's name.
+
+    Returns
+    -------
+    dict or None
+        "use": a method whose bounds at this level are FAR times tighter (certificates.advice);
+        "binds": for a failed sound certificate, the nonlinearity that leaves its linear piece
+        near this level and the method to try (levels.binding); each with its "line". None
+        when there is nothing to say.
+    """
+    out = {}
+    use = tighter_method(spec.problem, setup, cert, METHODS)
+    if use is not None:
+        name = label(("x", use["state"]), spec.state_names)
+        out["use"] = {
+            "method": use["method"],
+            "factor": use["factor"],
+            "bound": float(use["x_bar"][use["state"]] / spec.unit_of("x", use["state"])),
+            "line": f"{use['method']} certifies {name} {use['factor']:.3g}x tighter at this level: "
+            f"use --method {use['method']}",
+        }
+    if cert.sound and not cert.certified:
+        binding = first_to_leave(lambda w: spec.with_w(w).problem, setup)
+        level = cert.w_inf / spec.level_unit
+        if binding is not None and binding["level"] <= 2.0 * level:  # it bends the loop near here
+            out["binds"] = {**binding, "line": advice(binding, [method], list(METHODS))}
+    return out or None
 
 
 OBSERVE_STEPS = 100_000  # Monte Carlo steps of `observe`

@@ -16,7 +16,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = {
     "certify-alg1": ["certify", "--method", "alg1", "--json"],
     "certify-support": ["certify", "--method", "support", "--json"],
@@ -43,9 +42,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tree", type=Path, required=True, help="the source tree to run")
     parser.add_argument("--out", type=Path, required=True, help="folder for one JSON file per spec and command")
-    parser.add_argument("--spec", type=Path, action="append", help="specs to run (default: specs/*.yaml)")
+    parser.add_argument("--spec", type=Path, action="append", help="specs to run (default: the tree's specs/*.yaml)")
     args = parser.parse_args()
-    specs = [p.resolve() for p in (args.spec or sorted((ROOT / "specs").glob("*.yaml")))]
+    specs = [p.resolve() for p in (args.spec or sorted((args.tree / "specs").glob("*.yaml")))]
     run(args.tree.resolve(), args.out, specs)
 
 

@@ -30,6 +30,7 @@ the gradient, which passes the quantiser straight through.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -211,7 +212,9 @@ def simulate_search(loop: ClosedLoop, w: np.ndarray, x0: np.ndarray | None = Non
     P = None if piece is None or piece.quantiser is not None else piece.powers(T)
     if P is None:
         return simulate(loop, w) if x0 is None else simulate(loop, w, x0=x0)
+    piece = cast(AffinePiece, piece)  # (P is None without a piece)
     n = loop.plant.n
+
     M = loop._np
     nfft, G_hat, S = piece._spectra(T, P)
     KT, k = piece.affine

@@ -56,7 +56,7 @@ class Probe:
         return self.signal in ("x", "z")
 
 
-def as_probe(target) -> Probe:
+def as_probe(target: Target | Probe) -> Probe:
     """A Probe as it is, or one of a (signal, index[, side]) target of x, y or u."""
     if isinstance(target, Probe):
         return target
@@ -100,7 +100,7 @@ class Scored:
 
 
 def evaluate(
-    loop: ClosedLoop, target: Target, names, w: np.ndarray, x0: np.ndarray | None = None, search: bool = False
+    loop: ClosedLoop, target: Target | Probe, names, w: np.ndarray, x0: np.ndarray | None = None, search: bool = False
 ) -> Scored:
     """Simulate the sequences w (N, T+1, q) in one batch, from x0 (N, n) (default loop.x0), and
     score them. search: by the search engine (affine_piece.simulate_search: equal to rounding,
@@ -129,7 +129,7 @@ def join(*batches: Scored) -> Scored:
     )
 
 
-def sign_pattern(plant: Plant, K: Matrix, target: Target, T: int) -> Matrix:
+def sign_pattern(plant: Plant, K: Matrix, target: Target | Probe, T: int) -> Matrix:
     """sign((Phi_zw[T - t])_j) for t = 0..T -> (T+1, q) in {-1, 0, 1} (Section 4.2, eq. wattack).
 
     Phi_zw is the target's impulse response in the loop u = K y: Phi[0] the feedthrough,
@@ -155,7 +155,7 @@ def sign_pattern(plant: Plant, K: Matrix, target: Target, T: int) -> Matrix:
 def worst_start(
     plant: Plant,
     K: Matrix,
-    target: Target,
+    target: Target | Probe,
     T: int,
     w_bar: Vector,
     box: tuple[Vector, Vector],
@@ -187,7 +187,8 @@ def worst_start(
     side = as_probe(target).side
     if side:  # a target pushed one way: only that direction counts
         scores[0 if side < 0 else 1] = -np.inf
-    s_index, tau = np.unravel_index(int(np.argmax(scores)), scores.shape)
+    s_index, tau = np.unravel_index(int(np.argmax(scores)), scores.shape)  # type: ignore[assignment]
+
     s = 1.0 if s_index == 0 else -1.0
     pattern = np.zeros((T + 1, plant.q))
     pattern[: tau + 1] = s * np.sign(phi[tau::-1])
@@ -195,7 +196,7 @@ def worst_start(
     return pattern, x0
 
 
-def resonance(plant: Plant, K: Matrix, target: Target, n_grid: int = 2048, T: int = 2500) -> float:
+def resonance(plant: Plant, K: Matrix, target: Target | Probe, n_grid: int = 2048, T: int = 2500) -> float:
     """The frequency (rad/step) maximising sum_j |G_j(e^{i omega})| of the target's channel in the
     loop around K, on a geometric grid over [pi / T, pi]."""
     c, d = target_row(plant, K, target)
@@ -216,7 +217,9 @@ def square_waves(omegas: Vector, phases: Vector, T: int, q: int) -> np.ndarray:
     return np.repeat(waves[:, :, None], q, axis=2)
 
 
-def square_grid(plant: Plant, K: Matrix, target: Target, T: int, freqs: int, phases: int) -> tuple[Vector, Vector]:
+def square_grid(
+    plant: Plant, K: Matrix, target: Target | Probe, T: int, freqs: int, phases: int
+) -> tuple[Vector, Vector]:
     """(omegas, phases) scanned by the square-wave candidates: `freqs` frequencies over [0.5, 2] x
     the resonance (geometric) and `phases` phases over [0, 2 pi)."""
     omega_r = resonance(plant, K, target, T=T)
@@ -224,7 +227,7 @@ def square_grid(plant: Plant, K: Matrix, target: Target, T: int, freqs: int, pha
     return omegas, 2 * np.pi * np.arange(phases) / phases
 
 
-def target_row(plant: Plant, K: Matrix, target: Target) -> tuple[Vector, Vector]:
+def target_row(plant: Plant, K: Matrix, target: Target | Probe) -> tuple[Vector, Vector]:
     """(c, d): z = c x + d w in the loop u = K y (+ u0), so Phi[0] = d, Phi[k] = c A_cl^(k-1) B_cl."""
     probe = as_probe(target)
     signal, i = probe.signal, probe.index

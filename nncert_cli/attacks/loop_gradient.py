@@ -16,14 +16,14 @@ nonlinear plant, with the plant's own Jacobians along it). Two ways, equal to ro
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 
 from nncert_cli.attacks.affine_piece import AffinePiece, base_piece
-from nncert_cli.attacks.candidates import as_probe
+from nncert_cli.attacks.candidates import Probe, as_probe
 from nncert_cli.errors import ArgumentError
-from nncert_cli.loop.simulate import ClosedLoop, Trajectory, simulate_torch
+from nncert_cli.loop.simulate import ClosedLoop, StepFn, Trajectory, simulate_torch
 from nncert_cli.policy.jacobians import policy_jacobians
 from nncert_cli.spec.targets import Target
 
@@ -41,7 +41,7 @@ def loop_gradient(
     loop: ClosedLoop,
     w: np.ndarray,
     traj: Trajectory,
-    target: Target,
+    target: Target | Probe,
     t_star: np.ndarray,
     sign: np.ndarray,
     method: str = "auto",
@@ -88,6 +88,7 @@ def plant_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
 def _difference_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
     """(F_x, F_u, F_w) of a numpy-only step by central differences, batched over every point: a
     user's simulator need not be differentiable, and the attack only needs a search direction."""
+    step = cast(StepFn, loop.step)  # (called for a loop with a step function only)
     N, T = w.shape[:2]
     n, m, q = loop.plant.n, loop.plant.m, loop.plant.q
     args = [traj.x[:, :T].reshape(-1, n), traj.u.reshape(-1, m), w.reshape(-1, q)]
@@ -100,14 +101,14 @@ def _difference_jacobians(loop: ClosedLoop, traj: Trajectory, w: np.ndarray):
             minus = [a.copy() for a in args]
             plus[k][:, j] += h
             minus[k][:, j] -= h
-            cols.append((loop.step(*plus) - loop.step(*minus)) / (2.0 * h)[:, None])
+            cols.append((step(*plus) - step(*minus)) / (2.0 * h)[:, None])
         out.append(np.stack(cols, axis=2).reshape(N, T, n, size) if size else np.zeros((N, T, n, 0)))
     return tuple(out)
 
 
 def _adjoint(
-    loop: ClosedLoop, w: np.ndarray, traj: Trajectory, target: Target, t_star: np.ndarray, sgn: np.ndarray
-) -> np.ndarray:
+    loop: ClosedLoop, w: np.ndarray, traj: Trajectory, target: Target | Probe, t_star: np.ndarray, sgn: np.ndarray
+) -> LoopGradient:
     probe = as_probe(target)
     signal, index = probe.signal, probe.index
     M = loop._np  # transposed (effective) matrices: A^T, B^T, B_w^T, C^T, D_w^T
@@ -134,7 +135,7 @@ def _adjoint(
         grad[rows, t_star] += JD[rows, t_star, index]
     t_end = int(t_star.max()) if N else 0
     if on is not None and N:
-        fast = _piecewise_adjoint(loop, piece, on, JC, JD, seed, grad, t_star)
+        fast = _piecewise_adjoint(loop, cast(AffinePiece, piece), on, JC, JD, seed, grad, t_star)
         if fast is not None:
             return LoopGradient(fast[0] * sgn[:, None, None], fast[1] * sgn[:, None])
     starts: dict[int, np.ndarray] = {}
@@ -244,7 +245,7 @@ def _piecewise_adjoint(
 
 
 def _torch_gradient(
-    loop: ClosedLoop, w: np.ndarray, x0: np.ndarray, target: Target, t_star: np.ndarray, sgn: np.ndarray
+    loop: ClosedLoop, w: np.ndarray, x0: np.ndarray, target: Target | Probe, t_star: np.ndarray, sgn: np.ndarray
 ) -> LoopGradient:
     import torch
 
@@ -258,4 +259,4 @@ def _torch_gradient(
         z = {"x": x, "y": y, "u": u}[probe.signal][:, :, probe.index]
     rows = torch.arange(z.shape[0])
     (torch.from_numpy(sgn) * z[rows, torch.from_numpy(t_star)]).sum().backward()
-    return LoopGradient(wt.grad.numpy().copy(), xt.grad.numpy().copy())
+    return LoopGradient(cast(torch.Tensor, wt.grad).numpy().copy(), cast(torch.Tensor, xt.grad).numpy().copy())

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -212,7 +213,7 @@ class _Attack:
         self.log: list[tuple[str, float]] = []
         self.progress: Callable[[str], None] | None = None
         if target.signal == "z":
-            self.z_star = float(loop.x0 @ target.row)
+            self.z_star = float(loop.x0 @ cast(Vector, target.row))
         else:
             self.z_star = rest_value(loop, target.signal, target.index)
         method = "adjoint" if settings.gradient == "auto" else settings.gradient
@@ -283,14 +284,14 @@ class _Attack:
         x0 = None
         if self.x0_sign is not None:  # sign- starts from the mirrored vertex, the others at the sign start
             x0 = np.broadcast_to(self.x0_sign, (len(names), self.loop.plant.n)).copy()
-            centre, r = self.box  # (clipped: 2 c - x0 may round an ulp out of the set)
+            centre, r = cast(tuple[Vector, Vector], self.box)  # (clipped: 2 c - x0 may round an ulp out of the set)
             x0[0] = np.clip(2.0 * centre - self.x0_sign, centre - r, centre + r)
         designed = self.evaluate(names, np.concatenate(seqs), x0)
         found: list[tuple[str, Scored]] = []
         if omegas is not None:
             i = 1 + int(np.argmax(designed.score[1:]))
             f, ph = divmod(i - 1, s.square_phases)
-            found.append((f"square(omega={omegas[f]:.4g}, phase={phases[ph]:.3g})", designed.pick(i)))
+            found.append((f"square(omega={omegas[f]:.4g}, phase={cast(Vector, phases)[ph]:.3g})", designed.pick(i)))
         found += [("sign", sign), ("sign-", designed.pick(0))]
         # Starts: the sign attack first (so ties keep it), then the strongest other candidates.
         pool = join(sign, designed)

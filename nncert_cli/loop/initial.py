@@ -38,6 +38,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import TypeGuard, cast
 
 import numpy as np
 
@@ -90,7 +91,7 @@ class InitialSet:
         return x_star + c - r, x_star + c + r
 
 
-def active(initial: InitialSet | None) -> bool:
+def active(initial: InitialSet | None) -> TypeGuard[InitialSet]:
     """True when the set is more than the equilibrium (and so changes any result)."""
     return initial is not None and not initial.is_equilibrium
 
@@ -242,7 +243,10 @@ def _row_picks(C: Matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             states.append(int(nz[0]))
         else:
             general.append(i)
-    return tuple(np.asarray(x, dtype=np.int64) for x in (picked, states, general))
+    return cast(
+        "tuple[np.ndarray, np.ndarray, np.ndarray]",
+        tuple(np.asarray(x, dtype=np.int64) for x in (picked, states, general)),
+    )
 
 
 def _outputs(C: Matrix, picks: tuple[np.ndarray, np.ndarray, np.ndarray], terms: np.ndarray) -> np.ndarray:

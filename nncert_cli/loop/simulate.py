@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any, cast
 
 import numpy as np
 
@@ -39,7 +40,7 @@ PLANTS = ("linear", "nonlinear")
 
 # x_next = step(x (N, n), u (N, m), w (N, q)); must accept numpy arrays (simulate) and, for
 # gradient attacks, float64 torch tensors (simulate_torch).
-StepFn = Callable[[object, object, object], object]
+StepFn = Callable[[Any, Any, Any], Any]
 
 
 @dataclass(frozen=True)
@@ -143,7 +144,11 @@ def closed_loop(
     if x0 is None and expressions:
         from nncert_cli.certificates.remainder import nonlinear_equilibrium
 
-        x0 = nonlinear_equilibrium(dynamics, problem)[0] if problem.equilibrium == "auto" else np.zeros(nominal.n)
+        x0 = (
+            nonlinear_equilibrium(cast(Dynamics, dynamics), problem)[0]
+            if problem.equilibrium == "auto"
+            else np.zeros(nominal.n)
+        )
     if x0 is None:
         x0 = find_equilibrium(nominal, problem.policy, problem.equilibrium, problem.equilibrium_start).x_star
     x0 = np.asarray(x0, dtype=np.float64)
@@ -168,7 +173,7 @@ def closed_loop(
     if expressions:
         if step is not None or true_plant is not None or Delta is not None:
             raise ArgumentError("plant", "'nonlinear' cannot be combined with a true plant, step or Delta")
-        step = dynamics_step(dynamics, nominal.B_w)
+        step = dynamics_step(cast(Dynamics, dynamics), nominal.B_w)
         name = "nonlinear"
     elif plant == "nonlinear":
         if simulator is None:
@@ -241,7 +246,7 @@ def user_step(f, B_w: Matrix) -> StepFn:
             raise SpecError("the spec's simulator runs on numpy arrays only: use the adjoint gradient")
         return np.asarray(f(x, u), dtype=np.float64) + w @ B_wT
 
-    step.numpy_only = True
+    step.numpy_only = True  # type: ignore[attr-defined]
     return step
 
 
@@ -289,7 +294,7 @@ def _run(
             u[:, t] = ut = pi(yt)
             x[:, t + 1] = xt = step(xt, ut, w[:, t])
         return
-    wB = w @ M["B_w"] + loop.plant.offset  # the constant term rides with the input term of each step
+    wB = w @ M["B_w"] + cast(Vector, loop.plant.offset)  # the constant term rides with the input term of each step
     for t in range(t0, w.shape[1]):
         y[:, t] = yt = xt @ C + wD[:, t]
         u[:, t] = ut = pi(yt)
@@ -327,7 +332,7 @@ def policy_forward(policy: Policy) -> Callable[[np.ndarray], np.ndarray]:
             h = relu(h @ WkT + bk, 0.0) if act is _relu else act(h @ WkT + bk)
         v = h @ W + b
         if lo is not None:  # np.clip's value, without its wrapper's overhead
-            v = np.minimum(np.maximum(v, lo), hi)
+            v = np.minimum(np.maximum(v, lo), hi)  # type: ignore[arg-type]  # hi is set with lo
         if rounder is not None:
             v = rounder(v / q_step) * q_step
         elif quant is not None:
@@ -366,7 +371,7 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
         yt = torch.addmm(wD[:, t], x, M["C"])
         ut = net(yt)
         if wB is None:
-            x = loop.step(x, ut, w[:, t])
+            x = cast(StepFn, loop.step)(x, ut, w[:, t])
         else:
             x = torch.addmm(torch.addmm(wB[:, t], x, M["A"]), ut, M["B"])
         xs.append(x)
@@ -391,7 +396,7 @@ def broken_limits(
     (and 'z' for the combinations), for interval and combination limits (needed where the
     limits have any: without them those are not checked).
     """
-    broken = []
+    broken: list[str] = []
     for s in SIGNALS:
         size = getattr(limits, s).size
         peak = np.asarray(peaks[s], dtype=np.float64).reshape(-1, size).max(axis=0, initial=0.0)

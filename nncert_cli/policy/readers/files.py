@@ -38,7 +38,12 @@ from nncert_cli.policy.readers.contents import PolicyFile, check_chain
 from nncert_cli.policy.readers.state_dict import module_layers, named_modules
 
 # safetensors dtypes nncert reads (little-endian); BF16 is the top half of a float32.
-_SAFETENSORS_DTYPES = {"F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "F16": np.dtype("<f2"), "BF16": np.dtype("<u2")}
+_SAFETENSORS_DTYPES: dict[str, np.dtype] = {
+    "F64": np.dtype("<f8"),
+    "F32": np.dtype("<f4"),
+    "F16": np.dtype("<f2"),
+    "BF16": np.dtype("<u2"),
+}
 MAX_HEADER = 100_000_000  # bytes of a safetensors JSON header: far above any policy's
 
 
@@ -192,6 +197,7 @@ def checkpoint_entry(obj, key: str | None, path: Path):
     picks those entries with the prefix removed."""
     if key is None:
         return obj
+    at: list[str]
     parts, at, node = key.split("."), [], obj
     while parts:
         if not isinstance(node, dict):

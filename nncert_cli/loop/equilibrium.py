@@ -13,6 +13,7 @@ k eps |a|.|b| with k above the number of roundings): `y_error`, `r_bound`, `a_bo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -89,7 +90,7 @@ def _at(plant: Plant, policy: Policy, x: Vector, converged: bool) -> Equilibrium
     y = plant.C @ x
     u = policy(y)
     a = plant.C_a @ x + plant.D_au @ u
-    c = plant.offset
+    c = cast(Vector, plant.offset)
     r = plant.A @ x + plant.B @ u + c - x
     ax, au = np.abs(x), np.abs(u)
     n, m = plant.n, plant.m

@@ -19,11 +19,16 @@ import importlib.util
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from nncert_cli.errors import SpecError
 from nncert_cli.loop import cartpole
+
+if TYPE_CHECKING:
+    from importlib.abc import Loader
+    from importlib.machinery import ModuleSpec
 
 BUILT_IN = ("cartpole",)
 
@@ -77,10 +82,12 @@ def _import(simulator: str, base_dir: Path | None) -> StepXU:
             raise SpecError(f"simulator {simulator}: file not found: {path}")
         mod_name = f"_nncert_simulator_{abs(hash(path.resolve().as_posix()))}"
         try:
-            spec = importlib.util.spec_from_file_location(mod_name, path)
+            # (a path ending in .py: the spec and its loader are never None)
+            spec = cast("ModuleSpec", importlib.util.spec_from_file_location(mod_name, path))
             module = importlib.util.module_from_spec(spec)
             sys.modules[mod_name] = module
-            spec.loader.exec_module(module)
+            cast("Loader", spec.loader).exec_module(module)
+
         except (Exception, SystemExit) as exc:  # a user's file may call exit() at import
             sys.modules.pop(mod_name, None)
             raise SpecError(f"simulator {simulator}: cannot import {path.name} ({type(exc).__name__}: {exc})") from None

@@ -33,7 +33,7 @@ Layer = tuple[Matrix, Vector]
 Inexact = tuple[float, Vector]  # (rel, bias): how far (W, b) may be from the exact layer
 
 
-def exact(layer: Layer) -> Inexact:
+def exact(layer: tuple[Matrix, Vector | None]) -> Inexact:
     """The error of a layer read from a file: none (float32 / float16 / bfloat16 -> float64 is exact)."""
     return 0.0, np.zeros(layer[0].shape[0])
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from typing import cast
 
 import numpy as np
 
@@ -159,7 +160,7 @@ class Quantiser:
         if self.levels is not None:
             gap = float(np.max(np.diff(np.sort(self.levels)))) if len(self.levels) > 1 else 0.0
             return (-gap / 2.0, gap / 2.0)
-        s = float(self.step)
+        s = float(cast(float, self.step))  # (uniform levels have a step)
         return {"floor": (-s, 0.0), "ceil": (0.0, s)}.get(self.rule, (-s / 2.0, s / 2.0))
 
     @property
@@ -216,6 +217,7 @@ class Policy:
             hi = np.full(self.n_out, qhi) if hi is None else np.minimum(hi, qhi)
         if lo is None:
             return None
+        hi = cast(Vector, hi)  # (clip_lo and clip_hi are set together)
         if np.any(lo > hi):
             raise PolicyError("policy.output: the clip range lies outside the quantisation levels")
         return lo, hi

@@ -30,6 +30,7 @@ a policy) is refused with a one-line reason naming it and how to re-export.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -37,6 +38,9 @@ from nncert_cli.errors import PolicyError
 from nncert_cli.policy import folds as policy_fold
 from nncert_cli.policy.activations import Activation
 from nncert_cli.policy.readers.contents import PolicyFile
+
+_Pending = tuple[np.ndarray, np.ndarray | None]  # (W, b) of the layer not yet closed; b None: no bias yet
+_Error = tuple[float, np.ndarray]  # (rel, bias), policy.folds.Inexact
 
 MAX_BYTES = 256 * 2**20  # a policy network is kilobytes to megabytes
 MAX_ELEMENTS = 2**25  # per tensor
@@ -257,11 +261,11 @@ def _fold_constant(path: Path, op: str, inputs: list[np.ndarray], attrs: dict) -
         except (ValueError, np.exceptions.AxisError):
             raise PolicyError(f"{path}: ONNX Concat of constants of mismatched shapes or types") from None
     if op == "Cast" and len(inputs) == 1:
-        kinds = {TensorProto.FLOAT: np.float32, TensorProto.DOUBLE: np.float64, TensorProto.FLOAT16: np.float16}
+        floats = {TensorProto.FLOAT: np.float32, TensorProto.DOUBLE: np.float64, TensorProto.FLOAT16: np.float16}
         to = attrs.get("to")
-        if to not in kinds:
+        if to not in floats:
             raise PolicyError(f"{path}: ONNX Cast of a constant to type {to}, expected FLOAT, DOUBLE or FLOAT16")
-        return inputs[0].astype(kinds[to]).astype(np.float64)  # IEEE round to nearest, as ONNX casts
+        return inputs[0].astype(floats[to]).astype(np.float64)  # IEEE round to nearest, as ONNX casts
     raise PolicyError(
         f"{path}: ONNX {op} of constants is not supported (nncert evaluates Identity, Transpose, Reshape, Squeeze, "
         "Unsqueeze and Cast of weights)"
@@ -394,11 +398,12 @@ class _Chain:
         self.layers: list[tuple[np.ndarray, np.ndarray]] = []
         self.acts: list[Activation] = []
         self.errors: list[tuple[float, np.ndarray]] = []
-        self.pending: tuple[np.ndarray, np.ndarray | None] | None = None  # (W, b) not yet closed
-        self.pending_error: tuple[float, np.ndarray] | None = None
+        self.pending: _Pending | None = None  # (W, b) not yet closed
+        self.pending_error: _Error | None = None  # set with pending
         self.pending_diagonal = False
         self.width: int | None = None  # size of the current value, when known
-        self.rank, self.axis = 1, 0
+        self.rank: int = 1
+        self.axis: int | None = 0
         self.input_offset: np.ndarray | None = None
 
     def start(self, shape: tuple[int, int, int | None]) -> None:
@@ -444,7 +449,7 @@ class _Chain:
         if op == "Identity":
             return
         n = self._need_width(f"a {op}")
-        dims = self._dims()
+        dims = cast(list[int], self._dims())  # (the width is known)
         if op == "Flatten":
             a = int(attrs.get("axis", 1))
             a = a + self.rank if a < 0 else a
@@ -505,9 +510,9 @@ class _Chain:
         if self.pending is None:  # an activation with no layer before it: an identity layer
             n = self._need_width("an activation")
             self._set_pending((np.eye(n), np.zeros(n)))
-        W, b = self.pending
+        W, b = cast(_Pending, self.pending)
         self.layers.append((W, np.zeros(W.shape[0]) if b is None else b))
-        self.errors.append(self.pending_error)
+        self.errors.append(cast(_Error, self.pending_error))
         self.acts.append(act)
         self.pending = None
 
@@ -532,7 +537,7 @@ class _Chain:
             )
         if self.pending is not None and self.pending_diagonal:
             # x -> s x + t from elementwise nodes, then this layer: W (s x + t) + b, folded.
-            (D, t), (rel, bias) = self.pending, self.pending_error
+            (D, t), (rel, bias) = self.pending, cast(_Error, self.pending_error)
             t = np.zeros(D.shape[0]) if t is None else t
             aff = policy_fold.Affine(np.diag(D).copy(), t, rel, bias)
             layer, err = policy_fold.before(
@@ -557,7 +562,7 @@ class _Chain:
             return
         W, b = self.pending
         b = np.zeros(W.shape[0]) if b is None else b
-        layer, err = policy_fold.after((W, b), self.pending_error, aff)
+        layer, err = policy_fold.after((W, b), cast(_Error, self.pending_error), aff)
         self._set_pending(layer, err, diagonal=self.pending_diagonal)
 
     def _constant_vector(self, c: np.ndarray, op: str) -> np.ndarray:
@@ -766,7 +771,7 @@ class _Chain:
                 )
             # Output pixel 0 reads padded positions t d, t < k; the image's pixel is at `begin`.
             taps.append(begin // d if begin % d == 0 and begin // d < k else None)
-        W = np.zeros(K.shape[:2]) if None in taps else K[(slice(None), slice(None), *taps)].astype(np.float64)
+        W = np.zeros(K.shape[:2]) if None in taps else K[(slice(None), slice(None)) + tuple(taps)].astype(np.float64)
         self._affine(np.ascontiguousarray(W), None)
         self.axis = 1
         if len(others) == 2:
@@ -774,10 +779,12 @@ class _Chain:
             self._shift(b, np.zeros_like(b))
 
     def _scale_pending(self, alpha: float) -> None:
-        W, b = self.pending
+        W, b = cast(_Pending, self.pending)
         n = W.shape[0]
         layer, err = policy_fold.after(
-            (W, np.zeros(n) if b is None else b), self.pending_error, policy_fold.scale_by(np.full(n, alpha))
+            (W, np.zeros(n) if b is None else b),
+            cast(_Error, self.pending_error),
+            policy_fold.scale_by(np.full(n, alpha)),
         )
         self._set_pending((layer[0], None if b is None else layer[1]), err, diagonal=self.pending_diagonal)
 

@@ -207,6 +207,7 @@ def _pickled_global(b64: str) -> str | None:
     """module.name of the one class a pickle refers to, from its opcodes (nothing is executed)."""
     try:
         raw = base64.b64decode(b64, validate=True)
+        strings: list[str]
         strings, found = [], None
         for op, arg, _ in pickletools.genops(raw):
             if op.name in ("GLOBAL", "INST"):

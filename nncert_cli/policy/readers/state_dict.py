@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -63,7 +64,7 @@ def _sequential(modules: dict[str, dict], path: Path, batchnorm_eps):
     a gap of 2 between two modules with parameters is one parameterless module (the activation)."""
     by_index, prefixes = {}, set()
     for name, entry in modules.items():
-        match = _SEQ.match(name)
+        match = cast("re.Match[str]", _SEQ.match(name))  # (every name matched: see the caller)
         prefixes.add(match["prefix"])
         by_index[int(match["index"])] = (name, entry)
     if len(prefixes) > 1:
@@ -100,7 +101,7 @@ def fold_groups(groups: list[list[tuple[str, dict]]], path: Path, batchnorm_eps)
         linear = [k for k, (_, entry) in enumerate(group) if not _is_batchnorm(entry)]
         names = ", ".join(name for name, _ in group)
         if len(linear) > 1:
-            a, b = (_SEQ.match(group[k][0])["index"] for k in linear[:2])
+            a, b = (cast("re.Match[str]", _SEQ.match(group[k][0]))["index"] for k in linear[:2])
             raise PolicyError(
                 f"{path}: layers {a} and {b} are not separated by exactly one activation "
                 "(expected nn.Sequential(Linear, activation, Linear, ...))"

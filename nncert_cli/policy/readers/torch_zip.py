@@ -27,6 +27,7 @@ import pickle
 import zipfile
 from collections import OrderedDict
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -195,7 +196,7 @@ def read_torch_zip(path: Path, raw: bytes):
             return NEEDS_TORCH
         if byteorder not in (None, "little", "big"):
             raise PolicyError(f"{path}: torch file with an unknown byte order {byteorder!r:.20}")
-        endian = ">" if byteorder == "big" else "<"
+        endian: Literal[">", "<"] = ">" if byteorder == "big" else "<"
         read: dict[str, _Storage] = {}
         total = [0]
 

@@ -18,11 +18,12 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
-from nncert_cli.attacks.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT
-from nncert_cli.attacks.search import T_DEFAULT, AttackSettings
+from nncert_cli.attacks.montecarlo import STEPS_DEFAULT, TRAJECTORIES_DEFAULT, MonteCarloResult
+from nncert_cli.attacks.search import T_DEFAULT, AttackResult, AttackSettings
 from nncert_cli.attacks.sweep import Sweep, TargetProgress, attack_targets, default_targets, montecarlo_targets
 from nncert_cli.certificates.advice import tighter_method
 from nncert_cli.certificates.methods import METHODS, certifier
@@ -86,7 +87,8 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
         loaded = spec
     elif isinstance(spec, (str, Path, Mapping)):
         is_file = isinstance(spec, (str, Path))
-        raw = read_spec_yaml(spec) if is_file else dict(spec)
+        file = cast("str | Path", spec)  # (read where is_file)
+        raw = read_spec_yaml(file) if is_file else dict(cast(Mapping, spec))
         network = policy_network(policy) if policy is not None else None
         if network is not None and network.activations is not None and isinstance(raw, dict):
             # The spec's `activation:` describes its file, which is not read: the module says its own.
@@ -95,8 +97,8 @@ def load(spec: SpecLike = None, *, policy=None, w: float | None = None, xlim: fl
                 raw = {**raw, "policy": {k: v for k, v in section.items() if k != "activation"}}
         loaded = spec_from_dict(
             raw,
-            base_dir=Path(spec).parent if is_file else Path.cwd(),
-            path=Path(spec) if is_file else None,
+            base_dir=Path(file).parent if is_file else Path.cwd(),
+            path=Path(file) if is_file else None,
             network=network,
         )
     else:
@@ -134,13 +136,15 @@ def policy_network(policy) -> PolicyFile:
     try:
         import torch.nn as nn
     except ImportError:  # pragma: no cover - torch is a core dependency
-        nn = None
+        nn = None  # type: ignore[assignment]
     if nn is not None and isinstance(policy, nn.Module):
         return _module_network(policy, nn)
     if isinstance(policy, (str, bytes)) or not isinstance(policy, Sequence) or not policy:
         raise PolicyError(
             f"policy: expected an nn.Sequential or a non-empty list of (W, b) pairs, got {type(policy).__name__}"
         )
+    layers: list[tuple[np.ndarray, ...]]
+    names: list[str]
     layers, names = [], []
     for k, item in enumerate(policy):
         if isinstance(item, str):
@@ -156,7 +160,7 @@ def policy_network(policy) -> PolicyFile:
     if names and len(names) != len(layers) - 1:
         raise PolicyError("policy: expected an activation name between every two (W, b) pairs")
     activations = tuple(_activation(f"policy: {name!r}", name) for name in names) if names else None
-    return PolicyFile(tuple(_checked(layers, "policy")), activations, kind="list of weight arrays")
+    return PolicyFile(tuple(_checked(cast(Layers, layers), "policy")), activations, kind="list of weight arrays")
 
 
 _MODULE_ACTIVATIONS = {"ReLU": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "Identity": "identity"}
@@ -260,7 +264,7 @@ class CertifyResult:
     certificate: Certificate
     # Where the policy's linearisation at x* is unstable: what a sign attack and a Monte Carlo run
     # on the watched component show instead ((AttackResult, MonteCarloResult)); None otherwise.
-    observed: tuple | None = None
+    observed: tuple[AttackResult, MonteCarloResult] | None = None
     # Beside the certificate: "use" (a method whose bounds here are far tighter) and "binds"
     # (the nonlinearity a failed certificate ran into, and the method to try); spec units.
     advice: dict | None = None
@@ -350,7 +354,7 @@ class SweepResult:
         )
 
     def to_dict(self) -> dict:
-        one = attack_dict if self.kind == "attack" else montecarlo_dict
+        one: Callable[[Any, Spec], dict] = attack_dict if self.kind == "attack" else montecarlo_dict
         return clean({"schema": schema(self.kind), "spec": self.spec.name, **sweep_dict(self.sweep, self.spec, one)})
 
     @property
@@ -464,7 +468,7 @@ def certificate_advice(spec: Spec, setup: Setup, cert: Certificate, method: str)
 OBSERVE_STEPS = 100_000  # Monte Carlo steps of `observe`
 
 
-def observe(spec: Spec) -> tuple:
+def observe(spec: Spec) -> tuple[AttackResult, MonteCarloResult]:
     """What the loop does where no certificate around x* exists.
 
     Parameters
@@ -533,8 +537,10 @@ def bisect(
     from nncert_cli.levels.bisection import parse_levels
 
     loaded = load(spec, policy=policy)
+    limits: Sequence[float | None]
     if xlim is None:
         signal, index = loaded.watch
+
         if signal == "z" or not loaded.problem.limits.symmetric(signal)[index]:
             limits = [None]  # an interval or a combination: the spec's own, as written
         else:

@@ -56,8 +56,13 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 from nncert_cli.errors import ArgumentError, FaultError, NNCertError, SpecError
+
+if TYPE_CHECKING:
+    from nncert_cli.attacks.search import AttackResult
+
 
 POLICY_SUFFIXES = (".pt", ".zip", ".safetensors", ".npz", ".onnx")
 SPEC_SUFFIXES = (".yaml", ".yml")
@@ -298,7 +303,7 @@ def _attack(spec, entry: Entry) -> dict:
             "method": method,
             "status": "broken" if result.violates else "holds",
             "target": f"{signal}[{index}]",
-            "max_deviation": result.sweep.worst_result.max_deviation / unit,
+            "max_deviation": cast("AttackResult", result.sweep.worst_result).max_deviation / unit,
             "violations": list(result.violations),
         }
     )
@@ -351,7 +356,7 @@ def run_batch(
             if on_result:
                 on_result(answers[k])
         else:
-            answers[k] = None
+            answers[k] = None  # type: ignore[assignment]  # its place in order; recorded before the return
             todo.append(entry)
     sink = None
     if results is not None:
@@ -436,6 +441,8 @@ def warm(modules: list[str], first: Entry | None) -> None:
 def _run_local(todo: list[Entry], workers: int, record: Callable[[dict], None], method: str | None) -> None:
     method = method or start_method()
     modules, first = modules_for(todo), todo[0]
+    initializer: Callable[..., None]
+    initargs: tuple
     if method == "fork":
         warm(modules, first)  # in this process: every forked worker starts with it done
         initializer, initargs = _one_blas_thread, ()
@@ -571,6 +578,7 @@ def _run_dask(todo: list[Entry], scheduler, record: Callable[[dict], None]) -> N
             client = Client(scheduler, timeout="10s")
         except (OSError, TimeoutError) as exc:
             raise ArgumentError("scheduler", f"cannot reach {scheduler} ({type(exc).__name__})") from None
+    client = cast(Client, client)  # (the given one, or the one made here)
     try:
         if not todo:
             return

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Generic, TypeVar, cast
 
 from nncert_cli.loop.problem import Certificate
 
@@ -62,7 +62,8 @@ def find_edge(
     ok, res = check(w_start)
     lo, lo_res, hi, hi_res = (w_start, res, None, None) if ok else (None, None, w_start, res)
     while lo is None:  # halve until a level is good (or give up near 0)
-        w = hi / 2.0
+        w = cast(float, hi) / 2.0  # (hi is set while lo is not)
+
         if w < floor:
             if try_zero:
                 ok, res = check(0.0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -92,6 +93,7 @@ def smallest_breaking_level(
         if progress is not None:
             progress(w)
         problem = spec.with_w(w).problem
+        res: AttackResult | MonteCarloResult
         if method == "montecarlo":
             res = montecarlo(problem, target, loop=loop, steps=mc_steps, dist=mc_dist, seed=seed)
             return res.max_abs <= lim * unit, res
@@ -142,7 +144,7 @@ def _sided_breaking(
             ratio = limit_ratio(spec.problem, target, peak(res), res.equilibrium_value)
             if ratio > worst_ratio or worst is None:
                 worst, worst_ratio = res, ratio
-        return not worst_ratio > 1.0, worst
+        return not worst_ratio > 1.0, cast("AttackResult | MonteCarloResult", worst)  # (sides is not empty)
 
     # A first guess: the deviation grows about linearly with w, so the ratio at one unit says.
     _, probe = holds(1.0)

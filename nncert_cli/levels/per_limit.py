@@ -8,6 +8,7 @@ same that the JSON carries.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from nncert_cli.certificates.methods import METHODS, certifier
 from nncert_cli.errors import ArgumentError
@@ -28,12 +29,12 @@ MC_STEPS = 200_000  # Monte Carlo steps per level tried, when random attacks loo
 
 # progress(method, x_lim, w): called before each evaluation (a certification or an attack at
 # level w, spec units); w is None before a K search, whose evaluations are not reported one by one.
-LevelProgress = Callable[[str, float, "float | None"], None]
+LevelProgress = Callable[[str, "float | None", "float | None"], None]
 
 
 def level_sweep(
     spec: Spec,
-    limits: Sequence[float],
+    limits: Sequence[float | None],
     methods: Sequence[str] = ("alg1", "lemma1"),
     *,
     rel_tol: float = 1e-3,
@@ -68,7 +69,7 @@ def level_sweep(
     results, binding = [], None
     for x_lim in limits:
         limited = spec if x_lim is None else spec.with_limit(x_lim)
-        entry = {"x_lim": x_lim, "methods": {}}
+        entry: dict[str, Any] = {"x_lim": x_lim, "methods": {}}
         for name in methods:
             if name in BREAKING_METHODS:
                 entry["methods"][name] = _breaking_entry(name, limited, x_lim, rel_tol, mc_steps, report, plant)
@@ -91,7 +92,7 @@ def level_sweep(
     return results
 
 
-def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelProgress, x_lim: float) -> dict:
+def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelProgress, x_lim: float | None) -> dict:
     """w* at the K found by the search, re-bisected to the requested tolerance."""
     fn = METHODS[name]
     report(f"{name} (K search)", x_lim, None)
@@ -114,7 +115,7 @@ def _tuned_entry(name: str, spec: Spec, setup: Setup, tol: float, report: LevelP
 
 
 def _breaking_entry(
-    name: str, spec: Spec, x_lim: float, tol: float, mc_steps: int, report: LevelProgress, plant: str = "linear"
+    name: str, spec: Spec, x_lim: float | None, tol: float, mc_steps: int, report: LevelProgress, plant: str = "linear"
 ) -> dict:
     """The smallest level found to break the limit on the watched component."""
     method = BREAKING_METHODS[name]

@@ -27,7 +27,7 @@ import csv
 import math
 import os
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,7 +126,7 @@ def collect_episodes(
     steps: int = STEPS,
     control: str = "uniform",
     control_scale: float = 1.0,
-    x0_range: float | Vector = 0.0,
+    x0_range: float | Sequence[float] | Vector = 0.0,
     seed: int | None = 0,
     process_noise: float = 0.0,
     source: str = "simulator",
@@ -175,7 +175,7 @@ def cartpole_episodes(
     *,
     control: str = "uniform",
     control_scale: float = CONTROL_SCALE,
-    x0_range: float | Vector = X0_RANGE,
+    x0_range: float | Sequence[float] | Vector = X0_RANGE,
     seed: int | None = 0,
     params: cartpole.CartPoleParams = cartpole.CartPoleParams(),
 ) -> Trajectories:
@@ -215,7 +215,7 @@ def simulator_episodes(
     *,
     control: str = "uniform",
     control_scale: float = CONTROL_SCALE,
-    x0_range: float | Vector | None = None,
+    x0_range: float | Sequence[float] | Vector | None = None,
     seed: int | None = 0,
 ) -> Trajectories:
     """Episodes of the simulator the spec names (`simulator:`, simulator.py): the built-in
@@ -332,7 +332,7 @@ def _read_csv(path: Path) -> Trajectories:
             f"{path.name}: header: expected 'episode,t,x0,..,x{{n-1}},u0,..,u{{m-1}}', got {','.join(header)!r}"
         )
     n, m = len(xs), len(us)
-    episodes: dict[int, list[tuple[int, list[str]]]] = {}
+    episodes: dict[int, list[tuple[int, list[str], int]]] = {}
     for line, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
             raise DataError(f"{path.name}: line {line}: expected {len(header)} columns, got {len(row)}")

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import click
 from rich.console import Console
@@ -169,7 +170,8 @@ class Status:
     ) -> None:
         if self._progress is None:
             return
-        fields = {"description": description, "total": total, "completed": completed}
+        fields: dict[str, Any] = {"description": description, "total": total, "completed": completed}
+
         self._progress.update(self._task, advance=advance, **{k: v for k, v in fields.items() if v is not None})
 
 

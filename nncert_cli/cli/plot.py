@@ -46,7 +46,7 @@ def level_plot(
     xlabel: str,
     ylabel: str,
     title: str,
-    unsafe: set[str] = frozenset(),
+    unsafe: set[str] | frozenset[str] = frozenset(),
 ) -> None:
     """One curve per name: (limits, levels). Certified curves shade the safe region under them,
     curves named in `unsafe` (attacks) shade the known-unsafe region above them."""

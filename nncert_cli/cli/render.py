@@ -6,6 +6,8 @@ A number compared with a limit is printed with the digits that decide the compar
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 from rich.table import Table
 
@@ -183,4 +185,4 @@ def fmt_row(row, names) -> str:
 def peak_name(target: dict) -> str:
     """What a run's peak is, by its target: 'max |theta|', 'max D' or 'min safe_gap'."""
     name = target["name"].rsplit(":", 1)[0] if "side" in target else target["name"]
-    return {"upper": f"max {name}", "lower": f"min {name}"}.get(target.get("side"), f"max |{name}|")
+    return {"upper": f"max {name}", "lower": f"min {name}"}.get(cast(str, target.get("side")), f"max |{name}|")

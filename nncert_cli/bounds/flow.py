@@ -22,6 +22,8 @@ of order h |J|^2 dt that more substeps reduce. All arithmetic is bounds/interval
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from nncert_cli.bounds.interval import Interval, IntervalDomainError, point
@@ -94,7 +96,8 @@ def flow_enclosure(
                         out.append(acc)
                 return out
 
-            flat = [w for row in W for w in row]
+            flat = [w for row in cast(list[list[Interval]], W) for w in row]  # (W is set with the jacobian)
+
             W_tilde = _a_priori(flat, w_rhs, tau, "Jacobian")
             step = w_rhs(W_tilde)
             flat = [w + point(h) * s for w, s in zip(flat, step)]

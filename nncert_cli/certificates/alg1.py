@@ -9,6 +9,7 @@ bounds finite and rounded outward, ever gives status 'certified'.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -158,4 +159,5 @@ def algorithm1(problem: Problem, *, K: Matrix | None = None, setup: Setup | None
             return result(*done, k, **last)
         e_ref = (1.0 + problem.eps) * e_bar
         a_ref = (1.0 + problem.eps) * a_bar
-    return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **last)
+    # (max_iter >= 1: the loop ran and set `last`)
+    return result(INCONCLUSIVE, f"iteration limit ({problem.max_iter}) reached", problem.max_iter, **cast(dict, last))

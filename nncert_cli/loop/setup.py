@@ -94,7 +94,9 @@ def deviation_bounds(
     return tuple(outward(v + F[resp.out_slices[o]]) for v, o in zip(forced, ("x", "y", "a")))
 
 
-def verdict(problem: Problem, last: dict, parts: tuple, invariant: bool, success: str) -> tuple[str, str] | None:
+def verdict(
+    problem: Problem, last: dict, parts: tuple, invariant: bool | np.bool_, success: str
+) -> tuple[str, str] | None:
     """(status, reason) once an iterate settles the question, None to iterate on. Certified only
     when every bound is finite, no limit is violated (each side of an interval or combination
     limit against last['sides']) and the set is invariant."""

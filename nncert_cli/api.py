@@ -540,7 +540,6 @@ def bisect(
     limits: Sequence[float | None]
     if xlim is None:
         signal, index = loaded.watch
-
         if signal == "z" or not loaded.problem.limits.symmetric(signal)[index]:
             limits = [None]  # an interval or a combination: the spec's own, as written
         else:

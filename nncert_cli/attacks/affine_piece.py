@@ -214,7 +214,6 @@ def simulate_search(loop: ClosedLoop, w: np.ndarray, x0: np.ndarray | None = Non
         return simulate(loop, w) if x0 is None else simulate(loop, w, x0=x0)
     piece = cast(AffinePiece, piece)  # (P is None without a piece)
     n = loop.plant.n
-
     M = loop._np
     nfft, G_hat, S = piece._spectra(T, P)
     KT, k = piece.affine

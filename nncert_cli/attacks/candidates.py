@@ -188,7 +188,6 @@ def worst_start(
     if side:  # a target pushed one way: only that direction counts
         scores[0 if side < 0 else 1] = -np.inf
     s_index, tau = np.unravel_index(int(np.argmax(scores)), scores.shape)  # type: ignore[assignment]
-
     s = 1.0 if s_index == 0 else -1.0
     pattern = np.zeros((T + 1, plant.q))
     pattern[: tau + 1] = s * np.sign(phi[tau::-1])

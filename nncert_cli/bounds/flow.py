@@ -97,7 +97,6 @@ def flow_enclosure(
                 return out
 
             flat = [w for row in cast(list[list[Interval]], W) for w in row]  # (W is set with the jacobian)
-
             W_tilde = _a_priori(flat, w_rhs, tau, "Jacobian")
             step = w_rhs(W_tilde)
             flat = [w + point(h) * s for w, s in zip(flat, step)]

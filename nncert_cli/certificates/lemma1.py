@@ -103,7 +103,6 @@ def lemma1(problem: Problem, *, gamma: str = "certified", setup: Setup | None = 
         sides = bounds[3]
         bounds = bounds[:3]
         violation = first_violation(problem.limits, *bounds, sides)  # type: ignore[call-arg]  # *bounds: x, y, u
-
         if violation is not None:
             return result(
                 NOT_CERTIFIED, violation, k, x_bar=bounds[0], y_bar=bounds[1], u_bar=bounds[2], sides=sides, extras=info

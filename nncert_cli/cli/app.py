@@ -171,7 +171,6 @@ class Status:
         if self._progress is None:
             return
         fields: dict[str, Any] = {"description": description, "total": total, "completed": completed}
-
         self._progress.update(self._task, advance=advance, **{k: v for k, v in fields.items() if v is not None})
 
 

@@ -63,7 +63,6 @@ def find_edge(
     lo, lo_res, hi, hi_res = (w_start, res, None, None) if ok else (None, None, w_start, res)
     while lo is None:  # halve until a level is good (or give up near 0)
         w = cast(float, hi) / 2.0  # (hi is set while lo is not)
-
         if w < floor:
             if try_zero:
                 ok, res = check(0.0)

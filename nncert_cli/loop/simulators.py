@@ -87,7 +87,6 @@ def _import(simulator: str, base_dir: Path | None) -> StepXU:
             module = importlib.util.module_from_spec(spec)
             sys.modules[mod_name] = module
             cast("Loader", spec.loader).exec_module(module)
-
         except (Exception, SystemExit) as exc:  # a user's file may call exit() at import
             sys.modules.pop(mod_name, None)
             raise SpecError(f"simulator {simulator}: cannot import {path.name} ({type(exc).__name__}: {exc})") from None

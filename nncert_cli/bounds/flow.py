@@ -22,6 +22,8 @@ of order h |J|^2 dt that more substeps reduce. All arithmetic is bounds/interval
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from nncert_cli.bounds.interval import Interval, IntervalDomainError, point
@@ -101,9 +103,10 @@ def flow_enclosure(
                     acc = acc + Jx[:, j : j + 1] * Wc[0][j : j + 1, :]
                 return [acc]
 
-            W_tilde = _a_priori([W], w_rhs, tau, "Jacobian")
+            W_tilde = _a_priori([cast(Interval, W)], w_rhs, tau, "Jacobian")  # (W is set with the jacobian)
+
             W = W + point(h) * w_rhs(W_tilde)[0]
         X = [x + point(h) * fx for x, fx in zip(X, f(E))]
     if W is not None:
-        W = [[W[i, k] for k in range(n + m)] for i in range(n)]
-    return X, W
+        W = [[W[i, k] for k in range(n + m)] for i in range(n)]  # type: ignore[assignment]  # the n x (n + m) form
+    return X, W  # type: ignore[return-value]

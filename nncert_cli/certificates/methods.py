@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.certificates.lemma1 import lemma1
+from nncert_cli.certificates.qc import qc_certificate
 from nncert_cli.certificates.support import support_certificate
 from nncert_cli.certificates.tight import tight_certificate
 from nncert_cli.errors import ArgumentError
@@ -52,6 +53,8 @@ METHODS: dict[str, Method] = {
     "support": Method(support_certificate, "the support function of the reachable set", True, "tab:cyan"),
     # Branch-and-bound residual over the reachable set, K fitted to the network over it.
     "tight": Method(tight_certificate, "support, with the residual bounded tightly over the set", True, "tab:green"),
+    # An invariant ellipsoid with local quadratic constraints, its solver answer proved exactly.
+    "qc": Method(qc_certificate, "an ellipsoid with quadratic constraints, proved exactly", colour="tab:purple"),
 }
 
 

@@ -290,19 +290,22 @@ def _attack(spec, entry: Entry) -> dict:
     from nncert_cli import api
     from nncert_cli.attacks.search import T_DEFAULT
     from nncert_cli.report import clean
+    from nncert_cli.spec.targets import component
 
     method = entry.get("method") or "sign"
     result = api.attack(
         spec, method=method, target=entry.get("target"), horizon=int(entry.get("T") or T_DEFAULT), plant=_plant(entry)
     )
-    signal, index = result.sweep.targets[result.sweep.worst]
+    target = result.sweep.targets[result.sweep.worst]
+    signal, index = component(target)
+    side = {1: ":upper", -1: ":lower"}.get(target[2], "") if len(target) == 3 else ""
     unit = spec.unit_of(signal, index)
     return clean(
         {
             "name": spec.name,
             "method": method,
             "status": "broken" if result.violates else "holds",
-            "target": f"{signal}[{index}]",
+            "target": f"{signal}[{index}]{side}",
             "max_deviation": cast("AttackResult", result.sweep.worst_result).max_deviation / unit,
             "violations": list(result.violations),
         }

@@ -219,3 +219,12 @@ def test_a_worker_that_dies_is_one_fault_naming_the_entry(runs, tmp_path, monkey
     # Every entry before the one named is recorded, in order; the one that killed its worker is not.
     named = int(str(err.value).split(" entry ")[1].split(" ")[0])
     assert [a["policy"] for a in read_results(results).values()] == [e["policy"] for e in entries[: named - 1]]
+
+
+def test_an_attack_whose_worst_target_has_a_side_is_one_line():
+    """The batch line of an attack names the worst target with its side (an interval or a
+    combination limit is attacked on each side), as `nncert attack` does."""
+    spec = str(Path(__file__).resolve().parents[1] / "specs" / "acc-safe-gap.yaml")
+    out = run_entry({"command": "attack", "spec": spec, "policy": None, "method": "sign", "w": 1.0, "T": 300})
+    assert out["status"] in ("holds", "broken"), out
+    assert out["target"].startswith(("x[", "z[")) and out["max_deviation"] > 0

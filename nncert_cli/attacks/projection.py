@@ -44,9 +44,9 @@ def plot_states(spec: Spec, text: str | None) -> tuple[int, int]:
         )
         for p in parts
     ]
-    if any(signal != "x" for signal, _ in found):
-        raise ArgumentError("plot_states", f"expected two states (x), got {text!r}")
-    (_, i), (_, j) = found
+    if any(t[0] != "x" or len(t) != 2 for t in found):
+        raise ArgumentError("plot_states", f"expected two states (x, without a side), got {text!r}")
+    (_, i), (_, j) = (t[:2] for t in found)
     if i == j:
         raise ArgumentError("plot_states", f"expected two different states, got {text!r}")
     return i, j

@@ -19,7 +19,7 @@ def test_plot_states_grammar(case):
     assert plot_states(spec, None) == (2, 3)  # the watched theta and the next state
     assert plot_states(spec, "theta,theta_dot") == (2, 3)
     assert plot_states(spec, "0, x[1]") == (0, 1)
-    for bad in ("theta", "theta,theta", "u[0],theta", "theta,omega", "1,2,3"):
+    for bad in ("theta", "theta,theta", "u[0],theta", "theta,omega", "1,2,3", "theta:upper,x[1]"):
         with pytest.raises(ArgumentError, match="^plot_states: "):
             plot_states(spec, bad)
 

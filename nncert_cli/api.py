@@ -48,6 +48,18 @@ from nncert_cli.report import (
 from nncert_cli.spec.loader import Spec, default_spec_path, read_spec_yaml, spec_from_dict
 from nncert_cli.spec.targets import Target, label, resolve_target
 
+__all__ = [
+    "BisectResult",
+    "CertifyResult",
+    "SweepResult",
+    "attack",
+    "bisect",
+    "certify",
+    "load",
+    "montecarlo",
+    "policy_network",
+]
+
 SpecLike = str | Path | Spec | Mapping | None
 Layers = list[tuple[np.ndarray, np.ndarray]]
 

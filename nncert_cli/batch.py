@@ -60,6 +60,8 @@ from typing import TYPE_CHECKING, cast
 
 from nncert_cli.errors import ArgumentError, FaultError, NNCertError, SpecError
 
+__all__ = ["collect", "json_line", "run_batch", "summary"]
+
 if TYPE_CHECKING:
     from nncert_cli.attacks.search import AttackResult
 

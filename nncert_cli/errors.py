@@ -17,6 +17,17 @@ Every kind is also a ValueError (bad input, not a bug), so a library caller may 
 
 from __future__ import annotations
 
+__all__ = [
+    "ArgumentError",
+    "DataError",
+    "FaultError",
+    "NNCertError",
+    "NumericError",
+    "PolicyError",
+    "SpecError",
+    "require_file",
+]
+
 
 class NNCertError(ValueError):
     """Base class: a problem with the user's input that nncert can name in one line."""

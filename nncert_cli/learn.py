@@ -41,6 +41,19 @@ from nncert_cli.spec import loader as spec_module
 from nncert_cli.spec.loader import TOP_KEYS, default_spec_path, load_spec
 from nncert_cli.types import Matrix, Vector
 
+__all__ = [
+    "BOOTSTRAP",
+    "CONTROLS",
+    "CONTROL_SCALE",
+    "EPISODES",
+    "STEPS",
+    "X0_RANGE",
+    "learn_model",
+    "read_trajectories",
+    "simulator_episodes",
+    "write_learned_spec",
+]
+
 EPISODES = 100  # Section 5.2: N = 100 gives a certificate close to the true model's
 STEPS = 30  # Appendix B: T = 30
 BOOTSTRAP = 100  # Appendix B: 100 bootstrap samples

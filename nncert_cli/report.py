@@ -17,6 +17,8 @@ from nncert_cli.loop.problem import NOT_CERTIFIED, Certificate
 from nncert_cli.spec.loader import Spec
 from nncert_cli.spec.targets import component, parts
 
+__all__ = ["dumps", "named_reason", "schema"]
+
 SCHEMA_PREFIX = "nncert"
 
 

@@ -5,5 +5,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+__all__ = ["Matrix", "Vector"]
+
 Vector = npt.NDArray[np.float64]
 Matrix = npt.NDArray[np.float64]

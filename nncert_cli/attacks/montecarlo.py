@@ -29,6 +29,8 @@ from nncert_cli.loop.simulate import SIGNALS, ClosedLoop, broken_limits, closed_
 from nncert_cli.spec.targets import parts, signal_sizes
 from nncert_cli.types import Vector
 
+__all__ = ["DISTS", "MonteCarloResult", "STEPS_DEFAULT", "TRAJECTORIES_DEFAULT", "montecarlo"]
+
 DISTS = ("uniform", "sign")
 STEPS_DEFAULT = 1_000_000
 TRAJECTORIES_DEFAULT = 1000

@@ -53,10 +53,11 @@ from nncert_cli.spec.targets import parts, signal_sizes
 from nncert_cli.types import Matrix, Vector
 
 __all__ = [
-    "METHODS",
-    "T_DEFAULT",
     "AttackResult",
     "AttackSettings",
+    "METHODS",
+    "T_DEFAULT",
+    "Target",
     "attack",
     "resonance",
     "sign_pattern",

@@ -20,6 +20,8 @@ from nncert_cli.loop.simulate import ClosedLoop
 from nncert_cli.spec.targets import Target, limited_targets, parts
 from nncert_cli.types import Matrix
 
+__all__ = ["Sweep", "TargetProgress", "attack_targets", "default_targets", "limit_ratio", "montecarlo_targets", "peak"]
+
 Result = AttackResult | MonteCarloResult
 # progress(target, k, count): called before the k-th of `count` targets runs.
 TargetProgress = Callable[[Target, int, int], None]

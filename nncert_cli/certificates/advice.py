@@ -16,6 +16,8 @@ from nncert_cli.loop.problem import Certificate, Problem
 from nncert_cli.loop.setup import Setup, deviation_bounds
 from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, spectral_radius
 
+__all__ = ["tighter_method"]
+
 FAR = 100.0  # bounds this many times another's (or the linear loop's) are "far beyond"
 CHEAP = ("alg1", "support")  # compared, at one CROWN pass per iteration each
 

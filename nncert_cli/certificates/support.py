@@ -32,6 +32,8 @@ from nncert_cli.loop.transfer import (
 )
 from nncert_cli.types import Matrix, Vector
 
+__all__ = ["measurement_support"]
+
 DESCENT_MAX = 8  # steps down from a proof found after an extrapolated jump
 # Aitken's step up to this contraction: a CROWN pass is cheap, so an overshoot (caught by the
 # limits or stepped down from) costs little, and near the edge the contraction is close to 1.

@@ -17,6 +17,8 @@ from nncert_cli import __version__
 from nncert_cli.cli.exits import EXIT_FAIL, EXIT_FAULT, EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, PARAMETER_OF
 from nncert_cli.errors import ArgumentError, FaultError, NNCertError
 
+__all__ = ["main"]
+
 # name -> (module defining `command`, the line `nncert --help` shows for it). The line is set on
 # the command when its module loads, so this table is the only place it is written.
 COMMANDS = {

@@ -29,6 +29,8 @@ from nncert_cli.loop.problem import Problem
 from nncert_cli.loop.setup import Setup
 from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, spectral_radius
 
+__all__ = ["advice", "first_to_leave"]
+
 # |z| beyond which a smooth activation's slope is below half its maximum (1 - tanh^2 = 1/2,
 # sigmoid (1 - sigmoid) = 1/8).
 SMOOTH_EDGE = {"tanh": float(np.arctanh(np.sqrt(0.5))), "sigmoid": float(np.log(3.0 + 2.0 * np.sqrt(2.0)))}

@@ -16,6 +16,8 @@ from typing import Generic, TypeVar, cast
 
 from nncert_cli.loop.problem import Certificate
 
+__all__ = ["parse_levels"]
+
 W_MAX = 1e9  # spec units: beyond this the level is reported as unbounded
 R = TypeVar("R")
 

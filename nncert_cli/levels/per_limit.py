@@ -21,6 +21,8 @@ from nncert_cli.loop.setup import Setup, prepare
 from nncert_cli.report import named_reason
 from nncert_cli.spec.loader import Spec
 
+__all__ = ["ALL_METHODS", "BREAKING_METHODS", "CERTIFY_METHODS", "LevelProgress", "MC_STEPS", "level_sweep"]
+
 CERTIFY_METHODS = tuple(METHODS)
 # Breaking methods: the smallest level an attack (or random search) finds that breaks the limit.
 BREAKING_METHODS = {"attack": "best", "attack-sign": "sign", "montecarlo": "montecarlo"}

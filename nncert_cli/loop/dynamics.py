@@ -33,7 +33,7 @@ import numpy as np
 from nncert_cli.bounds.interval import Interval, point
 from nncert_cli.errors import SpecError
 
-__all__ = ["FUNCTIONS", "Dynamics", "Expr", "parse_dynamics", "parse_expression"]
+__all__ = ["Const", "Dynamics", "Expr", "FUNCTIONS", "INTERVAL", "ZERO", "parse_dynamics", "parse_expression"]
 
 FUNCTIONS = ("sin", "cos", "tan", "exp", "log", "sqrt", "tanh", "abs")
 MAX_LENGTH = 10_000  # characters per expression

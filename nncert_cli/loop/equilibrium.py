@@ -21,6 +21,8 @@ from nncert_cli.loop.plant import Plant
 from nncert_cli.policy.network import Policy
 from nncert_cli.types import Vector
 
+__all__ = ["Equilibrium", "NEWTON_STEPS", "find_equilibrium"]
+
 NEWTON_STEPS = 60
 
 

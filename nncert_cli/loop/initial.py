@@ -59,6 +59,8 @@ from nncert_cli.loop.transfer import (
 )
 from nncert_cli.types import Matrix, Vector
 
+__all__ = ["FreeResponse", "InitialSet", "active", "free_response"]
+
 
 @dataclass(frozen=True)
 class InitialSet:

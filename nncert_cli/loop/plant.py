@@ -16,6 +16,8 @@ import numpy as np
 from nncert_cli.errors import SpecError
 from nncert_cli.types import Matrix, Vector
 
+__all__ = ["Plant", "as_matrix", "make_plant"]
+
 
 @dataclass(frozen=True)
 class Plant:

@@ -13,6 +13,18 @@ from nncert_cli.loop.plant import Plant
 from nncert_cli.policy.network import Policy
 from nncert_cli.types import Matrix, Vector
 
+__all__ = [
+    "CERTIFIED",
+    "Certificate",
+    "Combination",
+    "INCONCLUSIVE",
+    "Limits",
+    "NOT_CERTIFIED",
+    "Problem",
+    "answers",
+    "first_violation",
+]
+
 CERTIFIED = "certified"
 NOT_CERTIFIED = "not_certified"
 INCONCLUSIVE = "inconclusive"

@@ -20,6 +20,16 @@ from nncert_cli.loop.transfer import ROUND_REL, LoopResponse, closed_loop_matrix
 from nncert_cli.policy.network import Policy
 from nncert_cli.types import Matrix, Vector
 
+__all__ = [
+    "Setup",
+    "deviation_bounds",
+    "limit_sides",
+    "no_stabilising_k",
+    "prepare",
+    "unstable_at_equilibrium",
+    "verdict",
+]
+
 
 @dataclass(frozen=True)
 class Setup:

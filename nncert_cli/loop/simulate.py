@@ -36,6 +36,20 @@ from nncert_cli.policy.network import Policy
 from nncert_cli.spec.targets import SIGNALS
 from nncert_cli.types import Matrix, Vector
 
+__all__ = [
+    "ClosedLoop",
+    "PLANTS",
+    "SIGNALS",
+    "StepFn",
+    "Trajectory",
+    "broken_limits",
+    "closed_loop",
+    "policy_forward",
+    "rest_value",
+    "simulate",
+    "simulate_torch",
+]
+
 PLANTS = ("linear", "nonlinear")
 
 # x_next = step(x (N, n), u (N, m), w (N, q)); must accept numpy arrays (simulate) and, for

@@ -26,6 +26,8 @@ import numpy as np
 from nncert_cli.errors import SpecError
 from nncert_cli.loop import cartpole
 
+__all__ = ["load_step"]
+
 if TYPE_CHECKING:
     from importlib.abc import Loader
     from importlib.machinery import ModuleSpec

@@ -63,6 +63,18 @@ import numpy as np
 from nncert_cli.loop.plant import Plant
 from nncert_cli.types import Matrix
 
+__all__ = [
+    "ADD_UP",
+    "ERR_SELF",
+    "LoopResponse",
+    "TailBoundError",
+    "closed_loop_matrix",
+    "gamma",
+    "loop_response",
+    "outward",
+    "spectral_radius",
+]
+
 INPUTS = ("w", "u0", "d", "r")
 OUTPUTS = ("x", "y", "a")
 TAIL_RTOL = 1e-7  # stop doubling T once the tail is this small against the sum

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ["Activation", "RELU", "parse_activation"]
+
 EVAL_REL = 2.0**-44  # 256 ulps: a bound on the relative error of fl(tanh), fl(sigmoid)
 EVAL_ABS = 2.0**-1000  # covers results below the normal range (about 1e-301)
 LINE_SLACK = 2.0**-40  # relative widening of a relaxation line (see the module doc)

@@ -27,6 +27,8 @@ import numpy as np
 from nncert_cli.errors import PolicyError
 from nncert_cli.types import Matrix, Vector
 
+__all__ = ["Inexact", "Layer", "U", "after", "batch_norm", "before", "exact"]
+
 U = 2.0**-53  # unit roundoff of float64
 _SAFE = 1.0 + 8.0 * U
 Layer = tuple[Matrix, Vector]

@@ -23,6 +23,8 @@ from nncert_cli.policy.activations import RELU, Activation, parse_activation
 from nncert_cli.policy.folds import Inexact, U
 from nncert_cli.types import Matrix, Vector
 
+__all__ = ["Layer", "Network", "Policy", "Quantiser", "make_policy"]
+
 Layer = tuple[Matrix, Vector]  # (W, b) of one affine layer; an activation follows all but the last
 
 

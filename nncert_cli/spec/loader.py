@@ -35,6 +35,8 @@ from nncert_cli.spec.targets import SIGNALS, label, parse_target, signal_sizes
 from nncert_cli.spec.units import Unit, parse_unit
 from nncert_cli.types import Vector
 
+__all__ = ["Spec", "TOP_KEYS", "default_spec_path", "load_spec", "read_spec_yaml", "spec_from_dict"]
+
 SCHEMA = 1
 # The top-level keys, in the order of docs/spec.md (a written spec follows it).
 TOP_KEYS = (

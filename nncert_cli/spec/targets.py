@@ -21,6 +21,18 @@ import numpy as np
 
 from nncert_cli.errors import ArgumentError
 
+__all__ = [
+    "SIGNALS",
+    "Target",
+    "component",
+    "label",
+    "limited_targets",
+    "parse_target",
+    "parts",
+    "resolve_target",
+    "signal_sizes",
+]
+
 SIGNALS = ("x", "y", "u")
 # (signal, index): ('x', 2) is the cart-pole's pole angle; (signal, index, side): pushed one way.
 Target = tuple[str, int] | tuple[str, int, int]

@@ -75,3 +75,32 @@ def test_numeric_core_never_imports_click_or_rich():
             names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
             names |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
             assert not names & set(CLI_ONLY), (path.name, names & set(CLI_ONLY))
+
+
+def test_every_name_another_package_imports_is_in_its_modules_all():
+    """The public surface is written down: a module imported from outside its package lists,
+    in `__all__`, every public name imported from it there."""
+    trees, packages = {}, {}
+    for root in PACKAGES:
+        for path in root.rglob("*.py"):
+            rel = path.relative_to(root.parent).with_suffix("")
+            name = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+            trees[name] = ast.parse(path.read_text())
+            packages[name] = ".".join(rel.parts[:-1])
+    listed = {}
+    for name, tree in trees.items():
+        for node in tree.body:
+            if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets):
+                listed[name] = set(ast.literal_eval(node.value))
+    missing = []
+    for importer, tree in trees.items():
+        for node in ast.walk(tree):
+            if not (isinstance(node, ast.ImportFrom) and node.level == 0 and node.module in trees):
+                continue
+            if packages[node.module] == packages[importer] and importer != "nncert" or node.module.endswith("__init__"):
+                continue
+            for alias in node.names:
+                public = not alias.name.startswith("_") and f"{node.module}.{alias.name}" not in trees
+                if public and alias.name not in listed.get(node.module, set()) and packages[node.module] != "nncert_cli":
+                    missing.append(f"{importer} imports {node.module}.{alias.name}")
+    assert not missing, missing[:10]

@@ -18,6 +18,8 @@ from nncert_cli.policy.folds import Inexact
 from nncert_cli.policy.network import Layer
 from nncert_cli.types import Vector
 
+__all__ = ["PolicyFile", "check_chain"]
+
 
 @dataclass(frozen=True)
 class PolicyFile:

@@ -37,6 +37,8 @@ from nncert_cli.policy.network import Layer
 from nncert_cli.policy.readers.contents import PolicyFile, check_chain
 from nncert_cli.policy.readers.state_dict import module_layers, named_modules
 
+__all__ = ["read_policy"]
+
 # safetensors dtypes nncert reads (little-endian); BF16 is the top half of a float32.
 _SAFETENSORS_DTYPES: dict[str, np.dtype] = {
     "F64": np.dtype("<f8"),

@@ -30,6 +30,8 @@ from nncert_cli.errors import PolicyError, require_file
 from nncert_cli.policy import folds as policy_fold
 from nncert_cli.policy.folds import Inexact, Layer, U
 
+__all__ = ["VecNormalize", "in_front", "read_vec_normalize"]
+
 MAX_BYTES = 16 * 2**20  # a VecNormalize pickle holds a few vectors: kilobytes
 VEC_NORMALIZE = "stable_baselines3.common.vec_env.vec_normalize.VecNormalize"
 RUNNING_MEAN_STD = "stable_baselines3.common.running_mean_std.RunningMeanStd"

@@ -101,6 +101,10 @@ def test_every_name_another_package_imports_is_in_its_modules_all():
                 continue
             for alias in node.names:
                 public = not alias.name.startswith("_") and f"{node.module}.{alias.name}" not in trees
-                if public and alias.name not in listed.get(node.module, set()) and packages[node.module] != "nncert_cli":
+                if (
+                    public
+                    and alias.name not in listed.get(node.module, set())
+                    and packages[node.module] != "nncert_cli"
+                ):
                     missing.append(f"{importer} imports {node.module}.{alias.name}")
     assert not missing, missing[:10]

@@ -959,7 +959,6 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
         import cvxpy  # noqa: F401
     except ImportError:
         return result(INCONCLUSIVE, "qc needs cvxpy with the Clarabel solver (pip install cvxpy clarabel)", 0)
-    t_start = time.perf_counter()
     # The scaling: each state's l1 reachable size in the network's linear piece at x*.
     K = setup.K_d
     if not (np.all(np.isfinite(K)) and spectral_radius(closed_loop_matrix(plant, K)) < 1.0):
@@ -980,7 +979,7 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
     vertices = _vertices(setup, S)
     rho = spectral_radius(resp.A_cl)
     ctx = _Context(problem, setup, _qc_net(setup.pi_tilde), loop, objective, vertices, rho)
-    bounds, hint, rounds, t_exact = _at_equilibrium(ctx.net), None, 0, 0.0
+    bounds, hint, rounds = _at_equilibrium(ctx.net), None, 0
     for margin in (MARGIN, 10 * MARGIN, 100 * MARGIN):
         sol, found, _, used = _fixed_point(ctx, bounds, margin, hint)
         rounds += used
@@ -988,14 +987,13 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
             failed = found
             break
         bounds, hint = found, sol.lam
-        t0 = time.perf_counter()
         failed, bars = verify(ctx, sol, bounds)
-        t_exact += time.perf_counter() - t0
         # The solver meets the margin only to its own tolerance: where the rounded answer fails
         # the exact LMI, ask for more room and settle the bounds again from where they are.
         if failed is None or "LMI" not in failed:
             break
-    extras = {"solve_s": ctx.timings.get("solve_s")}
+    # No timings in the answer: the same command must give the same bytes (benchmarks time it).
+    extras: dict = {}
     if sol is None:
         return result(INCONCLUSIVE, failed, rounds, extras=extras)
     if failed is not None:
@@ -1003,8 +1001,6 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
     extras.update(
         lambda_=float(sol.lam),
         switching=bounds.switching(),
-        exact_s=round(t_exact, 2),
-        total_s=round(time.perf_counter() - t_start, 2),
     )
     extras["lambda"] = extras.pop("lambda_")
     violation = first_violation(problem.limits, bars["x_bar"], bars["y_bar"], bars["u_bar"], bars["sides"])

@@ -31,10 +31,17 @@ import numpy as np
 from nncert_cli.certificates.alg1 import limit_sides
 from nncert_cli.certificates.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
 from nncert_cli.certificates.support import extrapolate, state_support, support_certificate
-from nncert_cli.loop.initial import free_response
+from nncert_cli.loop.initial import FreeResponse, free_response
 from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Certificate, Problem, answers
 from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare, verdict
-from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
+from nncert_cli.loop.transfer import (
+    LoopResponse,
+    TailBoundError,
+    closed_loop_matrix,
+    loop_response,
+    outward,
+    spectral_radius,
+)
 from nncert_cli.types import Matrix, Vector
 
 SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the current value; doubles when the tile budget runs out
@@ -43,6 +50,9 @@ WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconcl
 DESCENT_MAX = 4  # steps down from an invariant candidate to the residual proved over its set
 FIT_ROUNDS = 4
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
+FINAL_TOL = 1e-2  # support's answer is final when no refinement could gain more than this (relative)
+_SETS_MAX = 8  # reachable-set machinery kept per K (its sums over the horizon do not depend on the level)
+_sets: dict[bytes, tuple] = {}
 
 
 class _Loop:
@@ -58,7 +68,7 @@ class _Loop:
             if setup.x0_dev is None
             else free_response(self.resp.A_cl, self.resp.C_all, *setup.x0_dev, dA=self.resp.dA, dC=self.resp.dC)
         )
-        self.Y = ReachableSet(self.resp, default_directions(setup.pi_tilde, K, plant.p), rows=K, free=self.free)
+        self.Y = _reachable_set(self.resp, setup, K, self.free, plant.p)
         eq = setup.equilibrium
         self.w_bar = problem.w_bar  # per channel: the attack level and any fixed noise bound
         self.r_abs = eq.r_bound
@@ -120,6 +130,25 @@ class _Loop:
         return 0.0 if grown == 0.0 else grown / max(self.xi_ref, np.finfo(float).tiny) * 1e-6
 
 
+def _reachable_set(resp: LoopResponse, setup: Setup, K: Matrix, free: FreeResponse | None, p: int) -> ReachableSet:
+    """The ReachableSet around K, built once per (loop response, policy, K, initial set) and reused
+    by later certificates (the bisection's levels): its sums over the horizon depend on none of
+    the level, the limits or the input bounds (set_bounds sets those on every use). The entry
+    holds the objects its key names by identity, so a key cannot outlive them and be reused."""
+    K = np.ascontiguousarray(K, dtype=np.float64)
+    directions = default_directions(setup.pi_tilde, K, p)
+    x0 = b"" if setup.x0_dev is None else b"".join(np.asarray(v, dtype=np.float64).tobytes() for v in setup.x0_dev)
+    key = repr((id(resp), id(setup.pi_tilde), K.shape)).encode() + K.tobytes() + directions.tobytes() + x0
+    hit = _sets.get(key)
+    if hit is not None and hit[0] is resp and hit[1] is setup.pi_tilde:
+        return hit[2]
+    Y = ReachableSet(resp, directions, rows=K, free=free)
+    if len(_sets) >= _SETS_MAX:
+        _sets.pop(next(iter(_sets)))
+    _sets[key] = (resp, setup.pi_tilde, Y)
+    return Y
+
+
 def limited(problem: Problem) -> bool:
     """Some component of x, y or u has a finite limit (what _Loop.ratio measures against)."""
     lim = problem.limits
@@ -175,10 +204,39 @@ def tight_certificate(
     or K_d itself (fit=False). With with_support, the better of this and support's certificate
     (with the given K, else K_d): never worse than support."""
     setup = setup or prepare(problem)
-    own = _tight(problem, K=K, setup=setup, fit=fit, max_tiles=max_tiles, total_tiles=total_tiles)
     if not with_support:
-        return own
-    return better_of(own, support_certificate(problem, K=K, setup=setup))
+        return _tight(problem, K=K, setup=setup, fit=fit, max_tiles=max_tiles, total_tiles=total_tiles)
+    support = support_certificate(problem, K=K, setup=setup)
+    final = support_is_final(problem, setup, support)
+    if final is not None:
+        return replace(
+            support, method="tight", reason=f"{support.reason} ({final})", extras={"tiles": 0, "from": "support"}
+        )
+    own = _tight(problem, K=K, setup=setup, fit=fit, max_tiles=max_tiles, total_tiles=total_tiles)
+    return better_of(own, support)
+
+
+def support_is_final(problem: Problem, setup: Setup, support: Certificate) -> str | None:
+    """Why refining cannot pay (a note for the reason), or None: support certified and its
+    residual bound u0_bar is within FINAL_TOL of the largest |u0| seen at points of its own set
+    Y(u0_bar), or the deviations it drives are. Points of Y only show what any bound over Y must
+    reach; they decide that refining stops, never a bound (the answer is support's proof)."""
+    if not support.certified or support.u0_bar is None or support.K is None:
+        return None
+    try:
+        loop = _Loop(problem, setup, support.K)
+    except TailBoundError:
+        return None
+    u_c, a_c = support.u0_bar, support.a_bar if support.a_bar is not None else np.zeros(problem.plant.na)
+    pts = loop.at(u_c, a_c).points
+    seen = np.max(np.abs(setup.pi_tilde(pts) - pts @ support.K.T), axis=0)
+    if np.all(u_c <= (1.0 + FINAL_TOL) * seen):
+        return "its residual bound is within the tolerance of the residual seen in its set: tiles cannot pay"
+    xi_c, e_c, _ = loop.bounds(u_c, a_c)
+    xi_s, e_s, _ = loop.bounds(seen, a_c)
+    if np.all(xi_c <= (1.0 + FINAL_TOL) * xi_s) and np.all(e_c <= (1.0 + FINAL_TOL) * e_s):
+        return "the deviations it bounds are within the tolerance of those the residual seen in its set drives"
+    return None
 
 
 def better_of(own: Certificate, support: Certificate) -> Certificate:

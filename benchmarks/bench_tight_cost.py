@@ -14,21 +14,26 @@ and the w* each method certifies. Target: all three in at most 3x support's time
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import scipy.signal
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _compare import NEUTRAL_CWD, compare, env_for  # noqa: E402
 
+# The tree measured: the one --tree names (its PYTHONPATH, set by compare), else this script's own.
+TREE = os.environ.get("PYTHONPATH") or str(Path(__file__).resolve().parents[1])
+
 
 def slow_loop(folder: Path) -> Path:
-    """Write the slow loop's spec and policy into `folder`; the spec's path."""
+    """Write the slow loop's spec and policy into `folder`; the spec's path. Run in a process of
+    its own (`--write-spec`): Linux carries a process's peak RSS across exec, so the measuring
+    process stays small (no numpy, no torch) and the children's peaks are their own."""
+    import numpy as np
+    import scipy.signal
     import torch
 
     rng = np.random.default_rng(0)
@@ -68,7 +73,7 @@ def bisect(spec: Path, methods: str) -> tuple[float, float, dict]:
     argv = ["nncert", "bisect", str(spec), "--xlim", "1", "--method", methods, "-o", str(out)]
     t = time.perf_counter()
     done = subprocess.run(
-        [sys.executable, "-c", _RUN, *argv], env=env_for(None), cwd=NEUTRAL_CWD, capture_output=True, text=True
+        [sys.executable, "-c", _RUN, *argv], env=env_for(TREE), cwd=NEUTRAL_CWD, capture_output=True, text=True
     )
     wall = time.perf_counter() - t
     if done.returncode != 0:
@@ -82,7 +87,8 @@ def bisect(spec: Path, methods: str) -> tuple[float, float, dict]:
 
 def measure() -> list[tuple[str, float, str]]:
     with tempfile.TemporaryDirectory() as d:
-        spec = slow_loop(Path(d))
+        subprocess.run([sys.executable, __file__, "--write-spec", d], env=env_for(TREE), cwd=NEUTRAL_CWD, check=True)
+        spec = Path(d) / "slow.yaml"
         s_wall, s_rss, s_w = bisect(spec, "support")
         a_wall, a_rss, a_w = bisect(spec, "alg1,support,tight")
         _, _, broken = bisect(spec, "attack")  # not timed: the level it breaks, for the gap
@@ -99,4 +105,7 @@ def measure() -> list[tuple[str, float, str]]:
 
 
 if __name__ == "__main__":
-    compare(__file__, sys.argv[1:], measure)
+    if sys.argv[1:2] == ["--write-spec"]:
+        slow_loop(Path(sys.argv[2]))
+    else:
+        compare(__file__, sys.argv[1:], measure)

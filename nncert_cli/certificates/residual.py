@@ -33,6 +33,7 @@ from nncert_cli.types import Matrix, Vector
 
 MAX_TILES = 20_000  # tiles bounded per call (the budget that an `inconclusive` names)
 SPLIT_BATCH = 2048  # tiles split at once (vectorised CROWN over the batch)
+T_BLOCK = 256  # steps of the horizon per block of the reachable set's sums
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,16 @@ class ReachableSet:
             directions = np.vstack([directions, rows, -rows])
         self.directions = directions
         L = np.vstack([np.eye(self.p), directions])
-        LH = np.einsum("kp,tpi->tki", L, H)
+        k = directions.shape[0]
+        # sum_t |L H[t]| and the support points' sum_t H[t] sign(L H[t]), streamed over blocks of
+        # steps: memory O(directions x inputs x T_BLOCK), not O(directions x inputs x T). Any order
+        # of summing T nonnegative terms keeps the gamma_T error bound used below.
+        LH_abs = np.zeros((L.shape[0], H.shape[2]))
+        M_H = np.zeros((k, self.p, H.shape[2]))
+        for t0 in range(0, H.shape[0], T_BLOCK):
+            LH = np.einsum("kp,tpi->tki", L, H[t0 : t0 + T_BLOCK])
+            LH_abs += np.abs(LH).sum(axis=0)
+            M_H += np.einsum("tpi,tki->kpi", H[t0 : t0 + T_BLOCK], np.sign(LH[:, self.p :]))
         # sup_t |L C A^t xi0| over the initial set: a constant of the set, added to every h_Y(L).
         self._free_h = np.zeros(L.shape[0]) if free is None else free.support(L, o)
         # h_Y(L) = G(L) @ bounds: the exact support function of measurement_support (with tail).
@@ -84,14 +94,12 @@ class ReachableSet:
         # L (gamma_p |L| |M|), the sum of T nonnegative terms (gamma_T).
         absL = np.abs(L)
         g_p, g_T = gamma(max(C.shape[0], 1)), gamma(H.shape[0] + 1)
-        head = np.abs(L @ D) + np.abs(LH).sum(axis=0)
+        head = np.abs(L @ D) + LH_abs
         err = absL @ resp.measurement_impulse_err + g_p * (absL @ (np.abs(D) + np.abs(H).sum(axis=0))) + g_T * head
         LC = np.abs(L @ C) + g_p * (absL @ np.abs(C))
         self._G = (head + err * ERR_SELF) * ADD_UP + LC @ resp.tail_factor
         # e*(L) = M(L) @ bounds: inputs at their bounds with the signs of L Phi[t] (horizon T).
-        k = directions.shape[0]
-        s_D, s_H = np.sign(directions @ D), np.sign(LH[:, self.p :])
-        self._M = D[None] * s_D[:, None, :] + np.einsum("tpi,tki->kpi", H, s_H)
+        self._M = D[None] * np.sign(directions @ D)[:, None, :] + M_H
         rng = np.random.default_rng(0)  # fixed: the same set gives the same points
         self._pairs = rng.integers(0, k, size=(4 * k, 2))
         self._mix = rng.uniform(0, 1, size=(4 * k, 1))

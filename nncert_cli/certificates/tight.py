@@ -20,6 +20,14 @@ tight is never worse than support on the same loop: support's certificate (K_d, 
 over Y) is computed beside it, at a small fraction of tight's cost, and the answer is the better
 of the two. Two proofs of the same loop both hold, so where both certify the bounds are their
 elementwise minimum; where only support certifies, its certificate is the answer.
+
+Support runs first. Where it certifies and no refinement could gain more than FINAL_TOL (its
+residual bound u0_bar is within that of the largest |u0| seen at points of its own set, or the
+deviations u0_bar drives are within it of those that residual drives), its certificate is the
+answer at once: no K is fitted and no tile is bounded. Points of Y decide only that the
+refinement stops; every bound in the answer is support's proof. The reachable-set machinery
+(its sums over the horizon, per K) is kept between certificates, so a bisection builds it once
+per K and not once per level.
 """
 
 from __future__ import annotations
@@ -278,6 +286,9 @@ def _tight(
     u, a, settled = loop.estimate()
     if not settled:
         return _runaway(problem, loop, u, a, result)
+    beyond = _beyond_limits(problem, loop, u, a, result)
+    if beyond is not None:
+        return beyond
     slack, history, jumps, jumped, widened = SLACK, [], True, False, 0
     last = {}
 
@@ -360,6 +371,41 @@ def _tight(
         f"iteration limit ({problem.max_iter}) reached: the residual bound was "
         f"{_excess(history[-1][: plant.m], last['u0_bar']) if history else 'not settled'} above the assumed u0_bar",
         problem.max_iter,
+        **last,
+    )
+
+
+def _beyond_limits(problem: Problem, loop: _Loop, u: Vector, a: Vector, result) -> Certificate | None:
+    """`not certified` at once, with no tile bounded, when the estimate already breaks a limit;
+    else None. Every candidate this K could prove lies above the estimate (each iterate of
+    estimate() is |u0| at points of a set inside the candidate's, by induction from 0), and the
+    bounds a candidate's verdict meets grow with it: the deviations (sums of nonnegative terms),
+    the range of pi~ (its tiles cover the points here). So no candidate passes a limit that
+    these bounds fail; refining would only find that out at the cost of the tiles."""
+    eq = loop.setup.equilibrium
+    xi_bar, e_bar, a_bar = loop.bounds(u, a)
+    Y = loop.at(u, a)
+    seen = loop.setup.pi_tilde(Y.points)  # pi~ at points of Y: inside any range that bounds it on Y
+    u_lo, u_hi = eq.u_star + seen.min(axis=0), eq.u_star + seen.max(axis=0)
+    last = dict(
+        x_bar=np.abs(eq.x_star) + xi_bar,
+        y_bar=eq.y_bound + e_bar,
+        u_bar=np.maximum(np.abs(u_lo), np.abs(u_hi)),
+        u0_bar=u,
+        e_bar=e_bar,
+        a_bar=a,
+        horizon=loop.resp.T,
+        sides=loop.sides(xi_bar, e_bar, u_lo, u_hi, Y),
+    )
+    done = verdict(problem, last, (u, xi_bar, e_bar, a_bar), False, "")
+    if done is None or done[0] != NOT_CERTIFIED:
+        return None
+    past = done[1].replace("bound exceeds its limit", "reaches past its limit")
+    return result(
+        NOT_CERTIFIED,
+        f"no invariant set inside the limits with this K: {past} already at the estimate "
+        "(a lower bound of what a proof needs)",
+        0,
         **last,
     )
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -110,7 +112,9 @@ def test_not_certified_names_the_limit_and_the_excess():
     limits = Limits(np.array([0.3]), np.array([np.inf]), np.array([np.inf]))
     cert = tight_certificate(Problem(plant, policy, limits, w), K=np.array([[0.5]]))
     assert cert.status == NOT_CERTIFIED
-    assert cert.reason == f"x[0] bound exceeds its limit by {100 * (cert.x_bar[0] / 0.3 - 1):.3g}%"
+    # A bound past the limit, or (found before any tile) the estimate, a lower bound of any proof's.
+    excess = f"{100 * (cert.x_bar[0] / 0.3 - 1):.3g}%"
+    assert re.search(rf"x\[0\] (bound exceeds|reaches past) its limit by {re.escape(excess)}", cert.reason)
     assert cert.x_bar[0] == pytest.approx(0.4, rel=1e-6)
 
 

@@ -101,4 +101,3 @@ def test_kept_sets_give_the_certificate_a_fresh_build_gives():
     again = tight_certificate(problem, setup=setup)
     for f in ("x_bar", "y_bar", "u_bar", "u0_bar"):
         np.testing.assert_array_equal(getattr(again, f), getattr(fresh, f))
-

@@ -141,7 +141,8 @@ class _Loop:
 def _reachable_set(resp: LoopResponse, setup: Setup, K: Matrix, free: FreeResponse | None, p: int) -> ReachableSet:
     """The ReachableSet around K, built once per (loop response, policy, K, initial set) and reused
     by later certificates (the bisection's levels): its sums over the horizon depend on none of
-    the level, the limits or the input bounds (set_bounds sets those on every use). The entry
+    the level, the limits or the input bounds (set_bounds sets those on every use: _Loop.at, and
+    each use follows its own call, so loops sharing the set never see each other's). The entry
     holds the objects its key names by identity, so a key cannot outlive them and be reused."""
     K = np.ascontiguousarray(K, dtype=np.float64)
     directions = default_directions(setup.pi_tilde, K, p)

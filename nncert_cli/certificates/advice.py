@@ -13,8 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from nncert_cli.loop.problem import Certificate, Problem
-from nncert_cli.loop.setup import Setup, deviation_bounds
-from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, spectral_radius
+from nncert_cli.loop.setup import Setup, deviation_bounds, stable_response
 
 __all__ = ["tighter_method"]
 
@@ -27,11 +26,8 @@ def linear_reference(problem: Problem, setup: Setup) -> np.ndarray | None:
     certificate is of the order of. None where K_d does not stabilise the loop."""
     plant, eq = problem.plant, setup.equilibrium
     K = setup.K_d
-    if not (np.all(np.isfinite(K)) and spectral_radius(closed_loop_matrix(plant, K)) < 1.0):
-        return None
-    try:
-        resp = loop_response(plant, K)
-    except TailBoundError:
+    resp = stable_response(plant, K)
+    if resp is None:
         return None
     xi_bar, _, _ = deviation_bounds(resp, problem.w_bar, np.zeros(plant.m), plant.Gamma @ eq.a_bound, eq.r_bound)
     return np.abs(eq.x_star) + xi_bar

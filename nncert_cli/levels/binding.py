@@ -26,8 +26,7 @@ import numpy as np
 from nncert_cli.certificates.support import measurement_support
 from nncert_cli.loop.initial import free_response
 from nncert_cli.loop.problem import Problem
-from nncert_cli.loop.setup import Setup
-from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, spectral_radius
+from nncert_cli.loop.setup import Setup, stable_response
 
 __all__ = ["advice", "first_to_leave"]
 
@@ -46,11 +45,8 @@ def first_to_leave(problem_at: Callable[[float], Problem], setup: Setup) -> dict
     base = problem_at(0.0)
     plant, policy = base.plant, base.policy
     K = setup.K_d
-    if not (np.all(np.isfinite(K)) and spectral_radius(closed_loop_matrix(plant, K)) < 1.0):
-        return None
-    try:
-        resp = loop_response(plant, K)
-    except TailBoundError:
+    resp = stable_response(plant, K)
+    if resp is None:
         return None
     free = None
     if setup.x0_dev is not None:

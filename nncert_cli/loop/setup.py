@@ -16,7 +16,16 @@ import numpy as np
 from nncert_cli.loop.equilibrium import Equilibrium, find_equilibrium
 from nncert_cli.loop.initial import FreeResponse, active
 from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Problem, Sides, first_violation
-from nncert_cli.loop.transfer import ROUND_REL, LoopResponse, closed_loop_matrix, gamma, outward, spectral_radius
+from nncert_cli.loop.transfer import (
+    ROUND_REL,
+    LoopResponse,
+    TailBoundError,
+    closed_loop_matrix,
+    gamma,
+    loop_response,
+    outward,
+    spectral_radius,
+)
 from nncert_cli.policy.network import Policy
 from nncert_cli.types import Matrix, Vector
 
@@ -26,6 +35,7 @@ __all__ = [
     "limit_sides",
     "no_stabilising_k",
     "prepare",
+    "stable_response",
     "unstable_at_equilibrium",
     "verdict",
 ]
@@ -78,6 +88,17 @@ def unstable_at_equilibrium(setup: Setup) -> bool:
     """True when the policy's own linearisation at x* does not stabilise the loop (False where
     K_d overflows float64: there is no linearisation to speak of, and nothing to simulate)."""
     return bool(np.all(np.isfinite(setup.K_d))) and not setup.rho_d < 1.0 and not setup.K_d_given
+
+
+def stable_response(plant, K: Matrix) -> LoopResponse | None:
+    """The loop's transfer matrices around K, or None where K is not finite, does not stabilise
+    the loop, or its tail bound cannot be had (the linear loop then drives nothing bounded)."""
+    if not (np.all(np.isfinite(K)) and spectral_radius(closed_loop_matrix(plant, K)) < 1.0):
+        return None
+    try:
+        return loop_response(plant, K)
+    except TailBoundError:
+        return None
 
 
 def deviation_bounds(

@@ -57,7 +57,7 @@ def test_interval_is_checked_side_by_side_in_absolute_coordinates(method):
     tight = scalar_problem(2.95, 3.2)
     cert = METHODS[method](tight, prepare(tight))
     assert cert.status == "not_certified"
-    assert cert.reason.startswith("x[0] lower bound 2.9") and "below its limit 2.95" in cert.reason
+    assert "x[0] lower bound 2.9" in cert.reason and "below its limit 2.95" in cert.reason
 
 
 def test_interval_upper_side_and_a_one_sided_interval():

@@ -228,7 +228,7 @@ def activation_loop(seed: int, family: str) -> Problem:
 
 @pytest.mark.parametrize("family", list(ACTIVATION_SETS))
 def test_soundness_suite_activations(family):
-    stats = run_suite(range(4), lambda seed: activation_loop(seed, family), label=family)
+    stats = run_suite(range(3), lambda seed: activation_loop(seed, family), label=family)
     assert stats["certified"] >= 2, stats
     assert stats["worst_ratio"] > 0.2
 

@@ -85,6 +85,9 @@ class _Net:
     b_out: Vector
     clipped: bool
     offset: Vector  # pi~(e) = out(...) + offset
+    # The grouped form (qc_grouped.py): the network's inputs are [e, d], d = the sum of sector
+    # variables plus bounded channels; None for the network neuron by neuron.
+    grouped: object = None
 
 
 def _qc_net(pi_tilde) -> _Net:
@@ -170,6 +173,8 @@ class _Lifted:
         self.Z: list[np.ndarray] = []  # per layer, (n_l, cols at that layer)
         self.U = None  # (m, cols): pi~(e) (without the float error, which is a channel)
         self.clip: tuple[int, int] | None = None  # (layer, m) of the clip's relu(v - hi), relu(lo - v)
+        self.extra_rows: list[np.ndarray] = []  # further nonnegative rows (the grouped form's)
+        self.extra_forms: list[np.ndarray] = []  # quadratic forms >= 0 (the grouped form's sectors)
 
     def pad(self, R: np.ndarray) -> np.ndarray:
         R = np.atleast_2d(R)
@@ -228,6 +233,10 @@ def _kind(act, lo: float, hi: float) -> str:
 def _lift(net: _Net, Ein: np.ndarray, num, n: int, k: int, bounds: Bounds) -> _Lifted:
     """The lifted loop for given kinds and bounds (nothing is checked here)."""
     lf = _Lifted(num, n, k)
+    if net.grouped is not None:
+        from nncert_cli.certificates.qc_grouped import lift_remainder
+
+        Ein = lift_remainder(lf, net.grouped, Ein)
     H = Ein
     below = H
     for li, layer in enumerate(net.layers):
@@ -291,6 +300,9 @@ class _Loop:
     names: list[str]
     delta_bar: Vector  # (m,) float error + quantiser bound (its channels are among the k)
     e_mag: Vector  # (p,) the |e| the float error bound assumed
+    # (r, k) channels that are further inputs of the network beside e (the grouped form's
+    # residual d, qc_grouped.py); None: the network sees e only.
+    to_d: Matrix | None = None
 
     def input_rows(self, num) -> np.ndarray:
         """e = C S xi_s + to_e diag(bound) omega as rows of [xi, omega, 1]."""
@@ -299,6 +311,16 @@ class _Loop:
         E[:, :n] = num.of(self.C) * num.of(self.S)[None, :]
         E[:, n : n + k] = num.of(self.to_e) * num.of(self.bound)[None, :]
         return E
+
+    def net_rows(self, num) -> np.ndarray:
+        """The network's inputs as rows of [xi, omega, 1]: e, then the rows of to_d."""
+        E = self.input_rows(num)
+        if self.to_d is None:
+            return E
+        n, k = self.A.shape[0], self.bound.size
+        D = num.zeros((self.to_d.shape[0], n + k + 1))
+        D[:, n : n + k] = num.of(self.to_d) * num.of(self.bound)[None, :]
+        return np.vstack([E, D])
 
     def next_state(self, lf: _Lifted) -> np.ndarray:
         """M (n, cols): xi_s+ = S^-1 (A S xi_s + B pi~ + to_x diag(bound) omega)."""
@@ -434,6 +456,9 @@ def _rows(lf: _Lifted, pair_all: int = PAIR_ALL) -> _Rows:
             new = [lower, upper]
         rows.extend(new)
         owner.extend([idx] * len(new))
+    for g in lf.extra_rows:
+        rows.append(lf.pad(g)[0])
+        owner.append(-2)  # paired with every row, as the inputs' are
     if lf.clip is not None:
         # v > hi and v < lo exclude each other: relu(v - hi) relu(lo - v) = 0
         layer, m = lf.clip
@@ -467,7 +492,12 @@ def _lmi_parts(lf: _Lifted, loop: _Loop, rows: _Rows) -> tuple[np.ndarray, np.nd
     """M (n, N), the product forms (pairs, N, N) and the equality forms (eq, N, N)."""
     M = loop.next_state(lf)
     G = rows.G
-    prods = np.array([_sym(G[a], G[b]) for a, b in rows.pairs])
+    forms = [_sym(G[a], G[b]) for a, b in rows.pairs]
+    for F in lf.extra_forms:  # forms built at lift time, padded to the final columns
+        out = lf.num.zeros((lf.cols, lf.cols))
+        out[: F.shape[0], : F.shape[1]] = F
+        forms.append(out)
+    prods = np.array(forms)
     eqs = np.array(rows.Q) if rows.Q else np.zeros((0, lf.cols, lf.cols), dtype=G.dtype)
     return M, prods, eqs
 
@@ -715,7 +745,7 @@ def _fixed_point(ctx: _Context, bounds: Bounds, margin: float, hint: float | Non
     n, k = ctx.problem.plant.n, ctx.loop.bound.size
     t_solve = ctx.timings.get("solve_s", 0.0)
     for rnd in range(1, ROUNDS + 1):
-        lf = _lift(ctx.net, ctx.loop.input_rows(_Float), _Float, n, k, bounds)
+        lf = _lift(ctx.net, ctx.loop.net_rows(_Float), _Float, n, k, bounds)
         if len(lf.phis) > MAX_NONLINEAR:
             return None, f"more than {MAX_NONLINEAR} neurons switch over the ellipsoid (round {rnd})", None, rnd
         rows = _rows(lf)
@@ -790,7 +820,7 @@ def _prove_invariance(ctx: _Context, sol: _Solution, bounds: Bounds):
     Pf = exact.fractions(P)
     if not exact.is_positive_definite(Pf)[0]:
         raise _Failed("P > 0 failed in exact arithmetic")
-    lf = _lift(ctx.net, ctx.loop.input_rows(_Exact), _Exact, n, k, bounds)
+    lf = _lift(ctx.net, ctx.loop.net_rows(_Exact), _Exact, n, k, bounds)
     M, prods, eqs = _lmi_parts(lf, ctx.loop, _rows(lf))
     if len(prods) != tau.size or len(eqs) != mu.size:
         raise _Failed("the constraint rows do not match the solver's multipliers")
@@ -824,7 +854,7 @@ def _prove_bounds(ctx: _Context, sol: _Solution, bounds: Bounds, lf: _Lifted, Pi
     problem, loop = ctx.problem, ctx.loop
     eq, n, k = ctx.setup.equilibrium, problem.plant.n, loop.bound.size
     Pinv_f = np.linalg.inv((sol.P + sol.P.T) / 2.0)
-    lf_float = _lift(ctx.net, loop.input_rows(_Float), _Float, n, k, bounds)
+    lf_float = _lift(ctx.net, loop.net_rows(_Float), _Float, n, k, bounds)
     Ein_x = loop.input_rows(_Exact)
     e_lo, e_hi = _ranges(lf_float, loop.input_rows(_Float), Pinv_f)
     e_bar = _claim(np.maximum(-e_lo, e_hi))
@@ -926,17 +956,16 @@ def _output_range(policy) -> Vector | None:
 # -- the method ----------------------------------------------------------------------------------
 
 
-def _unsupported(problem: Problem, setup: Setup) -> str | None:
-    smooth = sum(
+def _smooth(setup: Setup) -> int:
+    """The Tanh / Sigmoid neurons: each is a constraint of the per-neuron form wherever it is."""
+    return sum(
         W.shape[0]
         for (W, _), act in zip(setup.pi_tilde.layers, setup.pi_tilde.activations)
         if act.name in ("tanh", "sigmoid")
     )
-    if smooth > MAX_NONLINEAR:
-        return (
-            f"qc models every Tanh / Sigmoid neuron as a constraint: {smooth} here, more than the "
-            f"{MAX_NONLINEAR} it can solve for; use support or tight"
-        )
+
+
+def _unsupported(problem: Problem, setup: Setup) -> str | None:
     if problem.limits.z:
         return "qc does not yet bound combinations of the states (a `combination` limit); use alg1, support or tight"
     if problem.plant.has_uncertainty:
@@ -946,9 +975,33 @@ def _unsupported(problem: Problem, setup: Setup) -> str | None:
     return None
 
 
+def _solve(ctx: _Context):
+    """(solution, bounds, failed, bars, rounds) of the per-neuron form."""
+    bounds, hint, rounds, bars = _at_equilibrium(ctx.net), None, 0, {}
+    for margin in (MARGIN, 10 * MARGIN, 100 * MARGIN):
+        sol, found, _, used = _fixed_point(ctx, bounds, margin, hint)
+        rounds += used
+        if sol is None:
+            return None, bounds, found, {}, rounds
+        bounds, hint = found, sol.lam
+        failed, bars = verify(ctx, sol, bounds)
+        # The solver meets the margin only to its own tolerance: where the rounded answer fails
+        # the exact LMI, ask for more room and settle the bounds again from where they are.
+        if failed is None or "LMI" not in failed:
+            break
+    return sol, bounds, failed, bars, rounds
+
+
 @np.errstate(over="ignore", invalid="ignore")
-def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certificate:
-    """Certify with an invariant ellipsoid and local quadratic constraints, proved exactly."""
+def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = "auto") -> Certificate:
+    """Certify with an invariant ellipsoid and local quadratic constraints, proved exactly.
+
+    form: 'neurons' (one constraint per switching / smooth neuron), 'grouped' (the network before
+    its clip as an affine map and a bounded remainder, qc_grouped.py) or 'auto' (neurons up to
+    MAX_NONLINEAR of them, grouped above).
+    """
+    if form not in ("auto", "neurons", "grouped"):
+        raise ValueError(f"form: expected auto, neurons or grouped, got {form!r}")
     setup = setup or prepare(problem)
     plant, eq = problem.plant, setup.equilibrium
     result = answers("qc", problem, eq, K=None, rho=None)
@@ -979,21 +1032,27 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
     vertices = _vertices(setup, S)
     rho = spectral_radius(resp.A_cl)
     ctx = _Context(problem, setup, _qc_net(setup.pi_tilde), loop, objective, vertices, rho)
-    bounds, hint, rounds = _at_equilibrium(ctx.net), None, 0
-    for margin in (MARGIN, 10 * MARGIN, 100 * MARGIN):
-        sol, found, _, used = _fixed_point(ctx, bounds, margin, hint)
-        rounds += used
-        if sol is None:
-            failed = found
-            break
-        bounds, hint = found, sol.lam
-        failed, bars = verify(ctx, sol, bounds)
-        # The solver meets the margin only to its own tolerance: where the rounded answer fails
-        # the exact LMI, ask for more room and settle the bounds again from where they are.
-        if failed is None or "LMI" not in failed:
-            break
-    # No timings in the answer: the same command must give the same bytes (benchmarks time it).
+    grouped = form == "grouped" or (form == "auto" and _smooth(setup) > MAX_NONLINEAR)
+    if form == "neurons" and _smooth(setup) > MAX_NONLINEAR:
+        why = f"{_smooth(setup)} Tanh / Sigmoid neurons, more than the {MAX_NONLINEAR} the per-neuron form solves for"
+        return result(INCONCLUSIVE, why, 0)
     extras: dict = {}
+    rounds = 0
+    if not grouped:
+        sol, bounds, failed, bars, rounds = _solve(ctx)
+        # Too many neurons switch over the ellipsoid for one constraint each: group them.
+        grouped = form == "auto" and sol is None and failed.startswith("more than")
+    if grouped:
+        from nncert_cli.certificates.qc_grouped import solve_grouped
+
+        ctx.loop = loop
+        sol, state, failed, bars, used = solve_grouped(ctx)
+        rounds += used
+        bounds = state.bounds
+        extras["form"] = "grouped"
+        if sol is not None:
+            extras["delta"] = [float(v) for v in state.grouped.delta]
+    # No timings in the answer: the same command must give the same bytes (benchmarks time it).
     if sol is None:
         return result(INCONCLUSIVE, failed, rounds, extras=extras)
     if failed is not None:

@@ -233,10 +233,8 @@ def _kind(act, lo: float, hi: float) -> str:
 def _lift(net: _Net, Ein: np.ndarray, num, n: int, k: int, bounds: Bounds) -> _Lifted:
     """The lifted loop for given kinds and bounds (nothing is checked here)."""
     lf = _Lifted(num, n, k)
-    if net.grouped is not None:
-        from nncert_cli.certificates.qc_grouped import lift_remainder
-
-        Ein = lift_remainder(lf, net.grouped, Ein)
+    if net.grouped is not None:  # its own variables and rows; the network's inputs as rows of zeta
+        Ein = net.grouped.lift(lf, Ein)
     H = Ein
     below = H
     for li, layer in enumerate(net.layers):
@@ -849,8 +847,9 @@ def _prove_neurons(ctx: _Context, lf: _Lifted, bounds: Bounds, Pinv) -> None:
                     raise _Failed(f"layer {li} neuron {i}: its {kinds[i]} bounds do not hold over the ellipsoid")
 
 
-def _prove_bounds(ctx: _Context, sol: _Solution, bounds: Bounds, lf: _Lifted, Pinv) -> dict:
-    """Float claims for |e|, |xi|, |u| over E, each proved exactly; the absolute bounds."""
+def _prove_bounds(ctx: _Context, sol: _Solution, bounds: Bounds, lf: _Lifted, Pinv, u_range=None) -> dict:
+    """Float claims for |e|, |xi|, |u| over E, each proved exactly; the absolute bounds.
+    u_range: (u_lo, u_hi) of pi~ already proved by the caller (qc_tiles.py), else from lf."""
     problem, loop = ctx.problem, ctx.loop
     eq, n, k = ctx.setup.equilibrium, problem.plant.n, loop.bound.size
     Pinv_f = np.linalg.inv((sol.P + sol.P.T) / 2.0)
@@ -868,11 +867,14 @@ def _prove_bounds(ctx: _Context, sol: _Solution, bounds: Bounds, lf: _Lifted, Pi
         if not exact.quadratic_at_most(exact.fractions(np.eye(n)[i]), Pinv, Fraction(xi_s[i])):
             raise _Failed(f"the bound on xi[{i}] failed in exact arithmetic")
     xi_bar = xi_s * loop.S  # exact: S is a power of two
-    u_lo, u_hi = _ranges(lf_float, lf_float.U, Pinv_f)
-    u_lo, u_hi = -_claim(-u_lo), _claim(u_hi)
-    for rows, claim, name in ((lf.U, u_hi, "upper"), (-lf.U, -u_lo, "lower")):
-        if not np.all(_proves_at_most(lf, rows, claim, Pinv)):
-            raise _Failed(f"the {name} bound on the control failed in exact arithmetic")
+    if u_range is not None:
+        u_lo, u_hi = u_range
+    else:
+        u_lo, u_hi = _ranges(lf_float, lf_float.U, Pinv_f)
+        u_lo, u_hi = -_claim(-u_lo), _claim(u_hi)
+        for rows, claim, name in ((lf.U, u_hi, "upper"), (-lf.U, -u_lo, "lower")):
+            if not np.all(_proves_at_most(lf, rows, claim, Pinv)):
+                raise _Failed(f"the {name} bound on the control failed in exact arithmetic")
     bars = dict(x_bar=outward(np.abs(eq.x_star) + xi_bar), y_bar=outward(eq.y_bound + e_bar), e_bar=e_bar)
     for name, parts in (("x", (np.abs(eq.x_star), xi_bar)), ("y", (eq.y_bound, e_bar))):
         big = bars[f"{name}_bar"]
@@ -1000,8 +1002,8 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = 
     its clip as an affine map and a bounded remainder, qc_grouped.py) or 'auto' (neurons up to
     MAX_NONLINEAR of them, grouped above).
     """
-    if form not in ("auto", "neurons", "grouped"):
-        raise ValueError(f"form: expected auto, neurons or grouped, got {form!r}")
+    if form not in ("auto", "neurons", "grouped", "tiles"):
+        raise ValueError(f"form: expected auto, neurons, grouped or tiles, got {form!r}")
     setup = setup or prepare(problem)
     plant, eq = problem.plant, setup.equilibrium
     result = answers("qc", problem, eq, K=None, rho=None)
@@ -1038,10 +1040,17 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = 
         return result(INCONCLUSIVE, why, 0)
     extras: dict = {}
     rounds = 0
-    if not grouped:
+    if not grouped and form != "tiles":
         sol, bounds, failed, bars, rounds = _solve(ctx)
         # Too many neurons switch over the ellipsoid for one constraint each: group them.
         grouped = form == "auto" and sol is None and failed.startswith("more than")
+    if form == "tiles":
+        from nncert_cli.certificates.qc_tiles import solve_tiled
+
+        sol, pieces, failed, bars, rounds = solve_tiled(ctx)
+        bounds = Bounds([], [], []) if not pieces else pieces[0].bounds
+        extras["form"] = "tiles"
+        grouped = False
     if grouped:
         from nncert_cli.certificates.qc_grouped import solve_grouped
 

@@ -64,6 +64,9 @@ class Grouped:
     delta: Vector  # (m,)
     eps0: Vector  # (m,)
 
+    def lift(self, lf: qc._Lifted, Ein: np.ndarray) -> np.ndarray:
+        return lift_remainder(lf, self, Ein)
+
 
 def pre_clip(pi_tilde: Policy, v0: Vector) -> Policy:
     """e -> v(e) - v0: the network before its clip (no quantiser, no offset)."""

@@ -483,6 +483,8 @@ def _rows(lf: _Lifted, pair_all: int = PAIR_ALL) -> _Rows:
 def _sym(g: np.ndarray, h: np.ndarray) -> np.ndarray:
     """The symmetric form of the product (g zeta)(h zeta)."""
     outer = np.outer(g, h)
+    if outer.dtype != object:  # the solver's float forms: float arithmetic (the proof's are Fractions)
+        return (outer + outer.T) * 0.5
     return (outer + outer.T) * Fraction(1, 2)  # not / 2: int / int is a float
 
 
@@ -998,12 +1000,14 @@ def _solve(ctx: _Context):
 def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = "auto") -> Certificate:
     """Certify with an invariant ellipsoid and local quadratic constraints, proved exactly.
 
-    form: 'neurons' (one constraint per switching / smooth neuron), 'grouped' (the network before
-    its clip as an affine map and a bounded remainder, qc_grouped.py) or 'auto' (neurons up to
-    MAX_NONLINEAR of them, grouped above).
+    form: 'neurons' (one constraint per switching / smooth neuron), 'tiles' (one LMI per CROWN
+    tile of the measurement box, qc_tiles.py), 'grouped' (the network before its clip as an
+    affine map with Jacobian sectors and a remainder bound, qc_grouped.py) or 'auto' (neurons
+    up to MAX_NONLINEAR Tanh / Sigmoid or switching neurons, tiles above).
     """
     if form not in ("auto", "neurons", "grouped", "tiles"):
         raise ValueError(f"form: expected auto, neurons, grouped or tiles, got {form!r}")
+    auto = form == "auto"
     setup = setup or prepare(problem)
     plant, eq = problem.plant, setup.equilibrium
     result = answers("qc", problem, eq, K=None, rho=None)
@@ -1034,33 +1038,33 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = 
     vertices = _vertices(setup, S)
     rho = spectral_radius(resp.A_cl)
     ctx = _Context(problem, setup, _qc_net(setup.pi_tilde), loop, objective, vertices, rho)
-    grouped = form == "grouped" or (form == "auto" and _smooth(setup) > MAX_NONLINEAR)
     if form == "neurons" and _smooth(setup) > MAX_NONLINEAR:
         why = f"{_smooth(setup)} Tanh / Sigmoid neurons, more than the {MAX_NONLINEAR} the per-neuron form solves for"
         return result(INCONCLUSIVE, why, 0)
+    if form == "auto":
+        form = "tiles" if _smooth(setup) > MAX_NONLINEAR else "neurons"
     extras: dict = {}
-    rounds = 0
-    if not grouped and form != "tiles":
+    sol, failed, bars, rounds = None, None, {}, 0
+    if form == "neurons":
         sol, bounds, failed, bars, rounds = _solve(ctx)
-        # Too many neurons switch over the ellipsoid for one constraint each: group them.
-        grouped = form == "auto" and sol is None and failed.startswith("more than")
+        # Too many neurons switch over the ellipsoid for one constraint each: tile the network.
+        if sol is None and failed.startswith("more than") and auto:
+            form = "tiles"
+            ctx.loop = loop
     if form == "tiles":
         from nncert_cli.certificates.qc_tiles import solve_tiled
 
-        sol, pieces, failed, bars, rounds = solve_tiled(ctx)
+        sol, pieces, failed, bars, used = solve_tiled(ctx)
+        rounds += used
         bounds = Bounds([], [], []) if not pieces else pieces[0].bounds
-        extras["form"] = "tiles"
-        grouped = False
-    if grouped:
+        extras.update(form="tiles", tiles=len(pieces))
+    elif form == "grouped":
         from nncert_cli.certificates.qc_grouped import solve_grouped
 
-        ctx.loop = loop
         sol, state, failed, bars, used = solve_grouped(ctx)
         rounds += used
         bounds = state.bounds
         extras["form"] = "grouped"
-        if sol is not None:
-            extras["delta"] = [float(v) for v in state.grouped.delta]
     # No timings in the answer: the same command must give the same bytes (benchmarks time it).
     if sol is None:
         return result(INCONCLUSIVE, failed, rounds, extras=extras)

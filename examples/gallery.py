@@ -1,17 +1,19 @@
 """Regenerate docs/gallery.md: every gallery system certified, attacked and timed.
 
-    python examples/gallery.py [--only acc,lane-keeping] [--tol 0.01] [--out docs/gallery.md]
+    python examples/gallery.py [--only acc,lane-keeping] [--tol 0.01] [--budget 900] [--jobs 2]
 
 For each spec of GALLERY found in specs/ (at its own limit on the watched component): the
 largest level each certifier proves (alg1, support, lemma1; bisection to --tol), the smallest
 level the strongest attack (`best`) and the paper's sign attack break, their gap_ratio, the time
 each took, and one figure (docs/figures/gallery-<name>.png): the watched signal under the
 strongest attack at the best certified level, against the certified bound and the limit.
+Each certifier's search has a time budget (--budget); --jobs runs systems side by side.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import platform
 import time
 from pathlib import Path
@@ -58,17 +60,43 @@ CERTIFIERS = tuple(dict.fromkeys(("alg1", "support", "lemma1", *(n for n in METH
 ATTACKS = {"attack": "best", "attack-sign": "sign"}
 
 
-def run_system(spec: Spec, tol: float) -> dict:
-    """One gallery row: certified and breaking levels (spec units) with their timings (s)."""
+class _OutOfTime(Exception):
+    """The search of one certifier ran past its time budget."""
+
+
+def run_system(spec: Spec, tol: float, budget: float = float("inf")) -> dict:
+    """One gallery row: certified and breaking levels (spec units) with their timings (s).
+
+    Each certifier's search starts at the best level an earlier one certified (fewer bracketing
+    steps) and stops after `budget` seconds: the largest level certified by then is still proved
+    (a lower bound of that certifier's w*) and the row marks it ">=".
+    """
     setup = prepare(spec.problem)
     methods, seconds = {}, {}
-    w_start = spec.w_inf if spec.w_inf > 0 else 1.0
+    w_spec = spec.w_inf if spec.w_inf > 0 else 1.0
+    best_w = 0.0
     for name in CERTIFIERS:
+        w_start = best_w if best_w > 0 else w_spec
         started = time.perf_counter()
-        found = largest_certified(lambda w: METHODS[name](spec.with_w(w).problem, setup), w_start=w_start, rel_tol=tol)
+        best: dict = {"w": 0.0, "certificate": None}
+
+        def certify_at(w: float, name: str = name, started: float = started, best: dict = best):
+            if time.perf_counter() - started > budget:
+                raise _OutOfTime
+            cert = METHODS[name](spec.with_w(w).problem, setup)
+            if cert.claims and w >= best["w"]:
+                best.update(w=w, certificate=cert)
+            return cert
+
+        try:
+            found = largest_certified(certify_at, w_start=w_start, rel_tol=tol)
+            reason = found.failure.reason if found.failure is not None else "certified up to the end of the search"
+            methods[name] = {"w_star": found.w_star, "reason": reason, "certificate": found.certificate}
+        except _OutOfTime:
+            reason = f"search stopped at its time budget ({budget:g} s); the level shown is certified, w* may be larger"
+            methods[name] = {"w_star": best["w"], "reason": reason, "certificate": best["certificate"], "partial": True}
         seconds[name] = time.perf_counter() - started
-        reason = found.failure.reason if found.failure is not None else "certified up to the end of the search"
-        methods[name] = {"w_star": found.w_star, "reason": reason, "certificate": found.certificate}
+        best_w = max(best_w, methods[name]["w_star"])
     for name, how in ATTACKS.items():
         started = time.perf_counter()
         found = smallest_breaking_level(spec, method=how, rel_tol=tol)
@@ -173,43 +201,63 @@ def system_line(spec: Spec) -> str:
     return f"n = {p.n} states, m = {p.m} controls, p = {p.p} measurements, q = {p.q} attack channels{extra}"
 
 
+def cell(method: dict) -> str:
+    """A certified level; '>=' where the search stopped at its time budget."""
+    if "initial set" in method["reason"]:
+        return "n/a"
+    if method.get("partial"):
+        return f">= {fmt(method['w_star'])}" if method["w_star"] > 0 else "- (budget)"
+    return fmt(method["w_star"])
+
+
+def system_entry(path: Path, what: str, tol: float, budget: float) -> tuple[str, str]:
+    """The table row and the section of one gallery system (its figure saved on the way)."""
+    file = path.name
+    spec = load_spec(path)
+    row = run_system(spec, tol, budget)
+    fig_path = ROOT / "docs" / "figures" / f"gallery-{path.stem}.png"
+    figure(spec, row, fig_path)
+    m, s = row["methods"], row["seconds"]
+    line = (
+        f"| [{spec.name}](#{spec.name}) | {limit_text(spec)} "
+        f"| {spec.level_name} | "
+        + " | ".join(cell(m[n]) for n in CERTIFIERS)
+        + " | "
+        + " | ".join(fmt(m[n]["w_break"]) for n in ATTACKS)
+        + f" | {fmt(row.get('gap_ratio'))} | "
+        + " / ".join(f"{s[n]:.1f}" for n in (*CERTIFIERS, *ATTACKS))
+        + " |"
+    )
+    reasons = "; ".join(f"{n}: {m[n]['reason']}" for n in CERTIFIERS)
+    section = (
+        f"### {spec.name}\n\n`specs/{file}`: {what}.\n{system_line(spec)}.\n\n"
+        f"What stops each certifier just above its level: {reasons}.\n\n"
+        f"![{spec.name}](figures/{fig_path.name})\n"
+    )
+    print(f"{spec.name}: done in {sum(s.values()):.1f} s", flush=True)
+    return line, section
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default=None, help="comma-separated spec names (file stems)")
     parser.add_argument("--tol", type=float, default=1e-2)
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "gallery.md")
+    parser.add_argument("--budget", type=float, default=900.0, help="seconds per certifier's search (default 900)")
+    parser.add_argument("--jobs", type=int, default=1, help="systems run side by side, one process each")
     args = parser.parse_args()
     only = None if args.only is None else {s.strip() for s in args.only.split(",")}
-    rows, sections = [], []
     total = time.perf_counter()
     found = [(path, what) for pattern, what in GALLERY for path in sorted((ROOT / "specs").glob(pattern))]
     missing = [p for p, _ in GALLERY if not any((ROOT / "specs").glob(p))]
-    for path, what in found:
-        file = path.name
-        if only is not None and path.stem not in only:
-            continue
-        spec = load_spec(path)
-        row = run_system(spec, args.tol)
-        fig_path = ROOT / "docs" / "figures" / f"gallery-{path.stem}.png"
-        figure(spec, row, fig_path)
-        m, s = row["methods"], row["seconds"]
-        rows.append(
-            f"| [{spec.name}](#{spec.name}) | {limit_text(spec)} "
-            f"| {spec.level_name} | "
-            + " | ".join("n/a" if "initial set" in m[n]["reason"] else fmt(m[n]["w_star"]) for n in CERTIFIERS)
-            + " | "
-            + " | ".join(fmt(m[n]["w_break"]) for n in ATTACKS)
-            + f" | {fmt(row.get('gap_ratio'))} | "
-            + " / ".join(f"{s[n]:.1f}" for n in (*CERTIFIERS, *ATTACKS))
-            + " |"
-        )
-        reasons = "; ".join(f"{n}: {m[n]['reason']}" for n in CERTIFIERS)
-        sections.append(
-            f"### {spec.name}\n\n`specs/{file}`: {what}.\n{system_line(spec)}.\n\n"
-            f"What stops each certifier just above its level: {reasons}.\n\n"
-            f"![{spec.name}](figures/{fig_path.name})\n"
-        )
-        print(f"{spec.name}: done in {sum(s.values()):.1f} s", flush=True)
+    todo = [(path, what, args.tol, args.budget) for path, what in found if only is None or path.stem in only]
+    if args.jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+            entries = pool.starmap(system_entry, todo)
+    else:
+        entries = [system_entry(*job) for job in todo]
+    rows = [row for row, _ in entries]
+    sections = [section for _, section in entries]
     header = (
         "| system | limit | level in | " + " | ".join(CERTIFIERS) + " | best attack breaks | sign attack breaks | "
         f"gap_ratio | seconds ({' / '.join(CERTIFIERS)} / best / sign) |\n" + "| --- " * (len(CERTIFIERS) + 7) + "|"
@@ -224,7 +272,9 @@ def main() -> None:
         "the question). Levels are in each spec's attack unit; a level 0 means that not even w = 0\n"
         "certifies, n/a that the method does not apply (lemma1 takes no initial set). "
         "Bisection to a relative tolerance of "
-        f"{args.tol:g}; timings on one core ({platform.machine()}, one BLAS thread).\n\n"
+        f"{args.tol:g}, at most {args.budget:g} s per certifier's search (a level marked >= is certified, the search "
+        "stopped there); timings one process per system, each on one BLAS thread "
+        f"({platform.machine()}, {args.jobs} side by side).\n\n"
         "Regenerate with `python examples/gallery.py` (about "
         f"{(time.perf_counter() - total) / 60:.0f} minutes).\n\n"
         + header

@@ -137,9 +137,11 @@ def _gap(tile: Tile, clip) -> float:
     return float(np.max(width))
 
 
-def tiles_of(pi_tilde: Policy, box: Vector, count: int = TILES) -> list[Tile]:
+def tiles_of(pi_tilde: Policy, box: Vector, count: int | None = None) -> list[Tile]:
     """The tiles of |e_j| <= box_j: the tile of largest gap halved first (across the input whose
-    half-width most moves the network's lines), until `count`; deterministic in its inputs."""
+    half-width most moves the network's lines), until `count` (default TILES); deterministic in
+    its inputs."""
+    count = TILES if count is None else count
     pre = pre_clip(pi_tilde, np.zeros(pi_tilde.n_out))
     clip = pi_tilde.clip_range
     box = np.asarray(box, dtype=np.float64)

@@ -24,6 +24,12 @@ from nncert_cli.policy.network import make_policy
 pytest.importorskip("cvxpy")
 
 
+@pytest.fixture(autouse=True)
+def few_tiles(monkeypatch):
+    """8 tiles instead of 32: the small loops here need no more, and each tile is an LMI."""
+    monkeypatch.setattr(qc_tiles, "TILES", 8)
+
+
 def wide_loop(seed: int, width: int = 32, activation: str = "tanh", clip: float | None = 0.4) -> Problem:
     """A stable random plant, a one-hidden-layer network of `width` neurons (more than qc's
     per-neuron limit of 24) near a small stabilising gain, often clipped, pi(0) != 0."""

@@ -1056,7 +1056,8 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = 
 
         sol, pieces, failed, bars, used = solve_tiled(ctx)
         rounds += used
-        bounds = Bounds([], [], []) if not pieces else pieces[0].bounds
+        # every tile's clip neurons: `switching` counts those that switch, over all tiles
+        bounds = Bounds(*([x for pc in pieces for x in getattr(pc.bounds, f)] for f in ("kinds", "lo", "hi")))
         extras.update(form="tiles", tiles=len(pieces))
     elif form == "grouped":
         from nncert_cli.certificates.qc_grouped import solve_grouped

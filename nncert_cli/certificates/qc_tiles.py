@@ -257,7 +257,7 @@ def _parts(pieces: list[_Piece], loop: qc._Loop, num, n: int):
 
 
 def _fixed_point(ctx: qc._Context, box: Vector, margin: float, hint: float | None):
-    """(solution, pieces, rounds) or (None, reason, rounds)."""
+    """(solution, (pieces, box), rounds) or (None, reason, rounds)."""
     pi, problem = ctx.setup.pi_tilde, ctx.problem
     n = problem.plant.n
     for rnd in range(1, ROUNDS + 1):
@@ -282,8 +282,7 @@ def _fixed_point(ctx: qc._Context, box: Vector, margin: float, hint: float | Non
             ctx.loop = qc._channels(problem, ctx.setup, 2.0 * e_bar, ctx.loop.S)
             ok = False
         if ok:
-            ctx.box = box
-            return sol, pieces, rnd
+            return sol, (pieces, box), rnd
         if sol.t > 1e4:
             return None, "no invariant ellipsoid near the limits: the tiled box runs away", rnd
         box = e_bar * (1.0 + qc.WIDEN) + 1e-300
@@ -319,6 +318,8 @@ def verify_tiled(ctx: qc._Context, sol: qc._Solution, pieces: list[_Piece], box:
             ok, pivot = exact.is_positive_definite(R)
             if not ok:
                 raise qc._Failed(f"the invariance LMI > 0 failed in exact arithmetic on tile {t} (pivot {pivot})")
+        if a != tau.size or not (b == mu.size or (b == 0 and mu.size == 1)):  # (one unused mu: _TiledSDP)
+            raise qc._Failed("the constraint rows do not match the solver's multipliers")
         Pinv = exact.inverse(Pf)
         lf0 = parts[0][3]
         rows = ctx.loop.input_rows(qc._Exact)
@@ -363,7 +364,7 @@ def solve_tiled(ctx: qc._Context):
         if sol is None:
             failed = found
             break
-        pieces, hint, box = found, sol.lam, ctx.box
+        (pieces, box), hint = found, sol.lam
         failed, bars = verify_tiled(ctx, sol, pieces, box)
         if failed is None or "LMI" not in failed:
             break

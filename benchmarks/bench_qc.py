@@ -1,4 +1,5 @@
-"""Benchmark: the wall time of one qc certificate (certificates/qc.py) on the cart-pole and ACC.
+"""Benchmark: the wall time of one qc certificate (certificates/qc.py) on the cart-pole, ACC and
+the SB3 PPO DC motor (a Tanh 64-64 network: the tiled form, qc_tiles.py).
 
     python benchmarks/bench_qc.py [--repeat 3]
 
@@ -21,6 +22,7 @@ from nncert_cli.spec.loader import load_spec
 CASES = (
     ("specs/cartpole.yaml", 50.0, 3.9),  # x_lim 50, level 3.9 x 0.014 deg
     ("specs/acc.yaml", 5.0, 1.5),  # 5 m, 1.5 m of radar spoofing
+    ("specs/dc-motor-ppo.yaml", 0.2, 0.09),  # 0.2 rad, 0.09 rad of encoder spoofing (tiled)
 )
 
 
@@ -44,7 +46,7 @@ def main() -> None:
         print(
             f"{path} limit {x_lim:g} level {w:g}: {cert.status}; median {statistics.median(times):.1f} s "
             f"(solver {ex.get('solve_s')} s, exact check {ex.get('exact_s')} s, "
-            f"{ex.get('switching')} switching neurons, {cert.iterations} rounds)"
+            f"{ex.get('switching')} switching neurons, {cert.iterations} rounds, form {ex.get('form', 'neurons')})"
         )
 
 

@@ -327,7 +327,8 @@ def verify_tiled(ctx: qc._Context, sol: qc._Solution, pieces: list[_Piece], box:
             if not np.all(qc._proves_at_most(lf0, sign * rows, box, Pinv)):
                 raise qc._Failed(f"the measurement box of the tiles ({name}) failed in exact arithmetic")
         ctx.net = pieces[0].net
-        bars = qc._prove_bounds(ctx, sol, pieces[0].bounds, lf0, Pinv, u_range=_u_range(pi, pieces))
+        u_range = _u_range(ctx, sol, pieces, [part[3] for part in parts], Pinv)
+        bars = qc._prove_bounds(ctx, sol, pieces[0].bounds, lf0, Pinv, u_range=u_range)
         qc._prove_initial(ctx, Pf)
     except qc._Failed as exc:
         return str(exc), {}
@@ -338,18 +339,34 @@ def _same(a: Tile, b: Tile) -> bool:
     return all(np.array_equal(getattr(a, f), getattr(b, f)) for f in Tile.__dataclass_fields__)
 
 
-def _u_range(pi_tilde: Policy, pieces: list[_Piece]) -> tuple[Vector, Vector]:
-    """pi~(e) = clip(v) + offset over the tiles: clip is monotone, so its range over the union
-    is [clip(min v_lo), clip(max v_hi)] + offset, the sum rounded outward."""
-    v_lo = np.min([pc.tile.v_lo for pc in pieces], axis=0)
-    v_hi = np.max([pc.tile.v_hi for pc in pieces], axis=0)
-    rng = pi_tilde.clip_range
-    if rng is not None:
-        v_lo, v_hi = np.clip(v_lo, rng[0], rng[1]), np.clip(v_hi, rng[0], rng[1])
-    off = np.zeros_like(v_lo) if pi_tilde.offset is None else np.asarray(pi_tilde.offset, dtype=np.float64)
-    lo, hi = v_lo + off, v_hi + off
-    room = 2.0 * _EPS * (np.abs(lo) + np.abs(hi)) + 1e-300
-    return lo - room, hi + room
+def _u_range(ctx: qc._Context, sol: qc._Solution, pieces: list[_Piece], lifted, Pinv) -> tuple[Vector, Vector]:
+    """The range of pi~(e) = clip(v) + offset over E: per tile, the smaller of its range over the
+    whole tile (clip is monotone: [clip(v_lo), clip(v_hi)] + offset, rounded outward) and its
+    range over E by the tile's lines (valid on E and the tile; each proved exactly, else not
+    used); the hull over the tiles, since every state of E has its measurement in one."""
+    pi, n, k = ctx.setup.pi_tilde, ctx.problem.plant.n, ctx.loop.bound.size
+    rng = pi.clip_range
+    off = np.zeros(pi.n_out) if pi.offset is None else np.asarray(pi.offset, dtype=np.float64)
+    Pinv_f = np.linalg.inv((sol.P + sol.P.T) / 2.0)
+    los, his = [], []
+    for pc, lf in zip(pieces, lifted):
+        v_lo, v_hi = pc.tile.v_lo, pc.tile.v_hi
+        if rng is not None:
+            v_lo, v_hi = np.clip(v_lo, rng[0], rng[1]), np.clip(v_hi, rng[0], rng[1])
+        lo, hi = v_lo + off, v_hi + off
+        room = 2.0 * _EPS * (np.abs(lo) + np.abs(hi)) + 1e-300
+        lo, hi = lo - room, hi + room
+        lf_f = qc._lift(pc.net, ctx.loop.net_rows(qc._Float), qc._Float, n, k, pc.bounds)
+        s_lo, s_hi = qc._ranges(lf_f, lf_f.U, Pinv_f)
+        s_lo, s_hi = -qc._claim(-s_lo), qc._claim(s_hi)
+        for i in range(lo.size):
+            if s_hi[i] < hi[i] and qc._proves_at_most(lf, lf.U[i : i + 1], s_hi[i : i + 1], Pinv)[0]:
+                hi[i] = s_hi[i]
+            if s_lo[i] > lo[i] and qc._proves_at_most(lf, -lf.U[i : i + 1], -s_lo[i : i + 1], Pinv)[0]:
+                lo[i] = s_lo[i]
+        los.append(lo)
+        his.append(hi)
+    return np.min(los, axis=0), np.max(his, axis=0)
 
 
 def solve_tiled(ctx: qc._Context):

@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from nncert_cli.bounds.branch import ConvexSet, branch_and_bound, relu_network
 from nncert_cli.bounds.crown import SupportSet, crown, crown_over
 from nncert_cli.certificates.support import measurement_support
 from nncert_cli.loop.initial import FreeResponse
@@ -32,6 +33,8 @@ from nncert_cli.policy.network import Policy
 from nncert_cli.types import Matrix, Vector
 
 MAX_TILES = 20_000  # tiles bounded per call (the budget that an `inconclusive` names)
+MAX_DOMAINS = 600  # neuron-split domains bounded per call (each costs an optimised bound)
+NEURON_SPLITS_FROM = 3  # inputs from which Y is cut along neurons, not into tiles
 SPLIT_BATCH = 2048  # tiles split at once (vectorised CROWN over the batch)
 T_BLOCK = 256  # steps of the horizon per block of the reachable set's sums
 
@@ -127,6 +130,30 @@ class ReachableSet:
         """h_Y(L) for rows L (k, p): exact, with the tail bound (support.measurement_support)."""
         return measurement_support(self._resp, self.bounds, self._free)(L)
 
+    def generators(self, count: int = 512) -> tuple[np.ndarray, np.ndarray]:
+        """(G (p, g), rest (p,)): Y's largest zonotope generators (the columns of D and H[t]
+        scaled by the input bounds) and the box |e| <= rest of the others. Without the tail or
+        the initial set: an approximation of Y that steers an optimiser, never a bound."""
+        o = self._resp.out_slices["y"]
+        D, H = self._resp.D[o], self._resp.H[:, o]
+        G = np.hstack([D * self.bounds, (H * self.bounds).transpose(1, 0, 2).reshape(self.p, -1)])
+        norms = np.abs(G).sum(axis=0)
+        order = np.argsort(-norms)
+        top, others = order[:count], order[count:]
+        return G[:, top[norms[top] > 0]], np.abs(G[:, others]).sum(axis=1)
+
+    def support_points(self, L: np.ndarray) -> np.ndarray:
+        """e*(L) (k, p) for rows L (k, p): the inputs at their bounds with the signs of L Phi[t],
+        points of Y (each reached by an admissible input sequence of length T)."""
+        o = self._resp.out_slices["y"]
+        D, H = self._resp.D[o], self._resp.H[:, o]
+        pts = (np.sign(L @ D) * self.bounds) @ D.T
+        for t0 in range(0, H.shape[0], T_BLOCK):
+            Hb = H[t0 : t0 + T_BLOCK]
+            signs = np.sign(np.einsum("kp,tpi->tki", L, Hb)) * self.bounds
+            pts = pts + np.einsum("tki,tpi->kp", signs, Hb)
+        return pts
+
     def outside(self, center: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """Tiles (B, p) that a support halfspace separates from Y: min_tile L e > h_Y(L)."""
         L = self.directions
@@ -169,9 +196,14 @@ def residual_bound(
     *,
     rel_tol: float = 1e-3,
     max_tiles: int = MAX_TILES,
+    max_domains: int = MAX_DOMAINS,
 ) -> ResidualBound:
     """Branch and bound for max_{e in Y} |pi~(e) - K e| (per output), refined until every tile
-    is below max(target, (1 + rel_tol) lower) or the tile budget runs out."""
+    is below max(target, (1 + rel_tol) lower) or the tile budget runs out.
+
+    With few inputs (p < NEURON_SPLITS_FROM) Y is cut into tiles, each bounded by CROWN; with
+    more, where the network is all relu, the domains are Y itself cut along unstable neurons,
+    each bounded by optimised CROWN over Y's exact support (bounds.branch, _neuron_splits)."""
     m, p = K.shape
     # CROWN over Y itself (the support method's bound): sound, often enough on its own, and a
     # cap on the tiles' answer when the tile budget runs out.
@@ -185,6 +217,8 @@ def residual_bound(
     if np.all(whole_u0 <= target):
         return ResidualBound(whole_u0, lower, whole_lo, whole_hi, 1, False)
     frame = _Frame(pi_tilde, K, Y)
+    if p >= NEURON_SPLITS_FROM and pi_tilde.quantiser is None and relu_network(frame.pi_s.network):
+        return _neuron_splits(frame, Y, target, floor, rel_tol, lower, max_domains, (whole_u0, whole_lo, whole_hi))
     # The pool covers Y: every tile dropped was separated from Y, every split keeps the cover.
     pool_c, pool_r, pool_u0 = np.zeros((0, p)), np.zeros((0, p)), np.zeros((0, m))
     pool_lo, pool_hi = np.zeros((0, m)), np.zeros((0, m))
@@ -228,6 +262,67 @@ def residual_bound(
         u_upper=np.minimum(pool_hi.max(axis=0), whole_hi),
         tiles=tiles,
         exhausted=exhausted,
+    )
+
+
+def _neuron_splits(frame, Y: ReachableSet, target, floor, rel_tol, lower, max_domains, whole) -> ResidualBound:
+    """The residual over Y by branch and bound over the neurons of pi_s (bounds.branch).
+
+    The input set is {s : T s in Y} (T the frame's axes), known by its support: for s = T^-1 e,
+    A s = (A T^-1) e <= h_Y(fl(A T')) + |A| |T^-1 - T'| |e| + the rounding of A T', with
+    |T^-1 - T'| <= 2 p ortho elementwise (T' T = I + E, |E| <= ortho) and |e_i| <= Y.box_i. The
+    domain bounds are of the exact network pi_s (bounds.branch); as for a tile, CROWN's own
+    margin 2 F_s and the fold's 2 F(M) (_Frame.tile_bounds) widen them."""
+    pi_s, K_s, T = frame.pi_s, frame.K_s, frame.T
+    m, p = K_s.shape
+    eps = np.finfo(np.float64).eps
+    ortho = np.abs(T.T @ T - np.eye(p)).max()
+    skew = (2.0 * p * ortho + (p + 10) * eps) * 4.0 * Y.box.sum()
+
+    def support(A: np.ndarray) -> np.ndarray:
+        return outward(Y.support(A @ T.T) + np.abs(A).sum(axis=1) * skew)
+
+    G, rest = Y.generators()
+    S = ConvexSet(support, frame.box, T.T @ G, np.abs(T.T) @ rest)
+    eye = np.eye(m)
+    C = np.vstack([eye, -eye, eye, -eye])  # rows: u0 above, u0 below, pi~ above, pi~ below
+    d = np.vstack([-K_s, K_s, np.zeros((2 * m, p))])
+    seen = [lower]
+
+    def threshold_of(low: Vector) -> Vector:
+        thr = np.maximum(np.maximum(target, floor), (1.0 + rel_tol) * low)
+        return np.concatenate([thr, thr, np.full(2 * m, np.inf)])
+
+    def refine(a: np.ndarray) -> Vector:
+        # Where each domain's bound is attained on Y's steering zonotope: points of Y, whose |u0|
+        # decides when refining stops (never a bound).
+        rows = a[:, : 2 * m].reshape(-1, p) @ T.T
+        pts = Y.support_points(rows[np.abs(rows).sum(axis=1) > 0])
+        if pts.size:
+            seen[0] = np.maximum(seen[0], np.max(np.abs(frame.pi(pts) - pts @ frame.K.T), axis=0))
+        return threshold_of(seen[0])
+
+    bab = branch_and_bound(pi_s.network, S, C, d, threshold_of(lower), max_domains, frame.box, refine=refine)
+    v = bab.values
+    # CROWN's margin for pi_s (bounds.crown_over) and the fold's (tile_bounds): per row.
+    off = 0.0 if pi_s.offset is None else np.abs(pi_s.offset)
+    mag = frame.box @ np.abs(T).T
+    err = 2.0 * pi_s.float_error(frame.box[None])[0] + 2.0 * frame.pi.float_error(mag[None])[0]
+    err = err + 4.0 * eps * (np.abs(v).reshape(-1, 4, m).max(axis=1) + off)
+    err4 = np.tile(err, (1, 4)) if err.ndim == 2 else np.tile(err, 4)
+    v = v + err4
+    up, dn, f_up, f_dn = v[:, :m], v[:, m : 2 * m], v[:, 2 * m : 3 * m], v[:, 3 * m :]
+    # The range of pi~ minus that of K e: tighter where the output saturates (Y is symmetric).
+    h_K = support(K_s)
+    u0 = np.maximum(np.minimum(up, f_up + h_K), np.minimum(dn, f_dn + h_K))
+    whole_u0, whole_lo, whole_hi = whole
+    return ResidualBound(
+        upper=np.minimum(outward(u0.max(axis=0)), whole_u0),
+        lower=seen[0],
+        u_lower=np.maximum(-f_dn.max(axis=0), whole_lo),
+        u_upper=np.minimum(f_up.max(axis=0), whole_hi),
+        tiles=bab.domains,
+        exhausted=bab.exhausted,
     )
 
 

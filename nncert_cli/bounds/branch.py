@@ -40,9 +40,10 @@ __all__ = ["ConvexSet", "BabResult", "branch_and_bound", "root_bounds", "relu_ne
 
 _EPS = float(np.finfo(np.float64).eps)
 ROOT_STEPS = 40  # projected-gradient steps for each layer's pre-activation bounds
-DOMAIN_STEPS = 20  # steps for a batch of new domains (warm-started from their parent)
+DOMAIN_STEPS = 40  # steps for a batch of new domains (warm-started from their parent)
 SPLIT_BATCH = 128  # domains split at once
 LR = 0.3
+TIGHTEN_STEPS = 10  # steps for the bounds of the layers after a split (their own alpha, beta)
 
 
 @dataclass(frozen=True)
@@ -154,7 +155,8 @@ def _sound(net: Network, S: ConvexSet, k: int, lam, relax_np: list, alpha: list,
     D, R, p = a.shape
     value = S.support(a.reshape(D * R, p)).reshape(D, R) + const
     err = gamma * (amag @ S.magnitude + cmag + np.abs(value))
-    return value + err, a
+    value = value + err
+    return np.where(np.isnan(value), np.inf, value), a  # an overflow bounds nothing
 
 
 def _steps(tn: _Torch, k: int, lam, relax: list, alpha: list, beta: list | None, splits: list | None, d, steps: int):
@@ -193,8 +195,9 @@ def _steps(tn: _Torch, k: int, lam, relax: list, alpha: list, beta: list | None,
             with torch.no_grad():
                 for x, s in zip(be, scale):
                     x.mul_(s)
-    alpha_out = [x.detach().numpy().copy() for x in al]
-    beta_out = None if be is None else [x.detach().numpy().copy() for x in be]
+    # A step that met an overflow leaves nan: 0 is a valid alpha and beta (any value in range is).
+    alpha_out = [np.nan_to_num(x.detach().numpy(), nan=0.0, posinf=1.0, neginf=0.0) for x in al]
+    beta_out = None if be is None else [np.nan_to_num(x.detach().numpy(), nan=0.0, posinf=0.0) for x in be]
     return alpha_out, beta_out
 
 
@@ -327,7 +330,7 @@ def branch_and_bound(
             new["l"][j][i, k] = max(new["l"][j][i, k], 0.0)
             new["u"][j][n_w + i, k] = min(new["u"][j][n_w + i, k], 0.0)
         inherited = pool_values[rows]
-        empty = _tighten(net, S, new, int(layer.min()) + 1)
+        empty = _tighten(net, S, tn, new, int(layer.min()) + 1)
         if np.any(empty):
             # No point of S meets these splits (their bounds contradict): nothing to bound.
             new = {key: [x[~empty] for x in v] for key, v in new.items()}
@@ -343,21 +346,31 @@ def branch_and_bound(
     return BabResult(pool_values, count, exhausted)
 
 
-def _tighten(net: Network, S: ConvexSet, dom: dict, first: int) -> np.ndarray:
+def _tighten(net: Network, S: ConvexSet, tn: _Torch, dom: dict, first: int) -> np.ndarray:
     """Recompute, in place, the pre-activation bounds of the hidden layers from `first` on for
     each domain (CROWN with its splits' exact relaxations, concretised by h_S; intersected with
     the bounds it had). Returns the domains found empty (some bound crossed: lo > hi)."""
     D = dom["splits"][0].shape[0]
     empty = np.zeros(D, dtype=bool)
     for k in range(max(first, 1), len(net.layers) - 1):
-        n = net.layers[k][0].shape[0]
-        lam = np.broadcast_to(np.vstack([np.eye(n), -np.eye(n)]), (D, 2 * n, n))
-        relax = [_relaxation(lo, hi, sp) for lo, hi, sp in zip(dom["l"][:k], dom["u"][:k], dom["splits"][:k])]
-        alpha = [_adaptive_alpha(lo, hi, 2 * n) for lo, hi in zip(dom["l"][:k], dom["u"][:k])]
-        v, _ = _sound(net, S, k, lam, relax, alpha, None, None, None)
         lo, hi = dom["l"][k], dom["u"][k]
-        np.maximum(lo, -v[:, n:], out=lo)
-        np.minimum(hi, v[:, :n], out=hi)
+        # Only neurons still unstable and unsplit in some domain: a stable neuron's relaxation
+        # is exact whatever its bounds (the same rows for the batch keep the products batched).
+        cols = np.flatnonzero(np.any((lo < 0) & (hi > 0) & (dom["splits"][k] == 0), axis=0))
+        if not cols.size:
+            continue
+        c, eye = cols.size, np.eye(net.layers[k][0].shape[0])[cols]
+        lam = np.broadcast_to(np.vstack([eye, -eye]), (D, 2 * c, eye.shape[1]))
+        relax = [_relaxation(a, b, sp) for a, b, sp in zip(dom["l"][:k], dom["u"][:k], dom["splits"][:k])]
+        alpha = [_adaptive_alpha(a, b, 2 * c) for a, b in zip(dom["l"][:k], dom["u"][:k])]
+        splits = dom["splits"][:k]
+        beta = [np.zeros((D, 2 * c, x.shape[1])) for x in splits]
+        if TIGHTEN_STEPS:
+            alpha, beta = _steps(tn, k, lam, relax, alpha, beta, splits, None, TIGHTEN_STEPS)
+        sp = [x.astype(np.float64) for x in splits]
+        v, _ = _sound(net, S, k, lam, relax, alpha, beta, sp, None)
+        lo[:, cols] = np.maximum(lo[:, cols], -v[:, c:])
+        hi[:, cols] = np.minimum(hi[:, cols], v[:, :c])
         empty |= np.any(lo > hi, axis=1)
     return empty
 

@@ -49,6 +49,7 @@ class ResidualBound:
     u_upper: Vector
     tiles: int  # tiles bounded
     exhausted: bool  # the tile budget ran out before every tile was below the threshold
+    budget: str = "tile budget"  # what ran out, in words (a reason names it)
 
     def proves(self, target: Vector) -> bool:
         return bool(np.all(self.upper <= target))
@@ -201,9 +202,11 @@ def residual_bound(
     """Branch and bound for max_{e in Y} |pi~(e) - K e| (per output), refined until every tile
     is below max(target, (1 + rel_tol) lower) or the tile budget runs out.
 
-    With few inputs (p < NEURON_SPLITS_FROM) Y is cut into tiles, each bounded by CROWN; with
-    more, where the network is all relu, the domains are Y itself cut along unstable neurons,
-    each bounded by optimised CROWN over Y's exact support (bounds.branch, _neuron_splits)."""
+    Y is cut into tiles first, each bounded by CROWN: cheap, and enough with few inputs. Where
+    the tile budget runs out on a loop of NEURON_SPLITS_FROM inputs or more and the network is
+    all relu, Y is cut along unstable neurons as well, each part bounded by optimised CROWN over
+    Y's exact support (bounds.branch, _neuron_splits); both bounds hold, so each output takes
+    the smaller."""
     m, p = K.shape
     # CROWN over Y itself (the support method's bound): sound, often enough on its own, and a
     # cap on the tiles' answer when the tile budget runs out.
@@ -213,12 +216,35 @@ def residual_bound(
     # An absolute floor, far below any residual that matters: a residual that is exactly zero
     # (a linear policy against its own K) leaves CROWN's float margin to refine forever.
     floor = 1e-10 * (1.0 + np.abs(K) @ Y.box)
-    threshold = np.maximum(np.maximum(target, floor), (1.0 + rel_tol) * lower)
     if np.all(whole_u0 <= target):
         return ResidualBound(whole_u0, lower, whole_lo, whole_hi, 1, False)
     frame = _Frame(pi_tilde, K, Y)
-    if p >= NEURON_SPLITS_FROM and pi_tilde.quantiser is None and relu_network(frame.pi_s.network):
-        return _neuron_splits(frame, Y, target, floor, rel_tol, lower, max_domains, (whole_u0, whole_lo, whole_hi))
+    rb = _tiles(frame, K, Y, target, floor, rel_tol, lower, max_tiles, (whole_u0, whole_lo, whole_hi))
+    if not rb.exhausted or p < NEURON_SPLITS_FROM or pi_tilde.quantiser is not None:
+        return rb
+    if not relu_network(frame.pi_s.network):
+        return rb
+    # Outputs the tiles settled need no neuron split: their threshold is infinite there.
+    settled = rb.upper <= np.maximum(np.maximum(target, floor), (1.0 + rel_tol) * rb.lower)
+    goal = np.where(settled, np.inf, target)
+    nb = _neuron_splits(frame, Y, goal, floor, rel_tol, rb.lower, max_domains, (whole_u0, whole_lo, whole_hi))
+    return ResidualBound(
+        upper=np.minimum(rb.upper, nb.upper),
+        lower=np.maximum(rb.lower, nb.lower),
+        u_lower=np.maximum(rb.u_lower, nb.u_lower),
+        u_upper=np.minimum(rb.u_upper, nb.u_upper),
+        tiles=rb.tiles + nb.tiles,
+        exhausted=nb.exhausted,
+        budget=nb.budget,
+    )
+
+
+def _tiles(frame, K: Matrix, Y: ReachableSet, target, floor, rel_tol, lower, max_tiles, whole) -> ResidualBound:
+    """The residual over Y by branch and bound over input tiles (the module doc)."""
+    m, p = K.shape
+    pi_tilde = frame.pi
+    whole_u0, whole_lo, whole_hi = whole
+    threshold = np.maximum(np.maximum(target, floor), (1.0 + rel_tol) * lower)
     # The pool covers Y: every tile dropped was separated from Y, every split keeps the cover.
     pool_c, pool_r, pool_u0 = np.zeros((0, p)), np.zeros((0, p)), np.zeros((0, m))
     pool_lo, pool_hi = np.zeros((0, m)), np.zeros((0, m))
@@ -262,6 +288,7 @@ def residual_bound(
         u_upper=np.minimum(pool_hi.max(axis=0), whole_hi),
         tiles=tiles,
         exhausted=exhausted,
+        budget=f"tile budget ({max_tiles} tiles per bound)",
     )
 
 
@@ -323,6 +350,7 @@ def _neuron_splits(frame, Y: ReachableSet, target, floor, rel_tol, lower, max_do
         u_upper=np.minimum(f_up.max(axis=0), whole_hi),
         tiles=bab.domains,
         exhausted=bab.exhausted,
+        budget=f"domain budget ({max_domains} neuron-split domains per bound)",
     )
 
 

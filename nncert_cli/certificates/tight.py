@@ -355,7 +355,7 @@ def _tight(
             if widened > WIDEN_MAX:
                 return result(
                     INCONCLUSIVE,
-                    f"tile budget ({budget} tiles per bound) ran out {WIDEN_MAX} times: the residual "
+                    f"{rb.budget} ran out {WIDEN_MAX} times: the residual "
                     f"bound stayed {_excess(rb.upper, u_c)} above the assumed u0_bar",
                     k,
                     **last,

@@ -292,10 +292,12 @@ def random_general_loop(seed: int) -> Problem:
     return Problem(plant, policy, Limits.none(plant), float(rng.uniform(0.001, 0.2)))
 
 
-def check_tight_instance(seed: int, stats: dict, attacks=("sign", "pgd", "best"), all_deltas: bool = True) -> None:
+def check_tight_instance(
+    seed: int, stats: dict, attacks=("sign", "pgd", "best"), all_deltas: bool = True, certify=tight_certificate
+) -> None:
     problem = random_general_loop(seed)
     stats["instances"] += 1
-    cert = tight_certificate(problem)
+    cert = certify(problem)
     if not cert.certified:
         return
     assert np.all(np.isfinite(cert.x_bar)) and cert.rho < 1.0
@@ -360,6 +362,24 @@ def test_tight_soundness_long():
 @pytest.mark.sampled
 def test_tight_soundness_sampled():
     run_tight_suite(sampled_seeds(range(2000, 2080), 8))  # each certificate attacked inside
+
+
+@pytest.mark.slow
+def test_tight_soundness_neuron_splits(monkeypatch):
+    """tight with a tile budget of 64, so that the neuron-split bound (bounds.branch) does the
+    work on every loop of three or more measurements: each certificate attacked."""
+    import nncert_cli.certificates.residual as residual
+
+    used = []
+    real = residual._neuron_splits
+    monkeypatch.setattr(residual, "_neuron_splits", lambda *a, **k: used.append(1) or real(*a, **k))
+    stats = {"instances": 0, "certified": 0, "attacks": 0, "worst_ratio": 0.0}
+    seeds = [0, 18, 25, 29, 30, 45]  # p >= 3, no quantiser: the neuron splits apply
+    for seed in seeds:
+        assert random_general_loop(seed).plant.p >= 3
+        check_tight_instance(seed, stats, certify=lambda problem: tight_certificate(problem, max_tiles=64))
+    print(f"\nneuron splits: {stats}, {len(used)} bounds by neuron splits")
+    assert len(used) >= len(seeds) and stats["certified"] >= 4
 
 
 def test_tight_covers_the_initial_set():

@@ -124,8 +124,9 @@ def _backward(tn: _Torch, k: int, lam, relax: list, alpha: list, beta: list | No
     return a, const, on_h
 
 
-def _sound(net: Network, S: ConvexSet, k: int, lam, relax_np: list, alpha: list, beta, splits, d) -> np.ndarray:
-    """The bound of lam . z_k + d . s over each domain, in float64 with its rounding bounded:
+def _sound(net: Network, S: ConvexSet, k: int, lam, relax_np: list, alpha: list, beta, splits, d):
+    """(bound (D, R), a (D, R, p)): the bound of lam . z_k + d . s over each domain and its
+    coefficients on s, in float64 with its rounding bounded:
     the computation of _backward once more with magnitudes (absolute values throughout), and
     gamma_N times them added, N the longest chain of roundings (products, sums, the input)."""
     widths = [W.shape[1] for W, _ in net.layers[: k + 1]]
@@ -309,7 +310,7 @@ def branch_and_bound(
         pool_values = np.vstack([pool_values, values])
         for key in pool:
             pool[key] = [np.concatenate([p_, n_]) for p_, n_ in zip(pool[key], new[key])]
-        excess = np.max(values_over(pool_values, threshold), axis=1)
+        excess = np.max(_values_over(pool_values, threshold), axis=1)
         # Candidates: unstable on the domain, not yet split.
         cand = [(lo < 0) & (hi > 0) & (sp == 0) for lo, hi, sp in zip(pool["l"], pool["u"], pool["splits"])]
         splittable = np.any(np.concatenate(cand, axis=1), axis=1)
@@ -375,7 +376,7 @@ def _tighten(net: Network, S: ConvexSet, tn: _Torch, dom: dict, first: int) -> n
     return empty
 
 
-def values_over(values: np.ndarray, threshold: np.ndarray) -> np.ndarray:
+def _values_over(values: np.ndarray, threshold: np.ndarray) -> np.ndarray:
     """values / threshold per row (0 where the threshold is infinite: no row forces a split)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(np.isfinite(threshold), values / np.maximum(threshold, np.finfo(float).tiny), 0.0)
@@ -394,7 +395,7 @@ def _choose(net, S, pool, worst, cand, lam0, threshold, values):
     ls, us = [x[worst] for x in pool["l"]], [x[worst] for x in pool["u"]]
     relax = [_relaxation(lo, hi, s) for lo, hi, s in zip(ls, us, splits)]
     lam = np.broadcast_to(lam0, (Dn, *lam0.shape))
-    open_rows = values_over(values[worst], threshold) > 1.0  # (Dn, R)
+    open_rows = _values_over(values[worst], threshold) > 1.0  # (Dn, R)
     with torch.no_grad():
         _, _, on_h = _backward(
             tn,

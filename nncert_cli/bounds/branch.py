@@ -107,10 +107,15 @@ def _relaxation(lo: np.ndarray, hi: np.ndarray, split: np.ndarray | None):
 
 def _backward(tn: _Torch, k: int, lam, relax: list, alpha: list, beta: list | None, splits: list | None):
     """Linear bound of lam . z_k (lam (D, R, n_k)) over the domains: (a_s (D, R, p), const (D, R),
-    the coefficients on each hidden layer's output (list, layer j at j)). Differentiable."""
+    the coefficients on each hidden layer's output (list, layer j at j; then lam itself where
+    layer k has splits of its own, whose constraints enter through beta[k])). Differentiable."""
+    on_h = [None] * k
+    if beta is not None and splits is not None and len(splits) > k:
+        # Splits in the target layer itself: over {sigma_i z_k,i >= 0}, lam . z_k <= (lam + beta sigma) . z_k.
+        on_h.append(lam)
+        lam = lam + beta[k] * splits[k][:, None]
     const = lam @ tn.b[k]
     a = lam @ tn.W[k]
-    on_h = [None] * k
     for j in range(k - 1, -1, -1):
         act, uns, s_up, c_up = relax[j]
         on_h[j] = a
@@ -133,10 +138,14 @@ def _sound(net: Network, S: ConvexSet, k: int, lam, relax_np: list, alpha: list,
     N = 2 * (sum(widths) + 4 * (k + 1) + 8)
     gamma = N * _EPS / (1.0 - N * _EPS)
     W, b = net.layers[k]
+    lmag = np.abs(lam)
+    if beta is not None and splits is not None and len(splits) > k:
+        lam = lam + beta[k] * splits[k][:, None]
+        lmag = lmag + beta[k] * np.abs(splits[k][:, None])
     const = lam @ b
-    cmag = np.abs(lam) @ np.abs(b)
+    cmag = lmag @ np.abs(b)
     a = lam @ W
-    amag = np.abs(lam) @ np.abs(W)
+    amag = lmag @ np.abs(W)
     for j in range(k - 1, -1, -1):
         act, uns, s_up, c_up = relax_np[j]
         al = alpha[j]
@@ -331,7 +340,7 @@ def branch_and_bound(
             new["l"][j][i, k] = max(new["l"][j][i, k], 0.0)
             new["u"][j][n_w + i, k] = min(new["u"][j][n_w + i, k], 0.0)
         inherited = pool_values[rows]
-        empty = _tighten(net, S, tn, new, int(layer.min()) + 1)
+        empty = _tighten(net, S, tn, new, int(layer.min()))
         if np.any(empty):
             # No point of S meets these splits (their bounds contradict): nothing to bound.
             new = {key: [x[~empty] for x in v] for key, v in new.items()}
@@ -349,11 +358,12 @@ def branch_and_bound(
 
 def _tighten(net: Network, S: ConvexSet, tn: _Torch, dom: dict, first: int) -> np.ndarray:
     """Recompute, in place, the pre-activation bounds of the hidden layers from `first` on for
-    each domain (CROWN with its splits' exact relaxations, concretised by h_S; intersected with
-    the bounds it had). Returns the domains found empty (some bound crossed: lo > hi)."""
+    each domain (CROWN with its splits' exact relaxations and their constraints through beta,
+    those of the same layer included, concretised by h_S; intersected with the bounds it had).
+    Returns the domains found empty (some bound crossed: lo > hi)."""
     D = dom["splits"][0].shape[0]
     empty = np.zeros(D, dtype=bool)
-    for k in range(max(first, 1), len(net.layers) - 1):
+    for k in range(first, len(net.layers) - 1):
         lo, hi = dom["l"][k], dom["u"][k]
         # Only neurons still unstable and unsplit in some domain: a stable neuron's relaxation
         # is exact whatever its bounds (the same rows for the batch keep the products batched).
@@ -364,7 +374,7 @@ def _tighten(net: Network, S: ConvexSet, tn: _Torch, dom: dict, first: int) -> n
         lam = np.broadcast_to(np.vstack([eye, -eye]), (D, 2 * c, eye.shape[1]))
         relax = [_relaxation(a, b, sp) for a, b, sp in zip(dom["l"][:k], dom["u"][:k], dom["splits"][:k])]
         alpha = [_adaptive_alpha(a, b, 2 * c) for a, b in zip(dom["l"][:k], dom["u"][:k])]
-        splits = dom["splits"][:k]
+        splits = dom["splits"][: k + 1]  # layer k's own splits too (the Lagrangian over S cut by them)
         beta = [np.zeros((D, 2 * c, x.shape[1])) for x in splits]
         if TIGHTEN_STEPS:
             alpha, beta = _steps(tn, k, lam, relax, alpha, beta, splits, None, TIGHTEN_STEPS)

@@ -63,7 +63,8 @@ def units(spec: Spec) -> dict:
 def limits_dict(spec: Spec) -> dict:
     """Per signal, one entry per component in spec units: the number lim of a symmetric limit
     |z_i| <= lim (null for none), or [lo, hi] for an interval (null for a free side); under 'z'
-    (only where the spec has any) the combination limits {name, row, lo, hi}."""
+    (only where the spec has any) the combination limits {name, row, lo, hi} (and u_row where
+    one has a control part)."""
     lim = spec.problem.limits
     doc = {}
     for s in ("x", "y", "u"):
@@ -71,8 +72,11 @@ def limits_dict(spec: Spec) -> dict:
         sym = lim.symmetric(s)
         doc[s] = [hi[i] if sym[i] else [lo[i], hi[i]] for i in range(scale.size)]
     if lim.z:
-        x_scale = spec.scales("x")
+        x_scale, u_scale = spec.scales("x"), spec.scales("u")
         doc["z"] = [{"name": c.name, "row": c.row * x_scale, "lo": c.lo, "hi": c.hi} for c in lim.z]
+        for entry, c in zip(doc["z"], lim.z):
+            if c.over_u:  # the control part, in the spec's units of u
+                entry["u_row"] = np.asarray(c.u_row) * u_scale
     return doc
 
 

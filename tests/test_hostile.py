@@ -272,6 +272,19 @@ spec_case(
 spec_case(
     "combination unknown key", {"limits": {"z": [{"row": [1, 0, 0, 0], "low": 1}]}}, "limits.z[0]: unknown key 'low'"
 )
+spec_case(
+    "combination u_row long",
+    {"limits": {"z": [{"u_row": [1, 2], "hi": 1}]}},
+    "limits.z[0].u_row: expected a list of 1 coefficients (one per control), got 2",
+)
+spec_case("combination u_row text", {"limits": {"z": [{"u_row": "up", "hi": 1}]}}, "limits.z[0].u_row: expected a list")
+spec_case(
+    "combination u_row nan", {"limits": {"z": [{"u_row": [float("nan")], "hi": 1}]}}, "limits.z[0].u_row[0]: expected a"
+)
+spec_case(
+    "combination zero u_row", {"limits": {"z": [{"u_row": [0], "row": [0, 0, 0, 0], "hi": 1}]}}, "every coefficient"
+)
+spec_case("combination without a row", {"limits": {"z": [{"lo": 1}]}}, "limits.z[0]: give row (over the states)")
 plant_case("offset too short", {"offset": [1.0, 2.0]}, "offset: expected 4 entries (one per state), got 2x1")
 plant_case("offset nan", {"offset": [float("nan")] * 4}, "offset: entries must be finite numbers")
 plant_case("offset text", {"offset": "up"}, "offset: expected a matrix")

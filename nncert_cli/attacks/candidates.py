@@ -30,18 +30,22 @@ from nncert_cli.types import Matrix, Vector
 class Probe:
     """What an attack scores: the target z along a trajectory and the way it is pushed.
 
-    z is x[index], y[index] or u[index], or row . x for a limit on a combination of the states
-    (signal 'z'; sampled like a state, x[0..T]). side 0: the peak of |z| (a symmetric limit);
-    +1: the largest z; -1: the smallest z (scored as the largest -z)."""
+    z is x[index], y[index] or u[index], or row . x + u_row . u for a limit on a combination
+    (signal 'z'; sampled like a state, x[0..T], when it has no control part, else like u, t < T).
+    side 0: the peak of |z| (a symmetric limit); +1: the largest z; -1: the smallest z (scored
+    as the largest -z)."""
 
     signal: str
     index: int
     side: int = 0
     row: Vector | None = None
+    u_row: Vector | None = None  # the control part of a combination, or None
 
     def values(self, traj: Trajectory) -> np.ndarray:
         """(N, len) z along each trajectory."""
         if self.signal == "z":
+            if self.u_row is not None:
+                return traj.x[:, : traj.u.shape[1]] @ self.row + traj.u @ self.u_row
             return traj.x @ self.row
         return traj.signal(self.signal)[:, :, self.index]
 
@@ -53,7 +57,7 @@ class Probe:
     @property
     def state_like(self) -> bool:
         """Sampled at x[0..T] (a state or a combination of states), not y, u [0..T-1]."""
-        return self.signal in ("x", "z")
+        return self.signal == "x" or (self.signal == "z" and self.u_row is None)
 
 
 def as_probe(target: Target | Probe) -> Probe:
@@ -231,7 +235,10 @@ def target_row(plant: Plant, K: Matrix, target: Target | Probe) -> tuple[Vector,
     probe = as_probe(target)
     signal, i = probe.signal, probe.index
     if signal == "z":
-        return np.asarray(probe.row, dtype=np.float64).copy(), np.zeros(plant.q)
+        c, d = np.asarray(probe.row, dtype=np.float64).copy(), np.zeros(plant.q)
+        if probe.u_row is not None:  # + u_row . u, u = K (C x + D_w w)
+            c, d = c + probe.u_row @ K @ plant.C, probe.u_row @ K @ plant.D_w
+        return c, d
     if signal == "x":
         return np.eye(plant.n)[i], np.zeros(plant.q)
     if signal == "y":

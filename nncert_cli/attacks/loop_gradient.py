@@ -123,8 +123,12 @@ def _adjoint(
     rows = np.arange(N)
     grad = np.zeros_like(w)
     # Seeds lambda_{t*} = d z / d x[t*], and the direct term of z[t*] on w[t*].
-    if signal == "z":  # row . x[t*]
+    if signal == "z":  # row . x[t*] (+ u_row . u[t*], u = pi(C x + D_w w))
         seed = np.broadcast_to(np.asarray(probe.row, dtype=np.float64), (N, n))
+        if probe.u_row is not None:
+            u_row = np.asarray(probe.u_row, dtype=np.float64)
+            seed = seed + u_row @ JC[rows, t_star]
+            grad[rows, t_star] += u_row @ JD[rows, t_star]
     elif signal == "x":
         seed = np.broadcast_to(np.eye(n)[index], (N, n))
     elif signal == "y":
@@ -255,6 +259,8 @@ def _torch_gradient(
     x, y, u = simulate_torch(loop, wt, x0=xt)
     if probe.signal == "z":
         z = x @ torch.from_numpy(np.asarray(probe.row, dtype=np.float64))
+        if probe.u_row is not None:
+            z = z[:, : u.shape[1]] + u @ torch.from_numpy(np.asarray(probe.u_row, dtype=np.float64))
     else:
         z = {"x": x, "y": y, "u": u}[probe.signal][:, :, probe.index]
     rows = torch.arange(z.shape[0])

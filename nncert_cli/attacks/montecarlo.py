@@ -24,7 +24,7 @@ import numpy as np
 from nncert_cli.errors import ArgumentError
 from nncert_cli.loop.equilibrium import find_equilibrium
 from nncert_cli.loop.initial import active
-from nncert_cli.loop.problem import Problem
+from nncert_cli.loop.problem import Problem, combination_rows
 from nncert_cli.loop.simulate import SIGNALS, ClosedLoop, broken_limits, closed_loop, policy_forward, rest_value
 from nncert_cli.spec.targets import parts, signal_sizes
 from nncert_cli.types import Vector
@@ -93,7 +93,8 @@ def montecarlo(
     sizes = signal_sizes(plant, len(problem.limits.z))
     if signal not in sizes or not 0 <= index < sizes[signal] or side not in (-1, 0, 1):
         raise ArgumentError("target", f"{signal}[{index}] is not a component of the plant")
-    rows = np.array([c.row for c in problem.limits.z]).reshape(len(problem.limits.z), plant.n)
+    rows, u_rows = combination_rows(problem.limits.z, plant.n, plant.m)
+    over_u = np.array([c.over_u for c in problem.limits.z], dtype=bool)
     if loop is None:
         loop = closed_loop(
             problem, x0=find_equilibrium(plant, problem.policy, problem.equilibrium, problem.equilibrium_start).x_star
@@ -115,7 +116,11 @@ def montecarlo(
         x_star = find_equilibrium(plant, problem.policy, problem.equilibrium, problem.equilibrium_start).x_star
         c, r = problem.initial.deviation(x_star)
         x = x_star + c + r * np.random.default_rng([seed, 1]).uniform(-1.0, 1.0, (N, plant.n))
-    z_star = float(loop.x0 @ rows[index]) if signal == "z" else rest_value(loop, signal, index)
+    if signal == "z":  # row . x* (+ u_row . u*)
+        u_star = [rest_value(loop, "u", i) for i in range(plant.m)] if over_u[index] else np.zeros(plant.m)
+        z_star = float(loop.x0 @ rows[index] + u_rows[index] @ u_star)
+    else:
+        z_star = rest_value(loop, signal, index)
     acc = _Stats(z_star)
     peaks = {s: np.zeros(sizes[s]) for s in SIGNALS}
     # Sides of every signal and combination: what interval and combination limits are checked on.
@@ -139,10 +144,12 @@ def montecarlo(
                 w = w_chunk[k]
                 y = loop.output(x, w)
                 u = policy(y)
-                x = loop.advance(x, u, w)
+                x_t, x = x, loop.advance(x, u, w)
                 sig = {"x": x, "y": y, "u": u}
-                if rows.shape[0]:
+                if rows.shape[0]:  # a state row at x[t+1], with x; a row with a control part at t, with u
                     sig["z"] = x @ rows.T
+                    if over_u.any():
+                        sig["z"] = np.where(over_u, x_t @ rows.T + u @ u_rows.T, sig["z"])
                 for s in SIGNALS:
                     np.maximum(peaks[s], np.abs(sig[s][:n_live]).max(axis=0), out=peaks[s])
                 if sided:
@@ -150,7 +157,8 @@ def montecarlo(
                         live = np.nan_to_num(v[:n_live], nan=np.inf)
                         np.minimum(lows[s], np.nan_to_num(v[:n_live], nan=-np.inf).min(axis=0), out=lows[s])
                         np.maximum(highs[s], live.max(axis=0), out=highs[s])
-                acc.add(sig[signal][:n_live, index], t + 1 if signal in ("x", "z") else t, side)
+                state_like = signal == "x" or (signal == "z" and not over_u[index])
+                acc.add(sig[signal][:n_live, index], t + 1 if state_like else t, side)
             done += count * N
             if progress is not None:
                 progress(min(done, int(steps)), int(steps))

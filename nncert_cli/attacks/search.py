@@ -189,7 +189,10 @@ def attack(
 def make_probe(problem: Problem, target) -> Probe:
     """The Probe of a target (signal, index[, side]): a combination's row from problem.limits."""
     signal, index, side = parts(target)
-    return Probe(signal, index, side, problem.limits.z[index].row if signal == "z" else None)
+    if signal != "z":
+        return Probe(signal, index, side)
+    comb = problem.limits.z[index]
+    return Probe(signal, index, side, comb.row, comb.u_row if comb.over_u else None)
 
 
 class _Attack:
@@ -215,6 +218,8 @@ class _Attack:
         self.progress: Callable[[str], None] | None = None
         if target.signal == "z":
             self.z_star = float(loop.x0 @ cast(Vector, target.row))
+            if target.u_row is not None:  # + u_row . u* at the rest point
+                self.z_star += float(target.u_row @ [rest_value(loop, "u", i) for i in range(loop.plant.m)])
         else:
             self.z_star = rest_value(loop, target.signal, target.index)
         method = "adjoint" if settings.gradient == "auto" else settings.gradient

@@ -11,7 +11,7 @@ import numpy as np
 from rich.table import Table
 
 from nncert_cli import api
-from nncert_cli.attacks.search import METHODS, T_DEFAULT, AttackResult, AttackSettings
+from nncert_cli.attacks.search import METHODS, T_DEFAULT, AttackResult, AttackSettings, make_probe
 from nncert_cli.cli.app import (
     AliasedOption,
     Stopwatch,
@@ -191,7 +191,7 @@ def attack_plot(result: AttackResult, spec: Spec, path: Path) -> None:
     limits = spec.problem.limits
     unit = spec.unit_of(signal, index)
     if signal == "z":
-        z = result.trajectory.x[0] @ limits.z[index].row
+        z = make_probe(spec.problem, result.target).values(result.trajectory)[0]
         sides = (limits.z[index].lo, limits.z[index].hi)
     else:
         z = result.trajectory.signal(signal)[0, :, index] / unit

@@ -109,10 +109,11 @@ def certificate_table(doc: dict, spec: Spec) -> Table:
             style = "red" if over else ("green" if limited and proved else "")
             text = fmt_against(b, lim) if limited else fmt(b)
             table.add_row(name, f"[{style}]{text}[/]" if style else text, fmt_limit(lim), star, *seen)
+    u_names = [f"u[{i}]" for i in range(len(doc["limits"]["u"]))]
     for k, comb in enumerate(doc["limits"].get("z", [])):
         lo, hi = (None, None) if sides is None else (sides["z"][k]["lower"], sides["z"][k]["upper"])
         table.add_row(
-            f"{comb['name']} = {fmt_row(comb['row'], spec.state_names)}",
+            f"{comb['name']} = {fmt_row([*comb['row'], *comb.get('u_row', [])], [*spec.state_names, *u_names])}",
             _range_cell(lo, hi, [comb["lo"], comb["hi"]], proved),
             fmt_limit([comb["lo"], comb["hi"]]),
             "",
@@ -171,7 +172,7 @@ def certificate_summary(doc: dict, spec: Spec) -> str:
 
 
 def fmt_row(row, names) -> str:
-    """A combination row . x as 'D - 1.4 v'."""
+    """A combination row . x (+ u_row . u) as 'D - 1.4 v'."""
     text = ""
     for c, name in zip(row, names):
         if not c:

@@ -17,6 +17,7 @@ __all__ = [
     "CERTIFIED",
     "Certificate",
     "Combination",
+    "combination_rows",
     "INCONCLUSIVE",
     "Limits",
     "NOT_CERTIFIED",
@@ -32,13 +33,29 @@ INCONCLUSIVE = "inconclusive"
 
 @dataclass(frozen=True)
 class Combination:
-    """A limit on a combination of the states: lo <= row . x <= hi (physical units, absolute x;
-    -inf / inf where a side is free), e.g. a following gap D - 1.4 v >= 10."""
+    """A limit on a combination of the states and controls: lo <= row . x + u_row . u <= hi
+    (physical units, absolute x and u at the same step t; -inf / inf where a side is free), e.g.
+    a following gap D - 1.4 v >= 10, or a total thrust F_x + F_y <= 1. u_row None: the states
+    only (sampled like a state, x[0..T]); with a control part it is sampled like u, t < T."""
 
     row: Vector  # (n,)
     lo: float
     hi: float
     name: str
+    u_row: Vector | None = None  # (m,)
+
+    @property
+    def over_u(self) -> bool:
+        """Whether the combination has a control part."""
+        return self.u_row is not None and bool(np.any(self.u_row))
+
+
+def combination_rows(combinations: tuple[Combination, ...], n: int, m: int) -> tuple[Matrix, Matrix]:
+    """(R_x, R_u): the combinations' state rows (k, n) and control rows (k, m; zero where none)."""
+    k = len(combinations)
+    R_x = np.array([c.row for c in combinations], dtype=np.float64).reshape(k, n)
+    R_u = np.array([c.u_row if c.u_row is not None else np.zeros(m) for c in combinations], dtype=np.float64)
+    return R_x, R_u.reshape(k, m)
 
 
 @dataclass(frozen=True)

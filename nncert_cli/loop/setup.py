@@ -15,7 +15,15 @@ import numpy as np
 
 from nncert_cli.loop.equilibrium import Equilibrium, find_equilibrium
 from nncert_cli.loop.initial import FreeResponse, active
-from nncert_cli.loop.problem import CERTIFIED, INCONCLUSIVE, NOT_CERTIFIED, Problem, Sides, first_violation
+from nncert_cli.loop.problem import (
+    CERTIFIED,
+    INCONCLUSIVE,
+    NOT_CERTIFIED,
+    Problem,
+    Sides,
+    combination_rows,
+    first_violation,
+)
 from nncert_cli.loop.transfer import (
     ROUND_REL,
     LoopResponse,
@@ -153,7 +161,9 @@ def limit_sides(
     """Absolute per-side bounds from the deviation bounds: x in x* +- xi_bar, y in y* +- (its
     rounding + e_bar), u in [u_lower, u_upper] (absolute), and each combination row . x in
     row . x* +- h(row), h the support function of the set of state deviations (h_x: exact for the
-    support methods, which keep the set; |row| xi_bar, the box's, when None). Every side is
+    support methods, which keep the set; |row| xi_bar, the box's, when None), plus, for a row with
+    a control part, u_row . u over the box of u (a sum of sound bounds at the same step: sound,
+    tight for a row over the controls alone up to the box of u). Every side is
     rounded outward by ROUND_REL of the magnitudes that entered it (far above the float error of
     the one sum or dot product that formed it)."""
     x_star, u_star = eq.x_star, eq.u_star
@@ -165,16 +175,32 @@ def limit_sides(
             u_upper + ROUND_REL * (2.0 * np.abs(u_star) + np.abs(u_upper)),
         ),
     }
-    rows = np.array([c.row for c in problem.limits.z]).reshape(len(problem.limits.z), x_star.size)
+    rows, u_rows = combination_rows(problem.limits.z, x_star.size, u_star.size)
     if rows.shape[0]:
         h = outward(np.abs(rows) @ xi_bar) if h_x is None else h_x(rows)
         centre = rows @ x_star
         err = gamma(x_star.size) * (np.abs(rows) @ np.abs(x_star))
         lo, hi = _interval(centre, h + err)
+        if np.any(u_rows):  # + u_row . u over the certified box of u, at the same step
+            u_lo, u_hi = _dot_interval(u_rows, *sides["u"])
+            margin = ROUND_REL * (np.abs(lo) + np.abs(u_lo) + np.abs(hi) + np.abs(u_hi))
+            lo, hi = lo + u_lo - margin, hi + u_hi + margin
         sides["z"] = (lo, hi)
     else:
         sides["z"] = (np.zeros(0), np.zeros(0))
     return sides
+
+
+def _dot_interval(rows: Matrix, lower: Vector, upper: Vector) -> tuple[Vector, Vector]:
+    """[min, max] of rows . u over the box lower <= u <= upper (interval arithmetic, each end
+    rounded outward by gamma of its terms; a zero coefficient contributes 0, even of an
+    unbounded side)."""
+    with np.errstate(invalid="ignore"):
+        a, b = rows * lower, rows * upper
+    a, b = np.where(rows == 0, 0.0, a), np.where(rows == 0, 0.0, b)
+    lo, hi = np.minimum(a, b).sum(axis=1), np.maximum(a, b).sum(axis=1)
+    err = gamma(rows.shape[1]) * np.maximum(np.abs(a), np.abs(b)).sum(axis=1)
+    return lo - err, hi + err
 
 
 def _interval(centre: Vector, radius: Vector) -> tuple[Vector, Vector]:

@@ -30,7 +30,7 @@ from nncert_cli.loop import cartpole
 from nncert_cli.loop.dynamics import Dynamics
 from nncert_cli.loop.equilibrium import find_equilibrium
 from nncert_cli.loop.plant import Plant
-from nncert_cli.loop.problem import Limits, Problem
+from nncert_cli.loop.problem import Limits, Problem, combination_rows
 from nncert_cli.loop.simulators import load_step
 from nncert_cli.policy.network import Policy
 from nncert_cli.spec.targets import SIGNALS
@@ -124,11 +124,11 @@ class Trajectory:
 
     def extremes(self, limits: Limits | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """(min, max) over time per trajectory of x, y, u ({'x': ((N, n), (N, n)), ...}) and, with
-        limits, of each combination row . x ('z': ((N, k), (N, k))). nan (a diverged loop) stays nan."""
+        limits, of each combination row . x + u_row . u ('z': ((N, k), (N, k))). nan (a diverged
+        loop) stays nan."""
         out = {s: (self.signal(s).min(axis=1), self.signal(s).max(axis=1)) for s in SIGNALS}
         if limits is not None:
-            z = combination_values(limits, self.x)
-            out["z"] = (z.min(axis=1), z.max(axis=1))
+            out["z"] = combination_extremes(limits, self.x, self.u)
         return out
 
 
@@ -394,10 +394,16 @@ def simulate_torch(loop: ClosedLoop, w, *, x0=None):
     return torch.stack(xs, 1), torch.stack(ys, 1), torch.stack(us, 1)
 
 
-def combination_values(limits: Limits, x: np.ndarray) -> np.ndarray:
-    """row . x of every combination limit: x (..., n) -> (..., k)."""
-    rows = np.array([c.row for c in limits.z]).reshape(len(limits.z), x.shape[-1])
-    return x @ rows.T
+def combination_extremes(limits: Limits, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) over time of every combination along trajectories x (N, T+1, n), u (N, T, m):
+    a state row over x[0..T], a row with a control part over t < T (where u is)."""
+    rows, u_rows = combination_rows(limits.z, x.shape[-1], u.shape[-1])
+    on_x = x @ rows.T
+    with_u = x[:, : u.shape[1]] @ rows.T + u @ u_rows.T
+    over_u = np.array([c.over_u for c in limits.z], dtype=bool)
+    lo = np.where(over_u, with_u.min(axis=1, initial=np.inf), on_x.min(axis=1))
+    hi = np.where(over_u, with_u.max(axis=1, initial=-np.inf), on_x.max(axis=1))
+    return lo, hi
 
 
 def broken_limits(

@@ -793,7 +793,7 @@ def _limits(raw, plant: Plant, names: tuple[str, ...], scales: dict[str, Vector]
                 hi[i] = _physical(field, _positive(field, v), unit)
                 lo[i] = -hi[i]
         out[signal], out[f"{signal}_lo"] = hi, lo
-    z = _combinations(lim.get("z"), plant, names, scales["x"])
+    z = _combinations(lim.get("z"), plant, names, scales["x"], scales["u"])
     return Limits(**out, z=z)
 
 
@@ -810,49 +810,72 @@ def _interval_limit(field: str, value: list, unit: float) -> tuple[float, float]
     return float(lo), float(hi)
 
 
-def _combinations(raw, plant: Plant, names: tuple[str, ...], x_scale: Vector) -> tuple[Combination, ...]:
-    """limits.z: [{row, lo, hi, name}]: lo <= row . x <= hi, x in its spec units (so the row's
-    coefficients and lo, hi are in the units the spec writes the states in); row a list of n
-    numbers or a mapping {state: coefficient}. Stored physical: row / scale, lo and hi as given."""
+def _combinations(
+    raw, plant: Plant, names: tuple[str, ...], x_scale: Vector, u_scale: Vector
+) -> tuple[Combination, ...]:
+    """limits.z: [{row, u_row, lo, hi, name}]: lo <= row . x + u_row . u <= hi, x and u in their
+    spec units (so the coefficients and lo, hi are in the units the spec writes them in); row a
+    list of n numbers or a mapping {state: coefficient}, u_row a list of m numbers; either may be
+    left out (zero), not both. Stored physical: row / scale, u_row / scale, lo and hi as given."""
     if raw is None:
         return ()
     if not isinstance(raw, list):
-        raise SpecError("limits.z: expected a list of {row, lo, hi, name} (a limit lo <= row . x <= hi)")
-    n = plant.n
+        raise SpecError(
+            "limits.z: expected a list of {row, u_row, lo, hi, name} (a limit lo <= row . x + u_row . u <= hi)"
+        )
+    n, m = plant.n, plant.m
     out = []
     for k, item in enumerate(raw):
         field = f"limits.z[{k}]"
-        entry = _mapping(field, item, {"row", "lo", "hi", "name"}, required={"row"})
-        row_raw = entry["row"]
-        if isinstance(row_raw, dict):
-            row = np.zeros(n)
-            for key, v in row_raw.items():
-                row[_component(f"{field}.row", key, n, names)] = _number(f"{field}.row.{key}", v)
-        elif isinstance(row_raw, list):
-            if len(row_raw) != n:
-                raise SpecError(f"{field}.row: expected {n} coefficients (one per state), got {len(row_raw)}")
-            row = np.array([_number(f"{field}.row[{i}]", v) for i, v in enumerate(row_raw)])
-        else:
-            raise SpecError(f"{field}.row: expected a list of {n} coefficients or a mapping {{state: coefficient}}")
-        if not np.any(row):
-            raise SpecError(f"{field}.row: every coefficient is zero")
+        entry = _mapping(field, item, {"row", "u_row", "lo", "hi", "name"})
+        if "row" not in entry and "u_row" not in entry:
+            raise SpecError(f"{field}: give row (over the states), u_row (over the controls) or both")
+        row = _state_row(f"{field}.row", entry["row"], n, names) if "row" in entry else np.zeros(n)
+        u_row = _control_row(f"{field}.u_row", entry["u_row"], m) if "u_row" in entry else None
+        if not np.any(row) and (u_row is None or not np.any(u_row)):
+            raise SpecError(f"{field}: every coefficient is zero")
         if "lo" not in entry and "hi" not in entry:
-            raise SpecError(f"{field}: give lo, hi or both (the limit lo <= row . x <= hi)")
+            raise SpecError(f"{field}: give lo, hi or both (the limit lo <= row . x + u_row . u <= hi)")
         lo = _number(f"{field}.lo", entry["lo"]) if entry.get("lo") is not None else -np.inf
         hi = _number(f"{field}.hi", entry["hi"]) if entry.get("hi") is not None else np.inf
         if not lo < hi:
             raise SpecError(f"{field}: the interval is empty (lo {lo:g} is not below hi {hi:g})")
-        name = entry.get("name", f"z[{k}]")
-        if not isinstance(name, str) or not name.isidentifier():
+        name = entry.get("name", f"z[{k}]")  # the default, 'z[k]', is the target's own name
+        if "name" in entry and (not isinstance(name, str) or not name.isidentifier()):
             raise SpecError(f"{field}.name: expected a name (letters, digits, _), got {name!r:.40}")
         if name in names or name in {c.name for c in out}:
             raise SpecError(f"{field}.name: {name!r} is already the name of a state or another limit")
         with np.errstate(over="ignore"):
             physical_row = row / x_scale
-        if not np.all(np.isfinite(physical_row)):
-            raise SpecError(f"{field}.row: a coefficient overflows float64 in physical units")
-        out.append(Combination(row=physical_row, lo=float(lo), hi=float(hi), name=name))
+            physical_u = None if u_row is None else u_row / u_scale
+        if not np.all(np.isfinite(physical_row)) or (physical_u is not None and not np.all(np.isfinite(physical_u))):
+            raise SpecError(f"{field}: a coefficient overflows float64 in physical units")
+        out.append(Combination(row=physical_row, lo=float(lo), hi=float(hi), name=name, u_row=physical_u))
     return tuple(out)
+
+
+def _state_row(field: str, row_raw, n: int, names: tuple[str, ...]) -> Vector:
+    """A combination's row over the states: a list of n numbers or a mapping {state: coefficient}."""
+    if isinstance(row_raw, dict):
+        row = np.zeros(n)
+        for key, v in row_raw.items():
+            row[_component(field, key, n, names)] = _number(f"{field}.{key}", v)
+        return row
+    if isinstance(row_raw, list):
+        if len(row_raw) != n:
+            raise SpecError(f"{field}: expected {n} coefficients (one per state), got {len(row_raw)}")
+        return np.array([_number(f"{field}[{i}]", v) for i, v in enumerate(row_raw)])
+    raise SpecError(f"{field}: expected a list of {n} coefficients or a mapping {{state: coefficient}}")
+
+
+def _control_row(field: str, row_raw, m: int) -> Vector:
+    """A combination's row over the controls: a list of m numbers (a number when m = 1)."""
+    if m == 1 and isinstance(row_raw, (int, float)) and not isinstance(row_raw, bool):
+        row_raw = [row_raw]
+    if not isinstance(row_raw, list) or len(row_raw) != m:
+        got = f"{len(row_raw)}" if isinstance(row_raw, list) else type(row_raw).__name__
+        raise SpecError(f"{field}: expected a list of {m} coefficients (one per control), got {got}")
+    return np.array([_number(f"{field}[{i}]", v) for i, v in enumerate(row_raw)])
 
 
 def _watch(raw, limits: Limits, names: tuple[str, ...], plant: Plant) -> tuple[str, int]:

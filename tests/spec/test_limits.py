@@ -6,6 +6,7 @@ certified sides."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -304,3 +305,115 @@ def test_random_loops_combination_sides_are_sound_and_exact(seed):
         res = attack(problem, ("z", 0, side), "sign", T=300)
         assert side * (res.max_deviation - reach) <= 0.0
         assert abs(res.max_deviation - centre) >= 0.9 * exact  # the linear loop's sign attack nearly reaches it
+
+
+# ---------------------------------------------------------------- combinations over the controls
+
+
+def _u_row_loop(seed: int, m: int = 2):
+    """A random stable 3-state loop with m controls, a linear policy u = K y, an offset, the attack on
+    the state and the measurement, and one combination lo <= row . x + u_row . u <= hi."""
+    rng = np.random.default_rng(seed)
+    n = 3
+    A = rng.normal(size=(n, n))
+    A *= 0.8 / max(abs(np.linalg.eigvals(A)))
+    B = rng.normal(size=(n, m))
+    K = 0.05 * rng.normal(size=(m, n))
+    while max(abs(np.linalg.eigvals(A + B @ K))) >= 0.95:
+        K *= 0.5
+    plant = make_plant(A, B, B_w=rng.normal(size=(n, 1)), D_w=rng.normal(size=(n, 1)), offset=rng.normal(size=n))
+    row, u_row = rng.normal(size=n) * (seed % 2), rng.normal(size=m)  # odd seeds: states and controls
+    comb = Combination(row, -50.0, 50.0, "c", u_row=u_row)
+    limits = Limits(np.full(n, np.inf), np.full(n, np.inf), np.full(m, np.inf), z=(comb,))
+    # One always-active neuron per control: pi(y) = K y exactly while |K y| < 100.
+    policy = make_policy([(K, np.full(m, 100.0)), (np.eye(m), np.full(m, -100.0))])
+    return Problem(plant, policy, limits, 0.1), K, row, u_row
+
+
+def _u_row_exact(problem: Problem, K, row, u_row, steps: int = 3000) -> float:
+    """The exact sup over attacks of z - z*, z = row . x + u_row . u at the same step: with
+    u - u* = K (C xi + D_w w), z - z* = (row + u_row K C) xi + u_row K D_w w (a long sum)."""
+    P = problem.plant
+    A_cl, B_cl = P.A + P.B @ K @ P.C, P.B_w + P.B @ K @ P.D_w
+    c, d = row + u_row @ K @ P.C, u_row @ K @ P.D_w
+    exact, v = float(np.abs(d).sum()), c
+    for _ in range(steps):
+        exact += float(np.abs(v @ B_cl).sum())
+        v = v @ A_cl
+    return exact * problem.w_inf
+
+
+@pytest.mark.parametrize(
+    "seed", [0, 1, pytest.param(2, marks=pytest.mark.slow), pytest.param(3, marks=pytest.mark.slow)]
+)
+def test_combinations_over_the_controls_are_sound(seed):
+    """Every method's side of a combination with a control part holds the exact sup of row . x +
+    u_row . u over all attacks; the sign attack and Monte Carlo on each side stay inside the
+    certified sides, and the sign attack reaches most of the way (the loop is linear)."""
+    problem, K, row, u_row = _u_row_loop(seed)
+    setup = prepare(problem)
+    eq = setup.equilibrium
+    centre = float(row @ eq.x_star + u_row @ eq.u_star)
+    exact = _u_row_exact(problem, K, row, u_row)
+    sides = {}
+    for method in ("alg1", "support", "tight", "lemma1"):
+        cert = METHODS[method](problem, setup)
+        assert cert.certified, (method, cert.reason)
+        lo, hi = cert.sides["z"]
+        assert hi[0] - centre >= exact and centre - lo[0] >= exact, method
+        sides[method] = (lo[0], hi[0])
+    lo, hi = max(s[0] for s in sides.values()), min(s[1] for s in sides.values())  # the tightest sides
+    for side, reach in ((1, hi), (-1, lo)):
+        res = attack(problem, ("z", 0, side), "sign", T=300)
+        assert side * (res.max_deviation - reach) <= 0.0
+        assert abs(res.max_deviation - centre) >= 0.9 * exact
+        # The attack's reported peak is row . x + u_row . u of the real loop at the same steps.
+        z = res.trajectory.x[0, :-1] @ row + res.trajectory.u[0] @ u_row
+        assert (z.max() if side > 0 else z.min()) == pytest.approx(res.max_deviation)
+    mc = montecarlo(problem, ("z", 0, 1), steps=5_000, trajectories=10, seed=seed)
+    low, high = mc.extremes["z"]
+    assert lo <= low[0] and high[0] <= hi and mc.max_abs <= hi
+    assert mc.equilibrium_value == pytest.approx(centre)
+
+
+def test_a_combination_over_the_controls_alone_is_the_box_of_u():
+    """A row over the controls alone: its certified sides are u_row . u over the certified box of
+    u (interval arithmetic), and the limit is checked against them."""
+    problem, K, row, u_row = _u_row_loop(0)
+    assert not np.any(row)
+    setup = prepare(problem)
+    cert = METHODS["alg1"](problem, setup)
+    u_lo, u_hi = cert.sides["u"]
+    lo, hi = cert.sides["z"]
+    box_lo = np.minimum(u_row * u_lo, u_row * u_hi).sum()
+    box_hi = np.maximum(u_row * u_lo, u_row * u_hi).sum()
+    assert lo[0] <= box_lo and hi[0] >= box_hi
+    assert lo[0] == pytest.approx(box_lo, rel=1e-6) and hi[0] == pytest.approx(box_hi, rel=1e-6)
+    # A limit between the rest value and the certified side is refused on that side.
+    centre = float(u_row @ setup.equilibrium.u_star)
+    tight = replace(problem.limits.z[0], hi=(centre + hi[0]) / 2.0)
+    refused = METHODS["alg1"](replace(problem, limits=replace(problem.limits, z=(tight,))), setup)
+    assert refused.status == "not_certified" and refused.reason.startswith("c upper bound")
+
+
+def test_trajectories_and_runs_check_a_combination_over_the_controls_at_the_steps_of_u():
+    comb = Combination(np.array([1.0, 0.0]), -np.inf, 1.0, "push", u_row=np.array([2.0]))
+    limits = Limits(np.full(2, np.inf), np.full(2, np.inf), INF, z=(comb,))
+    x = np.array([[[0.0, 0.0], [0.5, 0.0], [0.9, 0.0]]])  # x[2] = 0.9 alone would pass; there is no u[2]
+    u = np.array([[[0.1], [0.3]]])  # z = x[t] + 2 u[t]: 0.2, 1.1 (t = 0, 1)
+    traj = Trajectory(x=x, y=np.zeros((1, 2, 2)), u=u)
+    low, high = traj.extremes(limits)["z"]
+    assert low[0, 0] == pytest.approx(0.2) and high[0, 0] == pytest.approx(1.1)
+    assert broken_limits(limits, traj.peaks(), traj.extremes(limits)) == ("push",)
+
+
+def test_spec_reads_a_combination_over_the_controls_in_their_units():
+    from nncert_cli.policy.readers.contents import PolicyFile
+
+    network = PolicyFile(layers=[(np.zeros((1, 2)), np.zeros(1))], activations=(), kind="state dict")
+    raw = spec_dict({"z": [{"row": {"D": 1}, "u_row": [2.0], "hi": 3, "name": "push"}, {"u_row": 1.5, "lo": -1}]})
+    raw["units"]["u"] = ["kN"]  # one spec unit of u is 1000 physical
+    spec = spec_from_dict(raw, base_dir=Path("."), network=network)
+    first, second = spec.problem.limits.z
+    assert first.row.tolist() == [1.0, 0.0] and first.u_row.tolist() == pytest.approx([2e-3]) and first.over_u
+    assert not np.any(second.row) and second.u_row.tolist() == pytest.approx([1.5e-3]) and second.name == "z[1]"

@@ -20,6 +20,7 @@ onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 from onnx.reference import ReferenceEvaluator  # noqa: E402
 
+from nncert_cli.errors import PolicyError  # noqa: E402
 from nncert_cli.policy.network import make_policy  # noqa: E402
 from nncert_cli.policy.readers.files import read_policy  # noqa: E402
 
@@ -58,6 +59,22 @@ def matlab_gemm(path: Path) -> Path:
     inits = [_init("mean", MEAN.reshape(1, 1, 1, P)), _init("fc1_W", W1), _init("fc1_B", B1)]
     inits += [_init("fc2_W", W2), _init("fc2_B", B2)]
     return _save(path, nodes, inits, [1, 1, 1, P], opset=8, inputs_too=True)
+
+
+def matlab_opset6(path: Path, *, axis: bool = False) -> Path:
+    """MATLAB's older converter (opset 6, as ARCH-COMP's ACC controller was exported): the legacy
+    `broadcast` attribute on Sub and Gemm, the 1x1x1x4 input fed to Gemm unflattened; axis: the
+    mean as a (1, 4) constant placed by the legacy `axis` (2) rather than by trailing axes."""
+    mean = MEAN.reshape(1, P) if axis else MEAN.reshape(1, 1, 1, P)
+    nodes = [
+        helper.make_node("Sub", ["y", "mean"], ["centred"], broadcast=1, **({"axis": 2} if axis else {})),
+        helper.make_node("Gemm", ["centred", "fc1_W", "fc1_B"], ["fc1"], transB=1, broadcast=1, alpha=1.0, beta=1.0),
+        helper.make_node("Relu", ["fc1"], ["relu1"]),
+        helper.make_node("Gemm", ["relu1", "fc2_W", "fc2_B"], ["u"], transB=1, broadcast=1),
+    ]
+    inits = [_init("mean", mean), _init("fc1_W", W1), _init("fc1_B", B1)]
+    inits += [_init("fc2_W", W2), _init("fc2_B", B2)]
+    return _save(path, nodes, inits, [1, 1, 1, P], opset=6, inputs_too=True)
 
 
 def matlab_conv(path: Path) -> Path:
@@ -169,6 +186,8 @@ def torch_dynamo(path: Path) -> Path:
 CORPUS = {
     "matlab gemm": (matlab_gemm, True),
     "matlab conv": (matlab_conv, True),
+    "matlab opset 6": (matlab_opset6, True),
+    "matlab opset 6, legacy axis": (lambda p: matlab_opset6(p, axis=True), True),
     "3x3 conv over a 1x1 image": (conv_3x3_padded, False),
     "external data": (external_data, False),
     "torch legacy": (torch_legacy, True),
@@ -470,3 +489,27 @@ def test_random_shape_chains_equal_the_reference_evaluator(tmp_path):
         got = policy(y[None, :])[0]
         bound = 2 * policy.float_error(np.abs(y)) + 1e-12 * np.abs(expect) + 1e-300
         assert np.all(np.abs(got - expect) <= bound), (trial, [n.op_type for n in model.graph.node])
+
+
+def test_legacy_broadcast_is_read_in_old_opsets_only(tmp_path):
+    """`broadcast` and `axis` on Sub are opset-6 attributes: read there (B's axes placed from
+    `axis`, or B of A's own shape without broadcast), refused by name in a later opset."""
+    fc = [helper.make_node("Flatten", ["c"], ["f"], axis=1), helper.make_node("Gemm", ["f", "W", "B"], ["u"], transB=1)]
+    inits = [_init("W", W1[:1]), _init("B", B1[:1])]
+
+    def sub(path, opset, mean, **attrs):
+        nodes = [helper.make_node("Sub", ["y", "mean"], ["c"], **attrs), *fc]
+        return _save(path, nodes, [_init("mean", mean), *inits], [1, 1, 1, P], opset=opset)
+
+    later = sub(tmp_path / "later.onnx", 13, MEAN.reshape(1, P), broadcast=1)
+    with pytest.raises(PolicyError, match="ONNX Sub node with attribute 'broadcast'"):
+        read_policy(later, n_in=P, n_out=1)
+    same = read_policy(sub(tmp_path / "same.onnx", 6, MEAN.reshape(1, 1, 1, P)), n_in=P, n_out=1)
+    assert np.array_equal(same.input_offset, MEAN)  # without broadcast: B of A's shape
+    with pytest.raises(PolicyError, match=r"without broadcast by a constant of shape \(1, 4\)"):
+        read_policy(sub(tmp_path / "short.onnx", 6, MEAN.reshape(1, P)), n_in=P, n_out=1)
+    with pytest.raises(PolicyError, match="broadcast at axis 3 of a constant of shape"):
+        read_policy(sub(tmp_path / "axis.onnx", 6, MEAN.reshape(1, P), broadcast=1, axis=3), n_in=P, n_out=1)
+    # A legacy axis that places the constant's 4 values across the data's axes of 1 does not fit.
+    with pytest.raises(PolicyError, match="ONNX Sub by a constant of shape"):
+        read_policy(sub(tmp_path / "across.onnx", 6, MEAN.reshape(P, 1), broadcast=1, axis=2), n_in=P, n_out=1)

@@ -10,7 +10,8 @@ in one chain from the single graph input to the single graph output:
   operator defines), Identity, and Constant nodes holding weights;
   Flatten, Reshape, Squeeze, Unsqueeze and Transpose of the data that keep it one vector (the
   identity on its values), and Shape of the data (a constant at batch size 1);
-  Add, Sub, Mul and Div of the data by a constant (a scalar or one value per element), and
+  Add, Sub, Mul and Div of the data by a constant (a scalar or one value per element; in opsets
+  before 7, as MATLAB's converter writes them, their legacy `broadcast` and `axis`), and
   BatchNormalization (inference mode: its epsilon attribute, its four constant inputs): an
   elementwise affine map, folded into the layer before it or after it (policy/folds.py: the
   rounding of a fold is bounded, never ignored); a Sub or Add of a constant before anything
@@ -24,7 +25,10 @@ two activations in a row get an identity layer between them.
 
 Anything else (another operator, another domain, an attribute nncert does not read, a branch,
 a constant divided by the data, a side file outside the model's folder, a tensor too large for
-a policy) is refused with a one-line reason naming it and how to re-export.
+a policy) is refused with a one-line reason naming it and how to re-export. Gemm's legacy
+`broadcast` (opsets before 7) is read too: with it, C broadcasts as it does in later opsets; and
+there a Gemm may take a 1 x ... x 1 x n input as it comes (as MATLAB's converter writes it): the
+row 1 x n of its values, the one reading whose shapes chain.
 """
 
 from __future__ import annotations
@@ -74,6 +78,11 @@ _ATTRIBUTES = {
 _CONSTANT_ONLY = {"Cast", "Gather", "Concat"}  # read on constants (weights, shapes), refused on the data
 _INTEGER_OPS = {"Gather", "Concat", "Identity"}  # may move integers (a shape) as well as weights
 _SHAPE_ONLY = {"Flatten", "Reshape", "Squeeze", "Unsqueeze", "Transpose", "Identity"}  # move a vector's axes
+# Opsets before 7 broadcast by attribute (`broadcast`, and `axis` where the constant's axes start),
+# not by numpy's rules: these attributes are read there only (a later opset has no such attribute).
+LEGACY_OPSET = 7
+_LEGACY_ATTRIBUTES = {"Add": {"broadcast", "axis"}, "Sub": {"broadcast", "axis"}, "Mul": {"broadcast", "axis"}}
+_LEGACY_ATTRIBUTES |= {"Div": {"broadcast", "axis"}, "Gemm": {"broadcast"}}
 SUPPORTED = (
     "Gemm, MatMul, Conv over a 1x1 image, Add, Sub, Mul, Div, BatchNormalization, Relu, Tanh, Sigmoid, LeakyRelu, "
     "Flatten, Reshape, Squeeze, Unsqueeze, Transpose, Identity; Shape of the data; Cast, Gather and Concat of "
@@ -98,6 +107,7 @@ def read_onnx(path: Path) -> PolicyFile:
     except Exception as exc:  # protobuf's DecodeError and onnx's own errors share no base class
         raise PolicyError(f"{path}: not a readable ONNX model ({type(exc).__name__})") from None
     graph = model.graph
+    opset = max((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), default=LEGACY_OPSET)
     consts: dict[str, np.ndarray] = {}
     for tensor in graph.initializer:
         consts[tensor.name] = _array(path, tensor, numpy_helper)
@@ -107,6 +117,7 @@ def read_onnx(path: Path) -> PolicyFile:
             f"{path}: the ONNX graph has {len(inputs)} inputs and {len(graph.output)} outputs, expected one of each"
         )
     chain = _Chain(path)
+    chain.legacy = opset < LEGACY_OPSET
     chain.start(_input_shape(path, inputs[0]))
     current = inputs[0].name
     for node in graph.node:
@@ -115,7 +126,8 @@ def read_onnx(path: Path) -> PolicyFile:
             name = f"{node.domain}.{op}" if node.domain not in ("", "ai.onnx") else op
             raise PolicyError(f"{path}: ONNX operator {name} is not supported ({_advice(op)})")
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
-        unknown = sorted(set(attrs) - _ATTRIBUTES[op])
+        known = _ATTRIBUTES[op] | (_LEGACY_ATTRIBUTES.get(op, set()) if opset < LEGACY_OPSET else set())
+        unknown = sorted(set(attrs) - known)
         if unknown:
             raise PolicyError(f"{path}: ONNX {op} node with attribute {unknown[0]!r}, which nncert does not read")
         if op == "Constant":
@@ -405,6 +417,7 @@ class _Chain:
         self.rank: int = 1
         self.axis: int | None = 0
         self.input_offset: np.ndarray | None = None
+        self.legacy = False  # opset < 7: elementwise ops broadcast by attribute (_legacy_broadcast)
 
     def start(self, shape: tuple[int, int, int | None]) -> None:
         self.rank, self.axis, self.width = shape
@@ -584,6 +597,32 @@ class _Chain:
         # Every other axis of the constant is 1: it holds one value, or one per element.
         return c.reshape(-1).astype(np.float64) if c.size == n else np.full(n, float(c.reshape(-1)[0]))
 
+    def _legacy_broadcast(self, c: np.ndarray, op: str, data_first: bool, attrs: dict) -> np.ndarray:
+        """The constant of an opset-6 Add, Sub, Mul or Div with its axes placed as the legacy
+        rule places them: with `broadcast` 1, B's axes are a run of A's starting at `axis`
+        (the trailing ones when absent); without it, B has A's shape. Later opsets (no such
+        attributes) pass through unchanged, to numpy-style broadcasting."""
+        if not self.legacy:
+            return c
+        if not data_first:  # the legacy rule broadcasts B onto A: the data must be A
+            raise PolicyError(f"{self.path}: ONNX {op} (opset < 7) with the constant first and the data second")
+        if int(attrs.get("broadcast", 0)) != 1:
+            if "axis" in attrs or list(c.shape) != [1 if d is None else d for d in self._dims()]:
+                raise PolicyError(
+                    f"{self.path}: ONNX {op} (opset < 7) without broadcast by a constant of shape {c.shape}, "
+                    f"expected the data's shape {self._shape_text()}"
+                )
+            return c
+        if "axis" not in attrs:  # the trailing axes: numpy's rule, for B of A's rank or less
+            return c
+        axis = int(attrs["axis"])
+        if not 0 <= axis <= self.rank - c.ndim:
+            raise PolicyError(
+                f"{self.path}: ONNX {op} broadcast at axis {axis} of a constant of shape {c.shape} onto data of "
+                f"shape {self._shape_text()}"
+            )
+        return c.reshape((1,) * axis + c.shape + (1,) * (self.rank - axis - c.ndim))
+
     def apply(self, op: str, names, current: str, others: list[np.ndarray], attrs: dict) -> None:
         path = self.path
         if op in _SHAPE_ONLY:
@@ -630,7 +669,7 @@ class _Chain:
         if op in ("Add", "Sub", "Mul", "Div"):
             if len(others) != 1 or len(names) != 2:
                 raise PolicyError(f"{path}: ONNX {op} must take the data and one constant")
-            c = self._constant_vector(others[0], op)
+            c = self._constant_vector(self._legacy_broadcast(others[0], op, names[0] == current, attrs), op)
             data_first = names[0] == current
             if (
                 op in ("Add", "Sub")
@@ -668,6 +707,10 @@ class _Chain:
         if K.ndim != 2:
             raise PolicyError(f"{path}: ONNX Gemm weight has shape {K.shape}, expected 2-D")
         if names[0] == current:  # Y = A' B': the data is the row A' = y^T
+            if self.legacy and not transA and self.rank > 2 and self.axis == self.rank - 1:
+                # MATLAB's converter (opset 6) feeds its 1 x 1 x 1 x n input to Gemm unflattened:
+                # the one reading whose shapes chain is the row 1 x n of its values.
+                self.rank, self.axis = 2, 1
             self._row("Gemm", 0 if transA else 1)
             W = (K.T if transB else K).T  # B' is (n, out)
             out_axis = 1
@@ -676,12 +719,18 @@ class _Chain:
             W = K.T if transA else K  # A' is (out, n)
             out_axis = 0
         alpha, beta = float(attrs.get("alpha", 1.0)), float(attrs.get("beta", 1.0))
+        legacy_full = "broadcast" in attrs and int(attrs["broadcast"]) != 1  # opset < 7: C must be full
         self._affine(np.ascontiguousarray(W), None)
         self.rank, self.axis = 2, out_axis
         if alpha != 1.0:  # alpha (A B) + beta C: the product scaled, then the bias
             self._scale_pending(alpha)
         if len(others) == 2:
             out = W.shape[0]
+            if legacy_full and others[1].shape != ((1, out) if out_axis == 1 else (out, 1)):
+                raise PolicyError(
+                    f"{path}: ONNX Gemm (opset < 7) without broadcast has a bias of shape {others[1].shape}, "
+                    f"expected {(1, out) if out_axis == 1 else (out, 1)}"
+                )
             try:
                 full = np.broadcast_to(others[1], (1, out) if out_axis == 1 else (out, 1))  # C, unidirectionally
             except ValueError:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nncert_cli.attacks.search import AttackSettings, attack
+from nncert_cli.attacks.search import AttackSettings, attack, make_probe
 from nncert_cli.certificates.methods import METHODS
 from nncert_cli.cli.plot import pyplot, save_figure
 from nncert_cli.levels.bisection import gap_summary, largest_certified
@@ -52,6 +52,16 @@ GALLERY = (
         "the double integrator on a slope: a constant push as plant.offset, held by the same LQR clone off the origin",
     ),
     ("dc-motor-ppo.yaml", "SB3 PPO as a new user trains it (default Tanh 64-64), the action clipped at +-12 V"),
+    (
+        "arch-acc.yaml",
+        "ARCH-COMP's adaptive cruise control: the benchmark's 5x20 ReLU controller from its public MATLAB ONNX "
+        "file, the two cars' dynamics linearised behind a 20 m/s lead, the safe distance D >= 10 + 1.4 v_ego",
+    ),
+    (
+        "arch-docking.yaml",
+        "ARCH-COMP's spacecraft docking: the benchmark's tanh 256-256 network from its public ONNX file, the "
+        "Clohessy-Wiltshire dynamics (linear); the network does not stabilise its rest point",
+    ),
 )
 # The sound certifiers, in this order, with any further ones registered in nncert_cli.certificates.methods.
 CERTIFIERS = tuple(dict.fromkeys(("alg1", "support", "lemma1", *(n for n in METHODS if n != "lemma1-sampled"))))
@@ -98,7 +108,7 @@ def figure(spec: Spec, row: dict, path: Path) -> None:
         target = (signal, index, side) if side else spec.watch
         res = attack(at.problem, target, "best", T=600, settings=settings)
         if signal == "z":
-            z = res.trajectory.x[0] @ limits.z[index].row
+            z = make_probe(at.problem, target).values(res.trajectory)[0]
         else:
             z = res.trajectory.signal(signal)[0, :, index] / unit
         t = np.arange(z.size) * (dt or 1.0)
@@ -135,9 +145,14 @@ def limit_text(spec: Spec) -> str:
     limits = spec.problem.limits
     if signal == "z":
         comb = limits.z[index]
+        coefficients = [*(comb.row * spec.scales("x"))]
+        names = [*spec.state_names]
+        if comb.over_u:
+            coefficients += [*(comb.u_row * spec.scales("u"))]
+            names += [f"u[{i}]" for i in range(spec.plant.m)]
         terms = " ".join(
             f"{'-' if c < 0 else '+'} {'' if abs(c) == 1 else f'{abs(c):g} '}{n}"
-            for c, n in zip(comb.row * spec.scales("x"), spec.state_names)
+            for c, n in zip(coefficients, names)
             if c
         ).removeprefix("+ ")
         sides = [

@@ -417,3 +417,25 @@ def test_spec_reads_a_combination_over_the_controls_in_their_units():
     first, second = spec.problem.limits.z
     assert first.row.tolist() == [1.0, 0.0] and first.u_row.tolist() == pytest.approx([2e-3]) and first.over_u
     assert not np.any(second.row) and second.u_row.tolist() == pytest.approx([1.5e-3]) and second.name == "z[1]"
+
+
+def test_cli_reports_and_attacks_a_combination_over_the_controls(cli, tmp_path):
+    from conftest import write_case
+
+    z = [{"row": {"theta": 1.0}, "u_row": [0.5], "lo": -400.0, "hi": 400.0, "name": "push"}]
+    spec = write_case(tmp_path, spec={"limits": {"x": {"theta": 500}, "z": z}, "watch": "push"})
+    result = cli("certify", spec, "--method", "support", "--json")
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc["limits"]["z"][0]["u_row"] == [0.5] and doc["watch"]["name"] == "push"
+    assert doc["status"] == "certified", doc["reason"]
+    lower, upper = doc["watch"]["bound"]
+    table = cli("certify", spec, "--method", "support").stdout
+    assert "push = theta + 0.5 u[0]" in table
+    for side, bound in (("upper", upper), ("lower", lower)):
+        run = cli("attack", spec, "--target", f"push:{side}", "--horizon", "300", "--json")
+        assert run.exit_code == 0, run.output
+        (target,) = json.loads(run.stdout)["targets"]
+        reached = target["max_deviation"]
+        assert reached <= upper if side == "upper" else reached >= lower
+        assert abs(reached) >= 0.5 * abs(bound)  # the attack pushes the combination, not nothing

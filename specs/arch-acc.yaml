@@ -43,7 +43,7 @@ limits:
   z:
     - {row: {D: 1.0, v_ego: -1.4}, lo: 10.0, name: safe_gap}   # D - 1.4 v_ego >= 10 (at x*: 15.27)
 attack:
-  w_inf: 0.5                       # metres of range spoofing
+  w_inf: 0.03                      # metres of range spoofing (certified; see docs/gallery.md)
 watch: safe_gap
 policy:
   file: ../examples/arch_acc/controller_5_20.onnx

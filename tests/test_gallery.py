@@ -24,6 +24,9 @@ from nncert_cli.spec.targets import limited_targets, parts
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = sorted((ROOT / "specs").glob("*.yaml"))
 OURS = ("acc", "lane-keeping")  # built here with an initial set, units, continuous time
+# Shipped loops whose policy does not stabilise its own equilibrium: the gallery shows what the
+# attacks and Monte Carlo find there; every method must keep saying why it gives no certificate.
+UNSTABLE = {"arch-docking": "the policy's linearisation at x* is unstable (rho 1.17); no certificate around x*"}
 
 
 def _module(path: Path):
@@ -48,6 +51,11 @@ def test_every_shipped_spec_certifies_soundly_at_its_level(path):
     spec = load_spec(path)
     setup = prepare(spec.problem)
     names = ["alg1", "support", *(n for n in METHODS if n not in ("alg1", "support") and not n.startswith("lemma1"))]
+    if path.stem in UNSTABLE:
+        for name in ("alg1", "support", "tight"):
+            cert = METHODS[name](spec.problem, setup)
+            assert cert.status == "inconclusive" and UNSTABLE[path.stem] in cert.reason, (name, cert.reason)
+        return
     for name in names:
         cert = METHODS[name](spec.problem, setup)
         assert cert.status in ("certified", "not_certified", "inconclusive")

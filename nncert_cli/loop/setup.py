@@ -183,8 +183,8 @@ def limit_sides(
         lo, hi = _interval(centre, h + err)
         if np.any(u_rows):  # + u_row . u over the certified box of u, at the same step
             u_lo, u_hi = _dot_interval(u_rows, *sides["u"])
-            margin = ROUND_REL * (np.abs(lo) + np.abs(u_lo) + np.abs(hi) + np.abs(u_hi))
-            lo, hi = lo + u_lo - margin, hi + u_hi + margin
+            lo = lo + u_lo - ROUND_REL * (np.abs(lo) + np.abs(u_lo))  # each side rounded outward
+            hi = hi + u_hi + ROUND_REL * (np.abs(hi) + np.abs(u_hi))
         sides["z"] = (lo, hi)
     else:
         sides["z"] = (np.zeros(0), np.zeros(0))

@@ -59,6 +59,7 @@ __all__ = [
     "T_DEFAULT",
     "Target",
     "attack",
+    "make_probe",
     "resonance",
     "sign_pattern",
     "square_waves",

@@ -55,7 +55,7 @@ from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, pre
 from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
-__all__ = ["MARGIN", "qc_certificate", "verify"]
+__all__ = ["MARGIN", "conclude", "qc_certificate", "verify"]
 
 MARGIN = 1e-6  # the LMI >= MARGIN I after scaling: what lets the rounded answer pass exactly
 ROUNDS = 10  # fixed-point rounds on the neuron bounds
@@ -362,13 +362,19 @@ def _channels(problem: Problem, setup: Setup, e_mag: Vector, S: Vector) -> _Loop
 # -- support of affine rows over E x {|omega| <= 1} ----------------------------------------------
 
 
-def _upper(lf: _Lifted, C: np.ndarray, Pinv: np.ndarray) -> Vector:
-    """Float upper bounds of the rows C zeta over E (a guess for the next round, never a proof)."""
+def _inverses(Pinv) -> tuple:
+    """P^-1 of one ellipsoid, or a tuple of them: the set is their intersection (qc_shapes.py)."""
+    return tuple(Pinv) if isinstance(Pinv, (tuple, list)) else (Pinv,)
+
+
+def _upper(lf: _Lifted, C: np.ndarray, Pinv) -> Vector:
+    """Float upper bounds of the rows C zeta over E (a guess for the next round, never a proof).
+    Over an intersection of ellipsoids (Pinv a tuple) the smallest of their support functions."""
     D = lf.eliminate(C).astype(np.float64)
     n, k = lf.n, lf.k
     cx = D[:, :n]
-    quad = np.maximum(np.einsum("ri,ij,rj->r", cx, Pinv, cx), 0.0)
-    return np.sqrt(quad) + np.abs(D[:, n : n + k]).sum(axis=1) + D[:, lf.one]
+    quad = np.min([np.einsum("ri,ij,rj->r", cx, Q, cx) for Q in _inverses(Pinv)], axis=0)
+    return np.sqrt(np.maximum(quad, 0.0)) + np.abs(D[:, n : n + k]).sum(axis=1) + D[:, lf.one]
 
 
 def _ranges(lf: _Lifted, C: np.ndarray, Pinv: np.ndarray) -> tuple[Vector, Vector]:
@@ -376,14 +382,15 @@ def _ranges(lf: _Lifted, C: np.ndarray, Pinv: np.ndarray) -> tuple[Vector, Vecto
     return -_upper(lf, -C, Pinv), _upper(lf, C, Pinv)
 
 
-def _proves_at_most(lf: _Lifted, C: np.ndarray, claim, Pinv: np.ndarray) -> np.ndarray:
-    """Exactly, per row: max of C zeta over E x box x the phi lines <= claim (rows C in Fractions)."""
+def _proves_at_most(lf: _Lifted, C: np.ndarray, claim, Pinv) -> np.ndarray:
+    """Exactly, per row: max of C zeta over E x box x the phi lines <= claim (rows C in Fractions).
+    Over an intersection (Pinv a tuple of exact inverses) one ellipsoid's support suffices."""
     D = lf.eliminate(C)
     n, k = lf.n, lf.k
     ok = np.zeros(D.shape[0], dtype=bool)
     for r in range(D.shape[0]):
         t = Fraction(claim[r]) - sum(abs(v) for v in D[r, n : n + k]) - D[r, lf.one]
-        ok[r] = exact.quadratic_at_most(D[r, :n], Pinv, t)
+        ok[r] = any(exact.quadratic_at_most(D[r, :n], Q, t) for Q in _inverses(Pinv))
     return ok
 
 
@@ -666,6 +673,7 @@ class _Context:
     vertices: list[Vector]
     rho: float
     timings: dict = field(default_factory=dict)
+    clip_switched: bool = False  # some fixed-point round had a clip neuron switching (qc_shapes.py)
 
 
 def _objective(problem: Problem, setup: Setup, loop: _Loop) -> tuple[list[tuple[Vector, float]], str | None]:
@@ -719,6 +727,7 @@ def _fixed_point(ctx: _Context, bounds: Bounds, margin: float, hint: float | Non
         if len(lf.phis) > MAX_NONLINEAR:
             return None, f"more than {MAX_NONLINEAR} neurons switch over the ellipsoid (round {rnd})", None, rnd
         rows = _rows(lf)
+        ctx.clip_switched |= lf.clip is not None and any(ph.layer == lf.clip[0] for ph in lf.phis)
         t0 = time.perf_counter()
         sdp = _SDP(lf, ctx.loop, rows, ctx.objective, ctx.vertices, ctx.rho)
         sdp.margin.value = margin
@@ -769,7 +778,7 @@ def verify(ctx: _Context, sol: _Solution, bounds: Bounds) -> tuple[str | None, d
         Pf, lf = _prove_invariance(ctx, sol, bounds)
         Pinv = exact.inverse(Pf)
         _prove_neurons(ctx, lf, bounds, Pinv)
-        bars = _prove_bounds(ctx, sol, bounds, lf, Pinv)
+        bars = _prove_bounds(ctx, np.linalg.inv((sol.P + sol.P.T) / 2.0), bounds, lf, Pinv)
         _prove_initial(ctx, Pf)
     except _Failed as exc:
         return str(exc), {}
@@ -819,11 +828,11 @@ def _prove_neurons(ctx: _Context, lf: _Lifted, bounds: Bounds, Pinv) -> None:
                     raise _Failed(f"layer {li} neuron {i}: its {kinds[i]} bounds do not hold over the ellipsoid")
 
 
-def _prove_bounds(ctx: _Context, sol: _Solution, bounds: Bounds, lf: _Lifted, Pinv) -> dict:
-    """Float claims for |e|, |xi|, |u| over E, each proved exactly; the absolute bounds."""
+def _prove_bounds(ctx: _Context, Pinv_f, bounds: Bounds, lf: _Lifted, Pinv) -> dict:
+    """Float claims for |e|, |xi|, |u| over E, each proved exactly; the absolute bounds. Pinv_f
+    (float) and Pinv (exact): P^-1, or a tuple of them for an intersection of ellipsoids."""
     problem, loop = ctx.problem, ctx.loop
     eq, n, k = ctx.setup.equilibrium, problem.plant.n, loop.bound.size
-    Pinv_f = np.linalg.inv((sol.P + sol.P.T) / 2.0)
     lf_float = _lift(ctx.net, loop.input_rows(_Float), _Float, n, k, bounds)
     Ein_x = loop.input_rows(_Exact)
     e_lo, e_hi = _ranges(lf_float, loop.input_rows(_Float), Pinv_f)
@@ -833,9 +842,11 @@ def _prove_bounds(ctx: _Context, sol: _Solution, bounds: Bounds, lf: _Lifted, Pi
     for rows, name in ((Ein_x, "e upper"), (-Ein_x, "e lower")):
         if not np.all(_proves_at_most(lf, rows, e_bar, Pinv)):
             raise _Failed(f"the bound on |e| ({name}) failed in exact arithmetic")
-    xi_s = _claim(np.sqrt(np.maximum(np.diag(Pinv_f), 0.0)))  # |xi_i| <= S_i sqrt((P^-1)_ii)
+    diag = np.min([np.diag(Q) for Q in _inverses(Pinv_f)], axis=0)
+    xi_s = _claim(np.sqrt(np.maximum(diag, 0.0)))  # |xi_i| <= S_i sqrt((P^-1)_ii)
     for i in range(n):
-        if not exact.quadratic_at_most(exact.fractions(np.eye(n)[i]), Pinv, Fraction(xi_s[i])):
+        unit = exact.fractions(np.eye(n)[i])
+        if not any(exact.quadratic_at_most(unit, Q, Fraction(xi_s[i])) for Q in _inverses(Pinv)):
             raise _Failed(f"the bound on xi[{i}] failed in exact arithmetic")
     xi_bar = xi_s * loop.S  # exact: S is a power of two
     u_lo, u_hi = _ranges(lf_float, lf_float.U, Pinv_f)
@@ -946,12 +957,9 @@ def _unsupported(problem: Problem, setup: Setup) -> str | None:
     return None
 
 
-@np.errstate(over="ignore", invalid="ignore")
-def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certificate:
-    """Certify with an invariant ellipsoid and local quadratic constraints, proved exactly."""
-    setup = setup or prepare(problem)
+def _context(problem: Problem, setup: Setup, result) -> _Context | Certificate:
+    """The scaled loop, its channels and objective: a context, or the answer where there is none."""
     plant, eq = problem.plant, setup.equilibrium
-    result = answers("qc", problem, eq, K=None, rho=None)
     reason = _unsupported(problem, setup)
     if reason is not None:
         return result(INCONCLUSIVE, reason, 0)
@@ -978,14 +986,27 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
         return result(NOT_CERTIFIED, why, 0)
     vertices = _vertices(setup, S)
     rho = spectral_radius(resp.A_cl)
-    ctx = _Context(problem, setup, _qc_net(setup.pi_tilde), loop, objective, vertices, rho)
+    return _Context(problem, setup, _qc_net(setup.pi_tilde), loop, objective, vertices, rho)
+
+
+def conclude(ctx: _Context, result, found: str | None, bars: dict, rounds: int, extras: dict) -> Certificate:
+    """The answer from a proof's outcome: inconclusive where a claim failed, else the limits decide."""
+    if found is not None:
+        return result(INCONCLUSIVE, found, rounds, extras=extras)
+    violation = first_violation(ctx.problem.limits, bars["x_bar"], bars["y_bar"], bars["u_bar"], bars["sides"])
+    if violation is not None:
+        return result(NOT_CERTIFIED, violation, rounds, extras=extras, **bars)
+    what = "invariant ellipsoid" if extras.get("ellipsoids", 1) == 1 else "intersection of invariant ellipsoids"
+    return result(CERTIFIED, f"{what} proved in exact arithmetic", rounds, extras=extras, **bars)
+
+
+def _one_ellipsoid(ctx: _Context, result) -> Certificate:
     bounds, hint, rounds = _at_equilibrium(ctx.net), None, 0
     for margin in (MARGIN, 10 * MARGIN, 100 * MARGIN):
         sol, found, _, used = _fixed_point(ctx, bounds, margin, hint)
         rounds += used
         if sol is None:
-            failed = found
-            break
+            return conclude(ctx, result, found, {}, rounds, {})
         bounds, hint = found, sol.lam
         failed, bars = verify(ctx, sol, bounds)
         # The solver meets the margin only to its own tolerance: where the rounded answer fails
@@ -993,17 +1014,26 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certifica
         if failed is None or "LMI" not in failed:
             break
     # No timings in the answer: the same command must give the same bytes (benchmarks time it).
-    extras: dict = {}
-    if sol is None:
-        return result(INCONCLUSIVE, failed, rounds, extras=extras)
     if failed is not None:
-        return result(INCONCLUSIVE, f"exact check failed: {failed}", rounds, extras=extras)
-    extras.update(
-        lambda_=float(sol.lam),
-        switching=bounds.switching(),
-    )
-    extras["lambda"] = extras.pop("lambda_")
-    violation = first_violation(problem.limits, bars["x_bar"], bars["y_bar"], bars["u_bar"], bars["sides"])
-    if violation is not None:
-        return result(NOT_CERTIFIED, violation, rounds, extras=extras, **bars)
-    return result(CERTIFIED, "invariant ellipsoid proved in exact arithmetic", rounds, extras=extras, **bars)
+        return conclude(ctx, result, f"exact check failed: {failed}", {}, rounds, {})
+    extras = {"lambda": float(sol.lam), "switching": bounds.switching()}
+    return conclude(ctx, result, None, bars, rounds, extras)
+
+
+@np.errstate(over="ignore", invalid="ignore")
+def qc_certificate(problem: Problem, *, setup: Setup | None = None) -> Certificate:
+    """Certify with an invariant ellipsoid and local quadratic constraints, proved exactly; where
+    one ellipsoid fails and the output clip switches, with an intersection of them (qc_shapes.py)."""
+    from nncert_cli.certificates.qc_shapes import intersection  # it builds on this module
+
+    setup = setup or prepare(problem)
+    result = answers("qc", problem, setup.equilibrium, K=None, rho=None)
+    ctx = _context(problem, setup, result)
+    if isinstance(ctx, Certificate):
+        return ctx
+    cert = _one_ellipsoid(ctx, result)
+    if cert.certified or not ctx.clip_switched:  # without a switching clip the intersection is E_0 alone
+        return cert
+    # A fresh context: the fixed point may have rebuilt the channels for a wider measurement.
+    other = intersection(_context(problem, setup, result), result)
+    return other if other is not None and other.certified else cert

@@ -27,6 +27,8 @@ from nncert_cli.types import Vector
 __all__ = ["MAX_ELLIPSOIDS", "intersection", "verify"]
 
 MAX_ELLIPSOIDS = 3  # E_0 and up to two clip directions: each costs one SDP search per round
+DESCENT = 3  # rounds of tighter bounds tried once the bounds hold
+SHRINK = 0.99  # a descending round is kept where it shrinks E_0's objective by 1% or more
 
 
 def _directions(lf: qc._Lifted) -> list[Vector]:
@@ -50,42 +52,65 @@ def _directions(lf: qc._Lifted) -> list[Vector]:
 
 
 def _fixed_point(ctx: qc._Context, bounds: qc.Bounds, margin: float, hints: dict[int, float]):
-    """(solutions, bounds, rounds) or (None, reason, rounds): qc's fixed point, one SDP per E_j."""
-    n, k = ctx.problem.plant.n, ctx.loop.bound.size
-    for rnd in range(1, qc.ROUNDS + 1):
-        lf = qc._lift(ctx.net, ctx.loop.input_rows(qc._Float), qc._Float, n, k, bounds)
-        if len(lf.phis) > qc.MAX_NONLINEAR:
-            return None, f"more than {qc.MAX_NONLINEAR} neurons switch over the ellipsoids (round {rnd})", rnd
-        rows = qc._rows(lf)
-        objectives = [ctx.objective] + [[(d, 1.0)] for d in _directions(lf)]
-        sols = []
-        for j, objective in enumerate(objectives):
-            sdp = qc._SDP(lf, ctx.loop, rows, objective, ctx.vertices, ctx.rho)
-            sdp.margin.value = margin
-            sol = sdp.best(hints.get(j))
-            if sol is None:
-                why = f"no invariant ellipsoid E_{j}: the SDP was infeasible at every lambda tried (round {rnd})"
-                return None, why, rnd
-            hints[j] = sol.lam
-            sols.append(sol)
-        try:
-            Pinv = tuple(np.linalg.inv(s.P) for s in sols)
-        except np.linalg.LinAlgError:
-            return None, f"a solver's P is singular (round {rnd})", rnd
-        if not all(np.all(np.isfinite(Q)) for Q in Pinv):
-            return None, f"a solver's P is not finite or singular (round {rnd})", rnd
-        new, ok = qc._next_bounds(lf, ctx.net, bounds, Pinv)
-        e_lo, e_hi = qc._ranges(lf, ctx.loop.input_rows(qc._Float), Pinv)
-        e_bar = np.maximum(-e_lo, e_hi)
-        if not np.all(e_bar <= ctx.loop.e_mag):
-            ctx.loop = qc._channels(ctx.problem, ctx.setup, 2.0 * e_bar, ctx.loop.S)
-            ok = False
+    """(solutions, bounds, rounds) or (None, reason, rounds): qc's fixed point, one SDP per E_j,
+    then descending: once the bounds hold, the ranges found (widened) are tighter bounds to try,
+    kept while they hold and shrink E_0 (the fixed point climbs in steps and overshoots)."""
+    best, tries = None, 0
+    for rnd in range(1, qc.ROUNDS + DESCENT + 1):
+        found = _round(ctx, bounds, margin, hints, rnd, rebuild=best is None)
+        if isinstance(found, str):
+            return (best[0], best[1], rnd) if best is not None else (None, found, rnd)
+        sols, new, ok = found
+        if best is not None:
+            tries += 1
+            if not ok or sols[0].t > SHRINK * best[0][0].t:
+                return best[0], best[1], rnd
         if ok:
-            return sols, bounds, rnd
-        if sols[0].t > 1e4:
-            return None, "no invariant ellipsoids near the limits: the neuron bounds run away", rnd
+            best = (sols, bounds)
+        if best is not None and tries >= DESCENT:
+            return best[0], best[1], rnd
+        if best is None and rnd >= qc.ROUNDS:
+            break
         bounds = new
+    if best is not None:
+        return best[0], best[1], qc.ROUNDS + DESCENT
     return None, f"the neuron bounds did not settle in {qc.ROUNDS} rounds", qc.ROUNDS
+
+
+def _round(ctx: qc._Context, bounds: qc.Bounds, margin: float, hints: dict[int, float], rnd: int, rebuild: bool):
+    """One round: (solutions, the next bounds, whether these bounds hold over the set), or a reason.
+    With `rebuild`, a measurement range past the float error's assumption rebuilds the channels."""
+    n, k = ctx.problem.plant.n, ctx.loop.bound.size
+    lf = qc._lift(ctx.net, ctx.loop.input_rows(qc._Float), qc._Float, n, k, bounds)
+    if len(lf.phis) > qc.MAX_NONLINEAR:
+        return f"more than {qc.MAX_NONLINEAR} neurons switch over the ellipsoids (round {rnd})"
+    rows = qc._rows(lf)
+    objectives = [ctx.objective] + [[(d, 1.0)] for d in _directions(lf)]
+    sols = []
+    for j, objective in enumerate(objectives):
+        sdp = qc._SDP(lf, ctx.loop, rows, objective, ctx.vertices, ctx.rho)
+        sdp.margin.value = margin
+        sol = sdp.best(hints.get(j))
+        if sol is None:
+            return f"no invariant ellipsoid E_{j}: the SDP was infeasible at every lambda tried (round {rnd})"
+        hints[j] = sol.lam
+        sols.append(sol)
+    try:
+        Pinv = tuple(np.linalg.inv(s.P) for s in sols)
+    except np.linalg.LinAlgError:
+        return f"a solver's P is singular (round {rnd})"
+    if not all(np.all(np.isfinite(Q)) for Q in Pinv):
+        return f"a solver's P is not finite or singular (round {rnd})"
+    new, ok = qc._next_bounds(lf, ctx.net, bounds, Pinv)
+    e_lo, e_hi = qc._ranges(lf, ctx.loop.input_rows(qc._Float), Pinv)
+    e_bar = np.maximum(-e_lo, e_hi)
+    if not np.all(e_bar <= ctx.loop.e_mag):
+        if rebuild:
+            ctx.loop = qc._channels(ctx.problem, ctx.setup, 2.0 * e_bar, ctx.loop.S)
+        ok = False
+    if not ok and sols[0].t > 1e4:
+        return "no invariant ellipsoids near the limits: the neuron bounds run away"
+    return sols, new, ok
 
 
 def verify(ctx: qc._Context, sols: list[qc._Solution], bounds: qc.Bounds) -> tuple[str | None, dict]:

@@ -29,6 +29,9 @@ __all__ = ["MAX_ELLIPSOIDS", "intersection", "verify"]
 MAX_ELLIPSOIDS = 3  # E_0 and up to two clip directions: each costs one SDP search per round
 DESCENT = 3  # rounds of tighter bounds tried once the bounds hold
 SHRINK = 0.99  # a descending round is kept where it shrinks E_0's objective by 1% or more
+# Past these the climb has left the limits behind, and each round's SDP grows by minutes:
+MAX_NONLINEAR = 12  # switching + smooth neurons (qc's own cap is 24)
+RUNAWAY = 16.0  # E_0's objective t: its support 4x the limits (or the linear loop's l1 sizes)
 
 
 def _directions(lf: qc._Lifted) -> list[Vector]:
@@ -82,17 +85,20 @@ def _round(ctx: qc._Context, bounds: qc.Bounds, margin: float, hints: dict[int, 
     With `rebuild`, a measurement range past the float error's assumption rebuilds the channels."""
     n, k = ctx.problem.plant.n, ctx.loop.bound.size
     lf = qc._lift(ctx.net, ctx.loop.input_rows(qc._Float), qc._Float, n, k, bounds)
-    if len(lf.phis) > qc.MAX_NONLINEAR:
-        return f"more than {qc.MAX_NONLINEAR} neurons switch over the ellipsoids (round {rnd})"
+    if len(lf.phis) > MAX_NONLINEAR:
+        return f"more than {MAX_NONLINEAR} neurons switch over the ellipsoids (round {rnd})"
     rows = qc._rows(lf)
     objectives = [ctx.objective] + [[(d, 1.0)] for d in _directions(lf)]
     sols = []
     for j, objective in enumerate(objectives):
         sdp = qc._SDP(lf, ctx.loop, rows, objective, ctx.vertices, ctx.rho)
         sdp.margin.value = margin
-        sol = sdp.best(hints.get(j))
+        # Every E_j has the same LMI: E_0's lambda is feasible for each, so their search starts there.
+        sol = sdp.best(hints.get(j) if j == 0 else sols[0].lam)
+        if sol is None and j > 0:  # the solver failed on a feasible problem: X is one ellipsoid fewer
+            continue
         if sol is None:
-            return f"no invariant ellipsoid E_{j}: the SDP was infeasible at every lambda tried (round {rnd})"
+            return f"no invariant ellipsoid: the SDP was infeasible at every lambda tried (round {rnd})"
         hints[j] = sol.lam
         sols.append(sol)
     try:
@@ -108,8 +114,8 @@ def _round(ctx: qc._Context, bounds: qc.Bounds, margin: float, hints: dict[int, 
         if rebuild:
             ctx.loop = qc._channels(ctx.problem, ctx.setup, 2.0 * e_bar, ctx.loop.S)
         ok = False
-    if not ok and sols[0].t > 1e4:
-        return "no invariant ellipsoids near the limits: the neuron bounds run away"
+    if not ok and sols[0].t > RUNAWAY:
+        return f"the neuron bounds run away: E_0 is {np.sqrt(sols[0].t):.1f}x past its objective (round {rnd})"
     return sols, new, ok
 
 

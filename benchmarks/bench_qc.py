@@ -3,7 +3,8 @@
     python benchmarks/bench_qc.py [--repeat 3]
 
 For each case: the level tried (spec units, just below the level qc certifies), the status, the
-median wall time of the whole certificate (SDP solves, fixed point, exact proof) and the share
+median wall time of the whole certificate (SDP solves, fixed point, exact proof; where one
+ellipsoid fails, its try and then the intersection's) and the share
 spent in the solver and in the exact check. The target is under 30 s per certificate. The first
 call also pays cvxpy's import (about 3 s), reported apart.
 """
@@ -21,6 +22,7 @@ from nncert_cli.spec.loader import load_spec
 CASES = (
     ("specs/cartpole.yaml", 50.0, 3.9),  # x_lim 50, level 3.9 x 0.014 deg
     ("specs/acc.yaml", 5.0, 1.5),  # 5 m, 1.5 m of radar spoofing
+    ("specs/acc.yaml", 5.0, 1.56),  # one ellipsoid fails here (5.9 m), then two ellipsoids certify (qc_shapes.py)
 )
 
 
@@ -44,7 +46,7 @@ def main() -> None:
         print(
             f"{path} limit {x_lim:g} level {w:g}: {cert.status}; median {statistics.median(times):.1f} s "
             f"(solver {ex.get('solve_s')} s, exact check {ex.get('exact_s')} s, "
-            f"{ex.get('switching')} switching neurons, {cert.iterations} rounds)"
+            f"{ex.get('switching')} switching neurons, {ex.get('ellipsoids', 1)} ellipsoids, {cert.iterations} rounds)"
         )
 
 

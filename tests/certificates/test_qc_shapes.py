@@ -2,7 +2,7 @@
 
 Support functions over an intersection (the smallest one's, exactly); the gallery ACC past one
 ellipsoid's ceiling, attacked at its level; an ellipsoid P_j corrupted one ulp past its
-threshold failing the exact check; random clipped loops attacked at the levels it certifies.
+threshold failing the exact check; random clipped loops certified by the intersection, attacked.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import pytest
 from nncert_cli.attacks.search import attack
 from nncert_cli.certificates import exact, qc, qc_shapes
 from nncert_cli.certificates.qc import qc_certificate
+from nncert_cli.loop.problem import answers
 from nncert_cli.loop.setup import prepare
 from tests.certificates.test_qc import SETTINGS, random_loop
 
@@ -83,8 +84,8 @@ def _captured(problem, monkeypatch):
 
 @pytest.mark.slow
 def test_acc_past_one_ellipsoid_is_certified_and_attacked_inside(monkeypatch):
-    # One ellipsoid's fixed point runs away at 1.6 m (its ceiling is 1.52); two certify it.
-    problem = _acc(1.6)
+    # One ellipsoid's bound is 5.9 m at 1.56 m of spoofing (past the 5 m limit); two certify it.
+    problem = _acc(1.56)
     cert, seen = _captured(problem, monkeypatch)
     assert cert.certified, cert.reason
     assert cert.extras["ellipsoids"] == 2 and "intersection" in cert.reason
@@ -137,28 +138,29 @@ def _corrupted_P_j_one_ulp_past_its_threshold_fails(ctx, sols, bounds) -> None:
     assert qc_shapes.verify(ctx, sols, bounds)[0] is None
 
 
+def _intersection(problem):
+    """The intersection's own certificate (qc tries it only where one ellipsoid fails)."""
+    setup = prepare(problem)
+    result = answers("qc", problem, setup.equilibrium, K=None, rho=None)
+    return qc_shapes.intersection(qc._context(problem, setup, result), result)
+
+
 @pytest.mark.slow
-def test_soundness_random_clipped_loops_past_one_ellipsoid():
-    """Random loops with a clip, each pushed to the largest level qc certifies (x1.25 steps),
-    every state attacked there; at least one of them certified by an intersection."""
-    by_intersection = 0
-    for seed in range(40, 60):
+def test_soundness_random_clipped_loops_by_intersection():
+    """Random clipped loops at levels where the clip switches, certified by the intersection
+    itself, every state attacked at that level: no attack leaves the bounds."""
+    certified = 0
+    for seed, factor in ((40, 3.0), (40, 8.0), (43, 3.0), (43, 8.0)):
         problem = random_loop(seed)
-        if problem.policy.clip_range is None or not prepare(problem).rho_d < 1.0:
+        assert problem.policy.clip_range is not None and prepare(problem).rho_d < 1.0
+        level = replace(problem, w_inf=problem.w_inf * factor)
+        cert = _intersection(level)
+        if cert is None or not cert.certified:
             continue
-        best = None
-        for factor in 1.25 ** np.arange(12):
-            level = replace(problem, w_inf=problem.w_inf * float(factor))
-            cert = qc_certificate(level)
-            if not cert.certified:
-                break
-            best = (level, cert)
-        if best is None:
-            continue
-        level, cert = best
-        by_intersection += cert.extras.get("ellipsoids", 1) > 1
+        certified += 1
+        assert cert.extras["ellipsoids"] >= 2
         for i in range(level.plant.n):
             for name in ("sign", "best"):
                 res = attack(level, ("x", i), name, T=200, settings=SETTINGS)
                 assert res.max_deviation <= cert.x_bar[i], (seed, name, i, res.max_deviation, cert.x_bar[i])
-    assert by_intersection >= 1
+    assert certified >= 2

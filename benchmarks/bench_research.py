@@ -7,7 +7,9 @@
 2. the double integrator (specs/double-integrator.yaml): w* per limit for support, tight with
    K = the Jacobian at x*, and tight with the fitted K, with the time of each bisection;
 3. growth with the state size n: chains of n integrators with an LQR gain carried by a ReLU
-   network plus a random ReLU residual (time, tiles, of one certificate);
+   network plus a random ReLU residual; for n = 4, 8, 12 with |x_0| <= 1, the largest level
+   `tight` certifies against the smallest the `best` attack breaks (time of each search, the
+   tiles of the certificate at the certified level);
 4. growth with the number of switching neurons: the double-integrator LQR gain plus k neurons
    (0.4 / k) relu(a.y - b) whose kinks lie inside the reachable set.
 All single-threaded; wall times on whatever machine runs it.
@@ -25,11 +27,12 @@ import scipy.linalg
 from nncert_cli.certificates.support import support_certificate
 from nncert_cli.certificates.tight import tight_certificate
 from nncert_cli.levels.bisection import largest_certified
+from nncert_cli.levels.breaking import smallest_breaking_level
 from nncert_cli.loop.plant import make_plant
 from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.setup import prepare
 from nncert_cli.policy.network import make_policy
-from nncert_cli.spec.loader import load_spec
+from nncert_cli.spec.loader import Spec, load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -106,10 +109,47 @@ def switching(k: int, w: float = 0.5) -> Problem:
     return Problem(plant, make_policy([(W1, b1), (W2, np.array([-50.0]))]), Limits.none(plant), w)
 
 
+def chain_spec(n: int, x_lim: float = 1.0) -> Spec:
+    """chain(n) with the limit |x_0| <= x_lim, as a Spec (the attack level search takes one)."""
+    problem = chain(n)
+    limits = Limits.none(problem.plant)
+    limits.x[0] = x_lim
+    names = tuple(f"x{i}" for i in range(n))
+    return Spec(
+        f"chain-{n}",
+        Problem(problem.plant, problem.policy, limits, problem.w_inf),
+        1.0,
+        "1",
+        names,
+        ("x", 0),
+        Path("chain"),
+        None,
+    )
+
+
+def chain_levels(n: int) -> None:
+    """The certified level against the attack's on a chain of n integrators, |x_0| <= 1."""
+    spec = chain_spec(n)
+    setup = prepare(spec.problem)
+    found, s_cert = timed(
+        lambda: largest_certified(lambda w: tight_certificate(spec.with_w(w).problem, setup=setup), rel_tol=0.01)
+    )
+    broken, s_att = timed(lambda: smallest_breaking_level(spec, method="best", rel_tol=0.01))
+    tiles = found.certificate.extras.get("tiles", 0) if found.certificate is not None else 0
+    gap = broken.w_break / found.w_star if broken.w_break and found.w_star > 0 else float("inf")
+    print(
+        f"chain of {n:2d} integrators, |x0| <= 1: tight w* = {found.w_star:.4f} ({found.evaluations} certificates, "
+        f"{s_cert:.1f} s, {tiles} tiles at w*); best attack breaks at {broken.w_break:.4f} ({s_att:.1f} s); "
+        f"gap {gap:.2f}"
+    )
+
+
 def growth(quick: bool) -> None:
     for n in (2, 3, 4) if quick else (2, 3, 4, 5, 6):
         cert, s = timed(lambda: tight_certificate(chain(n)))
         print(f"chain of {n} integrators: tight {cert.status}, tiles {cert.extras['tiles']}, {s:.2f} s")
+    for n in (4,) if quick else (4, 8, 12):
+        chain_levels(n)
     for k in (1, 4, 16) if quick else (1, 2, 4, 8, 16, 32, 64):
         cert, s = timed(lambda: tight_certificate(switching(k)))
         print(f"{k:2d} switching neurons: tight {cert.status}, tiles {cert.extras['tiles']}, {s:.2f} s")

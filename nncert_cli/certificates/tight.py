@@ -6,7 +6,8 @@ The support method's argument with two changes that matter on cloned policies:
    by branch and bound over tiles of Y (residual.py) instead of one CROWN pass over all of Y.
 2. K is fitted to the network over Y (least squares on points of Y, iterated with the set,
    because Y depends on K), instead of the Jacobian at x*, whose slope a clone matches only
-   near x*.
+   near x*; where the network has several linear pieces over Y, a few steps of a search then
+   move K to where the sound residual bound it gives drives the smallest bounds (search_gain).
 
 Invariance, as for the support method: let Y(u0_bar) be the set of deviations e reachable when
 |u0[s]| <= u0_bar for all s < t. If max_{e in Y(u0_bar)} |u0(e)| <= u0_bar, then by induction
@@ -35,7 +36,9 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from scipy.optimize import linprog
 
+from nncert_cli.bounds.crown import SupportSet, crown_over
 from nncert_cli.certificates.alg1 import limit_sides
 from nncert_cli.certificates.residual import MAX_TILES, ReachableSet, default_directions, residual_bound
 from nncert_cli.certificates.support import extrapolate, state_support, support_certificate
@@ -57,6 +60,9 @@ SLACK_MAX = 0.05
 WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconclusive`
 DESCENT_MAX = 4  # steps down from an invariant candidate to the residual proved over its set
 FIT_ROUNDS = 4
+SEARCH_STEPS = 3  # rounds of the sound-score search for K after the least-squares fit
+SCORE_TILES = 2_000  # tiles per sound score (a coarser bound than the certificate's: it only ranks)
+SEARCH_GAIN = 1e-3  # a step is taken when it lowers the score by more than this (relative)
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
 FINAL_TOL = 1e-2  # support's answer is final when no refinement could gain more than this (relative)
 _SETS_MAX = 8  # reachable-set machinery kept per K (its sums over the horizon do not depend on the level)
@@ -164,10 +170,11 @@ def limited(problem: Problem) -> bool:
     return bool(any(np.any(np.isfinite(v)) for v in (lim.x, lim.y, lim.u)))
 
 
-def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[dict]]:
+def fit_gain(problem: Problem, setup: Setup, K0: Matrix, search: bool = True) -> tuple[Matrix, list[dict]]:
     """K fitted to pi~ by least squares over points of the estimated Y, iterated with the set
     (Y depends on K), keeping the candidate whose estimated bounds sit furthest inside the
-    limits. Only a choice: any stabilising K is sound."""
+    limits; then, with search, the sound-score search from it (search_gain). Only a choice:
+    any stabilising K is sound."""
     plant = problem.plant
     history, best, best_score = [], K0, np.inf
     K = K0
@@ -195,7 +202,98 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix) -> tuple[Matrix, list[d
         # none can certify. A K fitted over a set that ran past the limits (the network saturated
         # over most of it) says nothing about the loop: keep the Jacobian, whose failure says why.
         return K0, history
+    if search:
+        best, steps = search_gain(problem, setup, best)
+        history += steps
     return best, history
+
+
+def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCORE_TILES) -> tuple[float, dict | None]:
+    """How far inside the limits the sound residual bound that K gives drives the bounds
+    (_Loop.ratio; lower is better, inf where K does not stabilise or the estimate runs away),
+    and what it was computed on ({'loop', 'Y'}, for the next step to steer by).
+
+    The set is Y(u_c), u_c the estimate of the fixed point inflated by the slack (points of Y
+    choose u_c; that is all they do): the residual over it is bounded by branch and bound
+    (residual_bound, max_tiles tiles: sound), and the score is the ratio of the deviations that
+    bound drives. It ranks gains; it proves nothing (the certificate with the chosen K does)."""
+    if not spectral_radius(closed_loop_matrix(problem.plant, K)) < 1.0:
+        return np.inf, None
+    try:
+        loop = _Loop(problem, setup, K)
+    except TailBoundError:
+        return np.inf, None
+    u, a, settled = loop.estimate()
+    if not settled:
+        return np.inf, None
+    u_c = outward((1.0 + SLACK) * u + 1e-12)
+    Y = loop.at(u_c, a)
+    rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=SLACK / 4.0, max_tiles=max_tiles)
+    u_s = np.maximum(rb.upper, u_c)  # below u_c the bound proves the candidate: its own set decides
+    xi_bar = loop.bounds(u_s, a)[0]
+    score = loop.ratio(xi_bar, loop.at(u_s, a), u_s)
+    loop.at(u_c, a)  # the set the steering reads
+    return (score if np.isfinite(score) else np.inf), {"loop": loop, "Y": Y}
+
+
+def search_gain(problem: Problem, setup: Setup, K: Matrix) -> tuple[Matrix, list[dict]]:
+    """A few steps of a search for the K whose sound residual bound drives the smallest bounds
+    (sound_score), from K (the least-squares fit). Each step proposes, over the set of the best
+    K so far, the minimax fit of pi~ at points of Y (min_K max |pi~(e) - K e|, a linear program
+    per output) and the midpoint of CROWN's linear bounds over Y ((K_L + K_U) / 2, the slope the
+    sound bound is centred on), and keeps the one whose sound score is lowest. Samples and
+    relaxations only propose; the sound score decides. Where the network is linear on the points
+    (the least-squares residual is at rounding level) K is already exact and nothing is tried.
+    Returns the chosen K and one {'K', 'score', 'sound': True} entry per score computed."""
+    score, at = sound_score(problem, setup, K)
+    history = [{"K": K, "score": score, "sound": True}]
+    if at is None:
+        return K, history
+    pts = at["Y"].points
+    seen = np.max(np.abs(setup.pi_tilde(pts) - pts @ K.T))
+    if seen <= 1e-9 * (1.0 + float(np.abs(K).sum(axis=1).max()) * float(at["Y"].box.max())):
+        return K, history
+    for _ in range(SEARCH_STEPS):
+        improved = False
+        for K_new in _proposals(setup, at["Y"]):
+            s_new, at_new = sound_score(problem, setup, K_new)
+            history.append({"K": K_new, "score": s_new, "sound": True})
+            if s_new < score * (1.0 - SEARCH_GAIN):
+                K, score, best_at, improved = K_new, s_new, at_new, True
+        if not improved:
+            break
+        at = best_at
+    return K, history
+
+
+def _proposals(setup: Setup, Y: ReachableSet) -> list[Matrix]:
+    """Gains to try over Y: the minimax fit at Y's points and CROWN's midpoint slope over Y."""
+    out = []
+    K_mm = _minimax_fit(Y.points, setup.pi_tilde(Y.points))
+    if K_mm is not None:
+        out.append(K_mm)
+    lb = crown_over(setup.pi_tilde, SupportSet(Y.support, Y.p))
+    K_mid = 0.5 * (lb.K_L[0] + lb.K_U[0])
+    if np.all(np.isfinite(K_mid)):
+        out.append(K_mid)
+    return out
+
+
+def _minimax_fit(points: np.ndarray, values: np.ndarray) -> Matrix | None:
+    """min_K max_i |values_i - K points_i| per output (the Chebyshev fit), by linear programming;
+    None where the solver fails (it only proposes a gain)."""
+    n, p = points.shape
+    rows = []
+    c = np.zeros(p + 1)
+    c[-1] = 1.0
+    A_ub = np.vstack([np.hstack([points, -np.ones((n, 1))]), np.hstack([-points, -np.ones((n, 1))])])
+    for j in range(values.shape[1]):
+        b_ub = np.concatenate([values[:, j], -values[:, j]])
+        res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * p + [(0, None)], method="highs")
+        if res.status != 0:
+            return None
+        rows.append(res.x[:p])
+    return np.array(rows)
 
 
 @np.errstate(over="ignore", invalid="ignore")  # overflow is caught below as "bound not finite"

@@ -61,8 +61,9 @@ WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconcl
 DESCENT_MAX = 4  # steps down from an invariant candidate to the residual proved over its set
 FIT_ROUNDS = 4
 SEARCH_STEPS = 3  # rounds of the sound-score search for K after the least-squares fit
-SCORE_TILES = 2_000  # tiles per sound score (a coarser bound than the certificate's: it only ranks)
+SCORE_TILES = 500  # tiles per sound score (a coarser bound than the certificate's: it only ranks gains)
 SEARCH_GAIN = 1e-3  # a step is taken when it lowers the score by more than this (relative)
+SCORE_TOL = 1e-2  # the sound score's refinement stops within this of the residual seen (a ranking needs no more)
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
 FINAL_TOL = 1e-2  # support's answer is final when no refinement could gain more than this (relative)
 _SETS_MAX = 8  # reachable-set machinery kept per K (its sums over the horizon do not depend on the level)
@@ -211,7 +212,8 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix, search: bool = True) ->
 def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCORE_TILES) -> tuple[float, dict | None]:
     """How far inside the limits the sound residual bound that K gives drives the bounds
     (_Loop.ratio; lower is better, inf where K does not stabilise or the estimate runs away),
-    and what it was computed on ({'loop', 'Y'}, for the next step to steer by).
+    and what it was computed on ({'loop', 'Y', 'proved'}: the set, for the next step to steer
+    by, and whether the bound proves the inflated estimate u_c).
 
     The set is Y(u_c), u_c the estimate of the fixed point inflated by the slack (points of Y
     choose u_c; that is all they do): the residual over it is bounded by branch and bound
@@ -228,12 +230,12 @@ def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCOR
         return np.inf, None
     u_c = outward((1.0 + SLACK) * u + 1e-12)
     Y = loop.at(u_c, a)
-    rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=SLACK / 4.0, max_tiles=max_tiles)
+    rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=SCORE_TOL, max_tiles=max_tiles)
     u_s = np.maximum(rb.upper, u_c)  # below u_c the bound proves the candidate: its own set decides
     xi_bar = loop.bounds(u_s, a)[0]
     score = loop.ratio(xi_bar, loop.at(u_s, a), u_s)
     loop.at(u_c, a)  # the set the steering reads
-    return (score if np.isfinite(score) else np.inf), {"loop": loop, "Y": Y}
+    return (score if np.isfinite(score) else np.inf), {"loop": loop, "Y": Y, "proved": rb.proves(u_c)}
 
 
 def search_gain(problem: Problem, setup: Setup, K: Matrix) -> tuple[Matrix, list[dict]]:
@@ -243,11 +245,14 @@ def search_gain(problem: Problem, setup: Setup, K: Matrix) -> tuple[Matrix, list
     per output) and the midpoint of CROWN's linear bounds over Y ((K_L + K_U) / 2, the slope the
     sound bound is centred on), and keeps the one whose sound score is lowest. Samples and
     relaxations only propose; the sound score decides. Where the network is linear on the points
-    (the least-squares residual is at rounding level) K is already exact and nothing is tried.
+    (the least-squares residual is at rounding level) K is already exact and nothing is tried;
+    where the sound bound at K already proves K's own estimate, the bound costs nothing over
+    the estimate, which the least-squares rounds ranked their candidates by, and nothing is
+    tried either (a search there buys a fraction of a percent at several times tight's cost).
     Returns the chosen K and one {'K', 'score', 'sound': True} entry per score computed."""
     score, at = sound_score(problem, setup, K)
     history = [{"K": K, "score": score, "sound": True}]
-    if at is None:
+    if at is None or at["proved"]:
         return K, history
     pts = at["Y"].points
     seen = np.max(np.abs(setup.pi_tilde(pts) - pts @ K.T))

@@ -97,3 +97,18 @@ def test_a_searched_certificate_holds_under_attack():
     assert cert.certified, cert.reason
     assert tight.SEARCH_STEPS > 0
     assert _attacked(problem, cert) > 0.3
+
+
+def test_a_bound_that_proves_the_estimate_stops_the_search():
+    # pi(y) = relu(y) on x+ = 0.5 x + w, y = x + w, K = 0.5: the residual 0.5 |e| is not zero
+    # (the network is not linear on Y), but one CROWN pass over Y bounds it exactly, so the
+    # sound bound proves K's estimate and there is nothing for another K to gain.
+    plant = make_plant([[0.5]], [[0.0]], B_w=[[1.0]], D_w=[[1.0]])
+    policy = make_policy([(np.array([[1.0]]), np.zeros(1)), (np.array([[1.0]]), np.zeros(1))])
+    problem = Problem(plant, policy, Limits.none(plant), 0.2)
+    setup = prepare(problem)
+    K = np.array([[0.5]])
+    score, at = sound_score(problem, setup, K)
+    assert at is not None and at["proved"] and np.isfinite(score)
+    K_out, history = search_gain(problem, setup, K)
+    assert np.array_equal(K_out, K) and len(history) == 1

@@ -18,6 +18,8 @@ All single-threaded; wall times on whatever machine runs it.
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -155,7 +157,14 @@ def growth(quick: bool) -> None:
         print(f"{k:2d} switching neurons: tight {cert.status}, tiles {cert.extras['tiles']}, {s:.2f} s")
 
 
+THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def main() -> None:
+    if any(os.environ.get(name) != "1" for name in THREADS):
+        # One BLAS thread, as every number here is reported: the thread count is read when numpy
+        # loads, so the script starts again with it set.
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **dict.fromkeys(THREADS, "1")})
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer cases, no cart-pole bisection")
     ap.add_argument("--only", choices=("cartpole", "double_integrator", "growth"), default=None)

@@ -61,9 +61,9 @@ WIDEN_MAX = 6  # times the tile budget may run out before the answer is `inconcl
 DESCENT_MAX = 4  # steps down from an invariant candidate to the residual proved over its set
 FIT_ROUNDS = 4
 SEARCH_STEPS = 3  # rounds of the sound-score search for K after the least-squares fit
-SCORE_TILES = 500  # tiles per sound score (a coarser bound than the certificate's: it only ranks gains)
-SEARCH_GAIN = 1e-3  # a step is taken when it lowers the score by more than this (relative)
-SCORE_TOL = 1e-2  # the sound score's refinement stops within this of the residual seen (a ranking needs no more)
+SCORE_TILES = 2_000  # tiles per sound score: a coarser bound than the certificate's (in 6-D, 500 misranked)
+SEARCH_GAIN = 1e-2  # a step is taken when it lowers the score by more than this (relative): below, the
+# coarser bound's ranking is noise against the certificate's
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
 FINAL_TOL = 1e-2  # support's answer is final when no refinement could gain more than this (relative)
 _SETS_MAX = 8  # reachable-set machinery kept per K (its sums over the horizon do not depend on the level)
@@ -230,7 +230,7 @@ def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCOR
         return np.inf, None
     u_c = outward((1.0 + SLACK) * u + 1e-12)
     Y = loop.at(u_c, a)
-    rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=SCORE_TOL, max_tiles=max_tiles)
+    rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=SLACK / 4.0, max_tiles=max_tiles)
     u_s = np.maximum(rb.upper, u_c)  # below u_c the bound proves the candidate: its own set decides
     xi_bar = loop.bounds(u_s, a)[0]
     score = loop.ratio(xi_bar, loop.at(u_s, a), u_s)

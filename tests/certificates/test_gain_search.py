@@ -35,15 +35,21 @@ def kinked_loop(seed: int, k: int = 6, w: float = 0.4) -> Problem:
 
 
 def test_the_search_keeps_the_lowest_sound_score():
-    problem = kinked_loop(0)
-    setup = prepare(problem)
-    K_ls, _ = fit_gain(problem, setup, setup.K_d, search=False)
-    K, history = search_gain(problem, setup, K_ls)
-    scores = [h["score"] for h in history]
-    assert len(history) > 1 and all(h["sound"] for h in history)  # the network is not linear on Y
-    assert scores[0] == sound_score(problem, setup, K_ls)[0]
-    chosen = [h["score"] for h in history if np.array_equal(h["K"], K)]
-    assert chosen and chosen[0] == min(scores)
+    searched = 0
+    for seed in (0, 1):  # seed 0: the bound proves the least-squares estimate; seed 1: it does not
+        problem = kinked_loop(seed)
+        setup = prepare(problem)
+        K_ls, _ = fit_gain(problem, setup, setup.K_d, search=False)
+        K, history = search_gain(problem, setup, K_ls)
+        scores = [h["score"] for h in history]
+        assert all(h["sound"] for h in history)
+        assert scores[0] == sound_score(problem, setup, K_ls)[0]
+        chosen = [h["score"] for h in history if np.array_equal(h["K"], K)]
+        # The chosen K's score is the start's or lower, and no gain tried beat it by the step rule.
+        assert chosen and chosen[0] <= scores[0]
+        assert all(s >= chosen[0] * (1.0 - tight.SEARCH_GAIN) for s in scores)
+        searched += len(history) > 1  # the bound did not prove K_ls's estimate: gains were tried
+    assert searched >= 1
 
 
 def test_an_exact_k_is_left_alone():

@@ -212,8 +212,9 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix, search: bool = True) ->
 def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCORE_TILES) -> tuple[float, dict | None]:
     """How far inside the limits the sound residual bound that K gives drives the bounds
     (_Loop.ratio; lower is better, inf where K does not stabilise or the estimate runs away),
-    and what it was computed on ({'loop', 'Y', 'proved'}: the set, for the next step to steer
-    by, and whether the bound proves the inflated estimate u_c).
+    and what it was computed on ({'loop', 'Y', 'meets'}: the set, for the next step to steer
+    by, and whether the bound is within SEARCH_GAIN of the residual seen at points of the set,
+    or of u_c).
 
     The set is Y(u_c), u_c the estimate of the fixed point inflated by the slack (points of Y
     choose u_c; that is all they do): the residual over it is bounded by branch and bound
@@ -235,7 +236,9 @@ def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCOR
     xi_bar = loop.bounds(u_s, a)[0]
     score = loop.ratio(xi_bar, loop.at(u_s, a), u_s)
     loop.at(u_c, a)  # the set the steering reads
-    return (score if np.isfinite(score) else np.inf), {"loop": loop, "Y": Y, "proved": rb.proves(u_c)}
+    # The bound meets the residual seen in the set (or proves u_c): nothing is lost to the bound.
+    meets = bool(np.all(rb.upper <= (1.0 + SEARCH_GAIN) * np.maximum(rb.lower, u_c)))
+    return (score if np.isfinite(score) else np.inf), {"loop": loop, "Y": Y, "meets": meets}
 
 
 def search_gain(problem: Problem, setup: Setup, K: Matrix) -> tuple[Matrix, list[dict]]:
@@ -246,13 +249,13 @@ def search_gain(problem: Problem, setup: Setup, K: Matrix) -> tuple[Matrix, list
     sound bound is centred on), and keeps the one whose sound score is lowest. Samples and
     relaxations only propose; the sound score decides. Where the network is linear on the points
     (the least-squares residual is at rounding level) K is already exact and nothing is tried;
-    where the sound bound at K already proves K's own estimate, the bound costs nothing over
+    where the sound bound at K meets the residual seen in its set, the bound costs nothing over
     the estimate, which the least-squares rounds ranked their candidates by, and nothing is
-    tried either (a search there buys a fraction of a percent at several times tight's cost).
+    tried either (on the double integrator a search there bought nothing at twice tight's time).
     Returns the chosen K and one {'K', 'score', 'sound': True} entry per score computed."""
     score, at = sound_score(problem, setup, K)
     history = [{"K": K, "score": score, "sound": True}]
-    if at is None or at["proved"]:
+    if at is None or at["meets"]:
         return K, history
     pts = at["Y"].points
     seen = np.max(np.abs(setup.pi_tilde(pts) - pts @ K.T))

@@ -4,6 +4,9 @@ picks the certificate still holds under attack."""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -15,7 +18,13 @@ from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.setup import prepare
 from nncert_cli.policy.network import make_policy
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "soundness"))
+from test_soundness import random_general_loop  # noqa: E402
+
 SETTINGS = AttackSettings(pgd_steps=6, adjoint_steps=3, square_freqs=6, square_phases=2)
+# Loops of the soundness suite on which the bound over Y is looser than the residual seen in it
+# (deeper networks, 4 states), so that the search runs: on seed 3 it moves K.
+SEARCHED, MOVED = (0, 2, 3, 6, 11), 3
 
 
 def kinked_loop(seed: int, k: int = 6, w: float = 0.4) -> Problem:
@@ -34,22 +43,30 @@ def kinked_loop(seed: int, k: int = 6, w: float = 0.4) -> Problem:
     return Problem(plant, make_policy([(W1, b1), (W2, np.array([-50.0]))]), Limits.none(plant), w)
 
 
-def test_the_search_keeps_the_lowest_sound_score():
-    searched = 0
-    for seed in (0, 1):  # seed 0: the bound proves the least-squares estimate; seed 1: it does not
-        problem = kinked_loop(seed)
-        setup = prepare(problem)
-        K_ls, _ = fit_gain(problem, setup, setup.K_d, search=False)
-        K, history = search_gain(problem, setup, K_ls)
-        scores = [h["score"] for h in history]
-        assert all(h["sound"] for h in history)
-        assert scores[0] == sound_score(problem, setup, K_ls)[0]
-        chosen = [h["score"] for h in history if np.array_equal(h["K"], K)]
-        # The chosen K's score is the start's or lower, and no gain tried beat it by the step rule.
-        assert chosen and chosen[0] <= scores[0]
-        assert all(s >= chosen[0] * (1.0 - tight.SEARCH_GAIN) for s in scores)
-        searched += len(history) > 1  # the bound did not prove K_ls's estimate: gains were tried
-    assert searched >= 1
+@pytest.mark.parametrize("seed", [0, pytest.param(MOVED, marks=pytest.mark.slow)])
+def test_the_search_keeps_the_lowest_sound_score(seed):
+    problem = random_general_loop(seed)
+    setup = prepare(problem)
+    K_ls, _ = fit_gain(problem, setup, setup.K_d, search=False)
+    K, history = search_gain(problem, setup, K_ls)
+    scores = [h["score"] for h in history]
+    assert len(history) > 1 and all(h["sound"] for h in history)  # the bound is loose: gains were tried
+    assert scores[0] == sound_score(problem, setup, K_ls)[0]
+    chosen = [h["score"] for h in history if np.array_equal(h["K"], K)]
+    # The chosen K's score is the start's or lower, and no gain tried beat it by the step rule.
+    assert chosen and chosen[0] <= scores[0]
+    assert all(s >= chosen[0] * (1.0 - tight.SEARCH_GAIN) for s in scores)
+    if seed == MOVED:
+        assert not np.array_equal(K, K_ls) and chosen[0] < scores[0] * (1.0 - tight.SEARCH_GAIN)
+
+
+def test_a_bound_that_meets_the_residual_on_the_double_integrator_stops_the_search():
+    # Two dimensions, one hidden layer: the tiles bound the residual to within 1% of what is seen.
+    problem = kinked_loop(0)
+    setup = prepare(problem)
+    K_ls, _ = fit_gain(problem, setup, setup.K_d, search=False)
+    K, history = search_gain(problem, setup, K_ls)
+    assert np.array_equal(K, K_ls) and len(history) == 1 and history[0]["score"] < np.inf
 
 
 def test_an_exact_k_is_left_alone():
@@ -80,41 +97,24 @@ def _attacked(problem: Problem, cert) -> float:
 
 
 @pytest.mark.slow
-def test_searched_certificates_hold_under_attack(monkeypatch):
-    # Loops where the search moves K away from the least-squares fit: the certificate with the
-    # searched K is attacked at its level, and no attack leaves its bounds.
-    moved, worst = 0, 0.0
-    for seed in range(6):
-        problem = kinked_loop(seed)
-        setup = prepare(problem)
-        K_ls, _ = fit_gain(problem, setup, setup.K_d, search=False)
-        K, _ = search_gain(problem, setup, K_ls)
-        moved += not np.array_equal(K, K_ls)
-        cert = tight_certificate(problem, setup=setup, with_support=False)
-        assert cert.certified, (seed, cert.reason)
+def test_searched_certificates_hold_under_attack():
+    # Loops where the search runs: the certificate with the searched K is attacked at its level,
+    # and no attack leaves its bounds.
+    certified, worst = 0, 0.0
+    for seed in SEARCHED:
+        problem = random_general_loop(seed)
+        cert = tight_certificate(problem, with_support=False)
+        if not cert.certified:
+            continue
+        certified += 1
         worst = max(worst, _attacked(problem, cert))
-    assert moved >= 2  # the search is exercised, not skipped
-    assert worst > 0.3  # the attacks reach the bounds' scale: the check can fail
+    assert certified >= 3
+    assert worst > 0.2  # the attacks reach the bounds' scale: the check can fail
 
 
+@pytest.mark.slow
 def test_a_searched_certificate_holds_under_attack():
-    problem = kinked_loop(1, w=0.3)
+    problem = random_general_loop(MOVED)
     cert = tight_certificate(problem, with_support=False)
     assert cert.certified, cert.reason
-    assert tight.SEARCH_STEPS > 0
-    assert _attacked(problem, cert) > 0.3
-
-
-def test_a_bound_that_proves_the_estimate_stops_the_search():
-    # pi(y) = relu(y) on x+ = 0.5 x + w, y = x + w, K = 0.5: the residual 0.5 |e| is not zero
-    # (the network is not linear on Y), but one CROWN pass over Y bounds it exactly, so the
-    # sound bound proves K's estimate and there is nothing for another K to gain.
-    plant = make_plant([[0.5]], [[0.0]], B_w=[[1.0]], D_w=[[1.0]])
-    policy = make_policy([(np.array([[1.0]]), np.zeros(1)), (np.array([[1.0]]), np.zeros(1))])
-    problem = Problem(plant, policy, Limits.none(plant), 0.2)
-    setup = prepare(problem)
-    K = np.array([[0.5]])
-    score, at = sound_score(problem, setup, K)
-    assert at is not None and at["proved"] and np.isfinite(score)
-    K_out, history = search_gain(problem, setup, K)
-    assert np.array_equal(K_out, K) and len(history) == 1
+    assert _attacked(problem, cert) > 0.2

@@ -62,6 +62,7 @@ DESCENT_MAX = 4  # steps down from an invariant candidate to the residual proved
 FIT_ROUNDS = 4
 SEARCH_STEPS = 3  # rounds of the sound-score search for K after the least-squares fit
 SCORE_TILES = 2_000  # tiles per sound score: a coarser bound than the certificate's (in 6-D, 500 misranked)
+SCORE_DOMAINS = 60  # neuron-split domains per sound score where the tiles run out (a tenth of a bound's)
 SEARCH_GAIN = 1e-2  # a step is taken when it lowers the score by more than this (relative): below, the
 # coarser bound's ranking is noise against the certificate's
 TOTAL_TILES = 10 * MAX_TILES  # over all iterations of one certificate
@@ -209,7 +210,9 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix, search: bool = True) ->
     return best, history
 
 
-def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCORE_TILES) -> tuple[float, dict | None]:
+def sound_score(
+    problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCORE_TILES, max_domains: int = SCORE_DOMAINS
+) -> tuple[float, dict | None]:
     """How far inside the limits the sound residual bound that K gives drives the bounds
     (_Loop.ratio; lower is better, inf where K does not stabilise or the estimate runs away),
     and what it was computed on ({'loop', 'Y', 'meets'}: the set, for the next step to steer
@@ -218,8 +221,9 @@ def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCOR
 
     The set is Y(u_c), u_c the estimate of the fixed point inflated by the slack (points of Y
     choose u_c; that is all they do): the residual over it is bounded by branch and bound
-    (residual_bound, max_tiles tiles: sound), and the score is the ratio of the deviations that
-    bound drives. It ranks gains; it proves nothing (the certificate with the chosen K does)."""
+    (residual_bound with max_tiles tiles and max_domains neuron splits: sound), and the score
+    is the ratio of the deviations that bound drives. It ranks gains; it proves nothing (the
+    certificate with the chosen K does)."""
     if not spectral_radius(closed_loop_matrix(problem.plant, K)) < 1.0:
         return np.inf, None
     try:
@@ -231,7 +235,7 @@ def sound_score(problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCOR
         return np.inf, None
     u_c = outward((1.0 + SLACK) * u + 1e-12)
     Y = loop.at(u_c, a)
-    rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=SLACK / 4.0, max_tiles=max_tiles)
+    rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=SLACK / 4.0, max_tiles=max_tiles, max_domains=max_domains)
     u_s = np.maximum(rb.upper, u_c)  # below u_c the bound proves the candidate: its own set decides
     xi_bar = loop.bounds(u_s, a)[0]
     score = loop.ratio(xi_bar, loop.at(u_s, a), u_s)

@@ -211,7 +211,7 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix, search: bool = True) ->
 
 
 def sound_score(
-    problem: Problem, setup: Setup, K: Matrix, max_tiles: int = SCORE_TILES, max_domains: int = SCORE_DOMAINS
+    problem: Problem, setup: Setup, K: Matrix, max_tiles: int | None = None, max_domains: int | None = None
 ) -> tuple[float, dict | None]:
     """How far inside the limits the sound residual bound that K gives drives the bounds
     (_Loop.ratio; lower is better, inf where K does not stabilise or the estimate runs away),
@@ -221,7 +221,8 @@ def sound_score(
 
     The set is Y(u_c), u_c the estimate of the fixed point inflated by the slack (points of Y
     choose u_c; that is all they do): the residual over it is bounded by branch and bound
-    (residual_bound with max_tiles tiles and max_domains neuron splits: sound), and the score
+    (residual_bound with max_tiles tiles and max_domains neuron splits, by default SCORE_TILES
+    and SCORE_DOMAINS: sound), and the score
     is the ratio of the deviations that bound drives. It ranks gains; it proves nothing (the
     certificate with the chosen K does)."""
     if not spectral_radius(closed_loop_matrix(problem.plant, K)) < 1.0:
@@ -235,6 +236,8 @@ def sound_score(
         return np.inf, None
     u_c = outward((1.0 + SLACK) * u + 1e-12)
     Y = loop.at(u_c, a)
+    max_tiles = SCORE_TILES if max_tiles is None else max_tiles
+    max_domains = SCORE_DOMAINS if max_domains is None else max_domains
     rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=SLACK / 4.0, max_tiles=max_tiles, max_domains=max_domains)
     u_s = np.maximum(rb.upper, u_c)  # below u_c the bound proves the candidate: its own set decides
     xi_bar = loop.bounds(u_s, a)[0]

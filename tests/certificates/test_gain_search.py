@@ -43,7 +43,8 @@ def kinked_loop(seed: int, k: int = 6, w: float = 0.4) -> Problem:
     return Problem(plant, make_policy([(W1, b1), (W2, np.array([-50.0]))]), Limits.none(plant), w)
 
 
-@pytest.mark.parametrize("seed", [0, pytest.param(MOVED, marks=pytest.mark.slow)])
+@pytest.mark.slow  # 4 inputs: each sound score splits neurons where the tiles run out (5-15 s in all)
+@pytest.mark.parametrize("seed", [0, MOVED])
 def test_the_search_keeps_the_lowest_sound_score(seed):
     problem = random_general_loop(seed)
     setup = prepare(problem)

@@ -328,7 +328,8 @@ def verify_tiled(ctx: qc._Context, sol: qc._Solution, pieces: list[_Piece], box:
                 raise qc._Failed(f"the measurement box of the tiles ({name}) failed in exact arithmetic")
         ctx.net = pieces[0].net
         u_range = _u_range(ctx, sol, pieces, [part[3] for part in parts], Pinv)
-        bars = qc._prove_bounds(ctx, sol, pieces[0].bounds, lf0, Pinv, u_range=u_range)
+        Pinv_f = np.linalg.inv(P)
+        bars = qc._prove_bounds(ctx, Pinv_f, pieces[0].bounds, lf0, Pinv, u_range=u_range)
         qc._prove_initial(ctx, Pf)
     except qc._Failed as exc:
         return str(exc), {}

@@ -16,7 +16,7 @@ import argparse
 import statistics
 import time
 
-from nncert_cli.certificates.qc import qc_certificate
+from nncert_cli.certificates.quadratic import qc_certificate
 from nncert_cli.loop.setup import prepare
 from nncert_cli.spec.loader import load_spec
 

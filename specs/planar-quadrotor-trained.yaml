@@ -44,7 +44,7 @@ limits:
   x: {px: 0.5, pz: 0.6, theta: 0.5}
   u: [5.0, 0.5]                          # thrust (N), torque (N m)
 attack:
-  w_inf: 0.1
+  w_inf: 0.03                      # m of spoofing: certified (see docs/reproduction.md for each method's level)
 watch: px
 policy:
   file: ../examples/planar_quadrotor/trained.pt   # relative to this file

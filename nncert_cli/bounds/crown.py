@@ -21,7 +21,7 @@ import numpy as np
 from nncert_cli.bounds.backsub import absolute, back_substitute, holding_scratch, prepare
 from nncert_cli.policy.network import Network, Policy
 
-__all__ = ["SupportSet", "crown", "crown_over", "jacobian_bounds"]
+__all__ = ["SupportSet", "crown", "crown_over", "jacobian_bounds", "preactivation_bounds"]
 
 _EPS, _TINY = float(np.finfo(np.float64).eps), float(np.finfo(np.float64).tiny)
 

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 from nncert_cli.certificates.alg1 import algorithm1
 from nncert_cli.certificates.lemma1 import lemma1
-from nncert_cli.certificates.qc import qc_certificate
+from nncert_cli.certificates.quadratic import qc_certificate
 from nncert_cli.certificates.support import support_certificate
 from nncert_cli.certificates.tight import tight_certificate
 from nncert_cli.errors import ArgumentError

@@ -48,14 +48,13 @@ from nncert_cli.loop.problem import (
     NOT_CERTIFIED,
     Certificate,
     Problem,
-    answers,
     first_violation,
 )
-from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k, prepare
+from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k
 from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
-__all__ = ["MARGIN", "conclude", "qc_certificate", "verify"]
+__all__ = ["MARGIN", "MAX_NONLINEAR", "Bounds", "conclude", "verify"]
 
 MARGIN = 1e-6  # the LMI >= MARGIN I after scaling: what lets the rounded answer pass exactly
 ROUNDS = 10  # fixed-point rounds on the neuron bounds
@@ -1051,61 +1050,3 @@ def _one_ellipsoid(ctx: _Context, result) -> Certificate:
         return conclude(ctx, result, f"exact check failed: {failed}", {}, rounds, {})
     extras = {"lambda": float(sol.lam), "switching": bounds.switching()}
     return conclude(ctx, result, None, bars, rounds, extras)
-
-
-def _wide(ctx: _Context, result, form: str) -> Certificate:
-    """The wide-network forms: 'tiles' (qc_tiles.py) or 'grouped' (qc_grouped.py)."""
-    if form == "tiles":
-        from nncert_cli.certificates.qc_tiles import solve_tiled
-
-        sol, pieces, failed, bars, rounds = solve_tiled(ctx)
-        # every tile's clip neurons: `switching` counts those that switch, over all tiles
-        bounds = Bounds(*([x for pc in pieces for x in getattr(pc.bounds, f)] for f in ("kinds", "lo", "hi")))
-        extras: dict = {"form": "tiles", "tiles": len(pieces)}
-    else:
-        from nncert_cli.certificates.qc_grouped import solve_grouped
-
-        sol, state, failed, bars, rounds = solve_grouped(ctx)
-        bounds, extras = state.bounds, {"form": "grouped"}
-    if sol is None:
-        return conclude(ctx, result, failed, {}, rounds, extras)
-    if failed is not None:
-        return conclude(ctx, result, f"exact check failed: {failed}", {}, rounds, extras)
-    extras.update({"lambda": float(sol.lam), "switching": bounds.switching()})
-    return conclude(ctx, result, None, bars, rounds, extras)
-
-
-@np.errstate(over="ignore", invalid="ignore")
-def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = "auto") -> Certificate:
-    """Certify with an invariant ellipsoid and local quadratic constraints, proved exactly; where
-    one ellipsoid fails and the output clip switches, with an intersection of them (qc_shapes.py).
-
-    form: 'neurons' (one constraint per switching / smooth neuron), 'tiles' (one LMI per CROWN
-    tile of the measurement box, qc_tiles.py), 'grouped' (the network before its clip as an
-    affine map with Jacobian sectors and a remainder bound, qc_grouped.py) or 'auto' (neurons
-    up to MAX_NONLINEAR Tanh / Sigmoid or switching neurons, tiles above).
-    """
-    from nncert_cli.certificates.qc_shapes import intersection  # it builds on this module
-
-    if form not in ("auto", "neurons", "grouped", "tiles"):
-        raise ValueError(f"form: expected auto, neurons, grouped or tiles, got {form!r}")
-    setup = setup or prepare(problem)
-    result = answers("qc", problem, setup.equilibrium, K=None, rho=None)
-    ctx = _context(problem, setup, result)
-    if isinstance(ctx, Certificate):
-        return ctx
-    wide = _smooth(setup) > MAX_NONLINEAR
-    if form == "neurons" and wide:
-        why = f"{_smooth(setup)} Tanh / Sigmoid neurons, more than the {MAX_NONLINEAR} the per-neuron form solves for"
-        return result(INCONCLUSIVE, why, 0)
-    if form in ("tiles", "grouped") or (form == "auto" and wide):
-        return _wide(ctx, result, "grouped" if form == "grouped" else "tiles")
-    cert = _one_ellipsoid(ctx, result)
-    if form == "auto" and cert.status == INCONCLUSIVE and cert.reason.startswith("more than"):
-        # Too many neurons switch over the ellipsoid for one constraint each: tile the network.
-        return _wide(_context(problem, setup, result), result, "tiles")
-    if cert.certified or not ctx.clip_switched:  # without a switching clip the intersection is E_0 alone
-        return cert
-    # A fresh context: the fixed point may have rebuilt the channels for a wider measurement.
-    other = intersection(_context(problem, setup, result), result)
-    return other if other is not None and other.certified else cert

@@ -15,7 +15,7 @@ import pytest
 
 from nncert_cli.attacks.search import AttackSettings, attack
 from nncert_cli.certificates import exact, qc
-from nncert_cli.certificates.qc import qc_certificate
+from nncert_cli.certificates.quadratic import qc_certificate
 from nncert_cli.loop.initial import InitialSet
 from nncert_cli.loop.plant import make_plant
 from nncert_cli.loop.problem import Limits, Problem

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from nncert_cli.certificates import qc, qc_grouped, qc_tiles
-from nncert_cli.certificates.qc import qc_certificate
+from nncert_cli.certificates.quadratic import qc_certificate
 from nncert_cli.loop.plant import make_plant
 from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.setup import prepare

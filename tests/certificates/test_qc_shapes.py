@@ -16,7 +16,7 @@ import pytest
 
 from nncert_cli.attacks.search import attack
 from nncert_cli.certificates import exact, qc, qc_shapes
-from nncert_cli.certificates.qc import qc_certificate
+from nncert_cli.certificates.quadratic import qc_certificate
 from nncert_cli.loop.problem import answers
 from nncert_cli.loop.setup import prepare
 from tests.certificates.test_qc import SETTINGS, random_loop

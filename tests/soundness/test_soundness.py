@@ -346,7 +346,21 @@ def test_general_loops_have_every_feature():
     assert all(np.any(lp.policy(np.zeros(lp.plant.p)) != 0) for lp in loops)
 
 
-def test_tight_soundness_quick():
+@pytest.fixture
+def few_domains(monkeypatch):
+    """The default tier keeps the neuron splits (they run and are attacked) on a budget of 40
+    domains; the slow tier runs the full budget."""
+    import nncert_cli.certificates.residual as residual
+
+    real = residual._neuron_splits
+
+    def capped(frame, Y, target, floor, rel_tol, lower, max_domains, whole):
+        return real(frame, Y, target, floor, rel_tol, lower, min(max_domains, 40), whole)
+
+    monkeypatch.setattr(residual, "_neuron_splits", capped)
+
+
+def test_tight_soundness_quick(few_domains):
     # The quick run: sign attacks on the nominal plant and one mixed-sign model error.
     stats = run_tight_suite(range(4), attacks=("sign", "pgd"), all_deltas=False)
     assert stats["certified"] >= 2
@@ -382,7 +396,7 @@ def test_tight_soundness_neuron_splits(monkeypatch):
     assert len(used) >= len(seeds) and stats["certified"] >= 4
 
 
-def test_tight_covers_the_initial_set():
+def test_tight_covers_the_initial_set(few_domains):
     """With an initial box around x*, trajectories started anywhere in it, under attack, stay in
     the certified bounds (the free response of the start is part of the reachable set)."""
     from nncert_cli.loop.initial import InitialSet

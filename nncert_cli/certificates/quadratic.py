@@ -1,0 +1,79 @@
+"""The `qc` method: which quadratic-constraint form answers for a loop.
+
+One ellipsoid with a constraint per switching or smooth neuron (qc.py) where the network is
+narrow; one LMI per CROWN tile (qc_tiles.py) or an affine map with a remainder (qc_grouped.py)
+where it is wide; an intersection of ellipsoids (qc_shapes.py) where one ellipsoid fails with the
+output clip switching. Every form's answer is proved exactly before it is returned.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nncert_cli.certificates import qc
+from nncert_cli.certificates.qc_grouped import solve_grouped
+from nncert_cli.certificates.qc_shapes import intersection
+from nncert_cli.certificates.qc_tiles import solve_tiled
+from nncert_cli.loop.problem import INCONCLUSIVE, Certificate, Problem, answers
+from nncert_cli.loop.setup import Setup, prepare
+
+__all__ = ["qc_certificate"]
+
+
+def _wide(ctx: qc._Context, result, form: str) -> Certificate:
+    """The wide-network forms: 'tiles' (qc_tiles.py) or 'grouped' (qc_grouped.py)."""
+    if form == "tiles":
+        sol, pieces, failed, bars, rounds = solve_tiled(ctx)
+        # every tile's clip neurons: `switching` counts those that switch, over all tiles
+        bounds = qc.Bounds(*([x for pc in pieces for x in getattr(pc.bounds, f)] for f in ("kinds", "lo", "hi")))
+        extras: dict = {"form": "tiles", "tiles": len(pieces)}
+    else:
+        sol, state, failed, bars, rounds = solve_grouped(ctx)
+        bounds, extras = state.bounds, {"form": "grouped"}
+    if sol is None:
+        return qc.conclude(ctx, result, failed, {}, rounds, extras)
+    if failed is not None:
+        return qc.conclude(ctx, result, f"exact check failed: {failed}", {}, rounds, extras)
+    extras.update({"lambda": float(sol.lam), "switching": bounds.switching()})
+    return qc.conclude(ctx, result, None, bars, rounds, extras)
+
+
+@np.errstate(over="ignore", invalid="ignore")
+def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = "auto") -> Certificate:
+    """Certify with an invariant ellipsoid and local quadratic constraints, proved exactly; where
+    one ellipsoid fails and the output clip switches, with an intersection of them (qc_shapes.py).
+
+    form: 'neurons' (one constraint per switching / smooth neuron), 'tiles' (one LMI per CROWN
+    tile of the measurement box, qc_tiles.py), 'grouped' (the network before its clip as an
+    affine map with Jacobian sectors and a remainder bound, qc_grouped.py) or 'auto' (neurons
+    up to qc.MAX_NONLINEAR Tanh / Sigmoid or switching neurons, tiles above).
+    """
+    if form not in ("auto", "neurons", "grouped", "tiles"):
+        raise ValueError(f"form: expected auto, neurons, grouped or tiles, got {form!r}")
+    setup = setup or prepare(problem)
+    result = answers("qc", problem, setup.equilibrium, K=None, rho=None)
+    ctx = qc._context(problem, setup, result)
+    if isinstance(ctx, Certificate):
+        return ctx
+    wide = qc._smooth(setup) > qc.MAX_NONLINEAR
+    if form == "neurons" and wide:
+        why = (
+            f"{qc._smooth(setup)} Tanh / Sigmoid neurons, "
+            f"more than the {qc.MAX_NONLINEAR} the per-neuron form solves for"
+        )
+        return result(INCONCLUSIVE, why, 0)
+    if form in ("tiles", "grouped") or (form == "auto" and wide):
+        return _wide(ctx, result, "grouped" if form == "grouped" else "tiles")
+    cert = qc._one_ellipsoid(ctx, result)
+    if form == "auto" and cert.status == INCONCLUSIVE and cert.reason.startswith("more than"):
+        # Too many neurons switch over the ellipsoid for one constraint each: tile the network.
+        fresh = qc._context(problem, setup, result)
+        return fresh if isinstance(fresh, Certificate) else _wide(fresh, result, "tiles")
+    if cert.certified or not ctx.clip_switched:  # without a switching clip the intersection is E_0 alone
+        return cert
+    # A fresh context: the fixed point may have rebuilt the channels for a wider measurement.
+    fresh = qc._context(problem, setup, result)
+    if isinstance(fresh, Certificate):
+        return cert
+    other = intersection(fresh, result)
+    return other if other is not None and other.certified else cert

@@ -17,8 +17,15 @@ Keyword arguments change either half, so other test modules can build variants:
 from __future__ import annotations
 
 import copy
+import os
 from collections import OrderedDict
 from pathlib import Path
+
+# One BLAS thread per test process, set before numpy loads (xdist's workers inherit it): the
+# suite runs one process per core, and BLAS threads on top of them oversubscribe the cores (the
+# default tier's tight soundness test: 12 s with one thread per worker, 87 s with two).
+for _threads in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_threads, "1")
 
 import numpy as np
 import pytest

@@ -8,6 +8,8 @@ output clip switching. Every form's answer is proved exactly before it is return
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from nncert_cli.certificates import qc
@@ -17,7 +19,13 @@ from nncert_cli.certificates.qc_tiles import solve_tiled
 from nncert_cli.loop.problem import INCONCLUSIVE, Certificate, Problem, answers
 from nncert_cli.loop.setup import Setup, prepare
 
-__all__ = ["qc_certificate"]
+__all__ = ["MAX_TILED_INPUTS", "qc_certificate"]
+
+# The tiled form's tiles cover the box of the network's inputs: with each input the tiles a
+# clip's gap needs multiply, and so do the rows paired on each. Measured: 2 inputs certify in
+# about a minute (DC motor, double integrator); 4 took 998 s and found nothing (cart-pole), 3
+# and 6 did not finish in 30 min (ACC, quadrotor). `auto` does not start it past this.
+MAX_TILED_INPUTS = 2
 
 
 def _wide(ctx: qc._Context, result, form: str) -> Certificate:
@@ -62,10 +70,20 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = 
             f"more than the {qc.MAX_NONLINEAR} the per-neuron form solves for"
         )
         return result(INCONCLUSIVE, why, 0)
+    inputs = setup.pi_tilde.n_in
+    if form == "auto" and wide and inputs > MAX_TILED_INPUTS:
+        why = (
+            f"{qc._smooth(setup)} Tanh / Sigmoid neurons, more than the {qc.MAX_NONLINEAR} the per-neuron form "
+            f"solves for, and {inputs} network inputs, more than the {MAX_TILED_INPUTS} the tiled form covers"
+        )
+        return result(INCONCLUSIVE, why, 0)
     if form in ("tiles", "grouped") or (form == "auto" and wide):
         return _wide(ctx, result, "grouped" if form == "grouped" else "tiles")
     cert = qc._one_ellipsoid(ctx, result)
     if form == "auto" and cert.status == INCONCLUSIVE and cert.reason.startswith("more than"):
+        if inputs > MAX_TILED_INPUTS:
+            why = f"{cert.reason}; the tiled form covers at most {MAX_TILED_INPUTS} network inputs"
+            return replace(cert, reason=why)
         # Too many neurons switch over the ellipsoid for one constraint each: tile the network.
         fresh = qc._context(problem, setup, result)
         return fresh if isinstance(fresh, Certificate) else _wide(fresh, result, "tiles")

@@ -54,7 +54,7 @@ from nncert_cli.loop.setup import Setup, deviation_bounds, no_stabilising_k
 from nncert_cli.loop.transfer import TailBoundError, closed_loop_matrix, loop_response, outward, spectral_radius
 from nncert_cli.types import Matrix, Vector
 
-__all__ = ["MARGIN", "MAX_NONLINEAR", "Bounds", "conclude", "verify"]
+__all__ = ["MARGIN", "MAX_NONLINEAR", "Bounds", "conclude", "inverse", "verify"]
 
 MARGIN = 1e-6  # the LMI >= MARGIN I after scaling: what lets the rounded answer pass exactly
 ROUNDS = 10  # fixed-point rounds on the neuron bounds
@@ -747,6 +747,18 @@ def _vertices(setup: Setup, S: Vector) -> list[Vector] | None:
     return [v / S for v in out]  # S is a power of two: exact
 
 
+def inverse(P: np.ndarray, rnd: int) -> tuple[np.ndarray | None, str | None]:
+    """The float inverse of the solver's P (it only steers: every claim is proved exactly), or
+    why there is none."""
+    try:
+        Pinv = np.linalg.inv(P)
+    except np.linalg.LinAlgError:
+        return None, f"the solver's P is singular (round {rnd})"
+    if not np.all(np.isfinite(Pinv)):
+        return None, f"the solver's P is not finite or singular (round {rnd})"
+    return Pinv, None
+
+
 def _fixed_point(ctx: _Context, bounds: Bounds, margin: float, hint: float | None = None):
     """(solution, bounds, lifted, rounds) or (None, reason, None, rounds)."""
     n, k = ctx.problem.plant.n, ctx.loop.bound.size
@@ -767,12 +779,9 @@ def _fixed_point(ctx: _Context, bounds: Bounds, margin: float, hint: float | Non
             why = f"no invariant ellipsoid: the SDP was infeasible at every lambda tried (round {rnd})"
             return None, why, None, rnd
         hint = sol.lam
-        try:
-            Pinv = np.linalg.inv(sol.P)
-        except np.linalg.LinAlgError:
-            return None, f"the solver's P is singular (round {rnd})", None, rnd
-        if not np.all(np.isfinite(Pinv)):
-            return None, f"the solver's P is not finite or singular (round {rnd})", None, rnd
+        Pinv, why = inverse(sol.P, rnd)
+        if Pinv is None:
+            return None, why, None, rnd
         new, ok = _next_bounds(lf, ctx.net, bounds, Pinv)
         e_lo, e_hi = _ranges(lf, ctx.loop.input_rows(_Float), Pinv)
         e_bar = np.maximum(-e_lo, e_hi)

@@ -287,12 +287,9 @@ def _fixed_point(ctx: qc._Context, state: State, margin: float, hint: float | No
         if sol is None:
             return None, f"no invariant ellipsoid for the grouped network (round {rnd}, delta {_show(g.delta)})", rnd
         hint = sol.lam
-        try:
-            Pinv = np.linalg.inv(sol.P)
-        except np.linalg.LinAlgError:
-            return None, f"the solver's P is singular (round {rnd})", rnd
-        if not np.all(np.isfinite(Pinv)):
-            return None, f"the solver's P is not finite or singular (round {rnd})", rnd
+        Pinv, why = qc.inverse(sol.P, rnd)
+        if Pinv is None:
+            return None, why, rnd
         new, ok = qc._next_bounds(lf, ctx.net, state.bounds, Pinv)
         e_lo, e_hi = qc._ranges(lf, loop.input_rows(qc._Float), Pinv)
         e_bar = np.maximum(-e_lo, e_hi)

@@ -269,12 +269,9 @@ def _fixed_point(ctx: qc._Context, box: Vector, margin: float, hint: float | Non
         if sol is None:
             return None, f"no invariant ellipsoid over the {len(pieces)} tiles (round {rnd})", rnd
         hint = sol.lam
-        try:
-            Pinv = np.linalg.inv(sol.P)
-        except np.linalg.LinAlgError:
-            return None, f"the solver's P is singular (round {rnd})", rnd
-        if not np.all(np.isfinite(Pinv)):
-            return None, f"the solver's P is not finite or singular (round {rnd})", rnd
+        Pinv, why = qc.inverse(sol.P, rnd)
+        if Pinv is None:
+            return None, why, rnd
         e_lo, e_hi = qc._ranges(parts[0][3], ctx.loop.input_rows(qc._Float), Pinv)
         e_bar = np.maximum(-e_lo, e_hi)
         ok = bool(np.all(e_bar <= box * (1.0 - 1e-7)))

@@ -176,8 +176,8 @@ def _steps(tn: _Torch, k: int, lam, relax: list, alpha: list, beta: list | None,
 
     t = torch.from_numpy
     relax_t = [tuple(t(x) for x in r) for r in relax]
-    lam_t = t(np.ascontiguousarray(lam))
-    d_t = None if d is None else t(np.ascontiguousarray(d))
+    lam_t = t(np.array(lam, dtype=np.float64))  # a writable copy: torch takes no read-only array
+    d_t = None if d is None else t(np.array(d, dtype=np.float64))
     al = [t(x.copy()).requires_grad_(True) for x in alpha]
     be = None if beta is None else [t(x.copy()).requires_grad_(True) for x in beta]
     sp = None if splits is None else [t(s.astype(np.float64)) for s in splits]
@@ -388,7 +388,7 @@ def _tighten(net: Network, S: ConvexSet, tn: _Torch, dom: dict, first: int) -> n
 
 def _values_over(values: np.ndarray, threshold: np.ndarray) -> np.ndarray:
     """values / threshold per row (0 where the threshold is infinite: no row forces a split)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a ratio only steers
         return np.where(np.isfinite(threshold), values / np.maximum(threshold, np.finfo(float).tiny), 0.0)
 
 
@@ -410,7 +410,7 @@ def _choose(net, S, pool, worst, cand, lam0, threshold, values):
         _, _, on_h = _backward(
             tn,
             len(net.layers) - 1,
-            t(np.ascontiguousarray(lam)),
+            t(np.array(lam, dtype=np.float64)),
             [tuple(t(x) for x in r) for r in relax],
             [t(a[worst]) for a in pool["alpha"]],
             [t(x[worst]) for x in pool["beta"]],

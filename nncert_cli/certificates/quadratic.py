@@ -81,12 +81,12 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = 
         return _wide(ctx, result, "grouped" if form == "grouped" else "tiles")
     cert = qc._one_ellipsoid(ctx, result)
     if form == "auto" and cert.status == INCONCLUSIVE and cert.reason.startswith("more than"):
-        if inputs > MAX_TILED_INPUTS:
-            why = f"{cert.reason}; the tiled form covers at most {MAX_TILED_INPUTS} network inputs"
-            return replace(cert, reason=why)
-        # Too many neurons switch over the ellipsoid for one constraint each: tile the network.
-        fresh = qc._context(problem, setup, result)
-        return fresh if isinstance(fresh, Certificate) else _wide(fresh, result, "tiles")
+        if inputs <= MAX_TILED_INPUTS:
+            # Too many neurons switch over the ellipsoid for one constraint each: tile the network.
+            fresh = qc._context(problem, setup, result)
+            return fresh if isinstance(fresh, Certificate) else _wide(fresh, result, "tiles")
+        # No tiled form here; the intersection below may still certify where the clip switched.
+        cert = replace(cert, reason=f"{cert.reason}; the tiled form covers at most {MAX_TILED_INPUTS} network inputs")
     if cert.certified or not ctx.clip_switched:  # without a switching clip the intersection is E_0 alone
         return cert
     # A fresh context: the fixed point may have rebuilt the channels for a wider measurement.

@@ -54,7 +54,8 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = 
     form: 'neurons' (one constraint per switching / smooth neuron), 'tiles' (one LMI per CROWN
     tile of the measurement box, qc_tiles.py), 'grouped' (the network before its clip as an
     affine map with Jacobian sectors and a remainder bound, qc_grouped.py) or 'auto' (neurons
-    up to qc.MAX_NONLINEAR Tanh / Sigmoid or switching neurons, tiles above).
+    up to qc.MAX_NONLINEAR Tanh / Sigmoid or switching neurons, tiles above for networks of at
+    most MAX_TILED_INPUTS inputs).
     """
     if form not in ("auto", "neurons", "grouped", "tiles"):
         raise ValueError(f"form: expected auto, neurons, grouped or tiles, got {form!r}")
@@ -63,19 +64,14 @@ def qc_certificate(problem: Problem, *, setup: Setup | None = None, form: str = 
     ctx = qc._context(problem, setup, result)
     if isinstance(ctx, Certificate):
         return ctx
-    wide = qc._smooth(setup) > qc.MAX_NONLINEAR
+    smooth = qc._smooth(setup)
+    wide = smooth > qc.MAX_NONLINEAR
+    too_many = f"{smooth} Tanh / Sigmoid neurons, more than the {qc.MAX_NONLINEAR} the per-neuron form solves for"
     if form == "neurons" and wide:
-        why = (
-            f"{qc._smooth(setup)} Tanh / Sigmoid neurons, "
-            f"more than the {qc.MAX_NONLINEAR} the per-neuron form solves for"
-        )
-        return result(INCONCLUSIVE, why, 0)
+        return result(INCONCLUSIVE, too_many, 0)
     inputs = setup.pi_tilde.n_in
     if form == "auto" and wide and inputs > MAX_TILED_INPUTS:
-        why = (
-            f"{qc._smooth(setup)} Tanh / Sigmoid neurons, more than the {qc.MAX_NONLINEAR} the per-neuron form "
-            f"solves for, and {inputs} network inputs, more than the {MAX_TILED_INPUTS} the tiled form covers"
-        )
+        why = f"{too_many}, and {inputs} network inputs, more than the {MAX_TILED_INPUTS} the tiled form covers"
         return result(INCONCLUSIVE, why, 0)
     if form in ("tiles", "grouped") or (form == "auto" and wide):
         return _wide(ctx, result, "grouped" if form == "grouped" else "tiles")

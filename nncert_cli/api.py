@@ -473,7 +473,7 @@ def certificate_advice(spec: Spec, setup: Setup, cert: Certificate, method: str)
         binding = first_to_leave(lambda w: spec.with_w(w).problem, setup)
         level = cert.w_inf / spec.level_unit
         if binding is not None and binding["level"] <= 2.0 * level:  # it bends the loop near here
-            out["binds"] = {**binding, "line": advice(binding, [method], list(METHODS))}
+            out["binds"] = {**binding, "line": advice(binding, [method], list(METHODS), spec.problem.plant.n)}
     return out or None
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from nncert_cli.bounds.backsub import absolute, back_substitute, holding_scratch, prepare
 from nncert_cli.policy.network import Network, Policy
 
-__all__ = ["SupportSet", "crown", "crown_over", "jacobian_bounds", "policy_ranges", "preactivation_bounds"]
+__all__ = ["SupportSet", "crown", "crown_over", "jacobian_bounds", "preactivation_bounds"]
 
 _EPS, _TINY = float(np.finfo(np.float64).eps), float(np.finfo(np.float64).tiny)
 
@@ -201,56 +201,29 @@ def crown_over(policy_or_net: Policy | Network, inputs: BoxSet | SupportSet) -> 
         lb = LinearBounds(*back_substitute(net, len(net.layers), relax, inputs, keep=True))
     if policy is None:
         return lb
-    lower, upper, margin = _running(policy, inputs.magnitude(), lb.lower, lb.upper)
-    b_L, b_U = lb.b_L - margin, lb.b_U + margin
-    if policy.quantiser is not None:
-        # the linear bounds widen by the rounding error q(v) - v in [err_lo, err_hi]
-        err_lo, err_hi = policy.quantiser.error_range
-        b_L, b_U = b_L + err_lo, b_U + err_hi
-    return LinearBounds(lb.K_L, b_L, lb.K_U, b_U, lower, upper)
-
-
-def _running(policy: Policy, magnitude: np.ndarray, lower: np.ndarray, upper: np.ndarray):
-    """(lower, upper, margin): bounds of the policy that runs, from bounds of its network in exact
-    arithmetic over inputs of at most `magnitude`; margin is the float widening applied."""
     off = 0.0 if policy.offset is None else policy.offset
     # The bounds are of the network in exact arithmetic; the policy that runs is float64. Widen
-    # by a bound on its rounding error (twice it, for the bound's own arithmetic as well), before
+    # by a bound on its rounding error (twice it, for CROWN's own arithmetic as well), before
     # any quantiser, so that a value on a rounding boundary cannot jump a level unseen.
     eps = np.finfo(np.float64).eps
-    margin = 2.0 * policy.float_error(magnitude)
-    margin = margin + 4.0 * eps * (np.maximum(np.abs(lower), np.abs(upper)) + np.abs(off))
-    lower, upper = lower - margin, upper + margin
+    margin = 2.0 * policy.float_error(inputs.magnitude())
+    margin = margin + 4.0 * eps * (np.maximum(np.abs(lb.lower), np.abs(lb.upper)) + np.abs(off))
+    lower, upper = lb.lower - margin, lb.upper + margin
+    b_L, b_U = lb.b_L - margin, lb.b_U + margin
     rng = policy.clip_range
     q = policy.quantiser.apply if policy.quantiser is not None else (lambda v: v)
     if policy.quantiser is not None:
-        # q is monotone, so q(lower) <= q(v) <= q(upper): exact level bounds for the extremes.
+        # q is monotone, so q(lower) <= q(v) <= q(upper): exact level bounds for the extremes;
+        # the linear bounds widen by the rounding error q(v) - v in [err_lo, err_hi].
+        err_lo, err_hi = policy.quantiser.error_range
+        b_L, b_U = b_L + err_lo, b_U + err_hi
         lower, upper = q(lower - off) + off, q(upper - off) + off
     if rng is not None:
         # CROWN is loose on wide saturations, and the clip itself is a bound: np.clip is exact
         # and q and float addition are monotone, so fl(q(clip(v)) + off) lies in these.
         lower = np.maximum(lower, q(rng[0]) + off)
         upper = np.minimum(upper, q(rng[1]) + off)
-    return lower, upper, margin
-
-
-def policy_ranges(policy: Policy, center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper), each (B, m): bounds of pi itself over the boxes |y - center| <= radius by
-    interval propagation, every layer rounded outward (_interval_step), widened for the running
-    policy as `crown` is. Looser than CROWN on a wide box, about as tight on a small one, and an
-    order of magnitude cheaper: for many small boxes (the tiles of certificates/cells.py)."""
-    net = policy.network
-    c, r = np.atleast_2d(center), np.atleast_2d(radius)
-    W1, b1 = net.layers[0]
-    absW = np.abs(W1)
-    z = c @ W1.T + b1
-    rad = r @ absW.T + (2 * W1.shape[1] + 8) * _EPS * ((np.abs(c) + r) @ absW.T + np.abs(b1)) + _TINY
-    bound = (z - rad, z + rad)
-    for k in range(1, len(net.layers)):
-        lo, hi, _ = _interval_step(net, k, bound)
-        bound = (lo, hi)
-    lower, upper, _ = _running(policy, BoxSet(c, r).magnitude(), *bound)
-    return lower, upper
+    return LinearBounds(lb.K_L, b_L, lb.K_U, b_U, lower, upper)
 
 
 def jacobian_bounds(net: Network, center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -13,11 +13,14 @@ error, clip and quantiser included). The image meets a box of cells. Starting fr
 the initial set (the cell of x* without one), the closure R is the smallest set of cells that
 holds the images of its own cells: by induction on t every trajectory stays in R, for every
 attack sequence. Every limit is checked on every cell of R (x, y = y* + e, u = u* + pi~, and the
-combination rows). The answer is the closure's, and the closure is exact about the cells: no
-solver, no sampling, only interval bounds of the kind every other method uses.
+combination rows). No solver and no sampling: only interval bounds of the kind every other
+method uses, each rounded outward where it is formed.
 
-A grid that reaches past a limit says nothing yet: the grid is refined (every spacing halved)
-while the cells fit the budget, and a state without a limit that runs past its extent doubles it.
+A closure that passes a limit says nothing yet: the grid is refined (every spacing halved, over
+what the coarser closure reached) while the next closure fits the cell budget; a state without a
+limit whose cells run past the grid widens it. Interval propagation on the tiles instead of
+CROWN is an order of magnitude cheaper and was measured far looser (ACC at 3.0: 3.83 m with
+CROWN's tiles, 5.36 m with intervals').
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
-from nncert_cli.bounds.crown import policy_ranges
+from nncert_cli.bounds.crown import crown
 from nncert_cli.loop.problem import (
     CERTIFIED,
     INCONCLUSIVE,
@@ -47,12 +50,14 @@ __all__ = ["MAX_CELLS", "MAX_STATES", "cells_certificate"]
 
 MAX_STATES = 4  # a grid past four states needs more cells than minutes can close
 MAX_CELLS = 2**22  # cells a closure may reach (the work is per reached cell)
-MAX_GRID = 2**28  # cells of the grid's bitmap (one byte each)
+MAX_GRID = 2**27  # cells of the grid's bitmap (one byte each)
 MAX_TILES = 2**23  # interval tiles of the measurement space
 TILE_SHARE = 1.0 / 32.0  # a tile's width against a wide measurement box
 PAST = 0.25  # the grid reaches past a limit by this share of its width, to see how far
 FIRST = 16  # cells per state of the first grid
 CHUNK = 32768  # frontier cells handled at once
+BATCH = 2**22  # cell indices enumerated at once (the images' boxes)
+MAX_WORK = 2**28  # cells the images of one closure may meet, counted with repeats
 _EPS = float(np.finfo(np.float64).eps)
 _TINY = float(np.finfo(np.float64).tiny)
 
@@ -99,7 +104,7 @@ class _Loop:
 
 
 class _Tiles:
-    """Interval ranges of pi~ on the tiles [t g, (t + 1) g] of the measurement space, g powers of
+    """CROWN ranges of pi~ on the tiles [t g, (t + 1) g] of the measurement space, g powers of
     two (exact edges), kept between levels of one setup: the tiles do not depend on the level."""
 
     def __init__(self, pi_tilde, g: Vector):
@@ -129,9 +134,9 @@ class _Tiles:
             r = np.broadcast_to(self.g / 2.0, c.shape)
             lo, hi = [], []
             for s in range(0, c.shape[0], 65536):
-                t_lo, t_hi = policy_ranges(self.pi, c[s : s + 65536], r[s : s + 65536])
-                lo.append(t_lo)
-                hi.append(t_hi)
+                lb = crown(self.pi, c[s : s + 65536], r[s : s + 65536])
+                lo.append(lb.lower)
+                hi.append(lb.upper)
             m = self.pi.n_out
             self.first = first
             self.lo = np.concatenate(lo).reshape(*full, m)
@@ -208,11 +213,11 @@ def _images(loop: _Loop, grid: _Grid, xc: np.ndarray, u_lo: np.ndarray, u_hi: np
 
 
 def _tile_spacing(loop: _Loop, h: Vector) -> Vector:
-    """Tiles about two cells' measurement width, or a TILE_SHARE of the measurement box where the
+    """Tiles about a cell's measurement width, or a TILE_SHARE of the measurement box where the
     attack makes it wide (the window then spans many tiles, and its ends cost one tile each)."""
     cell = np.abs(loop.C) @ h
     box = cell + 2.0 * np.abs(loop.D_w) @ loop.w_bar
-    return _pow2_at_most(np.maximum(2.0 * cell, box * TILE_SHARE) + _TINY)
+    return _pow2_at_most(np.maximum(cell, box * TILE_SHARE) + _TINY)
 
 
 def _deviation_loop(problem: Problem, setup: Setup) -> _Loop:
@@ -338,7 +343,7 @@ def _close(ctx: _Context, grid: _Grid, limited: np.ndarray, max_cells: int) -> _
     centre, radius = (2 * grid.first + shape - 1) / 2.0 * grid.h, shape / 2.0 * grid.h  # the grid's box
     e_lo, e_hi = _measurement_box(loop, centre[None], radius)
     cap = (np.floor(e_lo[0] / g).astype(np.int64), np.floor(e_hi[0] / g).astype(np.int64))
-    count, rounds, past = frontier.shape[0], 0, set()
+    count, rounds, past, work = frontier.shape[0], 0, set(), 0
     while frontier.shape[0]:
         rounds += 1
         found = []
@@ -361,11 +366,22 @@ def _close(ctx: _Context, grid: _Grid, limited: np.ndarray, max_cells: int) -> _
                         return _Closure(count, [(int(i), 2 * side - 1)], None, rounds)
                     past.add((int(i), 2 * side - 1))
             k_lo, k_hi = np.clip(k_lo, 0, shape - 1), np.clip(k_hi, 0, shape - 1)
-            hit = np.ravel_multi_index(tuple(_in_boxes(k_lo, k_hi).T), grid.shape)
-            hit = np.unique(hit[~reached[hit]])
-            reached[hit] = True
-            found.append(hit)
-            count += hit.size
+            per_box = (k_hi - k_lo + 1).astype(np.int64).prod(axis=1)
+            work += int(per_box.sum())
+            if work > MAX_WORK or per_box.max() > BATCH:
+                return f"the images meet more than {min(work, MAX_WORK)} cells"
+            # in batches of at most BATCH indices (the boxes' sizes vary; memory stays bounded)
+            ends = np.searchsorted(np.cumsum(per_box), np.arange(1, per_box.sum() // BATCH + 2) * BATCH)
+            start = 0
+            for end in np.unique(np.minimum(np.maximum(ends, 1), per_box.size)):
+                if end <= start:
+                    continue
+                hit = np.ravel_multi_index(tuple(_in_boxes(k_lo[start:end], k_hi[start:end]).T), grid.shape)
+                hit = np.unique(hit[~reached[hit]])
+                reached[hit] = True
+                found.append(hit)
+                count += hit.size
+                start = end
             if count > max_cells:
                 return f"the closure reaches more than {max_cells} cells"
         flat = np.concatenate(found)
@@ -446,18 +462,18 @@ def cells_certificate(problem: Problem, *, setup: Setup | None = None, max_cells
     outer_lo, outer_hi = np.where(fixed_lo, lo, -np.inf), np.where(fixed_hi, hi, np.inf)
     limited = np.stack([fixed_lo, fixed_hi])
     h = _pow2_at_most((hi - lo) / FIRST)
-    rounds, last, reached, widened = 0, "no grid fits the cell budget", 1, False
+    rounds, last, reached, widened, violated = 0, "no grid fits the cell budget", 1, False, False
+    base = (lo.copy(), hi.copy())
     while True:
         first = np.floor(lo / h + 0.5).astype(np.int64) - 1
         shape = tuple(int(v) for v in np.floor(hi / h + 0.5).astype(np.int64) + 1 - first + 1)
         if math.prod(shape) > MAX_GRID or reached * 2**plant.n > 2 * max_cells:
-            status = NOT_CERTIFIED if "exceeds its limit" in last else INCONCLUSIVE
-            return result(status, last, rounds)
+            return result(NOT_CERTIFIED if violated else INCONCLUSIVE, last, rounds)
         grid = _Grid(h, first, shape)
         ctx = _Context(problem, setup, loop, _windows(setup.pi_tilde, _tile_spacing(loop, h)))
         cl = _close(ctx, grid, limited, max_cells)
         if isinstance(cl, str):
-            status = NOT_CERTIFIED if "exceeds its limit" in last else INCONCLUSIVE
+            status = NOT_CERTIFIED if violated else INCONCLUSIVE
             return result(status, f"{last}; on a finer grid {cl}" if rounds else cl, rounds)
         rounds += cl.rounds
         if cl.hull is None:
@@ -474,12 +490,13 @@ def cells_certificate(problem: Problem, *, setup: Setup | None = None, max_cells
                 else:
                     hi[i] = hi[i] + (hi[i] - lo[i])
             i = cl.leaves[0][0]
-            last = f"x[{i}] runs past every grid tried (the cells of spacing {grid.h[i]:.3g})"
+            last, violated = f"x[{i}] runs past every grid tried (the cells of spacing {grid.h[i]:.3g})", False
             continue
         reached, widened = cl.count, False
         if cl.leaves:
             i = cl.leaves[0][0]
             last = f"x[{i}] bound exceeds its limit (cells of spacing {grid.h[i]:.3g} reach far past it)"
+            violated = True
         else:
             sides = cl.hull.sides(grid)
             x_bar, y_bar, u_bar = (np.maximum(np.abs(sides[v][0]), np.abs(sides[v][1])) for v in ("x", "y", "u"))
@@ -489,6 +506,6 @@ def cells_certificate(problem: Problem, *, setup: Setup | None = None, max_cells
                 extras = {"cells": cl.count, "spacing": [float(v) for v in grid.h]}
                 why = f"{cl.count} cells closed under the loop"
                 return result(CERTIFIED, why, rounds, extras=extras, **bars)
-            last = violation
+            last, violated = violation, True
         lo, hi = _next_domain(grid, cl.hull, outer_lo, outer_hi)
         h = h / 2.0

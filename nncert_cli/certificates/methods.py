@@ -9,6 +9,7 @@ from functools import partial
 from typing import TYPE_CHECKING
 
 from nncert_cli.certificates.alg1 import algorithm1
+from nncert_cli.certificates.cells import cells_certificate
 from nncert_cli.certificates.lemma1 import lemma1
 from nncert_cli.certificates.quadratic import qc_certificate
 from nncert_cli.certificates.support import support_certificate
@@ -55,6 +56,8 @@ METHODS: dict[str, Method] = {
     "tight": Method(tight_certificate, "support, with the residual bounded tightly over the set", True, "tab:green"),
     # An invariant ellipsoid with local quadratic constraints, its solver answer proved exactly.
     "qc": Method(qc_certificate, "an ellipsoid with quadratic constraints, proved exactly", colour="tab:purple"),
+    # The forward closure of the initial cells on a grid of the states: any shape, few states.
+    "cells": Method(cells_certificate, "a union of grid cells closed under the loop (<= 4 states)", colour="tab:brown"),
 }
 
 

@@ -131,13 +131,19 @@ def _distance_to_edge(act, z: float) -> float | None:
     return None  # identity: one piece
 
 
-def advice(binding: dict | None, methods: list[str], available: list[str]) -> str:
+CELLS_STATES = 4  # the states a grid of cells covers (certificates/cells.py, MAX_STATES)
+
+
+def advice(binding: dict | None, methods: list[str], available: list[str], states: int | None = None) -> str:
     """One line: what binds (first_to_leave's answer, or None), at what level, and the method
-    to try: qc where it is registered and was not run, else tight, else none of the others."""
+    to try: cells on a loop of at most CELLS_STATES states, else qc, where registered and not
+    run, else tight, else none of the others."""
     where = ""
     if binding is not None:
         where = f"{binding['what']} leaves its linear piece at about w = {binding['level']:.3g} (linearised at x*)"
-    if "qc" in available and "qc" not in methods:
+    if "cells" in available and "cells" not in methods and states is not None and states <= CELLS_STATES:
+        try_ = "try --method cells (a union of grid cells closed under the loop, any nonlinearity)"
+    elif "qc" in available and "qc" not in methods:
         try_ = "try --method qc (quadratic constraints for the clip and switching neurons)"
     elif "tight" in available and "tight" not in methods:
         try_ = "try --method tight"

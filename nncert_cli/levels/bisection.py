@@ -152,7 +152,7 @@ def parse_levels(text: str) -> list[float]:
     return values
 
 
-SOUND_CERTIFIERS = ("alg1", "support", "lemma1", "tight", "qc")
+SOUND_CERTIFIERS = ("alg1", "support", "lemma1", "tight", "qc", "cells")
 ATTACKS = ("attack", "attack-sign")
 
 

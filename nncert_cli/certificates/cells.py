@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
@@ -109,8 +110,9 @@ class _Tiles:
 
     def __init__(self, pi_tilde, g: Vector):
         self.pi, self.g = pi_tilde, g
-        self.first: np.ndarray | None = None
-        self.lo = self.hi = None
+        self.first: Any = None
+        self.lo: Any = None
+        self.hi: Any = None
 
     def ranges(self, first: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray] | None:
         """(lo, hi), each shape + (m,), over the tiles first .. first + shape - 1 (None: too many)."""
@@ -152,8 +154,11 @@ class _Windows:
 
     def __init__(self, tiles: _Tiles):
         self.tiles = tiles
-        self.first: np.ndarray | None = None
-        self.L: np.ndarray | None = None
+        self.first: Any = None
+        self.last: Any = None
+        self.L: Any = None
+        self.lo: Any = None
+        self.hi: Any = None
 
     def lookup(self, t_lo: np.ndarray, span: np.ndarray, cap) -> tuple[np.ndarray, np.ndarray] | None:
         """(u_lo, u_hi) (F, m) over the tiles t_lo .. t_lo + span - 1 of each cell (or more);
@@ -271,7 +276,10 @@ class _Hull:
     def __init__(self, problem: Problem, setup: Setup, n: int, m: int):
         self.rows, self.u_rows = combination_rows(problem.limits.z, n, m)
         self.eq = setup.equilibrium
-        self.k = self.e = self.u = self.z = None
+        self.k: Any = None  # (lo, hi) each, once a cell is added
+        self.e: Any = None
+        self.u: Any = None
+        self.z: Any = None
 
     @staticmethod
     def _merge(old, lo, hi):
@@ -303,15 +311,15 @@ class _Hull:
         eq = self.eq
         xi_lo, xi_hi = (self.k[0] - 0.5) * grid.h, (self.k[1] + 0.5) * grid.h  # exact
 
-        def shifted(centre, lo, hi, err=0.0):
+        def shifted(centre, lo, hi, err: Any = 0.0):
             pad = 2.0 * _EPS * (np.abs(centre) + np.maximum(np.abs(lo), np.abs(hi))) + err + _TINY
             return centre + lo - pad, centre + hi + pad
 
         z = self.z if self.z is not None else (np.zeros(0), np.zeros(0))
         return {
             "x": shifted(eq.x_star, xi_lo, xi_hi),
-            "y": shifted(eq.y_star, *self.e, eq.y_error),
-            "u": shifted(eq.u_star, *self.u),
+            "y": shifted(eq.y_star, self.e[0], self.e[1], eq.y_error),
+            "u": shifted(eq.u_star, self.u[0], self.u[1]),
             "z": z,
         }
 

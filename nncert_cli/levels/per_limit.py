@@ -89,7 +89,10 @@ def level_sweep(
         if (entry.get("gap_ratio") or 0.0) > GAP_ADVICE:
             if binding is None:
                 binding = first_to_leave(lambda w: spec.with_w(w).problem, setup) or {}
-            entry["binds"] = {**binding, "advice": advice(binding or None, list(methods), list(METHODS), spec.problem.plant.n)}
+            entry["binds"] = {
+                **binding,
+                "advice": advice(binding or None, list(methods), list(METHODS), spec.problem.plant.n),
+            }
         results.append(entry)
     return results
 

@@ -43,13 +43,20 @@ from nncert_cli.loop.problem import (
     combination_rows,
     first_violation,
 )
-from nncert_cli.loop.setup import Setup, deviation_bounds, prepare, stable_response
+from nncert_cli.loop.setup import (
+    Setup,
+    deviation_bounds,
+    no_stabilising_k,
+    prepare,
+    stable_response,
+    unstable_at_equilibrium,
+)
 from nncert_cli.loop.transfer import gamma
 from nncert_cli.types import Vector
 
 __all__ = ["MAX_CELLS", "MAX_STATES", "cells_certificate"]
 
-MAX_STATES = 4  # a grid past four states needs more cells than minutes can close
+MAX_STATES = 3  # past three states the grids a limit needs do not close in minutes (the cart-pole: 4)
 MAX_CELLS = 2**22  # cells a closure may reach (the work is per reached cell)
 MAX_GRID = 2**27  # cells of the grid's bitmap (one byte each)
 MAX_TILES = 2**23  # interval tiles of the measurement space
@@ -205,7 +212,8 @@ def _measurement_box(loop: _Loop, xc: np.ndarray, r: Vector) -> tuple[np.ndarray
 
 
 def _images(loop: _Loop, grid: _Grid, xc: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray):
-    """The box of cells each cell's image meets: (k_lo, k_hi), each (F, n), absolute indices."""
+    """The box of cells each cell's image meets: (k_lo, k_hi), each (F, n), absolute indices;
+    None where an image overflows float64 or lies past 2^50 cells (no index holds it exactly)."""
     A, B = loop.A, loop.B
     uc, ur = (u_lo + u_hi) / 2.0, (u_hi - u_lo) / 2.0
     ur = ur + _EPS * np.abs(uc)  # the midpoint's rounding
@@ -214,7 +222,17 @@ def _images(loop: _Loop, grid: _Grid, xc: np.ndarray, u_lo: np.ndarray, u_hi: np
     k = A.shape[1] + B.shape[1] + 4
     err = gamma(k) * (np.abs(xc) @ np.abs(A).T + np.abs(uc) @ np.abs(B).T + rad) + _TINY
     lo, hi = mid - rad - err, mid + rad + err
+    if (
+        not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+        or max(_cells_away(lo, grid), _cells_away(hi, grid)) > 2.0**50
+    ):
+        return None
     return grid.index(lo), grid.index(hi)
+
+
+def _cells_away(v: np.ndarray, grid: _Grid) -> float:
+    """How many cells from 0 the farthest of the points v (F, n) lies."""
+    return float(np.max(np.abs(v) / grid.h)) if v.size else 0.0
 
 
 def _tile_spacing(loop: _Loop, h: Vector) -> Vector:
@@ -366,8 +384,10 @@ def _close(ctx: _Context, grid: _Grid, limited: np.ndarray, max_cells: int) -> _
                 return f"the measurement boxes need more than {MAX_TILES} tiles"
             u_lo, u_hi = got
             hull.add(grid, k, e_lo, e_hi, u_lo, u_hi)
-            k_lo, k_hi = _images(loop, grid, xc, u_lo, u_hi)
-            k_lo, k_hi = k_lo - grid.first, k_hi - grid.first
+            got = _images(loop, grid, xc, u_lo, u_hi)
+            if got is None:
+                return "a cell's image overflows float64 (or lies past 2^50 cells)"
+            k_lo, k_hi = got[0] - grid.first, got[1] - grid.first
             for side, out in ((0, k_lo < 0), (1, k_hi >= shape)):
                 for i in np.flatnonzero(out.any(axis=0)):
                     if not limited[side, i]:
@@ -461,6 +481,8 @@ def cells_certificate(problem: Problem, *, setup: Setup | None = None, max_cells
     if plant.has_uncertainty:
         why = "cells does not yet support an uncertainty block (Gamma); use alg1, support or tight"
         return result(INCONCLUSIVE, why, 0)
+    if unstable_at_equilibrium(setup) or not np.all(np.isfinite(setup.K_d)):
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     loop = _deviation_loop(problem, setup)
     if not all(np.all(np.isfinite(v)) for v in (loop.A, loop.B, loop.w_bar, loop.r_bar, setup.equilibrium.x_star)):
         return result(INCONCLUSIVE, "bound not finite", 0)

@@ -57,7 +57,7 @@ METHODS: dict[str, Method] = {
     # An invariant ellipsoid with local quadratic constraints, its solver answer proved exactly.
     "qc": Method(qc_certificate, "an ellipsoid with quadratic constraints, proved exactly", colour="tab:purple"),
     # The forward closure of the initial cells on a grid of the states: any shape, few states.
-    "cells": Method(cells_certificate, "a union of grid cells closed under the loop (<= 4 states)", colour="tab:brown"),
+    "cells": Method(cells_certificate, "a union of grid cells closed under the loop (<= 3 states)", colour="tab:brown"),
 }
 
 

@@ -131,7 +131,7 @@ def _distance_to_edge(act, z: float) -> float | None:
     return None  # identity: one piece
 
 
-CELLS_STATES = 4  # the states a grid of cells covers (certificates/cells.py, MAX_STATES)
+CELLS_STATES = 3  # the states a grid of cells covers (certificates/cells.py, MAX_STATES)
 
 
 def advice(binding: dict | None, methods: list[str], available: list[str], states: int | None = None) -> str:

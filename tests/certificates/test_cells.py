@@ -102,11 +102,11 @@ def test_a_saturated_loop_is_certified_where_the_clip_binds():
 
 
 def test_what_it_does_not_cover_is_inconclusive_with_the_reason():
-    n = 5
+    n = 4
     plant = make_plant(0.5 * np.eye(n), np.ones((n, 1)))
     policy = make_policy([(np.full((1, n), -0.1), np.zeros(1))])
     cert = cells_certificate(Problem(plant, policy, Limits.none(plant), 0.1))
-    assert cert.status == "inconclusive" and "5 states" in cert.reason
+    assert cert.status == "inconclusive" and "4 states" in cert.reason
     plant = make_plant([[0.5]], [[1.0]], D_w=[[1.0]], B_d=[[1.0]], C_a=[[1.0]], D_au=[[0.0]], Gamma=[[0.01]])
     cert = cells_certificate(Problem(plant, affine(-0.2), Limits.none(plant), 0.1))
     assert cert.status == "inconclusive" and "Gamma" in cert.reason

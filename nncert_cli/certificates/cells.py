@@ -219,7 +219,7 @@ def _images(loop: _Loop, grid: _Grid, xc: np.ndarray, u_lo: np.ndarray, u_hi: np
     ur = ur + _EPS * np.abs(uc)  # the midpoint's rounding
     mid = xc @ A.T + uc @ B.T
     rad = np.abs(A) @ (grid.h / 2.0) + ur @ np.abs(B).T + np.abs(loop.B_w) @ loop.w_bar + loop.r_bar
-    k = A.shape[1] + B.shape[1] + 4
+    k = A.shape[1] + B.shape[1] + loop.B_w.shape[1] + 4  # the terms of the longest sum, and the last roundings
     err = gamma(k) * (np.abs(xc) @ np.abs(A).T + np.abs(uc) @ np.abs(B).T + rad) + _TINY
     lo, hi = mid - rad - err, mid + rad + err
     if (

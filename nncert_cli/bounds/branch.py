@@ -35,6 +35,7 @@ import numpy as np
 
 from nncert_cli.bounds.crown import preactivation_bounds
 from nncert_cli.policy.network import Network
+from nncert_cli.progress import report
 
 __all__ = ["ConvexSet", "BabResult", "branch_and_bound", "root_bounds", "relu_network"]
 
@@ -283,6 +284,7 @@ def branch_and_bound(
     refine(a) (a: each new domain's final coefficients on s, (D, R, p)) may return a new
     threshold: the caller's points of S at which the rows are large (steering only)."""
     if bounds is None:
+        report("neuron splits, the root's pre-activation bounds")
         bounds = root_bounds(net, S, box_radius)
     tn = _Torch.of(net, S)
     L = len(net.layers) - 1
@@ -314,6 +316,7 @@ def branch_and_bound(
         # A child lies inside its parent: the parent's bound holds on it too.
         values = np.minimum(values, inherited)
         count += Dn
+        report(f"neuron splits, {count} domains", often=True)
         if refine is not None:
             threshold = refine(a_s)
         pool_values = np.vstack([pool_values, values])

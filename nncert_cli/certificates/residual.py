@@ -30,6 +30,7 @@ from nncert_cli.certificates.support import measurement_support
 from nncert_cli.loop.initial import FreeResponse
 from nncert_cli.loop.transfer import ADD_UP, ERR_SELF, LoopResponse, gamma, outward
 from nncert_cli.policy.network import Policy
+from nncert_cli.progress import report
 from nncert_cli.types import Matrix, Vector
 
 MAX_TILES = 20_000  # tiles bounded per call (the budget that an `inconclusive` names)
@@ -210,6 +211,7 @@ def residual_bound(
     m, p = K.shape
     # CROWN over Y itself (the support method's bound): sound, often enough on its own, and a
     # cap on the tiles' answer when the tile budget runs out.
+    report("one CROWN pass over Y")
     whole_u0, whole_lo, whole_hi = _whole_set_bounds(pi_tilde, K, Y)
     u_pts = pi_tilde(Y.points)
     lower = np.max(np.abs(u_pts - Y.points @ K.T), axis=0)
@@ -256,6 +258,7 @@ def _tiles(frame, K: Matrix, Y: ReachableSet, target, floor, rel_tol, lower, max
         if new_c.shape[0]:
             tile_u0, tile_lo, tile_hi = frame.tile_bounds(new_c, new_r)
             tiles += new_c.shape[0]
+            report(f"bounding the residual, {tiles} tiles", often=True)
             # Centres inside the polytope are (nearly always) in Y: they sharpen the estimate
             # that decides when to stop, and only that (the bound is the pool's maximum).
             inside = ~frame.outside(new_c, np.zeros_like(new_r))

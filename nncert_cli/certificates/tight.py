@@ -53,6 +53,7 @@ from nncert_cli.loop.transfer import (
     outward,
     spectral_radius,
 )
+from nncert_cli.progress import report, stage
 from nncert_cli.types import Matrix, Vector
 
 SLACK = 2e-3  # candidate u0_bar = (1 + SLACK) x the current value; doubles when the tile budget runs out
@@ -159,6 +160,7 @@ def _reachable_set(resp: LoopResponse, setup: Setup, K: Matrix, free: FreeRespon
     hit = _sets.get(key)
     if hit is not None and hit[0] is resp and hit[1] is setup.pi_tilde:
         return hit[2]
+    report(f"the reachable set's sums over {resp.T} steps")
     Y = ReachableSet(resp, directions, rows=K, free=free)
     if len(_sets) >= _SETS_MAX:
         _sets.pop(next(iter(_sets)))
@@ -180,7 +182,8 @@ def fit_gain(problem: Problem, setup: Setup, K0: Matrix, search: bool = True) ->
     plant = problem.plant
     history, best, best_score = [], K0, np.inf
     K = K0
-    for _ in range(FIT_ROUNDS):
+    for r in range(FIT_ROUNDS):
+        report(f"least squares, round {r + 1} of at most {FIT_ROUNDS}")
         try:
             loop = _Loop(problem, setup, K)
         except TailBoundError:
@@ -260,7 +263,8 @@ def search_gain(problem: Problem, setup: Setup, K: Matrix) -> tuple[Matrix, list
     the estimate, which the least-squares rounds ranked their candidates by, and nothing is
     tried either (on the double integrator a search there bought nothing at twice tight's time).
     Returns the chosen K and one {'K', 'score', 'sound': True} entry per score computed."""
-    score, at = sound_score(problem, setup, K)
+    with stage("sound score of candidate 1"):
+        score, at = sound_score(problem, setup, K)
     history = [{"K": K, "score": score, "sound": True}]
     if at is None or at["meets"]:
         return K, history
@@ -271,7 +275,8 @@ def search_gain(problem: Problem, setup: Setup, K: Matrix) -> tuple[Matrix, list
     for _ in range(SEARCH_STEPS):
         improved = False
         for K_new in _proposals(setup, at["Y"]):
-            s_new, at_new = sound_score(problem, setup, K_new)
+            with stage(f"sound score of candidate {len(history) + 1}"):
+                s_new, at_new = sound_score(problem, setup, K_new)
             history.append({"K": K_new, "score": s_new, "sound": True})
             if s_new < score * (1.0 - SEARCH_GAIN):
                 K, score, best_at, improved = K_new, s_new, at_new, True
@@ -328,6 +333,7 @@ def tight_certificate(
     setup = setup or prepare(problem)
     if not with_support:
         return _tight(problem, K=K, setup=setup, fit=fit, max_tiles=max_tiles, total_tiles=total_tiles)
+    report("support's certificate first")
     support = support_certificate(problem, K=K, setup=setup)
     final = support_is_final(problem, setup, support)
     if final is not None:
@@ -384,7 +390,8 @@ def _tight(
     if K is None:
         K = setup.K_d
         if fit and spectral_radius(closed_loop_matrix(plant, K)) < 1.0:
-            K, _ = fit_gain(problem, setup, K)
+            with stage("fitting K over Y"):
+                K, _ = fit_gain(problem, setup, K)
     tiles = 0
     answer = answers("tight", problem, eq, K=K, rho=spectral_radius(closed_loop_matrix(plant, K)))
 
@@ -397,6 +404,7 @@ def _tight(
         loop = _Loop(problem, setup, K)
     except TailBoundError as exc:
         return result(INCONCLUSIVE, f"tail bound could not be established ({exc})", 0)
+    report("estimating u0_bar at points of Y")
     u, a, settled = loop.estimate()
     if not settled:
         return _runaway(problem, loop, u, a, result)
@@ -406,12 +414,13 @@ def _tight(
     slack, history, jumps, jumped, widened = SLACK, [], True, False, 0
     last = {}
 
-    def check(u_c: Vector, a_c: Vector, budget: int):
+    def check(u_c: Vector, a_c: Vector, budget: int, name: str):
         """The candidate's verdict: (done, bounds, the residual bound over its set, a_bar)."""
         nonlocal tiles
         Y = loop.at(u_c, a_c)
         xi_bar, e_bar, a_bar = loop.bounds(u_c, a_c)
-        rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=slack / 4.0, max_tiles=budget)
+        with stage(name):
+            rb = residual_bound(setup.pi_tilde, K, Y, u_c, rel_tol=slack / 4.0, max_tiles=budget)
         tiles += rb.tiles
         u_lo, u_hi = _control_range(K, Y, rb)
         bounds = dict(
@@ -435,7 +444,7 @@ def _tight(
         # The candidate: slightly above the current value, so that a fixed point can be proved.
         u_c = outward((1.0 + slack) * u + 1e-12)
         a_c = (1.0 + slack) * a
-        done, last, rb, a_bar = check(u_c, a_c, budget)
+        done, last, rb, a_bar = check(u_c, a_c, budget, f"iteration {k}")
         if done is not None and done[0] == NOT_CERTIFIED and jumped:
             # An extrapolated candidate overshot into a limit: back to the plain iteration.
             jumps, jumped = False, False
@@ -446,7 +455,7 @@ def _tight(
             # An invariant candidate may lie far above the least one (an extrapolated jump near
             # the edge, where the iteration converges slowly): the residual proved over its set
             # is then a smaller candidate, whose set lies inside this one. Descend while it proves.
-            for _ in range(DESCENT_MAX):
+            for step in range(1, DESCENT_MAX + 1):
                 u_d = outward((1.0 + slack) * rb.upper + 1e-12)
                 a_d = (1.0 + slack) * a_bar
                 budget = min(max_tiles, total_tiles - tiles)
@@ -454,7 +463,7 @@ def _tight(
                     break
                 if np.all(u_d >= u_c / (1.0 + 2.0 * slack)) and np.all(a_d >= a_c / (1.0 + 2.0 * slack)):
                     break  # nothing worth a step
-                lower = check(u_d, a_d, budget)
+                lower = check(u_d, a_d, budget, f"iteration {k}, descent {step}")
                 if lower[0] is None or lower[0][0] != CERTIFIED:
                     break
                 done, last, rb, a_bar = lower

@@ -23,6 +23,7 @@ from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeEl
 
 from nncert_cli.errors import NNCertError
 from nncert_cli.levels.bisection import parse_levels
+from nncert_cli.progress import reporting
 from nncert_cli.spec.loader import Spec, default_spec_path, load_spec
 
 # Tables keep their shape in files and CI logs too (rich would fall back to 80 columns).
@@ -155,10 +156,13 @@ def write_text(path: Path, text: str, option: str) -> None:
 
 class Status:
     """A progress line on stderr (on a terminal only): what runs now, how long it has taken,
-    and a bar where the number of steps is known. Off a terminal every call is a no-op."""
+    and a bar where the number of steps is known. Off a terminal every call is a no-op.
 
-    def __init__(self, progress: Progress | None, task):
-        self._progress, self._task = progress, task
+    The line reads "description — stage": the description is the command's (update), the stage
+    the library's (nncert_cli.progress, through `stage`), cleared when the description changes."""
+
+    def __init__(self, progress: Progress | None, task, description: str = ""):
+        self._progress, self._task, self._description = progress, task, description
 
     def update(
         self,
@@ -170,12 +174,21 @@ class Status:
     ) -> None:
         if self._progress is None:
             return
+        if description is not None:
+            self._description = description
         fields: dict[str, Any] = {"description": description, "total": total, "completed": completed}
         self._progress.update(self._task, advance=advance, **{k: v for k, v in fields.items() if v is not None})
+
+    def stage(self, text: str) -> None:
+        """Show the library's stage after the description (the callback of progress.reporting)."""
+        if self._progress is not None:
+            self._progress.update(self._task, description=f"{self._description} — {text}")
 
 
 @contextmanager
 def status(description: str, total: float | None = None) -> Iterator[Status]:
+    """The status line (Status) while the block runs; on a terminal, the library's progress
+    reports (nncert_cli.progress) show on it as well. Off a terminal nothing is installed."""
     console = stderr
     if not console.is_terminal:
         yield Status(None, None)
@@ -188,7 +201,9 @@ def status(description: str, total: float | None = None) -> Iterator[Status]:
         TimeElapsedColumn(),
     )
     with Progress(*columns, console=console, transient=True) as progress:
-        yield Status(progress, progress.add_task(description, total=total))
+        line = Status(progress, progress.add_task(description, total=total), description)
+        with reporting(line.stage):
+            yield line
 
 
 class Stopwatch:

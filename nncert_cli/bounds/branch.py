@@ -316,7 +316,7 @@ def branch_and_bound(
         # A child lies inside its parent: the parent's bound holds on it too.
         values = np.minimum(values, inherited)
         count += Dn
-        report(f"neuron splits, {count} domains", often=True)
+        report(f"neuron splits, {count} {'domain' if count == 1 else 'domains'}", often=True)
         if refine is not None:
             threshold = refine(a_s)
         pool_values = np.vstack([pool_values, values])

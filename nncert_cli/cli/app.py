@@ -184,6 +184,13 @@ class Status:
         if self._progress is not None:
             self._progress.update(self._task, description=f"{self._description} — {text}")
 
+    @property
+    def shown(self) -> str | None:
+        """The line's text now (None off a terminal)."""
+        if self._progress is None:
+            return None
+        return next(t.description for t in self._progress.tasks if t.id == self._task)
+
 
 @contextmanager
 def status(description: str, total: float | None = None) -> Iterator[Status]:

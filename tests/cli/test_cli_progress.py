@@ -1,5 +1,6 @@
 """Progress: every long run reports what it does now (attack stages, each bisection
-evaluation) on stderr when that is a terminal, and nothing anywhere when it is not."""
+evaluation, the library's stages: nncert_cli.progress) on stderr when that is a terminal, and
+nothing anywhere when it is not."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import pytest
 from rich.console import Console
 
 import nncert
+from nncert_cli import progress
 from nncert_cli.attacks.search import AttackSettings, attack
 from nncert_cli.cli import app, attack_cmd, bisect_cmd
 from nncert_cli.spec.loader import load_spec
@@ -85,3 +87,51 @@ def test_progress_is_drawn_on_a_terminal_and_kept_off_stdout(cli, case, monkeypa
 def test_no_progress_off_a_terminal(cli, case):
     result = cli("attack", case, "--w", "5", "--horizon", "300", "--method", "pgd", "--pgd-steps", "2")
     assert result.stderr == ""
+
+
+def test_the_status_line_shows_the_librarys_stage_after_the_description(monkeypatch):
+    monkeypatch.setattr(app, "stderr", Console(file=io.StringIO(), force_terminal=True, width=200))
+    outer = []
+    with progress.reporting(outer.append), app.status("bisect") as line:
+        line.update("tight, limit 50 at w = 3.8")
+        progress.report("iteration 3: bounding the residual, 1234 tiles")
+        assert line.shown == "tight, limit 50 at w = 3.8 — iteration 3: bounding the residual, 1234 tiles"
+        line.update(advance=1)  # the bar moves: the stage stays
+        assert line.shown.endswith("— iteration 3: bounding the residual, 1234 tiles")
+        line.update("support, limit 50 at w = 3.9")  # a new description: the old stage goes
+        assert line.shown == "support, limit 50 at w = 3.9"
+    assert outer == []  # the line took them; after it, the caller's own callback is back
+    progress.report("after")
+    assert outer == []
+
+
+def test_off_a_terminal_the_status_line_installs_nothing(monkeypatch):
+    monkeypatch.setattr(app, "stderr", Console(file=io.StringIO(), force_terminal=False))
+    outer = []
+    with progress.reporting(outer.append), app.status("tight certificate") as line:
+        progress.report("iteration 1")
+        assert line.shown is None
+    assert outer == ["iteration 1"]
+
+
+def test_tight_certificate_names_its_stage_on_a_terminal(cli, case, monkeypatch):
+    screen = io.StringIO()
+    monkeypatch.setattr(app, "stderr", Console(file=screen, force_terminal=True, width=200))
+    result = cli("certify", case, "--method", "tight", "--json")
+    assert result.exit_code == 0, result.output
+    # The line is drawn a few times a second and once at the end, with the latest stage then.
+    assert "tight certificate — " in screen.getvalue()
+    assert result.stdout.lstrip().startswith("{") and "tight certificate" not in result.stdout
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["certify", "--method", "tight"], ["bisect", "--xlim", "50", "--method", "tight,support", "--tol", "0.05"]],
+)
+def test_tight_off_a_terminal_prints_one_json_document_and_nothing_on_stderr(args, cli, case):
+    import json
+
+    result = cli(args[0], case, *args[1:], "--json")
+    assert result.exit_code == 0, result.output
+    assert result.stderr == ""
+    assert json.loads(result.stdout)["schema"].startswith(f"nncert/{args[0]}/")

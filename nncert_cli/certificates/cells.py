@@ -52,6 +52,7 @@ from nncert_cli.loop.setup import (
     unstable_at_equilibrium,
 )
 from nncert_cli.loop.transfer import gamma
+from nncert_cli.progress import report
 from nncert_cli.types import Vector
 
 __all__ = ["MAX_CELLS", "MAX_STATES", "cells_certificate"]
@@ -228,6 +229,10 @@ def _images(loop: _Loop, grid: _Grid, xc: np.ndarray, u_lo: np.ndarray, u_hi: np
     ):
         return None
     return grid.index(lo), grid.index(hi)
+
+
+def _spacing(h: Vector) -> str:
+    return " x ".join(f"{v:.3g}" for v in h)
 
 
 def _cells_away(v: np.ndarray, grid: _Grid) -> float:
@@ -414,6 +419,7 @@ def _close(ctx: _Context, grid: _Grid, limited: np.ndarray, max_cells: int) -> _
                 return f"the closure reaches more than {max_cells} cells"
         flat = np.concatenate(found)
         frontier = np.stack(np.unravel_index(flat, grid.shape), axis=1).astype(np.int64)
+        report(f"cells of spacing {_spacing(grid.h)}: {count} reached, {frontier.shape[0]} new", often=True)
     return _Closure(count, sorted(past), hull, rounds)
 
 

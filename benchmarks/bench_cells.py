@@ -18,9 +18,9 @@ import time
 
 CASES = (
     ("specs/acc.yaml", None, 2.5),  # 5 m, 2.5 m of radar spoofing (qc: 1.594; the attack breaks at 4.98)
-    ("specs/acc.yaml", None, 3.0),
+    ("specs/acc.yaml", None, 3.96875),  # the bisection's w*
     ("specs/dc-motor-ppo.yaml", None, 0.15),  # 0.2 rad (qc 0.0908; the attack breaks at 0.1984)
-    ("specs/double-integrator.yaml", None, 1.8),  # 2 (tight 1.79; the attack breaks at 1.93)
+    ("specs/double-integrator.yaml", None, 1.6),  # 2 (cells w* 1.67, tight 1.79; the attack breaks at 1.93)
 )
 
 

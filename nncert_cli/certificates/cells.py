@@ -479,6 +479,11 @@ def cells_certificate(problem: Problem, *, setup: Setup | None = None, max_cells
     setup = setup or prepare(problem)
     result = answers("cells", problem, setup.equilibrium, K=None, rho=None)
     plant = problem.plant
+    if unstable_at_equilibrium(setup) or not np.all(np.isfinite(setup.K_d)):
+        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
+    with np.errstate(over="ignore"):
+        if not np.all(np.isfinite(np.abs(plant.A) @ np.abs(plant.A))):
+            return result(INCONCLUSIVE, "the plant's A overflows float64 in a product (|A| |A| is not finite)", 0)
     if plant.n > MAX_STATES:
         return result(INCONCLUSIVE, f"{plant.n} states, more than the {MAX_STATES} a grid of cells covers", 0)
     if plant.p > MAX_STATES:
@@ -487,8 +492,6 @@ def cells_certificate(problem: Problem, *, setup: Setup | None = None, max_cells
     if plant.has_uncertainty:
         why = "cells does not yet support an uncertainty block (Gamma); use alg1, support or tight"
         return result(INCONCLUSIVE, why, 0)
-    if unstable_at_equilibrium(setup) or not np.all(np.isfinite(setup.K_d)):
-        return result(INCONCLUSIVE, no_stabilising_k(setup), 0)
     loop = _deviation_loop(problem, setup)
     if not all(np.all(np.isfinite(v)) for v in (loop.A, loop.B, loop.w_bar, loop.r_bar, setup.equilibrium.x_star)):
         return result(INCONCLUSIVE, "bound not finite", 0)

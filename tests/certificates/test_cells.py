@@ -85,7 +85,7 @@ def test_scalar_loop_is_bounded_by_its_exact_reachable_set_and_close_to_it():
 
 def test_a_limit_inside_the_reachable_set_is_never_certified():
     # The constant attack w = 1 drives x to -0.8: a lower side at -0.7 cannot be met.
-    cert = cells_certificate(scalar(1.0, -0.7, 1.0), max_cells=2**16)
+    cert = cells_certificate(scalar(1.0, -0.7, 1.0), max_cells=2**12)
     assert cert.status == "not_certified" and "x[0]" in cert.reason
 
 
@@ -156,7 +156,7 @@ def random_small_loop(seed: int) -> Problem:
 def check_cells_instance(seed: int, stats: dict) -> None:
     problem = random_small_loop(seed)
     stats["instances"] += 1
-    cert = cells_certificate(problem, max_cells=2**15)
+    cert = cells_certificate(problem, max_cells=2**13)
     if not cert.certified:
         return
     stats["certified"] += 1

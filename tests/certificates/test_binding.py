@@ -7,7 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from nncert_cli.levels.binding import first_to_leave
+from nncert_cli.certificates.methods import METHODS
+from nncert_cli.levels.binding import advice, first_to_leave
 from nncert_cli.loop.plant import make_plant
 from nncert_cli.loop.problem import Limits, Problem
 from nncert_cli.loop.setup import prepare
@@ -91,3 +92,11 @@ def test_bisect_says_what_binds_where_the_gap_is_large():
     (entry,) = doc["results"]
     assert entry["gap_ratio"] > 2.0
     assert entry["binds"]["what"].startswith("the output clip") and "advice" in entry["binds"]
+
+
+def test_advice_names_cells_on_few_states_and_qc_past_them():
+    binding = {"what": "the output clip", "level": 0.45}
+    few = advice(binding, ["alg1"], list(METHODS), 3)
+    assert "--method cells" in few and "the output clip" in few
+    assert "--method qc" in advice(binding, ["alg1"], list(METHODS), 6)
+    assert "--method qc" in advice(binding, ["alg1", "cells"], list(METHODS), 3)  # cells already run

@@ -87,12 +87,6 @@ class _Grid:
     def size(self) -> int:
         return int(np.prod(self.shape))
 
-    def centres(self) -> np.ndarray:
-        """(N, n) every cell's centre, exact (an integer times a power of two)."""
-        axes = [(self.first[i] + np.arange(s)) * self.h[i] for i, s in enumerate(self.shape)]
-        mesh = np.meshgrid(*axes, indexing="ij")
-        return np.stack([m.ravel() for m in mesh], axis=1)
-
     def index(self, v: np.ndarray) -> np.ndarray:
         """(N, n) the index of the cell that holds each point (an edge point: the upper cell; both
         hold it). v / h is exact (h a power of two) and so is + 1/2 below 2^51."""
@@ -114,7 +108,7 @@ class _Loop:
 
 class _Tiles:
     """CROWN ranges of pi~ on the tiles [t g, (t + 1) g] of the measurement space, g powers of
-    two (exact edges), kept between levels of one setup: the tiles do not depend on the level."""
+    two (exact edges), over a block grown to hold every block asked for (within MAX_TILES)."""
 
     def __init__(self, pi_tilde, g: Vector):
         self.pi, self.g = pi_tilde, g
@@ -458,18 +452,19 @@ def _next_domain(grid: _Grid, hull: _Hull, outer_lo: Vector, outer_hi: Vector) -
 
 
 def _windows(pi_tilde, g: Vector) -> _Windows:
-    """The windows of one policy's tiles, kept between the levels of a bisection (the tiles do
-    not depend on the level; their windows' lengths grow to the widest asked)."""
+    """Fresh windows (their lengths are this closure's) over one policy's tiles, which are kept
+    between the closures of a refinement and the levels of a bisection (they do not depend on
+    the level)."""
     key = id(pi_tilde)
-    hit = _WINDOWS.get(key)
-    if hit is None or hit[0] is not pi_tilde or not np.array_equal(hit[1].tiles.g, g):
-        _WINDOWS.clear()  # one policy at a time: the tiles are large
-        hit = (pi_tilde, _Windows(_Tiles(pi_tilde, g)))
-        _WINDOWS[key] = hit
-    return hit[1]
+    hit = _TILES.get(key)
+    if hit is None or hit[0] is not pi_tilde or not np.array_equal(hit[1].g, g):
+        _TILES.clear()  # one policy and spacing at a time: the tiles are large
+        hit = (pi_tilde, _Tiles(pi_tilde, g))
+        _TILES[key] = hit
+    return _Windows(hit[1])
 
 
-_WINDOWS: dict[int, tuple[object, _Windows]] = {}
+_TILES: dict[int, tuple[object, _Tiles]] = {}
 
 
 @np.errstate(over="ignore", invalid="ignore")

@@ -219,7 +219,7 @@ def _images(loop: _Loop, grid: _Grid, xc: np.ndarray, u_lo: np.ndarray, u_hi: np
     lo, hi = mid - rad - err, mid + rad + err
     if (
         not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
-        or max(_cells_away(lo, grid), _cells_away(hi, grid)) > 2.0**50
+        or max(_steps_away(lo, grid.h), _steps_away(hi, grid.h)) > 2.0**50
     ):
         return None
     return grid.index(lo), grid.index(hi)
@@ -229,9 +229,9 @@ def _spacing(h: Vector) -> str:
     return " x ".join(f"{v:.3g}" for v in h)
 
 
-def _cells_away(v: np.ndarray, grid: _Grid) -> float:
-    """How many cells from 0 the farthest of the points v (F, n) lies."""
-    return float(np.max(np.abs(v) / grid.h)) if v.size else 0.0
+def _steps_away(v: np.ndarray, h: Vector) -> float:
+    """How many spacings h from 0 the farthest of the points v (F, n) lies."""
+    return float(np.max(np.abs(v) / h)) if v.size else 0.0
 
 
 def _tile_spacing(loop: _Loop, h: Vector) -> Vector:
@@ -376,6 +376,9 @@ def _close(ctx: _Context, grid: _Grid, limited: np.ndarray, max_cells: int) -> _
             k = frontier[s : s + CHUNK] + grid.first
             xc = k * grid.h  # exact
             e_lo, e_hi = _measurement_box(loop, xc, grid.h / 2.0)
+            finite = np.all(np.isfinite(e_lo)) and np.all(np.isfinite(e_hi))
+            if not finite or max(_steps_away(e_lo, g), _steps_away(e_hi, g)) > 2.0**50:
+                return "a measurement box overflows float64 (or lies past 2^50 tiles)"
             t_lo = np.floor(e_lo / g).astype(np.int64)  # the tile [t g, (t + 1) g] holding e_lo
             span = np.floor(e_hi / g).astype(np.int64) - t_lo + 1
             got = ctx.windows.lookup(t_lo, span, cap)

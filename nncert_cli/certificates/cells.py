@@ -118,7 +118,7 @@ class _Tiles:
 
     def ranges(self, first: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray] | None:
         """(lo, hi), each shape + (m,), over the tiles first .. first + shape - 1 (None: too many)."""
-        last = first + np.array(shape) - 1
+        want, last = first, first + np.array(shape) - 1
         if (
             self.first is None
             or np.any(first < self.first)
@@ -133,19 +133,25 @@ class _Tiles:
             if math.prod(full) > MAX_TILES:
                 return None
             axes = [(first[j] + np.arange(s) + 0.5) * self.g[j] for j, s in enumerate(full)]
-            mesh = np.meshgrid(*axes, indexing="ij")
-            c = np.stack([m.ravel() for m in mesh], axis=1)
-            r = np.broadcast_to(self.g / 2.0, c.shape)
-            lo, hi = [], []
-            for s in range(0, c.shape[0], 65536):
-                lb = crown(self.pi, c[s : s + 65536], r[s : s + 65536])
-                lo.append(lb.lower)
-                hi.append(lb.upper)
+            c = np.stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")], axis=1)
             m = self.pi.n_out
+            lo, hi = np.empty((c.shape[0], m)), np.empty((c.shape[0], m))
+            todo = np.ones(c.shape[0], dtype=bool)
+            if self.first is not None:  # the tiles already bounded keep their bounds
+                idx = np.stack([a.ravel() for a in np.meshgrid(*(np.arange(s) for s in full), indexing="ij")], axis=1)
+                old = idx + first - self.first
+                held = np.all((old >= 0) & (old < np.array(self.lo.shape[:-1])), axis=1)
+                lo[held], hi[held] = self.lo[tuple(old[held].T)], self.hi[tuple(old[held].T)]
+                todo = ~held
+            rows = np.flatnonzero(todo)
+            r = np.broadcast_to(self.g / 2.0, (min(rows.size, 65536), c.shape[1]))
+            for s in range(0, rows.size, 65536):
+                part = rows[s : s + 65536]
+                lb = crown(self.pi, c[part], r[: part.size])
+                lo[part], hi[part] = lb.lower, lb.upper
             self.first = first
-            self.lo = np.concatenate(lo).reshape(*full, m)
-            self.hi = np.concatenate(hi).reshape(*full, m)
-        off = first - self.first
+            self.lo, self.hi = lo.reshape(*full, m), hi.reshape(*full, m)
+        off = want - self.first  # the block held may start below the one asked for
         sl = tuple(slice(int(o), int(o) + s) for o, s in zip(off, shape))
         return self.lo[sl], self.hi[sl]
 
@@ -353,6 +359,20 @@ class _Closure:
     rounds: int = 0
 
 
+def _newly_reached(reached: np.ndarray, shape: tuple[int, ...], k_lo, k_hi, per_box) -> np.ndarray:
+    """Mark the cells of the boxes [k_lo, k_hi] in `reached` (flat) and return the flat indices
+    of those not marked before, enumerating about BATCH indices at a time (no box is larger)."""
+    csum = np.cumsum(per_box)
+    cuts = np.unique(np.concatenate([[0], np.searchsorted(csum, np.arange(BATCH, csum[-1], BATCH)), [per_box.size]]))
+    new = []
+    for start, end in zip(cuts[:-1], cuts[1:]):
+        hit = np.ravel_multi_index(tuple(_in_boxes(k_lo[start:end], k_hi[start:end]).T), shape)
+        hit = np.unique(hit[~reached[hit]])
+        reached[hit] = True
+        new.append(hit)
+    return np.concatenate(new)
+
+
 def _close(ctx: _Context, grid: _Grid, limited: np.ndarray, max_cells: int) -> _Closure | str:
     """The forward closure of the initial cells on `grid`; a string where it cannot be formed.
     An image past a side of the grid that is a limit (`limited`, (2, n): below, above) is cut
@@ -400,18 +420,9 @@ def _close(ctx: _Context, grid: _Grid, limited: np.ndarray, max_cells: int) -> _
             work += int(per_box.sum())
             if work > MAX_WORK or per_box.max() > BATCH:
                 return f"the images meet more than {min(work, MAX_WORK)} cells"
-            # in batches of at most BATCH indices (the boxes' sizes vary; memory stays bounded)
-            ends = np.searchsorted(np.cumsum(per_box), np.arange(1, per_box.sum() // BATCH + 2) * BATCH)
-            start = 0
-            for end in np.unique(np.minimum(np.maximum(ends, 1), per_box.size)):
-                if end <= start:
-                    continue
-                hit = np.ravel_multi_index(tuple(_in_boxes(k_lo[start:end], k_hi[start:end]).T), grid.shape)
-                hit = np.unique(hit[~reached[hit]])
-                reached[hit] = True
-                found.append(hit)
-                count += hit.size
-                start = end
+            hit = _newly_reached(reached, grid.shape, k_lo, k_hi, per_box)
+            found.append(hit)
+            count += hit.size
             if count > max_cells:
                 return f"the closure reaches more than {max_cells} cells"
         flat = np.concatenate(found)

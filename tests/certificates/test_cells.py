@@ -211,3 +211,22 @@ def test_the_initial_set_is_covered():
     assert cert.x_bar[0] >= 1.7  # x[0] may be 1.7
     setup = prepare(problem)
     assert setup.x0_dev is not None
+
+
+def test_tiles_asked_for_in_any_order_are_the_tiles_asked_for():
+    """The tiles grow to hold every block asked for; each answer is the block asked, whatever
+    was held before (a block starting below the one asked, one reaching past it)."""
+    policy = make_policy(
+        [(np.array([[1.0, -2.0], [0.5, 1.0]]), np.array([0.1, -0.2])), (np.array([[1.0, -1.0]]), np.zeros(1))]
+    )
+    g = np.array([0.25, 0.5])
+    held = cells._Tiles(policy, g)
+    for first, shape in (((-4, -2), (6, 5)), ((0, -1), (7, 6)), ((-6, 1), (3, 2)), ((-1, -3), (2, 2))):
+        first = np.array(first)
+        got_lo, got_hi = held.ranges(first, shape)
+        fresh_lo, fresh_hi = cells._Tiles(policy, g).ranges(first, shape)
+        np.testing.assert_array_equal(got_lo, fresh_lo)
+        np.testing.assert_array_equal(got_hi, fresh_hi)
+        t0 = (first + 0.5) * g  # the first tile's centre: its range holds the network there
+        v = policy(t0[None])[0]
+        assert got_lo[0, 0, 0] <= v[0] <= got_hi[0, 0, 0]
